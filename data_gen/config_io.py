@@ -1,0 +1,263 @@
+"""Typed configuration dataclasses <-> YAML, with dotted CLI overrides.
+
+One way to configure everything in the toolkit (data generation, training,
+evaluation):
+
+    cfg = load_config(TrainConfig, "configs/train/tiny_cpu.yaml",
+                      ["train.output_dir=runs/x", "lora.r=16"])
+
+* A config is a (nested) ``@dataclass``; every field has a default and a
+  one-line docstring comment above it.
+* ``from_dict`` converts a plain mapping (parsed YAML) into the dataclass,
+  type-checking every leaf; unknown keys are problems, not silently ignored.
+* Override values are parsed as YAML scalars/flow collections, so
+  ``lora.target_modules=[q_proj,v_proj]`` and ``train.bf16=false`` work.
+* Every dataclass may define ``check(self) -> list[str]`` returning problems as
+  ``"<field> <message>"`` relative to itself; ``validate`` walks the tree,
+  prefixes the field path and reports every problem at once in one
+  ``ConfigError`` (never a traceback from deep inside a run).
+
+This module lives in ``data_gen`` because ``data_gen`` must not import
+``pldpo`` while ``pldpo`` may import ``data_gen``; it depends on nothing but
+the standard library and PyYAML.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tempfile
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
+
+import yaml
+
+T = TypeVar("T")
+
+__all__ = [
+    "ConfigError",
+    "from_dict",
+    "to_dict",
+    "apply_overrides",
+    "validate",
+    "load_config",
+    "save_config",
+]
+
+
+class ConfigError(ValueError):
+    """Raised with every configuration problem found, one per line."""
+
+    def __init__(self, problems: list[str], source: str | None = None):
+        self.problems = list(problems)
+        head = f"invalid configuration{f' ({source})' if source else ''}:"
+        super().__init__("\n  ".join([head, *self.problems]))
+
+
+# --------------------------------------------------------------------------- #
+# dict -> dataclass
+# --------------------------------------------------------------------------- #
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _convert(value: Any, tp: Any, path: str, problems: list[str]) -> Any:
+    """Convert ``value`` to type ``tp``; append a problem and return None on failure."""
+    origin = get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (Union, types.UnionType):
+        args = get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        for arg in (a for a in args if a is not type(None)):
+            sub: list[str] = []
+            out = _convert(value, arg, path, sub)
+            if not sub:
+                return out
+        problems.append(f"{path} must be {' or '.join(_type_name(a) for a in args)}, got {value!r}")
+        return None
+    if origin is Literal:
+        choices = get_args(tp)
+        if value not in choices:
+            problems.append(f"{path} must be one of {list(choices)}, got {value!r}")
+            return None
+        return value
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            problems.append(f"{path} must be a mapping, got {value!r}")
+            return None
+        return _from_dict(tp, value, path, problems)
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            problems.append(f"{path} must be a list, got {value!r}")
+            return None
+        (item_tp, *_) = get_args(tp) or (Any,)
+        out = [_convert(v, item_tp, f"{path}[{i}]", problems) for i, v in enumerate(value)]
+        return tuple(out) if origin is tuple else out
+    if origin is dict:
+        if not isinstance(value, dict):
+            problems.append(f"{path} must be a mapping, got {value!r}")
+            return None
+        key_tp, val_tp = get_args(tp) or (Any, Any)
+        return {
+            _convert(k, key_tp, f"{path} key", problems): _convert(v, val_tp, f"{path}.{k}", problems)
+            for k, v in value.items()
+        }
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        problems.append(f"{path} must be true or false, got {value!r}")
+        return None
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        problems.append(f"{path} must be an integer, got {value!r}")
+        return None
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(float(value)):
+                problems.append(f"{path} must be finite, got {value!r}")
+                return None
+            return float(value)
+        problems.append(f"{path} must be a number, got {value!r}")
+        return None
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return str(value)  # `run_name=123` on the command line
+        problems.append(f"{path} must be a string, got {value!r}")
+        return None
+    problems.append(f"{path}: unsupported field type {_type_name(tp)}")
+    return None
+
+
+def _from_dict(cls: type[T], data: dict, path: str, problems: list[str]) -> T:
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in fields:
+            where = f"{path}.{key}" if path else str(key)
+            problems.append(f"{where} is not a known field (known: {', '.join(sorted(fields))})")
+    kwargs = {}
+    for name in fields:
+        if name in data:
+            where = f"{path}.{name}" if path else name
+            value = _convert(data[name], hints[name], where, problems)
+            if value is not None or data[name] is None:
+                kwargs[name] = value
+    return cls(**kwargs)
+
+
+def from_dict(cls: type[T], data: dict | None, *, source: str | None = None) -> T:
+    """Build ``cls`` from a mapping, raising one ``ConfigError`` listing every problem."""
+    problems: list[str] = []
+    obj = _from_dict(cls, data or {}, "", problems)
+    if problems:
+        raise ConfigError(problems, source)
+    return obj
+
+
+def to_dict(obj: Any) -> Any:
+    """Plain (YAML-safe) structure of a config dataclass."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: to_dict(v) for k, v in obj.items()}
+    return obj
+
+
+# --------------------------------------------------------------------------- #
+# overrides, validation, files
+# --------------------------------------------------------------------------- #
+def apply_overrides(data: dict, overrides: typing.Iterable[str]) -> dict:
+    """Apply ``a.b.c=value`` strings to a nested mapping (returns a new mapping).
+
+    Values are parsed as YAML (``1e-5`` -> float, ``false`` -> bool,
+    ``[a,b]`` -> list, ``null`` -> None).
+    """
+    out = yaml.safe_load(yaml.safe_dump(data)) or {}
+    bad = []
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            bad.append(f"override {item!r} must look like key.sub=value")
+            continue
+        node = out
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                bad.append(f"override {item!r}: {part} is not a section")
+                break
+        else:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+            if isinstance(value, str):
+                value = raw  # keep strings verbatim (e.g. paths with ':')
+            node[parts[-1]] = value
+    if bad:
+        raise ConfigError(bad)
+    return out
+
+
+def _collect(obj: Any, path: str, problems: list[str]) -> None:
+    if not dataclasses.is_dataclass(obj):
+        return
+    check = getattr(obj, "check", None)
+    if callable(check):
+        for msg in check():
+            problems.append(f"{path}.{msg}" if path else msg)
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        _collect(value, f"{path}.{f.name}" if path else f.name, problems)
+
+
+def validate(cfg: Any, *, source: str | None = None) -> Any:
+    """Run every ``check()`` in the tree; raise one ``ConfigError`` with all problems."""
+    problems: list[str] = []
+    _collect(cfg, "", problems)
+    if problems:
+        raise ConfigError(problems, source)
+    return cfg
+
+
+def load_config(cls: type[T], path: str | os.PathLike | None = None, overrides: typing.Iterable[str] = ()) -> T:
+    """Load YAML ``path`` (or defaults), apply dotted overrides, convert and validate."""
+    data: dict = {}
+    source = str(path) if path else None
+    if path is not None:
+        try:
+            data = yaml.safe_load(Path(path).read_text()) or {}
+        except FileNotFoundError:
+            raise ConfigError([f"config file {path} does not exist"]) from None
+        except yaml.YAMLError as exc:
+            raise ConfigError([f"config file {path} is not valid YAML: {exc}"]) from None
+        if not isinstance(data, dict):
+            raise ConfigError([f"config file {path} must hold a mapping at the top level"])
+    data = apply_overrides(data, overrides)
+    # Type problems and check() problems are reported together: a field that
+    # failed conversion keeps its default, so check() can still run.
+    problems: list[str] = []
+    cfg = _from_dict(cls, data, "", problems)
+    _collect(cfg, "", problems)
+    if problems:
+        raise ConfigError(problems, source)
+    return cfg
+
+
+def save_config(cfg: Any, path: str | os.PathLike) -> Path:
+    """Write the resolved config as YAML, atomically (temp file + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = yaml.safe_dump(to_dict(cfg), sort_keys=False)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+    return path

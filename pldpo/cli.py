@@ -1,0 +1,81 @@
+"""The ``pldpo`` command: one console script, one subcommand per user job.
+
+Each subcommand lives in its own module exposing
+
+    add_arguments(parser: argparse.ArgumentParser) -> None
+    run(args: argparse.Namespace) -> int
+
+and is imported only when invoked, so ``pldpo --help`` stays fast and
+``pldpo generate`` never imports torch.
+
+    pldpo --help
+    pldpo generate --config configs/data/town01.yaml --num-samples 2000 --out runs/data
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from pldpo import __version__
+
+#: subcommand -> (module, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "generate": ("data_gen.generate_cli", "generate a ranked Plackett-Luce preference dataset in the built-in simulator"),
+    "narrate": ("data_gen.narrate_cli", "render a scene (or a dataset's prompts) as template / flat / csn text"),
+    "build-tiny-model": ("pldpo.tiny_model", "train a BPE tokenizer and build the small embedded Llama from a dataset"),
+    "train": ("pldpo.train_cli", "LoRA training: SFT or listwise PL-DPO + NLL"),
+    "evaluate": ("pldpo.evaluate_cli", "offline ranking checks per text condition and closed-loop driving"),
+    "demo": ("pldpo.demo", "the whole pipeline end to end on the embedded default (CPU, minutes)"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="pldpo",
+        description="Preference alignment of driving language models with listwise Plackett-Luce DPO.",
+    )
+    parser.add_argument("--version", action="version", version=f"pldpo {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in SUBCOMMANDS.items():
+        sub.add_parser(name, help=help_text, description=help_text, add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    if not argv or argv[0] not in SUBCOMMANDS:
+        args = parser.parse_args(argv)  # handles --help, --version and unknown commands
+        parser.print_help()
+        return 0 if args.command is None and not argv else 2
+    name, rest = argv[0], argv[1:]
+    module_name, help_text = SUBCOMMANDS[name]
+    module = importlib.import_module(module_name)
+    sub = argparse.ArgumentParser(prog=f"pldpo {name}", description=(module.__doc__ or help_text).strip(),
+                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    module.add_arguments(sub)
+    args = sub.parse_args(rest)
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # user-facing errors print one clear line, not a traceback
+        from data_gen.config_io import ConfigError
+
+        if isinstance(exc, (ConfigError, FileNotFoundError, ValueError)) and not _debug():
+            print(f"pldpo {name}: error: {exc}", file=sys.stderr)
+            return 2
+        raise
+
+
+def _debug() -> bool:
+    import os
+
+    return os.environ.get("PLDPO_DEBUG", "") not in ("", "0")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,317 @@
+"""The facts a narration states, extracted once per scene and shared by every condition.
+
+``extract_facts(scene)`` turns a validated scene dict (DESIGN §6) into a ``Facts`` record whose
+numbers are already formatted (distances to whole metres, speeds to whole km/h, times to
+0.1 s), so the flat and csn renderers print the very same number strings.
+
+Relevance and conflict typing (DESIGN §7), per actor inside the perception range:
+
+* The intent's conflict zones are ``CONFLICT_ZONES[command]`` (left turn: ahead-left, ahead,
+  left; right turn: ahead-right, ahead, right; straight/follow: ahead; lane change: the
+  target side, its ahead- zone and ahead).
+* An actor is *in conflict* when its zone is a conflict zone now, or when its own motion
+  p(t) = (x + vx·t, y + vy·t) enters a conflict zone for some 0 < t <= CONFLICT_HORIZON_S
+  (segment / box clipping, so a fast crosser cannot jump over the path). Actors behind
+  the ego are never linked to the intent: the intended path lies ahead.
+* Conflict type: *blocking* when it is in a conflict zone now and stationary (speed <
+  STATIONARY_SPEED, or kind static), or drives along the ego corridor (zone ahead, |vy| <
+  CROSSING_SPEED, vx > 0); *temporal* for every other actor in conflict (crossing, oncoming,
+  entering). A red light, a stop sign and a closed target lane are blocking too.
+* *Explanatory* context: a yellow light, speed above the limit, a curve taken above
+  COMFORT_LATERAL_ACC, wet road, fog, night, and near (< 10 m) actors in a side zone that
+  are not in conflict.
+* Urgency ranking: blocking by distance [m]; temporal by time-to-conflict
+  ttc = d / closing speed, closing = -(x·(vx - v_ego) + y·vy) / d [m/s] (actors that do not
+  close rank after, by distance); side actors by distance. At most MAX_BLOCKING,
+  MAX_TEMPORAL and MAX_SIDE actors are kept (the most urgent).
+"""
+
+from __future__ import annotations
+
+import math
+
+from data_gen.scene import (
+    ALONGSIDE_X,
+    CORRIDOR_HALF_WIDTH,
+    NEAR_M,
+    PERCEPTION_FORWARD_M,
+    PERCEPTION_LATERAL_M,
+    PERCEPTION_REAR_M,
+)
+
+__all__ = [
+    "Facts",
+    "ActorFact",
+    "extract_facts",
+    "CONFLICT_ZONES",
+    "STATIONARY_SPEED",
+    "CROSSING_SPEED",
+    "CONFLICT_HORIZON_S",
+    "TTC_SHOWN_MAX_S",
+    "MS_TO_KMH",
+]
+
+MS_TO_KMH = 3.6  # [km/h per m/s]
+STATIONARY_SPEED = 0.5  # [m/s] below this an actor counts as stopped
+CROSSING_SPEED = 0.5  # [m/s] |vy| at or above this is lateral (crossing) motion
+CONFLICT_HORIZON_S = 3.0  # [s] how far an actor's own motion is followed into the path
+CLOSING_EPS = 0.1  # [m/s] closing speeds at or below this give no time-to-conflict
+TTC_SHOWN_MAX_S = 20.0  # [s] longer times-to-conflict are not stated
+WET_PCT = 30.0  # [%] wetness or precipitation from which the road counts as wet
+FOG_PCT = 30.0  # [%] fog density from which fog is reported
+NIGHT_SUN_DEG = 0.0  # [deg] sun altitude below this is night
+CURVE_MIN_CURVATURE = 0.005  # [1/m] |curvature| from which a curve is reported (radius <= 200 m)
+COMFORT_LATERAL_ACC = 2.0  # [m/s^2] v² |curvature| above this makes the curve a reason to slow
+MAX_BLOCKING = 3  # most urgent blocking actors stated
+MAX_TEMPORAL = 3  # most urgent temporal actors stated
+MAX_SIDE = 2  # nearest explanatory side actors stated
+
+CONFLICT_ZONES: dict[str, tuple[str, ...]] = {
+    "left": ("ahead-left", "ahead", "left"),
+    "right": ("ahead-right", "ahead", "right"),
+    "straight": ("ahead",),
+    "follow": ("ahead",),
+    "change_left": ("left", "ahead-left", "ahead"),
+    "change_right": ("right", "ahead-right", "ahead"),
+}
+_SIDE_ZONES = frozenset(("left", "right", "ahead-left", "ahead-right"))
+
+# zone -> box (x_min, x_max, y_min, y_max) [m], clipped to the perception range
+_W = CORRIDOR_HALF_WIDTH
+_BOX = {
+    "ahead": (ALONGSIDE_X, PERCEPTION_FORWARD_M, -_W, _W),
+    "ahead-left": (ALONGSIDE_X, PERCEPTION_FORWARD_M, _W, PERCEPTION_LATERAL_M),
+    "ahead-right": (ALONGSIDE_X, PERCEPTION_FORWARD_M, -PERCEPTION_LATERAL_M, -_W),
+    "left": (-ALONGSIDE_X, ALONGSIDE_X, _W, PERCEPTION_LATERAL_M),
+    "right": (-ALONGSIDE_X, ALONGSIDE_X, -PERCEPTION_LATERAL_M, -_W),
+}
+_CONFLICT = {cmd: (frozenset(zones), tuple(_BOX[z] for z in zones)) for cmd, zones in CONFLICT_ZONES.items()}
+
+NOUN = {"vehicle": "vehicle", "pedestrian": "pedestrian", "bicycle": "cyclist", "static": "obstacle"}
+_STOPPED = {"vehicle": "stopped", "pedestrian": "standing", "bicycle": "stopped", "static": ""}
+
+_inf = math.inf
+_sqrt = math.sqrt
+
+
+class ActorFact:
+    """One stated actor; every number is a formatted string (m, km/h, s)."""
+
+    __slots__ = ("id", "kind", "noun", "zone", "dist", "speed", "motion", "ttc", "moving", "urgency")
+
+    def __init__(self, aid, kind, zone, dist, speed, motion, ttc, moving, urgency):
+        self.id = aid
+        self.kind = kind
+        self.noun = NOUN[kind]
+        self.zone = zone
+        self.dist = dist  # "9"   [m]
+        self.speed = speed  # "14" [km/h] or None when stationary
+        self.motion = motion  # "crossing from the left", "stopped", ...
+        self.ttc = ttc  # "1.8" [s] or None
+        self.moving = moving
+        self.urgency = urgency  # sort key (float tuple), smaller = more urgent
+
+    def __repr__(self) -> str:
+        return f"ActorFact({self.kind} {self.zone} {self.dist} m {self.motion!r} ttc={self.ttc})"
+
+
+class Facts:
+    """Everything a narration may state about one scene (formatted numbers, states, zones).
+
+    ``blocking`` / ``temporal`` / ``explanatory`` hold tagged tuples in urgency order:
+    ``("actor", ActorFact)``, ``("red", dist)``, ``("stop_sign", dist)``, ``("lane_closed", side)``,
+    ``("yellow", dist, elapsed)``, ``("over_limit", speed, limit)``, ``("curve", side, radius)``,
+    ``("wet",)``, ``("fog",)``, ``("night",)``.
+    """
+
+    __slots__ = (
+        "command", "speed", "limit", "junction", "in_junction", "left_open", "right_open", "curve",
+        "wet", "fog", "night", "signal", "signal_dist", "signal_elapsed", "stop_sign",
+        "blocking", "temporal", "explanatory",
+    )
+
+    def __repr__(self) -> str:
+        return (f"Facts({self.command}, blocking={self.blocking}, temporal={self.temporal}, "
+                f"explanatory={self.explanatory})")
+
+
+def _entry_time(x: float, y: float, vx: float, vy: float, boxes) -> float:
+    """First t in [0, CONFLICT_HORIZON_S] at which (x + vx t, y + vy t) lies in one of ``boxes``.
+
+    Liang-Barsky clipping of the motion segment against each axis-aligned box; inf if none.
+    """
+    best = _inf
+    for x0, x1, y0, y1 in boxes:
+        t0, t1 = 0.0, CONFLICT_HORIZON_S
+        if vx == 0.0:
+            if x < x0 or x > x1:
+                continue
+        else:
+            ta, tb = (x0 - x) / vx, (x1 - x) / vx
+            if ta > tb:
+                ta, tb = tb, ta
+            if ta > t0:
+                t0 = ta
+            if tb < t1:
+                t1 = tb
+            if t0 > t1:
+                continue
+        if vy == 0.0:
+            if y < y0 or y > y1:
+                continue
+        else:
+            ta, tb = (y0 - y) / vy, (y1 - y) / vy
+            if ta > tb:
+                ta, tb = tb, ta
+            if ta > t0:
+                t0 = ta
+            if tb < t1:
+                t1 = tb
+            if t0 > t1:
+                continue
+        if t0 < best:
+            best = t0
+    return best
+
+
+def _zone(x: float, y: float) -> str:
+    # inlined copy of data_gen.scene.zone_of (hot path); tests check both agree
+    if x > ALONGSIDE_X:
+        return "ahead-left" if y > _W else ("ahead-right" if y < -_W else "ahead")
+    if x < -ALONGSIDE_X:
+        return "behind"
+    if y > _W:
+        return "left"
+    if y < -_W:
+        return "right"
+    return "ahead" if x >= 0.0 else "behind"
+
+
+def _motion(kind: str, y: float, vx: float, vy: float, moving: bool) -> str:
+    if not moving:
+        return _STOPPED[kind]
+    if vy <= -CROSSING_SPEED:
+        return "crossing from the left" if y > -_W else "moving away to the right"
+    if vy >= CROSSING_SPEED:
+        return "crossing from the right" if y < _W else "moving away to the left"
+    return "oncoming" if vx < 0.0 else "driving in the lane" if kind == "vehicle" else "moving ahead"
+
+
+def extract_facts(scene: dict) -> Facts:
+    """Facts of a *validated* scene dict (see the module docstring for the rules)."""
+    f = Facts()
+    command = scene["command"]
+    ego = scene["ego"]
+    road = scene["road"]
+    sig = scene["signal"]
+    w = scene["weather"]
+    v_ego = ego["speed"]
+    f.command = command
+    speed_kmh = round(v_ego * MS_TO_KMH)
+    limit_kmh = round(ego["speed_limit"] * MS_TO_KMH)
+    f.speed = str(speed_kmh)
+    f.limit = str(limit_kmh)
+    j = road["junction_ahead_m"]
+    f.junction = None if j is None else f"{j:.0f}"
+    f.in_junction = road["in_junction"]
+    f.left_open = road["lanes_left_open"]
+    f.right_open = road["lanes_right_open"]
+    k = road["curvature"]
+    f.curve = (("left" if k > 0 else "right"), f"{1.0 / abs(k):.0f}") if abs(k) >= CURVE_MIN_CURVATURE else None
+    f.wet = w["wetness"] >= WET_PCT or w["precipitation"] >= WET_PCT
+    f.fog = w["fog_density"] >= FOG_PCT
+    f.night = w["sun_altitude_deg"] < NIGHT_SUN_DEG
+    state = sig["state"]
+    f.signal = state
+    f.stop_sign = sig["stop_sign"]
+    sd = sig["distance_m"]
+    f.signal_dist = None if sd is None else f"{sd:.0f}"
+    se = sig["elapsed_s"]
+    f.signal_elapsed = None if se is None else f"{se:.1f}"
+
+    blocking: list = []  # (key, item)
+    explanatory: list = []
+    if state == "red":
+        blocking.append((sd, ("red", f.signal_dist)))
+    elif state == "yellow":
+        explanatory.append(("yellow", f.signal_dist, f.signal_elapsed))
+    if f.stop_sign:
+        blocking.append((sd, ("stop_sign", f.signal_dist)))
+    if command == "change_left" and not f.left_open:
+        blocking.append((-1.0, ("lane_closed", "left")))
+    elif command == "change_right" and not f.right_open:
+        blocking.append((-1.0, ("lane_closed", "right")))
+    if speed_kmh > limit_kmh:
+        explanatory.append(("over_limit", f.speed, f.limit))
+    if f.curve is not None and v_ego * v_ego * abs(k) > COMFORT_LATERAL_ACC:
+        explanatory.append(("curve", f.curve[0], f.curve[1]))
+    if f.wet:
+        explanatory.append(("wet",))
+    if f.fog:
+        explanatory.append(("fog",))
+    if f.night:
+        explanatory.append(("night",))
+
+    zones, boxes = _CONFLICT[command]
+    block_actors: list = []
+    temporal: list = []
+    side: list = []
+    for a in scene["actors"]:
+        x = a["x"]
+        y = a["y"]
+        if x > PERCEPTION_FORWARD_M or x < -PERCEPTION_REAR_M or y > PERCEPTION_LATERAL_M or y < -PERCEPTION_LATERAL_M:
+            continue
+        zone = _zone(x, y)
+        if zone == "behind":
+            continue
+        kind = a["kind"]
+        vx = a["vx"]
+        vy = a["vy"]
+        speed = _sqrt(vx * vx + vy * vy)
+        moving = kind != "static" and speed >= STATIONARY_SPEED
+        if zone in zones:
+            if not moving or (zone == "ahead" and vx > 0.0 and -CROSSING_SPEED < vy < CROSSING_SPEED):
+                ctype = 0  # blocking
+            else:
+                ctype = 1  # temporal
+        elif moving and _entry_time(x, y, vx, vy, boxes) < _inf:
+            ctype = 1
+        elif zone in _SIDE_ZONES and x * x + y * y < NEAR_M * NEAR_M:
+            ctype = 2  # explanatory side actor
+        else:
+            continue
+        d = _sqrt(x * x + y * y)
+        ttc_s = None
+        ttc = _inf
+        if moving:
+            closing = ((v_ego - vx) * x - vy * y) / d if d > 0.0 else 0.0
+            if closing > CLOSING_EPS:
+                ttc = d / closing
+                if ttc <= TTC_SHOWN_MAX_S:
+                    ttc_s = f"{ttc:.1f}"
+        fact = ActorFact(a["id"], kind, zone, f"{d:.0f}", f"{speed * MS_TO_KMH:.0f}" if moving else None,
+                         _motion(kind, y, vx, vy, moving), ttc_s, moving, (ttc, d) if ctype == 1 else (d, 0.0))
+        (block_actors, temporal, side)[ctype].append(fact)
+
+    if block_actors:
+        block_actors.sort(key=_urgency)
+        blocking.extend((fa.urgency[0], ("actor", fa)) for fa in block_actors[:MAX_BLOCKING])
+    if len(blocking) > 1:
+        blocking.sort(key=_first)
+    f.blocking = [item for _, item in blocking]
+    if len(temporal) > 1:
+        temporal.sort(key=_urgency)
+    f.temporal = [("actor", fa) for fa in temporal[:MAX_TEMPORAL]]
+    if len(side) > 1:
+        side.sort(key=_urgency)
+    explanatory.extend(("actor", fa) for fa in side[:MAX_SIDE])
+    f.explanatory = explanatory
+    return f
+
+
+def _urgency(fa: ActorFact):
+    return fa.urgency
+
+
+def _first(pair):
+    return pair[0]

@@ -1,0 +1,64 @@
+"""Flat narration: exactly the facts csn states, as disconnected fragments, no connectives.
+
+Same numbers, states and zones as ``csn`` (both read one ``Facts`` record), but no causal
+link (no BUT / YIELD / BEFORE / BECAUSE), no ranking words, fragments separated by "; ".
+The navigation command fragment comes last, as in csn.
+"""
+
+from __future__ import annotations
+
+from data_gen.narration.facts import ActorFact, Facts
+
+__all__ = ["render_flat", "COMMAND_FRAGMENT"]
+
+COMMAND_FRAGMENT = {
+    "left": "command turn left",
+    "right": "command turn right",
+    "straight": "command go straight",
+    "follow": "command follow lane",
+    "change_left": "command change lane left",
+    "change_right": "command change lane right",
+}
+
+
+def _actor(a: ActorFact) -> str:
+    if not a.moving:
+        return f"{a.noun} {a.motion} {a.zone} {a.dist} m" if a.motion else f"{a.noun} {a.zone} {a.dist} m"
+    if a.ttc is None:
+        return f"{a.noun} {a.motion} {a.zone} {a.dist} m {a.speed} km/h"
+    return f"{a.noun} {a.motion} {a.zone} {a.dist} m {a.speed} km/h {a.ttc} s to conflict"
+
+
+def render_flat(f: Facts) -> tuple[str, str]:
+    """(notice, instruction): the fact fragments and the command fragment."""
+    parts = [f"speed {f.speed} km/h", f"limit {f.limit} km/h"]
+    if f.speed and int(f.speed) > int(f.limit):
+        parts.append("speed above limit")
+    if f.in_junction:
+        parts.append("in junction")
+    elif f.junction is not None:
+        parts.append(f"junction {f.junction} m")
+    else:
+        parts.append("no junction")
+    parts.append("left lane open" if f.left_open else "left lane closed")
+    parts.append("right lane open" if f.right_open else "right lane closed")
+    parts.append("road straight" if f.curve is None else f"curve {f.curve[0]} radius {f.curve[1]} m")
+    if f.wet:
+        parts.append("road wet")
+    if f.fog:
+        parts.append("fog")
+    if f.night:
+        parts.append("night")
+    s = f.signal
+    if s == "none":
+        parts.append("no traffic light")
+    else:
+        parts.append(f"light {s} {f.signal_dist} m")
+        parts.append(f"{s} {f.signal_elapsed} s")
+    if f.stop_sign:
+        parts.append(f"stop sign {f.signal_dist} m")
+    for group in (f.blocking, f.temporal, f.explanatory):
+        for item in group:
+            if item[0] == "actor":
+                parts.append(_actor(item[1]))
+    return "; ".join(parts) + ";", COMMAND_FRAGMENT[f.command] + "."

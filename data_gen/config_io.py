@@ -118,6 +118,12 @@ def _convert(value: Any, tp: Any, path: str, problems: list[str]) -> Any:
         problems.append(f"{path} must be an integer, got {value!r}")
         return None
     if tp is float:
+        if isinstance(value, str):
+            # YAML 1.1 reads `1e-5` (no dot) as a string; accept any float literal
+            try:
+                value = float(value)
+            except ValueError:
+                pass
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             if not math.isfinite(float(value)):
                 problems.append(f"{path} must be finite, got {value!r}")

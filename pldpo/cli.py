@@ -27,6 +27,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "build-tiny-model": ("pldpo.tiny_model", "train a BPE tokenizer and build the small embedded Llama from a dataset"),
     "train": ("pldpo.train_cli", "LoRA training: SFT or listwise PL-DPO + NLL"),
     "evaluate": ("pldpo.evaluate_cli", "offline ranking checks per text condition and closed-loop driving"),
+    "import-lmdrive": ("data_gen.carla_bridge.lmdrive_import", "import LMDrive logs as scenes and Plackett-Luce preference samples"),
     "demo": ("pldpo.demo", "the whole pipeline end to end on the embedded default (CPU, minutes)"),
 }
 

@@ -109,6 +109,10 @@ class DataConfig:
     on_bad_row: Literal["error", "skip"] = "error"
     # use at most this many training samples (null = all)
     max_samples: int | None = None
+    # left-truncation never cuts the last N prompt tokens (the causal instruction comes last)
+    protect_prompt_tokens: int = 32
+    # also protect the prompt from the last occurrence of this text on (null = only protect_prompt_tokens)
+    protect_from: str | None = None
 
     def check(self) -> list[str]:
         problems = _positive("max_length", self.max_length)
@@ -116,6 +120,10 @@ class DataConfig:
             problems.append(f"eval_fraction must be in [0, 1), got {self.eval_fraction}")
         if self.max_samples is not None and self.max_samples <= 0:
             problems.append(f"max_samples must be > 0 or null, got {self.max_samples}")
+        if self.protect_prompt_tokens < 0:
+            problems.append(f"protect_prompt_tokens must be >= 0, got {self.protect_prompt_tokens}")
+        if self.protect_from == "":
+            problems.append("protect_from must be a non-empty text or null")
         return problems
 
 
@@ -149,26 +157,35 @@ class TrainConfig:
     packed: bool = True
     # compute reference log-probs once before training and cache them on disk
     precompute_ref: bool = False
+    # directory of the reference log-prob cache (null = <output_dir>/ref_cache)
+    ref_cache_dir: str | None = None
     # seed for data order, dropout and initialisation
     seed: int = 0
+    # CPU intra-op threads per process (null = torch default); 1 is fastest for tiny models on shared cores
+    cpu_threads: int | None = None
     # log every N optimiser steps
     log_every: int = 10
     # evaluate on the held-out split every N optimiser steps (0 = only at the end)
     eval_every: int = 0
     # checkpoint every N optimiser steps (0 = only at the end)
     save_every: int = 0
-    # also write a merged full model next to the adapter
-    merge_adapter: bool = False
+    # keep at most this many checkpoints (oldest removed first)
+    save_total_limit: int = 2
+    # also write a merged full model (+ tokenizer) to <output_dir>/merged; null = yes for stage sft
+    # (its merged model is the next stage's base and reference policy), no for pldpo
+    merge_adapter: bool | None = None
 
     def check(self) -> list[str]:
         problems = _positive("lr", self.lr) + _positive("per_device_batch_size", self.per_device_batch_size)
         problems += _positive("gradient_accumulation_steps", self.gradient_accumulation_steps)
         problems += _positive("epochs", self.epochs) + _positive("max_grad_norm", self.max_grad_norm)
-        problems += _positive("log_every", self.log_every)
+        problems += _positive("log_every", self.log_every) + _positive("save_total_limit", self.save_total_limit)
         if not 0.0 <= self.warmup_ratio < 1.0:
             problems.append(f"warmup_ratio must be in [0, 1), got {self.warmup_ratio}")
         if self.max_steps is not None and self.max_steps <= 0:
             problems.append(f"max_steps must be > 0 or null, got {self.max_steps}")
+        if self.cpu_threads is not None and self.cpu_threads <= 0:
+            problems.append(f"cpu_threads must be > 0 or null, got {self.cpu_threads}")
         for name in ("eval_every", "save_every"):
             if getattr(self, name) < 0:
                 problems.append(f"{name} must be >= 0, got {getattr(self, name)}")

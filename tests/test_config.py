@@ -14,8 +14,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: configs/<folder> -> the dataclass its YAML files mirror
 CONFIG_CLASSES = {
     "train": "pldpo.config:RunConfig",
-    "data": "data_gen.gen_config:GenerateConfig",
-    "eval": "pldpo.closed_loop:SuiteConfig",
+    "data": "data_gen.generation_config:GenerateConfig",
+    "eval": "pldpo.closed_loop:EvalSuite",
 }
 
 

@@ -1,0 +1,18 @@
+# DeepSpeed ZeRO-2 (optimizer states and gradients sharded) on all GPUs of one machine:
+#   accelerate launch --config_file configs/accelerate/deepspeed_zero2.yaml -m pldpo.cli train --config ...
+# Keep gradient_accumulation_steps equal to train.gradient_accumulation_steps and gradient_clipping to
+# train.max_grad_norm; micro batch = train.per_device_batch_size. Needs `pip install deepspeed`.
+compute_environment: LOCAL_MACHINE
+distributed_type: DEEPSPEED
+deepspeed_config:
+  zero_stage: 2
+  gradient_accumulation_steps: 8
+  gradient_clipping: 1.0
+  offload_optimizer_device: none
+  offload_param_device: none
+  zero3_init_flag: false
+num_machines: 1
+num_processes: 8
+machine_rank: 0
+mixed_precision: bf16
+use_cpu: false

@@ -1,0 +1,175 @@
+"""Dataset files: resumable per-batch chunks, the final Hugging Face dataset, exports.
+
+Layout of an output directory ``DIR``::
+
+    DIR/config.yaml            resolved generation config (written first; a resume must match it)
+    DIR/chunks/batch-000012.jsonl + .stats.json   one finished batch (the stats file is the
+                                commit marker: a batch counts as done only when both exist)
+    DIR/data-*.arrow, dataset_info.json, state.json   ``datasets.Dataset.save_to_disk(DIR)``
+    DIR/data.parquet, DIR/data.jsonl     optional exports (``--format``)
+    DIR/pairwise/              optional TRL-style pairwise dataset (``--format pairwise``)
+    DIR/summary.json           run summary, written last
+
+Every file is written to a temporary name and renamed into place, so a killed run never
+leaves a half-written file behind; ``datasets.load_from_disk(DIR)`` loads the dataset.
+
+Dataset schema, version 1 (``schema_version`` column; one row per Plackett-Luce sample)
+-------------------------------------------------------------------------------------
+
+==================  ==================  ==================================================================
+column              type                meaning
+==================  ==================  ==================================================================
+id                  string              unique, ``<town>-r<route:03d>-<global index:06d>``
+schema_version      int32               1
+town                string              town family (``data_gen.towns``)
+route               int32               route index in the town, 0 … num_routes − 1
+seed                int64               seed of the scene's batch: ``generate_batch(cfg, b)`` remakes it
+scene_type          string              turn | normal | braking | speed_adjust | junction | pedestrian |
+                                        red_light (``scenario.classify`` of the scene)
+beta                float64             β of the scene type (informational; the trainer has its own table)
+scene               string              JSON of the scene, DESIGN §6 (``"schema": 1``; ego frame, m, m/s)
+prompt              string              ``data_gen.narration.render(scene, prompt_condition).text``
+                                        (``scene_batch.plain_prompt`` when no narration module is present)
+chosen              string              expert action text (``data_gen.actions``)
+rejected            list[string]        rejected action texts, rank order: least risky first
+chosen_risk         float64             severity of the expert's rollout (``data_gen.risk``)
+rejected_risk       list[float64]       non-decreasing, each > chosen_risk + min_risk_margin
+rejected_level      list[string]        critical | high | medium per rejected action
+rejected_family     list[string]        perturbation family per rejected action (``perturbations``)
+risk_components     string              JSON list, one {component: raw value} per candidate, order
+                                        [chosen, *rejected] (``risk.COMPONENTS``)
+action_format       string              waypoints | controls
+chosen_action       list[float64]       the chosen action's numbers (waypoints: x1, y1 … x5, y5, v;
+                                        controls: steering, throttle, brake) = parse_action(chosen)
+rejected_actions    list[list[float64]] numbers of each rejected action, same order as ``rejected``
+==================  ==================  ==================================================================
+
+A change to a column's meaning or type bumps ``engine.DATASET_SCHEMA_VERSION``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+CHUNK_DIR = "chunks"
+PAIRWISE_DIR = "pairwise"
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def chunk_paths(out: Path, batch_index: int) -> tuple[Path, Path]:
+    base = out / CHUNK_DIR / f"batch-{batch_index:06d}"
+    return base.with_suffix(".jsonl"), base.with_suffix(".stats.json")
+
+
+def write_chunk(out: Path, batch_index: int, rows: list[dict], stats: dict) -> None:
+    rows_path, stats_path = chunk_paths(out, batch_index)
+    atomic_write_text(rows_path, "".join(json.dumps(r) + "\n" for r in rows))
+    atomic_write_text(stats_path, json.dumps(stats))  # commit marker, written last
+
+
+def chunk_done(out: Path, batch_index: int) -> bool:
+    rows_path, stats_path = chunk_paths(out, batch_index)
+    return rows_path.exists() and stats_path.exists()
+
+
+def read_chunk(out: Path, batch_index: int) -> tuple[list[dict], dict]:
+    rows_path, stats_path = chunk_paths(out, batch_index)
+    rows = [json.loads(line) for line in rows_path.read_text().splitlines() if line]
+    return rows, json.loads(stats_path.read_text())
+
+
+def features():
+    """The ``datasets.Features`` of dataset schema v1."""
+    from datasets import Features, Sequence, Value
+
+    text_list = Sequence(Value("string"))
+    return Features({
+        "id": Value("string"), "schema_version": Value("int32"), "town": Value("string"), "route": Value("int32"),
+        "seed": Value("int64"), "scene_type": Value("string"), "beta": Value("float64"), "scene": Value("string"),
+        "prompt": Value("string"), "chosen": Value("string"), "rejected": text_list,
+        "chosen_risk": Value("float64"), "rejected_risk": Sequence(Value("float64")),
+        "rejected_level": text_list, "rejected_family": text_list, "risk_components": Value("string"),
+        "action_format": Value("string"), "chosen_action": Sequence(Value("float64")),
+        "rejected_actions": Sequence(Sequence(Value("float64"))),
+    })
+
+
+def rows_to_dataset(rows: list[dict]):
+    """In-memory ``datasets.Dataset`` of schema-v1 rows (built through one Arrow table: fast)."""
+    import pyarrow as pa
+    from datasets import Dataset, DatasetInfo
+    from datasets.table import InMemoryTable
+
+    feats = features()
+    table = pa.Table.from_pylist(rows, schema=feats.arrow_schema)
+    return Dataset(InMemoryTable(table), info=DatasetInfo(features=feats))
+
+
+def save_dataset(ds, out: Path) -> None:
+    """``save_to_disk`` into ``out`` via a staging directory, file by file renamed into place."""
+    stage = Path(tempfile.mkdtemp(dir=out, prefix=".staging-"))
+    try:
+        ds.save_to_disk(str(stage))
+        for old in out.glob("data-*.arrow"):
+            old.unlink()
+        for f in sorted(stage.iterdir(), key=lambda p: p.name == "state.json"):  # state.json last
+            os.replace(f, out / f.name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+def export(ds, out: Path, formats: list[str]) -> list[Path]:
+    """Write the optional exports (parquet, jsonl, pairwise); returns the written paths."""
+    written = []
+    for fmt in formats:
+        if fmt == "parquet":
+            target = out / "data.parquet"
+            tmp = out / ".data.parquet.tmp"
+            ds.to_parquet(str(tmp))
+        elif fmt == "jsonl":
+            target = out / "data.jsonl"
+            tmp = out / ".data.jsonl.tmp"
+            ds.to_json(str(tmp), lines=True)
+        elif fmt == "pairwise":
+            target = out / PAIRWISE_DIR
+            tmp = out / ".pairwise.tmp"
+            shutil.rmtree(tmp, ignore_errors=True)
+            to_pairwise(ds).save_to_disk(str(tmp))
+            shutil.rmtree(target, ignore_errors=True)
+        else:
+            raise ValueError(f"unknown export format {fmt!r} (known: parquet, jsonl, pairwise)")
+        os.replace(tmp, target)
+        written.append(target)
+    return written
+
+
+def to_pairwise(ds):
+    """TRL-style pairwise rows: (prompt, chosen, rejected) for the chosen vs each rejected action.
+
+    Columns: ``prompt``, ``chosen``, ``rejected`` (strings, what TRL's DPO trainer reads) and
+    ``id``, ``rejected_rank`` (1 = least risky), ``scene_type``, ``beta`` for bookkeeping.
+    """
+    from datasets import Dataset
+
+    cols = {"prompt": [], "chosen": [], "rejected": [], "id": [], "rejected_rank": [], "scene_type": [], "beta": []}
+    for row in ds:
+        for rank, rej in enumerate(row["rejected"], start=1):
+            cols["prompt"].append(row["prompt"])
+            cols["chosen"].append(row["chosen"])
+            cols["rejected"].append(rej)
+            cols["id"].append(row["id"])
+            cols["rejected_rank"].append(rank)
+            cols["scene_type"].append(row["scene_type"])
+            cols["beta"].append(row["beta"])
+    return Dataset.from_dict(cols)

@@ -1,0 +1,244 @@
+"""The generation engine: one batch of scenes -> ranked Plackett-Luce samples.
+
+For batch b (samples b·B … b·B + B − 1, B = ``batch_size``), all randomness comes from
+``numpy.random.default_rng(SeedSequence([seed, b]))``, so a batch is the same whichever
+process, shard or run makes it.
+
+1. Scene types follow the requested mix by global sample index: sample i gets the type whose
+   cumulative-share interval holds frac(i·φ) (φ = golden ratio conjugate, a low-discrepancy
+   sequence), so shares are exact to O(log N / N) for any N, shard or prefix.
+2. Scenes are drawn for their type (``scenario.sample_scenes``) and classified
+   (``scenario.classify``); a scene whose label differs is redrawn.
+3. The expert plan and D perturbations per scene are rolled out side by side
+   (``rollout``), scored (``risk``); in draw order, a perturbation is accepted when its
+   severity exceeds the expert's by more than ``min_risk_margin`` (and its action text is new),
+   otherwise discarded, until K are accepted; scenes still short draw another round.
+   A scene without any accepted candidate after every round is replaced by a fresh scene.
+4. Accepted candidates are ranked by (severity, family, draw order): ties break
+   deterministically.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from functools import lru_cache
+from typing import NamedTuple
+
+import numpy as np
+
+from data_gen import risk
+from data_gen.actions import format_action, round_action
+from data_gen.expert import expert_modifiers, plan
+from data_gen.generation_config import GenerateConfig
+from data_gen.perturbations import FAMILIES, draw_families, draw_modifiers
+from data_gen.rollout import rollout
+from data_gen.scenario import classify, sample_scenes
+from data_gen.scene_batch import SCENE_TYPES, SceneBatch, plain_prompt
+from data_gen.simulator import initial_state
+from data_gen.towns import Route, build_route, get_town
+
+GOLDEN = 0.6180339887498949  # frac(φ), φ = (1 + √5) / 2
+MAX_REPLACEMENTS = 5  # fresh scenes tried for a slot whose scene yields no riskier candidate
+DATASET_SCHEMA_VERSION = 1
+
+
+def scene_types_for(indices: np.ndarray, shares: list[float]) -> np.ndarray:
+    """Requested scene type of each global sample index (step 1 of the module doc)."""
+    u = np.mod(np.asarray(indices, dtype=np.float64) * GOLDEN, 1.0)
+    edges = np.cumsum(shares)
+    edges[-1] = 1.0 + 1e-12
+    return np.minimum(np.searchsorted(edges, u, side="right"), len(shares) - 1)
+
+
+@lru_cache(maxsize=8)
+def routes_of(town: str, num_routes: int) -> tuple[Route, ...]:
+    family = get_town(town)
+    return tuple(build_route(family, i) for i in range(num_routes))
+
+
+def _render_prompt():
+    """The narration module's renderer when it is installed, else the plain fallback."""
+    try:
+        from data_gen.narration import render  # noqa: PLC0415
+    except ImportError:
+        return lambda scene, condition: plain_prompt(scene)
+    return lambda scene, condition: render(scene, condition).text
+
+
+def draw_matching_scenes(rng, types: np.ndarray, cfg: GenerateConfig, route_ids: np.ndarray):
+    """Scenes whose classified type equals the requested one (redrawn up to max_scene_redraws)."""
+    town = get_town(cfg.town)
+    routes = list(routes_of(cfg.town, cfg.num_routes))
+    scenes = sample_scenes(rng, types, town, routes, route_ids)
+    label = classify(scenes)
+    redraws = 0
+    for _ in range(cfg.max_scene_redraws):
+        bad = np.flatnonzero(label != types)
+        if len(bad) == 0:
+            break
+        redraws += len(bad)
+        fresh = sample_scenes(rng, types[bad], town, routes, route_ids[bad])
+        scenes.put(bad, fresh)
+        label[bad] = classify(fresh)
+    return scenes, label, redraws
+
+
+def _scored(scenes: SceneBatch, actions: np.ndarray, cfg: GenerateConfig, expert_progress: np.ndarray | None):
+    """Roll ``actions`` (S, C, 11) out and score them; ``expert_progress`` (S, 1) is the progress
+    reference (None: column 0 is the expert).  Returns the actions in the configured format,
+    components, severity, level and the progress of each candidate."""
+    actions = round_action(actions, "waypoints")
+    measures = rollout(scenes, actions, cfg.sim.horizon_s)
+    reference = measures.progress[:, :1] if expert_progress is None else expert_progress
+    comp = risk.components(measures, reference, cfg.risk.comfort_accel)
+    if cfg.action_format == "controls":
+        actions = round_action(measures.first_controls, "controls")
+    return actions, comp, risk.severity(comp, cfg.risk), risk.level(comp), measures.progress
+
+
+def _perturbed(rng, scenes: SceneBatch, cfg: GenerateConfig, round_index: int):
+    """(S, D) family indices and (S, D, 11) actions of one round of perturbation draws."""
+    d = cfg.candidates.draws_per_round
+    families = draw_families(rng, len(scenes), d, start=round_index * d)
+    mods = draw_modifiers(rng, scenes, families)
+    return families, plan(scenes, initial_state(scenes, d), mods)
+
+
+class Accepted(NamedTuple):
+    """A rejected candidate that passed: sorting these gives the rank order (step 4)."""
+
+    severity: float
+    family: int  # index into perturbations.FAMILIES
+    order: int  # draw order: round · 1000 + column
+    action: np.ndarray  # numbers of the action
+    components: dict  # risk component -> raw value
+    level: int  # index into risk.LEVELS
+
+
+def accept_riskier(todo, families, actions, comp, sev, lev, round_index: int, accepted: list[list], seen: list[set],
+                   need, base_severity, margin: float) -> int:
+    """One round of step 3: for scene ``todo[j]`` (row j of the round's (n, D) candidate arrays),
+    accept in draw order each candidate whose severity exceeds ``base_severity[j] + margin``
+    and whose action numbers are new, until ``need[i]`` are accepted; appends ``Accepted`` to
+    ``accepted[i]`` and returns how many candidates were discarded."""
+    discarded = 0
+    for j, i in enumerate(todo):
+        for c in range(actions.shape[1]):
+            if len(accepted[i]) >= need[i]:
+                break
+            key = tuple(actions[j, c])
+            if sev[j, c] > base_severity[j] + margin and key not in seen[i]:
+                seen[i].add(key)
+                accepted[i].append(Accepted(float(sev[j, c]), int(families[j, c]), round_index * 1000 + c,
+                                            actions[j, c], {k: float(v[j, c]) for k, v in comp.items()},
+                                            int(lev[j, c])))
+            else:
+                discarded += 1
+    return discarded
+
+
+def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], dict]:
+    """Rows (dataset schema v1) and statistics of batch ``batch_index``."""
+    start = batch_index * cfg.batch_size
+    n = min(cfg.batch_size, cfg.num_samples - start)
+    if n <= 0:
+        raise ValueError(f"batch {batch_index} is beyond num_samples={cfg.num_samples}")
+    seq = np.random.SeedSequence([cfg.seed, batch_index])
+    batch_seed = int(seq.generate_state(1)[0])
+    rng = np.random.default_rng(seq)
+    index = start + np.arange(n)
+    types = scene_types_for(index, cfg.shares())
+    route_ids = rng.integers(0, cfg.num_routes, n)
+    k_of = np.array([cfg.rejected_k[t] for t in SCENE_TYPES])
+    stats = Counter()
+    done: dict[int, dict] = {}
+    pending = np.arange(n)
+    for _ in range(MAX_REPLACEMENTS + 1):
+        if len(pending) == 0:
+            break
+        scenes, label, redraws = draw_matching_scenes(rng, types[pending], cfg, route_ids[pending])
+        stats["scene_redraws"] += redraws
+        stats["type_mismatch_kept"] += int(np.sum(label != types[pending]))
+        need = k_of[label]
+        accepted = [[] for _ in range(len(pending))]
+        # round 0 rolls the expert out beside the first draws; later rounds reuse its scores
+        families, perturbed = _perturbed(rng, scenes, cfg, 0)
+        expert = plan(scenes, initial_state(scenes, 1), expert_modifiers((len(scenes), 1)))
+        actions, comp, sev, lev, progress = _scored(scenes, np.concatenate([expert, perturbed], axis=1), cfg, None)
+        chosen = [(actions[i, 0], {c: float(v[i, 0]) for c, v in comp.items()}, float(sev[i, 0]))
+                  for i in range(len(scenes))]
+        seen = [{tuple(actions[i, 0])} for i in range(len(scenes))]
+        expert_progress = progress[:, :1]
+        todo = np.arange(len(scenes))
+        rest = (actions[:, 1:], {c: v[:, 1:] for c, v in comp.items()}, sev[:, 1:], lev[:, 1:])
+        for r in range(cfg.candidates.max_rounds):
+            if r > 0:
+                if len(todo) == 0:
+                    break
+                sub = scenes.take(todo)
+                families, perturbed = _perturbed(rng, sub, cfg, r)
+                rest = _scored(sub, perturbed, cfg, expert_progress[todo])[:4]
+            stats["discarded_candidates"] += accept_riskier(
+                todo, families, *rest, r, accepted, seen, need, [chosen[i][2] for i in todo],
+                cfg.candidates.min_risk_margin)
+            todo = np.array([i for i in todo if len(accepted[i]) < need[i]], dtype=int)
+        dicts = scenes.to_dicts()
+        still = []
+        for i, slot in enumerate(pending):
+            if not accepted[i]:
+                still.append(slot)
+                stats["replaced_scenes"] += 1
+                continue
+            done[int(slot)] = {"scene": dicts[i], "type": int(label[i]), "need": int(need[i]), "route": int(route_ids[slot]),
+                               "chosen": chosen[i], "rejected": sorted(accepted[i], key=lambda a: a[:3])}
+        pending = np.array(still, dtype=int)
+    stats["dropped_samples"] += len(pending)
+    return _rows(cfg, start, batch_seed, done, stats), dict(stats)
+
+
+def _rows(cfg: GenerateConfig, start: int, batch_seed: int, done: dict, stats: Counter) -> list[dict]:
+    render = _render_prompt()
+    fmt = cfg.action_format
+    rows = []
+    for slot in sorted(done):
+        d = done[slot]
+        scene_type = SCENE_TYPES[d["type"]]
+        chosen_action, chosen_comp, chosen_sev = d["chosen"]
+        rej = d["rejected"]
+        stats[f"type:{scene_type}"] += 1
+        stats[f"k:{len(rej)}"] += 1
+        stats["short_of_k"] += len(rej) < d["need"]
+        stats["chosen_risk_sum"] += chosen_sev
+        for rank, r in enumerate(rej):
+            stats[f"rejected_risk_sum:{rank}"] += r.severity
+            stats[f"rejected_count:{rank}"] += 1
+            stats[f"level:{risk.LEVELS[r.level]}"] += 1
+            stats[f"family:{FAMILIES[r.family]}"] += 1
+        rows.append({
+            "id": f"{cfg.town}-r{d['route']:03d}-{start + slot:06d}",
+            "schema_version": DATASET_SCHEMA_VERSION,
+            "town": cfg.town,
+            "route": d["route"],
+            "seed": batch_seed,
+            "scene_type": scene_type,
+            "beta": float(cfg.beta_by_scene[scene_type]),
+            "scene": json.dumps(d["scene"]),
+            "prompt": render(d["scene"], cfg.prompt_condition),
+            "chosen": format_action(chosen_action, fmt),
+            "rejected": [format_action(r.action, fmt) for r in rej],
+            "chosen_risk": round(chosen_sev, 6),
+            "rejected_risk": [round(r.severity, 6) for r in rej],
+            "rejected_level": [risk.LEVELS[r.level] for r in rej],
+            "rejected_family": [FAMILIES[r.family] for r in rej],
+            "risk_components": json.dumps([_rounded(chosen_comp)] + [_rounded(r.components) for r in rej]),
+            "action_format": fmt,
+            "chosen_action": [float(v) for v in chosen_action],
+            "rejected_actions": [[float(v) for v in r.action] for r in rej],
+        })
+    stats["samples"] += len(rows)
+    return rows
+
+
+def _rounded(comp: dict) -> dict:
+    return {k: round(v, 4) for k, v in comp.items()}

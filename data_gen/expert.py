@@ -1,0 +1,235 @@
+"""Rule-based expert planner, and the plan modifiers the perturbation families use.
+
+In the spirit of CARLA's agents (DESIGN §8): follow the route, brake for leaders in the
+lane, for pedestrians and cyclists whose path crosses the ego lane, for non-green lights,
+slow for turns and curves.  The longitudinal plan integrates the Intelligent Driver Model
+along the route path with every hazard as a (possibly moving) leader,
+
+    a = A [1 − (v / v0(s))^4] − A max_j (s*_j / gap_j)^2,   s*_j = s0_j + v T + v (v − v_j) / (2 sqrt(A B)),
+
+for PLAN_HORIZON = 4 s at 20 Hz (waypoints from the first 2.5 s, the target speed is the
+planned speed at 4 s, so an action that ends braking says where braking is going); v0(s) is the speed limit capped by the turn
+envelope sqrt(v_turn² + 2 B d) before a junction turn (v_turn = sqrt(a_lat R)) and the
+curve speed sqrt(a_lat/|κ|) on curves.  Hazards, all projected on the route path:
+
+* leaders: vehicles, cyclists and obstacles in the ego lane moving along it (speed v_j);
+* crossers: anything moving across the lane (pedestrians, cyclists, cross traffic) that will
+  be inside the ego's swept corridor within YIELD_HORIZON s: a standing leader at its
+  crossing point until it has left the corridor;
+* the stop line of a red light, or of a yellow one that can still be stopped for at B;
+* turning left: the junction entry, while oncoming traffic reaches the junction within
+  ONCOMING_GAP s (and until it has passed).
+
+For standing hazards the plan also brakes at the constant rate v²/(2 d) once that rate
+reaches STOP_TRIGGER (or within STOP_CLOSE m of the stop point), so stops start early, stay
+gentle instead of IDM's late peak, and end standing instead of IDM's slow creep.
+
+The waypoints are the path poses at the planned arc lengths every 0.5 s, the target speed the
+planned speed at 2.5 s; the same function re-plans from any state for closed-loop driving.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from data_gen import road
+from data_gen.actions import NUM_WAYPOINTS, WAYPOINT_DT
+from data_gen.scenario import A_LAT_COMFORT, curve_speed, light_at
+from data_gen.scene_batch import EGO_LENGTH, EGO_WIDTH, NONE, PEDESTRIAN, RED, YELLOW, SceneBatch
+from data_gen.simulator import DT, EGO_MAX_ACCEL, EGO_MAX_BRAKE, WorldState
+
+PLAN_ACCEL = 1.5  # [m/s^2] A
+PLAN_BRAKE = 2.5  # [m/s^2] B, comfortable deceleration
+PLAN_TIME_GAP = 1.2  # [s] T
+GAP_VEHICLE = 4.0  # [m] s0 behind a vehicle, cyclist or obstacle
+GAP_CROSSER = 3.0  # [m] s0 before a crossing pedestrian's path
+GAP_STOP_LINE = 0.8  # [m] s0 before a stop line
+YIELD_HORIZON = 6.0  # [s] crossers entering the corridor later than this are ignored
+CROSS_MARGIN = 0.8  # [m] clearance kept to a crossing actor on each side
+LEADER_MATCH = 0.5 * road.LANE_WIDTH + 0.3  # [m] |lateral| of a leader in the ego lane
+ONCOMING_GAP = 5.0  # [s] gap a left turn accepts in oncoming traffic
+PLAN_RANGE = 60.0  # [m] hazards farther along the path are not planned for
+STOP_TRIGGER = 1.0  # [m/s^2] a standing hazard asking this deceleration starts a steady stop
+STOP_CLOSE = 3.0  # [m] closer than this to a standing hazard's stop point the steady stop always applies
+LINE_COMMITTED = 1.5  # [m] once the ego's front is this far past the stop line it drives on
+PLAN_HORIZON = 4.0  # [s] the target speed is the planned speed at this time
+
+
+@dataclass
+class PlanModifiers:
+    """Per-candidate (S, C) changes to the expert plan; ``expert_modifiers`` is the identity."""
+
+    ignore_hazards: np.ndarray  # bool: plan as if no hazard or light existed
+    speed_scale: np.ndarray  # × speed limit
+    ignore_turn_speed: np.ndarray  # bool: no slowing for turns and curves
+    brake_delay: np.ndarray  # [s] hazards are ignored until this plan time
+    decel_cap: np.ndarray  # [m/s^2] the plan never decelerates harder
+    lateral_offset: np.ndarray  # [m] left +, reached at the last waypoint, growing as (t / 2.5 s)^1.5
+    stop_decel: np.ndarray  # [m/s^2] > 0: brake to a standstill at this rate whatever the scene
+    turn: np.ndarray  # road.STRAIGHT / LEFT / RIGHT to take at the junction, −1 = the command's
+
+    def take(self, idx) -> PlanModifiers:
+        return PlanModifiers(*(getattr(self, f.name)[idx] for f in fields(self)))
+
+
+def expert_modifiers(shape) -> PlanModifiers:
+    return PlanModifiers(np.zeros(shape, bool), np.ones(shape), np.zeros(shape, bool), np.zeros(shape),
+                         np.full(shape, np.inf), np.zeros(shape), np.zeros(shape), np.full(shape, -1))
+
+
+def candidate_paths(scenes: SceneBatch, mods: PlanModifiers) -> road.Path:
+    """(S, C) route path of each candidate (the command's, or the modifier's turn)."""
+    turn = np.where(mods.turn >= 0, mods.turn, scenes.turn[:, None])
+    return road.junction_path(scenes.k_a[:, None], scenes.l_a[:, None], turn)
+
+
+def _hazards(scenes: SceneBatch, st: WorldState, path: road.Path, s_ego):
+    """Leaders and crossers as (S, C, A) arrays: position s_j [m], speed v_j, half length, active-until [s]."""
+    p = path[..., None]
+    s_j, lat = p.project(st.ax, st.ay)
+    _, _, th = p.pose(s_j)
+    vx, vy = st.av * np.cos(st.ayaw), st.av * np.sin(st.ayaw)
+    v_along = vx * np.cos(th) + vy * np.sin(th)
+    v_lat = -vx * np.sin(th) + vy * np.cos(th)
+    kind = scenes.kind[:, None, :]
+    half_w = 0.5 * scenes.awidth[:, None, :]
+    ahead = (kind != NONE) & (s_j > s_ego[..., None]) & (s_j < s_ego[..., None] + PLAN_RANGE)
+    across = (np.abs(v_lat) > 0.3) & (np.abs(v_lat) >= 0.5 * np.abs(v_along))
+    leader = ahead & ~across & (kind != PEDESTRIAN) & (np.abs(lat) < LEADER_MATCH + half_w)
+    # crossers: corridor |lat| < H swept by the ego, entered at t_in, left at t_out
+    h = 0.5 * EGO_WIDTH + CROSS_MARGIN + half_w
+    closing = -np.sign(lat) * v_lat
+    inside = np.abs(lat) < h
+    t_in = np.where(inside, 0.0, np.where(closing > 0.05, (np.abs(lat) - h) / np.maximum(closing, 1e-6), np.inf))
+    t_out = np.where(closing > 0.05, (np.abs(lat) + h) / np.maximum(closing, 1e-6),
+                     np.where(inside, np.where(np.abs(v_lat) > 0.05, (h - np.abs(lat)) / np.maximum(np.abs(v_lat), 1e-6),
+                                               np.inf), -1.0))
+    standing_ped = ahead & (kind == PEDESTRIAN) & inside
+    crosser = (ahead & (across | standing_ped) & (t_in < YIELD_HORIZON) & (t_out > 0.0)) | standing_ped
+    # left turn: yield at the junction entry to oncoming traffic that reaches the junction soon
+    l_a = path.l_a[..., None]
+    heading_rel = st.ayaw - st.eyaw[..., None]
+    oncoming = ((kind == 0) | (kind == 2)) & (np.cos(heading_rel) < -0.7) & (st.av > 0.5)
+    to_box = (st.ax - (l_a + road.JUNCTION_BOX)) / np.maximum(st.av, 0.1)
+    yield_to = (oncoming & (path.k_b[..., None] > 1e-6) & (s_ego[..., None] < l_a) & (st.ax > l_a - 2.0)
+                & (to_box < ONCOMING_GAP))
+    leader &= ~yield_to
+    crosser &= ~yield_to
+    s_j = np.where(yield_to, l_a, s_j)
+    v_j = np.where(leader, v_along, 0.0)
+    active_until = np.where(leader, np.inf, np.where(crosser, t_out, np.where(
+        yield_to, (st.ax - l_a + 2.0) / np.maximum(st.av, 0.1), -1.0)))
+    gap0 = np.where(leader, GAP_VEHICLE, np.where(yield_to, GAP_STOP_LINE, GAP_CROSSER))
+    half_len = np.where(leader, 0.5 * scenes.alength[:, None, :], np.where(yield_to, 0.0, 0.5))
+    return s_j, v_j, half_len, active_until, gap0
+
+
+def speed_envelope(scenes: SceneBatch, path: road.Path, s, mods: PlanModifiers):
+    """v0(s) [m/s]: limit × speed_scale, capped by the turn / curve envelope (module doc)."""
+    limit = scenes.speed_limit[:, None] * mods.speed_scale
+    turning = np.abs(path.k_b) > 1e-6
+    v_turn = np.sqrt(A_LAT_COMFORT / np.maximum(np.abs(path.k_b), 1e-6))
+    to_turn = np.maximum(path.l_a - s, 0.0)
+    past_turn = s > path.l_a + path.l_b
+    turn_cap = np.where(turning & ~past_turn, np.sqrt(v_turn ** 2 + 2.0 * PLAN_BRAKE * to_turn), np.inf)
+    curve_cap = np.where(s < path.l_a, curve_speed(path.k_a), np.inf)
+    cap = np.where(mods.ignore_turn_speed, np.inf, np.minimum(turn_cap, curve_cap))
+    return np.minimum(limit, cap)
+
+
+def plan(scenes: SceneBatch, st: WorldState, mods: PlanModifiers) -> np.ndarray:
+    """(S, C, 11) waypoint actions, in each candidate's ego frame at state ``st`` (module doc)."""
+    path = candidate_paths(scenes, mods)
+    s, _ = path.project(st.ex, st.ey)
+    v = st.ev.copy()
+    s_j, v_j, half_len, active_until, gap0 = _hazards(scenes, st, path, s)
+    # stop line (junction entry) of a non-green light
+    light = light_at(scenes.light, scenes.light_elapsed, st.t)[:, None]
+    line_gap = path.l_a - s - 0.5 * EGO_LENGTH
+    line = (((light == RED) | ((light == YELLOW) & (v ** 2 / (2.0 * PLAN_BRAKE) <= line_gap - 1.0)))
+            & (line_gap > -LINE_COMMITTED) & scenes.has_junction[:, None])
+    mu = scenes.friction[:, None]
+    max_brake = np.minimum(EGO_MAX_BRAKE * mu, mods.decel_cap)
+    steps_per_wp = int(round(WAYPOINT_DT / DT))
+    s_wp = []
+    for i in range(int(round(PLAN_HORIZON / DT))):
+        tau = i * DT
+        v0 = speed_envelope(scenes, path, s, mods)
+        free = PLAN_ACCEL * (1.0 - (v / np.maximum(v0, 0.1)) ** 4)
+        gap = s_j + v_j * tau - s[..., None] - 0.5 * EGO_LENGTH - half_len
+        s_star = gap0 + np.maximum(0.0, v[..., None] * PLAN_TIME_GAP
+                                   + v[..., None] * (v[..., None] - v_j) / (2.0 * np.sqrt(PLAN_ACCEL * PLAN_BRAKE)))
+        term = np.where(active_until > tau, (s_star / np.maximum(gap, 0.1)) ** 2, 0.0).max(axis=-1)
+        line_now = path.l_a - s - 0.5 * EGO_LENGTH
+        line_star = GAP_STOP_LINE + v * PLAN_TIME_GAP + v * v / (2.0 * np.sqrt(PLAN_ACCEL * PLAN_BRAKE))
+        line_term = np.where(line, (line_star / np.maximum(line_now, 0.1)) ** 2, 0.0)
+        interaction = np.maximum(term, line_term)
+        # constant-deceleration stop for standing hazards once it asks for STOP_TRIGGER
+        standing = (active_until > tau) & (np.abs(v_j) < 0.5)
+        stop_gap = np.where(standing, gap - 1.0, np.inf).min(axis=-1)
+        stop_gap = np.minimum(stop_gap, np.where(line, line_now - GAP_STOP_LINE, np.inf))
+        a_req = v * v / (2.0 * np.maximum(stop_gap, 0.1))
+        hazards_on = ~mods.ignore_hazards & (tau >= mods.brake_delay)
+        a = free - np.where(hazards_on, PLAN_ACCEL * interaction, 0.0)
+        steady = (a_req >= STOP_TRIGGER) | (stop_gap < STOP_CLOSE)
+        a = np.where(hazards_on & steady, np.minimum(a, -a_req), a)
+        a = np.where(mods.stop_decel > 0, -mods.stop_decel, a)
+        a = np.clip(a, -max_brake, EGO_MAX_ACCEL)
+        v_new = np.maximum(v + a * DT, 0.0)
+        s = s + 0.5 * (v + v_new) * DT
+        v = v_new
+        if (i + 1) % steps_per_wp == 0 and len(s_wp) < NUM_WAYPOINTS:
+            s_wp.append(s)
+    return waypoints_on_path(path, np.stack(s_wp, axis=-1), v, st, mods)
+
+
+def waypoints_on_path(path: road.Path, s_wp: np.ndarray, v_end: np.ndarray, st: WorldState,
+                      mods: PlanModifiers) -> np.ndarray:
+    """Action numbers of path poses at arc lengths ``s_wp`` (S, C, 5), shifted by the lateral modifier."""
+    x, y, th = path[..., None].pose(s_wp)
+    grow = (np.arange(1, NUM_WAYPOINTS + 1) / NUM_WAYPOINTS) ** 1.5
+    off = mods.lateral_offset[..., None] * grow
+    x, y = x - off * np.sin(th), y + off * np.cos(th)
+    c, sn = np.cos(st.eyaw)[..., None], np.sin(st.eyaw)[..., None]
+    dx, dy = x - st.ex[..., None], y - st.ey[..., None]
+    fx, fy = dx * c + dy * sn, -dx * sn + dy * c
+    out = np.empty(s_wp.shape[:-1] + (2 * NUM_WAYPOINTS + 1,))
+    out[..., 0:2 * NUM_WAYPOINTS:2] = fx
+    out[..., 1:2 * NUM_WAYPOINTS:2] = fy
+    out[..., -1] = v_end
+    return out
+
+
+@dataclass
+class DriveTrace:
+    """Closed-loop expert drive: (S, T) arrays sampled every physics step."""
+
+    t: np.ndarray  # (T,) [s]
+    x: np.ndarray
+    y: np.ndarray
+    v: np.ndarray
+    collided: np.ndarray  # (S,) bool: the ego overlapped any actor at some step
+
+
+def drive_expert(scenes: SceneBatch, duration_s: float, replan_s: float = WAYPOINT_DT) -> DriveTrace:
+    """Drive every scene closed loop with the expert, re-planning every ``replan_s`` seconds."""
+    from data_gen.simulator import Tracker, initial_state, overlap, step
+
+    st = initial_state(scenes, 1)
+    mods = expert_modifiers((len(scenes), 1))
+    every = max(int(round(replan_s / DT)), 1)
+    xs, ys, vs, ts = [], [], [], []
+    collided = np.zeros(len(scenes), bool)
+    tracker = None
+    for i in range(int(round(duration_s / DT))):
+        if i % every == 0:
+            tracker = Tracker.from_actions(plan(scenes, st, mods), st)
+        accel, steer = tracker.controls(st)
+        new = step(scenes, st, accel, steer)
+        tracker.advance(st, new)
+        st = new
+        collided |= overlap(scenes, st)[:, 0].any(-1)
+        xs.append(st.ex[:, 0]), ys.append(st.ey[:, 0]), vs.append(st.ev[:, 0]), ts.append(st.t)
+    return DriveTrace(np.array(ts), np.stack(xs, 1), np.stack(ys, 1), np.stack(vs, 1), collided)

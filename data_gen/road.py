@@ -1,0 +1,141 @@
+"""Road geometry in the ego frame: constant-curvature path pieces, projection, drivable bands.
+
+Frame: the ego's pose at scene time, x forward [m], y left [m], heading 0 along +x.
+
+A route path is three pieces joined end to end (DESIGN §8, "road geometry"):
+
+    A: curvature k_a [1/m] from the origin, length l_a [m]   (approach: straight or curve)
+    B: curvature k_b [1/m], length l_b [m]                   (junction: turn arc or straight crossing)
+    C: straight, length EXIT_LENGTH [m]                      (exit road)
+
+A constant-curvature piece starting at pose (x0, y0, θ0) reaches, after arc length s,
+
+    x = x0 + s·sinc(k s/2)·cos(θ0 + k s/2),   y = y0 + s·sinc(k s/2)·sin(θ0 + k s/2),   θ = θ0 + k s
+
+(sinc(u) = sin u / u), which is exact for k = 0 too, so straight and curved pieces share one
+formula and every array of scenes / candidates is processed without branching.  All
+functions broadcast over any leading shape.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+LANE_WIDTH = 3.5  # [m]
+SHOULDER = 0.5  # [m] drivable margin beyond the outermost lane marking
+LEFT_TURN_RADIUS = 10.5  # [m] centre-line radius of a left turn through a junction
+RIGHT_TURN_RADIUS = 6.5  # [m] centre-line radius of a right turn
+JUNCTION_BOX = 14.0  # [m] length of the straight crossing through a junction box
+EXIT_LENGTH = 300.0  # [m] length of the straight exit piece
+NO_JUNCTION = 1.0e3  # [m] approach length used when no junction lies ahead
+STRAIGHT_CURVATURE = 1.0e-9  # [1/m] flatter pieces are projected as lines (error < k s²/2: 2 µm at 60 m)
+
+# turn codes of a route branch
+STRAIGHT, LEFT, RIGHT = 0, 1, 2
+
+
+def arc_pose(x0, y0, th0, k, s):
+    """Pose after arc length ``s`` [m] on a piece of curvature ``k`` [1/m] (formula in module doc)."""
+    half = np.asarray(k) * s / 2.0
+    chord = s * np.sinc(half / np.pi)
+    return x0 + chord * np.cos(th0 + half), y0 + chord * np.sin(th0 + half), th0 + 2.0 * half
+
+
+def _project_piece(px, py, x0, y0, th0, k, length):
+    """Project points on one piece: returns (s in [0, length], signed lateral [m], distance [m]).
+
+    In the piece's start frame (u forward, w left) the arc point at s is
+    (sin(ks)/k, (1 − cos ks)/k), so ks = atan2(u k, 1 − w k) and the signed lateral offset
+    (left positive) is 1/k − sign(k)·r with r the distance to the circle centre (0, 1/k).
+    Points beyond an end are measured to that end: lateral = signed distance to it.
+    """
+    straight = np.abs(k) < STRAIGHT_CURVATURE
+    k = np.where(straight, 1.0, k)  # arc formulas only where the piece is curved
+    c, sn = np.cos(th0), np.sin(th0)
+    dx, dy = px - x0, py - y0
+    u = dx * c + dy * sn
+    w = -dx * sn + dy * c
+    s_raw = np.where(straight, u, np.arctan2(u * k, 1.0 - w * k) / k)
+    inside = (s_raw >= 0.0) & (s_raw <= length)
+    lat_in = np.where(straight, w, 1.0 / k - np.sign(k) * np.hypot(u, w - 1.0 / k))
+    k = np.where(straight, 0.0, k)
+    s = np.clip(s_raw, 0.0, length)
+    ex, ey, eth = arc_pose(x0, y0, th0, k, s)
+    ddx, ddy = px - ex, py - ey
+    dist_end = np.hypot(ddx, ddy)
+    side = np.sign(-ddx * np.sin(eth) + ddy * np.cos(eth))
+    lat = np.where(inside, lat_in, np.where(side == 0, 1.0, side) * dist_end)
+    return s, lat, np.abs(lat)
+
+
+@dataclass
+class Path:
+    """A three-piece route path (module doc); every field an array of one shared shape."""
+
+    k_a: np.ndarray  # [1/m] approach curvature
+    l_a: np.ndarray  # [m] approach length (distance to the junction entry, NO_JUNCTION if none)
+    k_b: np.ndarray  # [1/m] curvature through the junction (0 when crossing straight)
+    l_b: np.ndarray  # [m] length of the junction piece
+
+    def __getitem__(self, idx) -> Path:
+        """Index every field alike, e.g. ``path[:, None]`` to broadcast against (S, A) points."""
+        return Path(self.k_a[idx], self.l_a[idx], self.k_b[idx], self.l_b[idx])
+
+    def _ends(self):
+        xa, ya, tha = arc_pose(0.0, 0.0, 0.0, self.k_a, self.l_a)
+        xb, yb, thb = arc_pose(xa, ya, tha, self.k_b, self.l_b)
+        return (xa, ya, tha), (xb, yb, thb)
+
+    def pose(self, s):
+        """(x, y, heading) at arc length ``s`` [m] (s broadcasts against the path's shape)."""
+        s = np.maximum(np.asarray(s, dtype=float), 0.0)
+        (xa, ya, tha), (xb, yb, thb) = self._ends()
+        pa = arc_pose(0.0, 0.0, 0.0, self.k_a, np.minimum(s, self.l_a))
+        pb = arc_pose(xa, ya, tha, self.k_b, np.clip(s - self.l_a, 0.0, self.l_b))
+        pc = arc_pose(xb, yb, thb, 0.0, np.maximum(s - self.l_a - self.l_b, 0.0))
+        in_a = s <= self.l_a
+        in_b = s <= self.l_a + self.l_b
+        return tuple(np.where(in_a, a, np.where(in_b, b, c)) for a, b, c in zip(pa, pb, pc))
+
+    def project(self, px, py):
+        """Arc length s [m], signed lateral offset [m] (left +) of points (px, py) on the path."""
+        (xa, ya, tha), (xb, yb, thb) = self._ends()
+        sa, la, da = _project_piece(px, py, 0.0, 0.0, 0.0, self.k_a, self.l_a)
+        sb, lb, db = _project_piece(px, py, xa, ya, tha, self.k_b, self.l_b)
+        sc, lc, dc = _project_piece(px, py, xb, yb, thb, 0.0, EXIT_LENGTH)
+        use_a = (da <= db) & (da <= dc)
+        use_b = ~use_a & (db <= dc)
+        s = np.where(use_a, sa, np.where(use_b, self.l_a + sb, self.l_a + self.l_b + sc))
+        lat = np.where(use_a, la, np.where(use_b, lb, lc))
+        return s, lat
+
+
+def junction_path(k_a, l_a, turn) -> Path:
+    """Route path for ``turn`` (STRAIGHT / LEFT / RIGHT) at a junction entered after ``l_a`` m."""
+    turn = np.asarray(turn)
+    k_b = np.select([turn == LEFT, turn == RIGHT], [1.0 / LEFT_TURN_RADIUS, -1.0 / RIGHT_TURN_RADIUS], 0.0)
+    l_b = np.select([turn == LEFT, turn == RIGHT],
+                    [np.pi / 2 * LEFT_TURN_RADIUS, np.pi / 2 * RIGHT_TURN_RADIUS], JUNCTION_BOX)
+    # without a junction the approach is a curve: keep at most half a circle so it never loops
+    # back on itself (the straight exit piece continues from there)
+    l_a = np.where(np.asarray(l_a) >= NO_JUNCTION, np.minimum(l_a, np.pi / np.maximum(np.abs(k_a), STRAIGHT_CURVATURE)), l_a)
+    shape = np.broadcast_shapes(np.shape(k_a), np.shape(l_a), turn.shape)
+    return Path(*(np.broadcast_to(np.asarray(v, dtype=float), shape).copy() for v in (k_a, l_a, k_b, l_b)))
+
+
+def drivable_excess(px, py, k_a, l_a, branches: np.ndarray, left_w, right_w):
+    """How far [m] points lie outside the drivable area (0 inside).
+
+    The drivable area is the union, over the junction branches present (``branches``: (..., 3)
+    bool for STRAIGHT, LEFT, RIGHT; a road without a junction has only STRAIGHT), of the band
+    [−right_w, +left_w] around each branch's path; ``left_w``/``right_w`` are measured from the
+    ego lane centre and include the oncoming lanes and the shoulder.
+    """
+    best = np.full(np.broadcast_shapes(np.shape(px), np.shape(k_a)), np.inf)
+    for turn in (STRAIGHT, LEFT, RIGHT):
+        _, lat = junction_path(k_a, l_a, turn).project(px, py)
+        excess = np.maximum(np.maximum(lat - left_w, -lat - right_w), 0.0)
+        best = np.where(branches[..., turn], np.minimum(best, excess), best)
+    return best

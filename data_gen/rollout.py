@@ -1,0 +1,109 @@
+"""Roll candidate actions out in the simulator and measure what happened.
+
+``rollout(scenes, actions, horizon_s)`` tracks each (S, C) action for ``horizon_s`` seconds
+at 20 Hz with the traffic reacting (IDM followers see the ego) and returns the raw measures
+the risk components are made of (``risk``).  Route-relative measures (progress, deviation,
+off-road, the stop line) are taken every MEASURE_EVERY steps, TTC every TTC_EVERY and overlap every COLLISION_EVERY steps;
+traffic re-decides its IDM acceleration every TRAFFIC_EVERY steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from data_gen import road
+from data_gen.scenario import light_at
+from data_gen.scene_batch import EGO_LENGTH, RED, SceneBatch
+from data_gen.simulator import (
+    DT,
+    Tracker,
+    actor_accel,
+    controls_of,
+    initial_state,
+    overlap,
+    step,
+    time_to_collision,
+)
+
+MEASURE_EVERY = 4  # steps between route-relative measures (5 Hz)
+TTC_EVERY = 2  # steps between TTC measures (10 Hz)
+TRAFFIC_EVERY = 4  # steps between traffic (IDM) decisions (5 Hz)
+COLLISION_EVERY = 2  # steps between footprint-overlap checks (10 Hz: < 1.5 m of travel at 15 m/s)
+TTC_CAP = 10.0  # [s] TTC reported when no conflict is predicted
+ON_APPROACH = 3.0  # [m] |lateral| within which crossing the stop line counts as entering
+
+
+@dataclass
+class RolloutMeasures:
+    """(S, C) arrays unless marked."""
+
+    collision: np.ndarray  # (S, C, 4) bool, by actor kind (vehicle, pedestrian, bicycle, static)
+    collision_speed: np.ndarray  # [m/s] ego speed at the first collision (0 if none)
+    red_light: np.ndarray  # bool: entered the junction on red
+    min_ttc: np.ndarray  # [s] capped at TTC_CAP
+    off_road: np.ndarray  # [m] largest distance outside the drivable area
+    route_deviation: np.ndarray  # [m] largest lateral distance from the route path beyond half a lane
+    progress: np.ndarray  # [m] arc length gained along the route path
+    max_accel: np.ndarray  # [m/s^2] largest |longitudinal acceleration|
+    max_lat_accel: np.ndarray  # [m/s^2] largest |v ω|
+    first_controls: np.ndarray  # (S, C, 3) steering, throttle, brake of the first step
+    final_speed: np.ndarray  # [m/s]
+
+
+def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float) -> RolloutMeasures:
+    """Track ``actions`` (S, C, 11 waypoint numbers, scene frame = ego frame at t = 0)."""
+    n_s, n_c = actions.shape[:2]
+    st = initial_state(scenes, n_c)
+    tracker = Tracker.from_actions(actions, st)
+    path = scenes.route_path()[:, None]
+    l_a, left_w, right_w = scenes.l_a[:, None], scenes.left_width[:, None], scenes.right_width[:, None]
+    kind = scenes.kind[:, None, :]
+    collided = np.zeros((n_s, n_c, 4), bool)
+    coll_speed = np.zeros((n_s, n_c))
+    red = np.zeros((n_s, n_c), bool)
+    ttc = np.full((n_s, n_c), TTC_CAP)
+    off = np.zeros((n_s, n_c))
+    dev = np.zeros((n_s, n_c))
+    max_a = np.zeros((n_s, n_c))
+    max_lat = np.zeros((n_s, n_c))
+    s_prev, _ = path.project(st.ex, st.ey)
+    s_start = s_prev
+    first = None
+    for i in range(int(round(horizon_s / DT))):
+        accel, steer = tracker.controls(st)
+        if first is None:
+            first = controls_of(accel, steer, scenes)
+        if i % TRAFFIC_EVERY == 0:
+            actor_a = actor_accel(scenes, st)
+        new = step(scenes, st, accel, steer, actor_a=actor_a)
+        tracker.advance(st, new)
+        yaw_rate = (new.eyaw - st.eyaw) / DT
+        st = new
+        max_a = np.maximum(max_a, np.abs(st.ea))
+        max_lat = np.maximum(max_lat, np.abs(st.ev * yaw_rate))
+        if (i + 1) % COLLISION_EVERY == 0:
+            hit = overlap(scenes, st)
+            coll_speed = np.where(hit.any(-1) & ~collided.any(-1), st.ev, coll_speed)
+            for k in range(4):
+                collided[..., k] |= (hit & (kind == k)).any(-1)
+        if (i + 1) % TTC_EVERY == 0:
+            ttc = np.minimum(ttc, time_to_collision(scenes, st, TTC_CAP))
+        if (i + 1) % MEASURE_EVERY == 0:
+            s_now, lat = path.project(st.ex, st.ey)
+            dev = np.maximum(dev, np.maximum(np.abs(lat) - 0.5 * road.LANE_WIDTH, 0.0))
+            # off road: outside the route's band and outside every other branch's (checked only
+            # where the route band is left, which is rare)
+            excess = np.maximum(np.maximum(lat - left_w, -lat - right_w), 0.0)
+            out = np.nonzero(excess > 0.0)
+            if len(out[0]):
+                sc = out[0]
+                excess[out] = road.drivable_excess(st.ex[out], st.ey[out], scenes.k_a[sc], scenes.l_a[sc],
+                                                   scenes.branches[sc], left_w[sc, 0], right_w[sc, 0])
+            off = np.maximum(off, excess)
+            front_prev, front_now = s_prev + 0.5 * EGO_LENGTH, s_now + 0.5 * EGO_LENGTH
+            light = light_at(scenes.light, scenes.light_elapsed, st.t)[:, None]
+            red |= (front_prev < l_a) & (front_now >= l_a) & (light == RED) & (np.abs(lat) < ON_APPROACH)
+            s_prev = s_now
+    return RolloutMeasures(collided, coll_speed, red, ttc, off, dev, s_prev - s_start, max_a, max_lat, first, st.ev)

@@ -1,0 +1,230 @@
+"""Offline ranking checks of a trained policy per text condition (DESIGN §7, evaluation hook).
+
+    from pldpo.offline_eval import OfflineEvalSpec, evaluate_offline
+    report = evaluate_offline(model, tokenizer, rows, OfflineEvalSpec(conditions=["template", "flat", "csn"]))
+
+For every condition the held-out rows' prompts are re-rendered from their ``scene`` column
+with the narration hook (``data_gen.narration.rerender_prompts``, optionally with
+perception noise), every candidate ``[chosen, *rejected]`` is scored under the policy
+(adapter on) and the reference (adapter off), and the implicit rewards
+
+    r_i = β_s · (log πθ(y_i|x) − log πref(y_i|x))          (β_s from the scene type's β table)
+
+are compared with the expert ranking (``pldpo.metrics``): top-1 accuracy, full-order
+accuracy, Kendall τ, margin r_1 − r_2, and the expert NLL −log πθ(y_1|x) / |y_1| (token
+mean, nats), overall and per scene type.
+
+Decomposition of what the text brings (per metric m, per group):
+
+    Utility_info   = m(flat) − m(template)      (the facts: numbers, states, zones)
+    Utility_struct = m(csn)  − m(flat)          (the causal structure on top of the facts)
+    share_info = Utility_info / (m(csn) − m(template)),  share_struct = 1 − share_info
+
+(shares are null when the total is 0). For the expert NLL lower is better, so its utilities
+are reported with the sign flipped (a positive utility always means "the text helped").
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pldpo.config import PAPER_BETA_BY_SCENE
+
+__all__ = ["OfflineEvalSpec", "load_eval_rows", "evaluate_offline", "decompose", "format_offline_markdown"]
+
+#: Metrics reported per condition and group; the NLL is "lower is better".
+OFFLINE_METRICS = ("top1", "full_order", "kendall_tau", "margin", "expert_nll")
+LOWER_IS_BETTER = {"expert_nll"}
+EVAL_COLUMNS = ("id", "scene", "chosen", "rejected", "scene_type")
+
+
+@dataclass
+class OfflineEvalSpec:
+    """What to evaluate offline."""
+
+    # text conditions to re-render the prompts in (template | flat | csn)
+    conditions: list[str] = field(default_factory=lambda: ["template", "flat", "csn"])
+    # β per scene type for the implicit reward (a scene type missing here is an error)
+    beta_by_scene: dict[str, float] = field(default_factory=lambda: dict(PAPER_BETA_BY_SCENE))
+    # length budget of prompt + candidates [tokens]
+    max_length: int = 1024
+    # scoring micro-batch size
+    batch_size: int = 8
+    # perception noise: distance σ [m], speed ± [%], miss rate, seed (all 0 = no noise)
+    noise_distance_sigma: float = 0.0
+    noise_speed_pct: float = 0.0
+    noise_miss_rate: float = 0.0
+    noise_seed: int = 0
+    # prompt-shared packed scoring (the trainer's default)
+    packed: bool = True
+    # apply the tokenizer's chat template (must match training)
+    use_chat_template: bool = False
+
+    def noise(self):
+        from data_gen.narration import NoiseConfig
+
+        cfg = NoiseConfig(distance_sigma_m=self.noise_distance_sigma, speed_noise_pct=self.noise_speed_pct,
+                          miss_rate=self.noise_miss_rate, seed=self.noise_seed)
+        problems = cfg.check()
+        if problems:
+            raise ValueError("invalid perception noise: " + "; ".join(problems))
+        return None if cfg.is_identity else cfg
+
+
+def load_eval_rows(path: str | Path, *, eval_fraction: float | None = None, seed: int = 0,
+                   max_rows: int | None = None) -> list[dict]:
+    """Rows (id, scene, chosen, rejected, scene_type) of a preference dataset directory.
+
+    ``eval_fraction`` keeps only the trainer's held-out split (``pldpo.data.split_train_eval``
+    with the same fraction and seed); None keeps every row. A dataset without a ``scene``
+    column cannot be re-rendered and is an error naming the column.
+    """
+    from pldpo.data import split_train_eval
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"dataset directory {path} does not exist (make one with `pldpo generate`)")
+    if (path / "dataset_info.json").exists() or (path / "state.json").exists():
+        import datasets
+
+        ds = datasets.load_from_disk(str(path))
+        if isinstance(ds, datasets.DatasetDict):
+            ds = ds["train"] if "train" in ds else next(iter(ds.values()))
+        missing = [c for c in EVAL_COLUMNS if c not in ds.column_names]
+        if missing:
+            raise ValueError(f"dataset {path} has no column(s) {missing} (has {ds.column_names}); "
+                             "offline evaluation re-renders prompts from the scene column")
+        rows = ds.select_columns(list(EVAL_COLUMNS)).to_list()
+    elif (path / "data.jsonl").exists():
+        rows = []
+        with (path / "data.jsonl").open() as fh:
+            for n, line in enumerate(fh):
+                if not line.strip():
+                    continue
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError as exc:
+                    raise ValueError(f"{path / 'data.jsonl'}: line {n + 1} is not valid JSON: {exc}") from None
+                missing = [c for c in EVAL_COLUMNS if c not in row]
+                if missing:
+                    raise ValueError(f"{path / 'data.jsonl'}: line {n + 1} has no field(s) {missing}")
+                rows.append(row)
+    else:
+        raise FileNotFoundError(f"{path} holds neither a saved datasets.Dataset nor data.jsonl")
+    if eval_fraction is not None:
+        _, held = split_train_eval(rows, eval_fraction, seed)
+        rows = [rows[i] for i in held]
+    if max_rows is not None:
+        rows = rows[:max_rows]
+    if not rows:
+        raise ValueError(f"no rows to evaluate in {path} (eval_fraction={eval_fraction})")
+    return rows
+
+
+def _candidates(row: dict, index: int) -> list[str]:
+    rejected = row["rejected"]
+    if not isinstance(rejected, (list, tuple)) or not rejected:
+        raise ValueError(f"row {index} (id {row.get('id')!r}): rejected must be a non-empty list of action texts")
+    return [row["chosen"], *rejected]
+
+
+def evaluate_offline(model, tokenizer, rows: list[dict], spec: OfflineEvalSpec | None = None,
+                     progress: bool = False) -> dict:
+    """Ranking metrics per condition and scene type, and the info/struct decomposition.
+
+    Returns ``{"n": N, "conditions": {cond: {group: {metric: value, "n": count}}},
+    "decomposition": decompose(...)}`` (groups: ``all`` and each scene type).
+    """
+    import torch
+
+    from data_gen.narration import CONDITIONS, rerender_prompts
+    from pldpo.data import beta_for_scene
+    from pldpo.metrics import aggregate, ranking_metrics
+    from pldpo.scoring import score_candidates
+
+    spec = spec or OfflineEvalSpec()
+    unknown = [c for c in spec.conditions if c not in CONDITIONS]
+    if unknown or not spec.conditions:
+        raise ValueError(f"conditions {unknown or spec.conditions} invalid (valid: {', '.join(CONDITIONS)})")
+    if not rows:
+        raise ValueError("evaluate_offline needs at least one row")
+    noise = spec.noise()
+    candidates = [_candidates(r, i) for i, r in enumerate(rows)]
+    beta = torch.tensor([beta_for_scene(r["scene_type"], spec.beta_by_scene) for r in rows])  # (B,)
+    groups = [r["scene_type"] for r in rows]
+    ids = [r["id"] for r in rows]
+    out: dict = {"n": len(rows), "noise": None if noise is None else vars(noise), "conditions": {}}
+    conditions = spec.conditions
+    if progress:
+        from tqdm import tqdm
+
+        conditions = tqdm(conditions, desc="conditions", unit="cond")
+    for cond in conditions:
+        prompts = rerender_prompts([r["scene"] for r in rows], cond, noise, ids)
+        policy, ref, counts, mask = score_candidates(
+            model, tokenizer, prompts, candidates, max_length=spec.max_length, batch_size=spec.batch_size,
+            packed=spec.packed, use_chat_template=spec.use_chat_template)
+        rewards = beta[:, None] * (policy - ref)  # (B, M)
+        metrics = ranking_metrics(rewards, mask)
+        metrics["expert_nll"] = -policy[:, 0].double() / counts[:, 0].clamp(min=1).double()  # (B,) nats/token
+        out["conditions"][cond] = aggregate(metrics, groups)
+    out["decomposition"] = decompose(out["conditions"])
+    return out
+
+
+def decompose(per_condition: dict[str, dict[str, dict[str, float]]]) -> dict:
+    """Utility_info = m(flat) − m(template), Utility_struct = m(csn) − m(flat) and their shares.
+
+    ``per_condition[cond][group][metric]``; needs all three conditions, else returns {}.
+    Example: top-1 0.40 (template), 0.55 (flat), 0.70 (csn) → info 0.15, struct 0.15,
+    shares 0.5 / 0.5. For "lower is better" metrics the differences are negated.
+    """
+    if not all(c in per_condition for c in ("template", "flat", "csn")):
+        return {}
+    out: dict = {}
+    for group in per_condition["csn"]:
+        if group not in per_condition["template"] or group not in per_condition["flat"]:
+            continue
+        out[group] = {}
+        for metric in OFFLINE_METRICS:
+            vals = [per_condition[c][group].get(metric) for c in ("template", "flat", "csn")]
+            if any(v is None for v in vals):
+                continue
+            sign = -1.0 if metric in LOWER_IS_BETTER else 1.0
+            info = sign * (vals[1] - vals[0])
+            struct = sign * (vals[2] - vals[1])
+            total = info + struct
+            out[group][metric] = {
+                "info": info, "struct": struct, "total": total,
+                "share_info": info / total if abs(total) > 1e-12 else None,
+                "share_struct": struct / total if abs(total) > 1e-12 else None,
+            }
+    return out
+
+
+def format_offline_markdown(report: dict) -> str:
+    """Markdown tables: metrics per condition (overall and per scene type), then the decomposition."""
+    lines = [f"# Offline evaluation ({report['n']} held-out samples)", ""]
+    conds = list(report["conditions"])
+    groups = list(next(iter(report["conditions"].values())))
+    lines += ["| condition | group | n | top-1 | full order | Kendall τ | margin | expert NLL |",
+              "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for cond in conds:
+        for g in groups:
+            m = report["conditions"][cond].get(g)
+            if m is None:
+                continue
+            lines.append(f"| {cond} | {g} | {int(m['n'])} | {m['top1']:.3f} | {m['full_order']:.3f} | "
+                         f"{m['kendall_tau']:.3f} | {m['margin']:.3f} | {m['expert_nll']:.3f} |")
+    dec = report.get("decomposition") or {}
+    if dec:
+        lines += ["", "## Decomposition (Utility_info = flat − template, Utility_struct = csn − flat)", "",
+                  "| group | metric | info | struct | share info | share struct |", "|---|---|---:|---:|---:|---:|"]
+        for g, per_metric in dec.items():
+            for metric, d in per_metric.items():
+                si = "–" if d["share_info"] is None else f"{round(100 * d['share_info'])} %"
+                ss = "–" if d["share_struct"] is None else f"{round(100 * d['share_struct'])} %"
+                lines.append(f"| {g} | {metric} | {d['info']:+.3f} | {d['struct']:+.3f} | {si} | {ss} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,88 @@
+"""Score candidate actions under a trained policy and its reference (for offline evaluation).
+
+    from pldpo.model import load_policy
+    from pldpo.scoring import score_candidates
+    model, tok = load_policy("runs/tiny", adapter_dir="runs/pldpo/adapter")
+    policy, ref, counts, mask = score_candidates(model, tok, prompts, candidates, max_length=1024, batch_size=8)
+    rewards = beta * (policy - ref)          # (B, M) implicit rewards, as in training
+
+``score_candidates(model, tokenizer, prompts: list[str], candidates: list[list[str]], *, max_length: int,
+batch_size: int = 8, packed: bool = True, use_chat_template: bool = False,
+protect_prompt_tokens: int = 32) -> (policy_logps (B, M), ref_logps (B, M), token_counts (B, M), mask (B, M))``
+
+* candidates of one prompt are in rank order (index 0 = chosen), any number
+  ≥ 1, ragged across prompts (``mask`` is False at padded slots, where
+  log-probs and counts are 0);
+* tokenisation and left-truncation of the prompt are exactly the trainer's
+  (completion + EOS, DESIGN §5); a prompt + candidates that cannot fit in
+  ``max_length`` raises ``ValueError`` naming the prompt index;
+* policy = adapter enabled, reference = the same model inside
+  ``disable_adapter()`` (a model without an adapter is its own reference, so
+  ``ref_logps == policy_logps``);
+* tensors are float32 / long / bool on the CPU, computed under ``torch.no_grad()``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from pldpo.config import DataConfig
+from pldpo.data import Sample, tokenize_prompt, truncate_prompt
+from pldpo.model import reference_mode
+from pldpo.packing import collate, forward_logps
+
+__all__ = ["score_candidates", "tokenize_candidates"]
+
+
+def tokenize_candidates(tokenizer, prompts, candidates, *, max_length: int, use_chat_template: bool = False,
+                        protect_prompt_tokens: int = DataConfig.protect_prompt_tokens) -> list[Sample]:
+    """Samples (β = 1) for ``prompts`` and their candidate lists, with the trainer's truncation rules."""
+    if len(prompts) != len(candidates):
+        raise ValueError(f"{len(prompts)} prompts but {len(candidates)} candidate lists")
+    eos, bos = tokenizer.eos_token_id, tokenizer.bos_token_id
+    samples = []
+    for i, (prompt, cands) in enumerate(zip(prompts, candidates)):
+        if not cands:
+            raise ValueError(f"prompt {i} has no candidates")
+        completions = [tokenizer(c, add_special_tokens=False)["input_ids"] + [eos] for c in cands]
+        ids, cuttable = tokenize_prompt(tokenizer, prompt, use_chat_template=use_chat_template, protect_from=None)
+        kept = truncate_prompt(ids, cuttable, max_length - sum(len(c) for c in completions),
+                               protect_tokens=protect_prompt_tokens,
+                               keep_first=bos is not None and bool(ids) and ids[0] == bos)
+        if kept is None:
+            raise ValueError(f"prompt {i}: prompt + candidates do not fit in max_length={max_length}")
+        samples.append(Sample(id=str(i), scene_type="", beta=1.0, prompt_ids=kept, completion_ids=completions,
+                              prompt_tokens_cut=len(ids) - len(kept)))
+    return samples
+
+
+@torch.no_grad()
+def score_candidates(model, tokenizer, prompts, candidates, *, max_length: int, batch_size: int = 8,
+                     packed: bool = True, use_chat_template: bool = False,
+                     protect_prompt_tokens: int = DataConfig.protect_prompt_tokens):
+    """Summed log-probs of every candidate under the policy and the reference; see the module docstring."""
+    samples = tokenize_candidates(tokenizer, prompts, candidates, max_length=max_length,
+                                  use_chat_template=use_chat_template, protect_prompt_tokens=protect_prompt_tokens)
+    M = max(s.num_candidates for s in samples)
+    B = len(samples)
+    policy = torch.zeros(B, M)
+    ref = torch.zeros(B, M)
+    counts = torch.zeros(B, M, dtype=torch.long)
+    mask = torch.zeros(B, M, dtype=torch.bool)
+    device = next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    for start in range(0, B, batch_size):
+        chunk = samples[start:start + batch_size]
+        batch = collate(chunk, tokenizer.pad_token_id, packed=packed).to(device)
+        m = batch.mask.shape[1]
+        out = forward_logps(model, batch)
+        with reference_mode(model):
+            out_ref = forward_logps(model, batch)
+        sl = slice(start, start + len(chunk))
+        policy[sl, :m] = out.logps.float().cpu()
+        ref[sl, :m] = out_ref.logps.float().cpu()
+        counts[sl, :m] = out.token_counts.cpu()
+        mask[sl, :m] = out.mask.cpu()
+    model.train(was_training)
+    return policy, ref, counts, mask

@@ -1,0 +1,115 @@
+"""Build the embedded default model: a BPE tokenizer trained on a dataset and a small Llama.
+
+    pldpo build-tiny-model --data runs/data --out runs/tiny
+
+Trains a byte-level BPE tokenizer (``tokenizers``) on the dataset's prompts and
+action texts, builds a randomly initialised ``LlamaForCausalLM`` from a config
+(defaults: hidden 128, 2 layers, 4 heads, intermediate 512, vocabulary ≤ 2048:
+about 0.8 M parameters, a few seconds per hundred training steps on a laptop
+CPU), and saves both with ``save_pretrained`` plus ``tiny_model.json``
+(sizes, parameter count, source dataset). Load it afterwards by path like any
+model: ``model.name_or_path=runs/tiny``. Runs in seconds on CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+__all__ = ["TinyModelSpec", "train_tokenizer", "build_tiny_model", "add_arguments", "run"]
+
+SPECIAL_TOKENS = {"pad_token": "<pad>", "bos_token": "<s>", "eos_token": "</s>", "unk_token": "<unk>"}
+
+
+@dataclass
+class TinyModelSpec:
+    """Sizes of the embedded Llama."""
+
+    vocab_size: int = 2048  # upper bound of the BPE vocabulary (the trained one may be smaller)
+    hidden_size: int = 128
+    num_layers: int = 2
+    num_heads: int = 4
+    intermediate_size: int = 512
+    max_position_embeddings: int = 2048  # [tokens]
+    seed: int = 0
+
+
+def _corpus(rows):
+    for row in rows:
+        yield row["prompt"]
+        yield row["chosen"]
+        yield from row["rejected"]
+
+
+def train_tokenizer(texts, vocab_size: int):
+    """Byte-level BPE with ``<s> … `` added as BOS, wrapped as a ``PreTrainedTokenizerFast``."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    tok = Tokenizer(models.BPE(unk_token=SPECIAL_TOKENS["unk_token"]))
+    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tok.decoder = decoders.ByteLevel()
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=list(SPECIAL_TOKENS.values()),
+                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), show_progress=False)
+    tok.train_from_iterator(texts, trainer=trainer)
+    bos = SPECIAL_TOKENS["bos_token"]
+    tok.post_processor = processors.TemplateProcessing(single=f"{bos} $A", pair=f"{bos} $A {bos} $B",
+                                                       special_tokens=[(bos, tok.token_to_id(bos))])
+    return PreTrainedTokenizerFast(tokenizer_object=tok, **SPECIAL_TOKENS)
+
+
+def build_tiny_model(data_dir: str | Path, out_dir: str | Path, spec: TinyModelSpec | None = None) -> Path:
+    """Train the tokenizer on ``data_dir``'s texts, build the Llama, save both to ``out_dir``."""
+    import torch
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    from pldpo.data import load_rows
+
+    spec = spec or TinyModelSpec()
+    if spec.hidden_size % spec.num_heads:
+        raise ValueError(f"hidden size {spec.hidden_size} must be a multiple of num_heads {spec.num_heads}")
+    rows = load_rows(data_dir)
+    if not rows:
+        raise ValueError(f"dataset {data_dir} is empty")
+    tokenizer = train_tokenizer(_corpus(rows), spec.vocab_size)
+    config = LlamaConfig(
+        vocab_size=len(tokenizer), hidden_size=spec.hidden_size, num_hidden_layers=spec.num_layers,
+        num_attention_heads=spec.num_heads, num_key_value_heads=spec.num_heads,
+        intermediate_size=spec.intermediate_size, max_position_embeddings=spec.max_position_embeddings,
+        bos_token_id=tokenizer.bos_token_id, eos_token_id=tokenizer.eos_token_id,
+        pad_token_id=tokenizer.pad_token_id, tie_word_embeddings=True, initializer_range=0.02,
+    )
+    torch.manual_seed(spec.seed)
+    model = LlamaForCausalLM(config)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    model.save_pretrained(out)
+    tokenizer.save_pretrained(out)
+    n_params = sum(p.numel() for p in model.parameters())
+    meta = {"spec": asdict(spec), "vocab_size": len(tokenizer), "parameters": n_params,
+            "source_dataset": str(data_dir), "rows": len(rows)}
+    (out / "tiny_model.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = TinyModelSpec()
+    parser.add_argument("--data", required=True, help="preference dataset directory (`pldpo generate` output)")
+    parser.add_argument("--out", required=True, help="output directory for the model and tokenizer")
+    parser.add_argument("--vocab-size", type=int, default=d.vocab_size)
+    parser.add_argument("--hidden-size", type=int, default=d.hidden_size)
+    parser.add_argument("--num-layers", type=int, default=d.num_layers)
+    parser.add_argument("--num-heads", type=int, default=d.num_heads)
+    parser.add_argument("--intermediate-size", type=int, default=d.intermediate_size)
+    parser.add_argument("--seed", type=int, default=d.seed)
+
+
+def run(args: argparse.Namespace) -> int:
+    spec = TinyModelSpec(vocab_size=args.vocab_size, hidden_size=args.hidden_size, num_layers=args.num_layers,
+                         num_heads=args.num_heads, intermediate_size=args.intermediate_size, seed=args.seed)
+    out = build_tiny_model(args.data, args.out, spec)
+    meta = json.loads((out / "tiny_model.json").read_text())
+    print(f"tiny model: {meta['parameters'] / 1e6:.2f} M parameters, vocabulary {meta['vocab_size']} -> {out}")
+    return 0

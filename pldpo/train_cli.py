@@ -1,0 +1,49 @@
+"""LoRA training of a driving LM: SFT, then listwise PL-DPO + λ·NLL (configs in configs/train/).
+
+On CPU in minutes with the embedded tiny model (after `pldpo generate` and `pldpo build-tiny-model`):
+
+    pldpo train --config configs/train/sft_tiny_cpu.yaml model.name_or_path=runs/tiny \\
+        data.path=runs/data train.output_dir=runs/sft
+    pldpo train --config configs/train/tiny_cpu.yaml model.name_or_path=runs/sft/merged \\
+        data.path=runs/data train.output_dir=runs/pldpo
+
+Overrides are dotted `key.sub=value` pairs over the YAML (`stage=sft`, `loss.type=dpo_pairs`,
+`train.max_steps=50`, `lora.target_modules=[q_proj,v_proj]`). `--resume` continues from the newest
+checkpoint in train.output_dir. Multi-process: `accelerate launch --config_file
+configs/accelerate/multi_gpu.yaml -m pldpo.cli train --config ...`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", help="training YAML (configs/train/*.yaml); defaults = paper settings")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from the newest checkpoint in train.output_dir")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted config overrides")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pldpo.config import load_train_config
+
+    cfg = load_train_config(args.config, args.overrides)
+    from pldpo.trainer import NonFiniteLossError, train
+
+    try:
+        summary = train(cfg, resume=args.resume)
+    except NonFiniteLossError as exc:
+        print(f"pldpo train: {exc}", file=sys.stderr)
+        return 1
+    ev = summary.get("final_eval") or {}
+    shown = ", ".join(f"{k}={ev[k]:.3f}" for k in ("eval/loss", "eval/top1_acc", "eval/kendall_tau") if k in ev)
+    print(f"{cfg.stage}: {summary['steps']} steps, {summary['samples_seen']} samples, "
+          f"{summary['wall_time_s']:.1f} s; {shown}; adapter -> {summary.get('adapter')}")
+    skipped = {k: v for k, v in summary["skipped"].items() if v}
+    if skipped:
+        print(f"skipped rows: {skipped}")
+    return 0

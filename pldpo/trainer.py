@@ -1,0 +1,541 @@
+"""The training loop: LoRA SFT or PL-DPO + λ·NLL on ``accelerate`` (DESIGN §2, §4, §5).
+
+    from pldpo.config import load_train_config
+    from pldpo.trainer import train
+    summary = train(load_train_config("configs/train/tiny_cpu.yaml", ["train.output_dir=runs/x"]))
+
+One optimiser step (``per_device_batch_size`` B samples × ``gradient_accumulation_steps``
+micro-batches × processes)::
+
+    for each micro-batch:                       # packed rows (B, T), T ≈ P + Σ_c R_c
+        ref    = log π_ref(y_c | x)             # (B, M) adapter disabled, no grad (or the on-disk cache)
+        policy = log π_θ(y_c | x)               # (B, M) same packed batch, adapter enabled
+        loss   = mean_b [ L_PL(β_b (policy − ref)) + λ · NLL_b ]       # stage pldpo
+               = mean_b NLL_b                                          # stage sft (chosen only)
+        backward(loss / accumulation)
+    clip global grad norm; AdamW step; warm-up + cosine lr; zero grads
+
+Data order: epoch e visits the training split in ``randperm(N, seed, e)``
+order; global micro-batch k takes block k of B × processes samples, so the
+data position is just k and a resumed run sees exactly the samples an
+uninterrupted one would.
+
+Outputs under ``train.output_dir``: ``config.yaml`` (resolved config),
+``metrics.jsonl`` (one JSON object per log/eval step), ``tensorboard/`` (when
+installed), ``checkpoints/step-NNNNNN/`` (adapter, optimizer, scheduler, RNG,
+``trainer_state.json``), ``adapter/`` (final PEFT adapter, loadable with
+``PeftModel.from_pretrained``), ``merged/`` (optional full model) and
+``summary.json``. A non-finite loss or gradient stops the run before the
+optimiser step (:class:`NonFiniteLossError`); checkpoints already written stay intact.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+
+from data_gen.config_io import save_config, to_dict
+from pldpo.config import RunConfig
+from pldpo.data import SkipCounter, load_rows, prepare_samples, split_train_eval
+from pldpo.loss import dpo_pairs_loss, pl_dpo_loss
+from pldpo.metrics import aggregate, ranking_metrics
+from pldpo.model import apply_lora, build_optimizer, load_base_model, load_tokenizer, reference_mode
+from pldpo.packing import collate, forward_logps
+from pldpo.ref_cache import RefCache, cache_key, model_fingerprint
+
+__all__ = ["NonFiniteLossError", "Trainer", "train", "latest_checkpoint", "lr_factor"]
+
+CHECKPOINT_DIR = "checkpoints"
+STATE_FILE = "trainer_state.json"
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss or the gradient norm became NaN/inf; the run stopped before the optimiser step."""
+
+
+def lr_factor(step: int, total_steps: int, warmup_steps: int) -> float:
+    """Multiplier of the peak lr after ``step`` optimiser steps: linear warm-up, then cosine decay to 0."""
+    if step < warmup_steps:
+        return (step + 1) / (warmup_steps + 1)
+    progress = (step - warmup_steps) / max(1, total_steps - warmup_steps)
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def latest_checkpoint(output_dir: str | Path) -> Path | None:
+    """The newest complete checkpoint under ``output_dir/checkpoints`` (one with a trainer state)."""
+    root = Path(output_dir) / CHECKPOINT_DIR
+    done = sorted(p for p in root.glob("step-*") if p.is_dir() and not p.name.endswith(".tmp")
+                  and (p / STATE_FILE).exists())
+    return done[-1] if done else None
+
+
+def _chosen_nll(out, reduction: str) -> torch.Tensor:
+    """(B,) NLL of the chosen candidate: −log π(y_1|x), token-mean or sum."""
+    nll = -out.logps[:, 0]
+    return nll / out.token_counts[:, 0].clamp(min=1).to(nll.dtype) if reduction == "mean" else nll
+
+
+class Trainer:
+    """Sets up data, model and optimiser from a :class:`RunConfig`; :meth:`train` runs the loop."""
+
+    def __init__(self, cfg: RunConfig, *, resume: bool = False):
+        from accelerate import Accelerator
+        from accelerate.utils import set_seed
+
+        self.cfg, self.resume = cfg, resume
+        t = cfg.train
+        if t.cpu_threads:
+            torch.set_num_threads(t.cpu_threads)
+        self.out = Path(t.output_dir)
+        self.accelerator = Accelerator(cpu=not torch.cuda.is_available(),
+                                       mixed_precision="bf16" if t.bf16 else "no",
+                                       gradient_accumulation_steps=t.gradient_accumulation_steps)
+        acc = self.accelerator
+        set_seed(t.seed)
+        self.start_time = time.time()
+
+        # ---- data ------------------------------------------------------------------------------- #
+        self.tokenizer = load_tokenizer(cfg.model.tokenizer or cfg.model.name_or_path,
+                                        trust_remote_code=cfg.model.trust_remote_code)
+        self.pad_id = self.tokenizer.pad_token_id
+        rows = load_rows(cfg.data.path)
+        train_idx, eval_idx = split_train_eval(rows, cfg.data.eval_fraction, t.seed)
+        if cfg.data.max_samples is not None:
+            train_idx = train_idx[: cfg.data.max_samples]
+        self.skipped = {"train": SkipCounter(), "eval": SkipCounter()}
+        common = {"use_chat_template": cfg.model.use_chat_template, "source": str(cfg.data.path)}
+        self.train_samples, _ = prepare_samples(rows, self.tokenizer, cfg.data, cfg.loss.beta_by_scene,
+                                                indices=train_idx, chosen_only=cfg.stage == "sft",
+                                                skipped=self.skipped["train"], **common)
+        # eval always scores every candidate: ranking metrics are meaningful after SFT too
+        self.eval_samples, _ = prepare_samples(rows, self.tokenizer, cfg.data, cfg.loss.beta_by_scene,
+                                               indices=eval_idx, skipped=self.skipped["eval"], **common)
+        B, W = t.per_device_batch_size, acc.num_processes
+        self.micro_per_epoch = len(self.train_samples) // (B * W)
+        self.steps_per_epoch = self.micro_per_epoch // t.gradient_accumulation_steps
+        if self.steps_per_epoch < 1:
+            raise ValueError(
+                f"the training split has {len(self.train_samples)} usable samples, fewer than one optimiser "
+                f"step needs (per_device_batch_size {B} × gradient_accumulation_steps "
+                f"{t.gradient_accumulation_steps} × {W} processes); skipped: {self.skipped['train'].as_dict()}")
+        # logged term names, identical on every process (the reduced vectors must match)
+        max_m = max(s.num_candidates for s in self.train_samples + self.eval_samples)
+        self.term_names = ["loss", "nll_loss"] if cfg.stage == "sft" else (
+            ["loss", "pl_loss", "nll_loss", "top1_acc", "full_order_acc", "kendall_tau", "margin"]
+            + [f"reward_rank{c + 1}" for c in range(max_m)])
+        self.total_steps = t.max_steps or max(1, math.ceil(t.epochs * self.steps_per_epoch))
+        self.warmup_steps = int(t.warmup_ratio * self.total_steps)
+
+        # ---- model, optimiser, schedule --------------------------------------------------------- #
+        gc = t.gradient_checkpointing
+        base = load_base_model(cfg.model, gradient_checkpointing=gc)
+        model = apply_lora(base, cfg.lora, gradient_checkpointing=gc, quantized=cfg.model.load_in_4bit)
+        self.model_fp = model_fingerprint(model) if (cfg.stage == "pldpo" and t.precompute_ref) else None
+        optimizer = build_optimizer(model.parameters(), t)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda s: lr_factor(s, self.total_steps, self.warmup_steps))
+        self.model, self.optimizer = acc.prepare(model, optimizer)
+        acc.register_for_checkpointing(self.scheduler)
+        # checkpoints hold the trainable (adapter) tensors only, not a copy of the frozen base
+        self._trainable = {n for n, p in self.model.named_parameters() if p.requires_grad}
+        acc.register_save_state_pre_hook(self._keep_trainable_weights)
+        self.loss_fn = pl_dpo_loss if cfg.loss.type == "pl" else dpo_pairs_loss
+
+        self.step = 0
+        self.samples_seen = 0
+        self.tokens_seen = 0
+        self.resumed_from: str | None = None
+        self.ref_cache: RefCache | None = None
+
+    # ------------------------------------------------------------------------------------------- #
+    def _keep_trainable_weights(self, models, weights, output_dir):
+        for i, sd in enumerate(weights):
+            weights[i] = {k: v for k, v in sd.items() if k in self._trainable}
+
+    def _micro_batch(self, k: int):
+        """This process's samples of global micro-batch ``k`` (epoch-seeded permutation)."""
+        B, W, r = self.cfg.train.per_device_batch_size, self.accelerator.num_processes, self.accelerator.process_index
+        epoch, j = divmod(k, self.micro_per_epoch)
+        g = torch.Generator().manual_seed(self.cfg.train.seed * 1_000_003 + epoch)
+        perm = torch.randperm(len(self.train_samples), generator=g)
+        block = perm[j * B * W:(j + 1) * B * W][r * B:(r + 1) * B]
+        return [self.train_samples[i] for i in block.tolist()]
+
+    def _reference_logps(self, samples, batch) -> torch.Tensor:
+        """(B, M) log π_ref: the cache, or the same batch with the adapter disabled (eval mode, no grad)."""
+        if self.ref_cache is not None:
+            return self.ref_cache.lookup(samples, batch.mask.shape[1]).to(batch.input_ids.device)
+        was_training = self.model.training
+        self.model.eval()
+        with torch.no_grad(), reference_mode(self.accelerator.unwrap_model(self.model)):
+            ref = forward_logps(self.model, batch).logps.detach()
+        self.model.train(was_training)
+        return ref
+
+    def _loss(self, samples, batch):
+        """Per-sample loss terms of one micro-batch; returns (loss (B,), terms dict of (B,)/(B, M) tensors)."""
+        cfg = self.cfg
+        ref = self._reference_logps(samples, batch) if cfg.stage == "pldpo" else None
+        pol = forward_logps(self.model, batch)
+        nll = _chosen_nll(pol, cfg.loss.nll_reduction)
+        if cfg.stage == "sft":
+            return nll, {"loss": nll.detach(), "nll_loss": nll.detach()}
+        finite = bool(torch.isfinite(pol.logps[pol.mask]).all())
+        if not finite:  # keep the collective backward going; the step is refused below
+            poisoned = nll + float("nan")  # keeps the graph, so every process still runs its backward
+            return poisoned, {"loss": poisoned.detach()}
+        out = self.loss_fn(pol.logps, ref, batch.beta, mask=batch.mask, chosen_nll=nll,
+                           nll_weight=cfg.loss.nll_weight)
+        terms = {"loss": out.loss.detach(), "pl_loss": out.pl_loss.detach(), "nll_loss": out.nll_loss.detach()}
+        terms.update(self._ranking_terms(out.rewards, batch.mask))
+        return out.loss, terms
+
+    @staticmethod
+    def _ranking_terms(rewards, mask):
+        m = ranking_metrics(rewards, mask)
+        terms = {"top1_acc": m["top1"], "full_order_acc": m["full_order"], "kendall_tau": m["kendall_tau"],
+                 "margin": m["margin"]}
+        for c in range(rewards.shape[1]):  # mean reward per rank position over real candidates
+            terms[f"reward_rank{c + 1}"] = (rewards[:, c], mask[:, c])
+        return terms
+
+    # ------------------------------------------------------------------------------------------- #
+    def train(self) -> dict:
+        acc, t = self.accelerator, self.cfg.train
+        if acc.is_main_process:
+            self.out.mkdir(parents=True, exist_ok=True)
+            save_config(self.cfg, self.out / "config.yaml")
+        if self.resume:
+            self._load_checkpoint()
+        if self.cfg.stage == "pldpo" and t.precompute_ref:
+            self._prepare_ref_cache()
+        logger = _MetricsLogger(self.out, acc.is_main_process, resume_step=self.step if self.resume else None)
+        status = "completed"
+        window = _Window()
+        try:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=self.total_steps, initial=self.step, disable=not acc.is_main_process,
+                       desc=f"{self.cfg.stage}", dynamic_ncols=True)
+            self.model.train()
+            micro = self.step * t.gradient_accumulation_steps
+            t_window = time.time()
+            while self.step < self.total_steps:
+                for _ in range(t.gradient_accumulation_steps):
+                    samples = self._micro_batch(micro)
+                    batch = collate(samples, self.pad_id, packed=t.packed).to(acc.device)
+                    with acc.accumulate(self.model):
+                        loss, terms = self._loss(samples, batch)
+                        acc.backward(loss.mean())
+                    window.add(terms, len(samples), batch.num_tokens)
+                    micro += 1
+                grad_norm = acc.clip_grad_norm_(self.model.parameters(), t.max_grad_norm)
+                grad_norm = float(grad_norm) if grad_norm is not None else float("nan")
+                bad = torch.tensor([0.0 if (window.last_finite and math.isfinite(grad_norm)) else 1.0],
+                                   device=acc.device)
+                if float(acc.reduce(bad, reduction="sum")) > 0:
+                    status = "stopped: non-finite loss"
+                    raise NonFiniteLossError(
+                        f"non-finite loss or gradient at optimiser step {self.step + 1} (grad norm {grad_norm}); "
+                        f"stopped before the update. Last good checkpoint: {latest_checkpoint(self.out)}. "
+                        f"Try a lower train.lr or train.max_grad_norm.")
+                lr = self.scheduler.get_last_lr()[0]
+                self.optimizer.step()
+                self.scheduler.step()
+                self.optimizer.zero_grad(set_to_none=True)
+                self.step += 1
+                bar.update(1)
+
+                if self.step % t.log_every == 0 or self.step == self.total_steps:
+                    elapsed = time.time() - t_window
+                    stats = window.reduce(acc, self.term_names)
+                    self.samples_seen += int(stats.pop("_samples"))
+                    self.tokens_seen += int(stats.pop("_tokens"))
+                    record = {f"train/{k}": v for k, v in stats.items()}
+                    record.update({"train/lr": lr, "train/grad_norm": grad_norm,
+                                   "train/samples_per_s": window.samples_global / max(elapsed, 1e-9),
+                                   "train/tokens_per_s": window.tokens_global / max(elapsed, 1e-9)})
+                    logger.log(self.step, self._epoch(micro), self.samples_seen, record)
+                    bar.set_postfix(loss=f"{record.get('train/loss', float('nan')):.4f}")
+                    window = _Window()
+                    t_window = time.time()
+                if t.eval_every and self.step % t.eval_every == 0 and self.step < self.total_steps:
+                    logger.log(self.step, self._epoch(micro), self.samples_seen, self.evaluate())
+                if t.save_every and self.step % t.save_every == 0 and self.step < self.total_steps:
+                    self.save_checkpoint()
+            bar.close()
+            final_eval = self.evaluate()
+            logger.log(self.step, self._epoch(micro), self.samples_seen, final_eval)
+            self.save_checkpoint()
+            paths = self._save_final()
+        except NonFiniteLossError:
+            self._write_summary(status, logger, {}, {})
+            raise
+        finally:
+            logger.close()
+        summary = self._write_summary(status, logger, final_eval, paths)
+        return summary
+
+    def _epoch(self, micro: int) -> float:
+        return micro / self.micro_per_epoch
+
+    # ------------------------------------------------------------------------------------------- #
+    @torch.no_grad()
+    def evaluate(self) -> dict:
+        """Held-out loss and ranking metrics (overall and per scene type), keys ``eval/...``."""
+        acc, cfg = self.accelerator, self.cfg
+        if not self.eval_samples:
+            return {}
+        was_training = self.model.training
+        self.model.eval()
+        W, r = acc.num_processes, acc.process_index
+        shard = self.eval_samples[r::W]
+        bs = cfg.eval.batch_size
+        n_batches = math.ceil(math.ceil(len(self.eval_samples) / W) / bs)  # equal on every rank
+        rows = []
+        for k in range(n_batches):
+            chunk = shard[k * bs:(k + 1) * bs]
+            real = len(chunk)
+            chunk = chunk or self.eval_samples[:1]  # filler keeps collective forwards in step
+            batch = collate(chunk, self.pad_id, packed=cfg.train.packed).to(acc.device)
+            pol = forward_logps(self.model, batch)
+            with reference_mode(acc.unwrap_model(self.model)):
+                ref = forward_logps(self.model, batch)
+            nll = _chosen_nll(pol, cfg.loss.nll_reduction)
+            out = self.loss_fn(pol.logps, ref.logps, batch.beta, mask=batch.mask, chosen_nll=nll,
+                               nll_weight=cfg.loss.nll_weight)
+            m = ranking_metrics(out.rewards, batch.mask)
+            for b in range(real):
+                rows.append({"id": chunk[b].id, "scene_type": chunk[b].scene_type,
+                             "loss": float(out.loss[b]), "pl_loss": float(out.pl_loss[b]),
+                             "nll_loss": float(out.nll_loss[b]),
+                             **{name: float(v[b]) for name, v in m.items()}})
+        self.model.train(was_training)
+        from accelerate.utils import gather_object
+
+        rows = gather_object(rows) if W > 1 else rows
+        rows = list({row["id"]: row for row in rows}.values())
+        names = {"loss": "loss", "pl_loss": "pl_loss", "nll_loss": "nll_loss", "top1": "top1_acc",
+                 "full_order": "full_order_acc", "kendall_tau": "kendall_tau", "margin": "margin"}
+        per = {k: torch.tensor([row[k] for row in rows], dtype=torch.float64) for k in names}
+        groups = aggregate(per, [row["scene_type"] for row in rows])
+        record = {}
+        for group, vals in groups.items():
+            prefix = "eval/" if group == "all" else f"eval/{group}/"
+            for k, name in names.items():
+                if group == "all" or k in ("top1", "full_order", "kendall_tau", "margin"):
+                    record[prefix + name] = vals[k]
+            record[prefix + "n"] = vals["n"]
+        return record
+
+    # ------------------------------------------------------------------------------------------- #
+    def _prepare_ref_cache(self) -> None:
+        acc, t = self.accelerator, self.cfg.train
+        directory = Path(t.ref_cache_dir) if t.ref_cache_dir else self.out / "ref_cache"
+        key = cache_key(self.train_samples, self.model_fp, packed=t.packed,
+                        attn_implementation=self.cfg.model.attn_implementation)
+        cache = RefCache(directory, key)
+        if not cache.load():
+            # every process computes all samples (forwards stay collective under sharded setups)
+            cache.compute(self.model, self.train_samples, self.pad_id, batch_size=self.cfg.eval.batch_size,
+                          packed=t.packed)
+            acc.wait_for_everyone()
+            if acc.is_main_process:
+                cache.save()
+            acc.wait_for_everyone()
+        self.ref_cache = cache
+
+    def save_checkpoint(self) -> Path:
+        """``checkpoints/step-NNNNNN``: adapter (``adapter/`` + accelerate's copy of the trainable tensors),
+        optimiser, scheduler, RNG of every process and ``trainer_state.json`` (step = data position); atomic
+        (written to ``.tmp`` and renamed)."""
+        acc = self.accelerator
+        root = self.out / CHECKPOINT_DIR
+        final = root / f"step-{self.step:06d}"
+        tmp = root / f"step-{self.step:06d}.tmp"
+        if acc.is_main_process:
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+        acc.wait_for_everyone()
+        acc.save_state(str(tmp))
+        state_dict = acc.get_state_dict(self.model)  # collective under sharded setups
+        if acc.is_main_process:
+            # a stock PEFT adapter directory too, so any checkpoint can be evaluated directly
+            acc.unwrap_model(self.model).save_pretrained(tmp / "adapter", state_dict=state_dict)
+            state = {"step": self.step, "micro_batch": self.step * self.cfg.train.gradient_accumulation_steps,
+                     "samples_seen": self.samples_seen, "tokens_seen": self.tokens_seen,
+                     "total_steps": self.total_steps, "num_processes": acc.num_processes}
+            (tmp / STATE_FILE).write_text(json.dumps(state, indent=2) + "\n")
+            save_config(self.cfg, tmp / "config.yaml")
+            shutil.rmtree(final, ignore_errors=True)
+            os.replace(tmp, final)
+            done = sorted(p for p in root.glob("step-*") if not p.name.endswith(".tmp"))
+            for old in done[: -self.cfg.train.save_total_limit]:
+                shutil.rmtree(old, ignore_errors=True)
+        acc.wait_for_everyone()
+        return final
+
+    def _load_checkpoint(self) -> None:
+        ckpt = latest_checkpoint(self.out)
+        if ckpt is None:
+            self.accelerator.print(f"--resume: no checkpoint under {self.out / CHECKPOINT_DIR}; starting fresh")
+            return
+        state = json.loads((ckpt / STATE_FILE).read_text())
+        if state["num_processes"] != self.accelerator.num_processes:
+            raise ValueError(f"checkpoint {ckpt} was written by {state['num_processes']} processes; "
+                             f"resume with the same number (now {self.accelerator.num_processes})")
+        self.accelerator.load_state(str(ckpt), strict=False)
+        self.step = state["step"]
+        self.samples_seen, self.tokens_seen = state["samples_seen"], state["tokens_seen"]
+        self.resumed_from = str(ckpt)
+        self.accelerator.print(f"resumed from {ckpt} at step {self.step}")
+
+    def _save_final(self) -> dict:
+        acc, t = self.accelerator, self.cfg.train
+        state_dict = acc.get_state_dict(self.model)
+        paths = {}
+        merge = t.merge_adapter if t.merge_adapter is not None else self.cfg.stage == "sft"
+        if acc.is_main_process:
+            model = acc.unwrap_model(self.model)
+            adapter = self.out / "adapter"
+            model.save_pretrained(adapter, state_dict=state_dict)
+            self.tokenizer.save_pretrained(adapter)
+            save_config(self.cfg, adapter / "pldpo_config.yaml")
+            paths["adapter"] = str(adapter)
+            if merge:
+                if self.cfg.model.load_in_4bit:
+                    acc.print("train.merge_adapter: a 4-bit base cannot be merged; skipped (load base + adapter)")
+                else:
+                    merged = self.out / "merged"
+                    model.merge_and_unload().save_pretrained(merged)
+                    self.tokenizer.save_pretrained(merged)
+                    paths["merged"] = str(merged)
+        acc.wait_for_everyone()
+        return paths
+
+    def _write_summary(self, status: str, logger, final_eval: dict, paths: dict) -> dict:
+        summary = {
+            "status": status, "stage": self.cfg.stage, "loss_type": self.cfg.loss.type,
+            "steps": self.step, "total_steps": self.total_steps, "samples_seen": self.samples_seen,
+            "tokens_seen": self.tokens_seen, "train_samples": len(self.train_samples),
+            "eval_samples": len(self.eval_samples), "processes": self.accelerator.num_processes,
+            "skipped": {split: c.as_dict() for split, c in self.skipped.items()},
+            "skipped_examples": self.skipped["train"].examples + self.skipped["eval"].examples,
+            "prompt_truncated": sum(s.prompt_tokens_cut > 0 for s in self.train_samples),
+            "ref_cache": None if self.ref_cache is None else {"path": str(self.ref_cache.path),
+                                                             "reused": self.ref_cache.reused},
+            "resumed_from": self.resumed_from, "final_train": logger.last_train, "final_eval": final_eval,
+            "wall_time_s": time.time() - self.start_time, **paths,
+        }
+        if self.accelerator.is_main_process:
+            self.out.mkdir(parents=True, exist_ok=True)
+            (self.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        return summary
+
+    def close(self) -> None:
+        """End the accelerate run (destroys the process group: avoids aborts at exit) and reset its state."""
+        from accelerate.state import AcceleratorState, GradientState
+
+        self.accelerator.end_training()
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+        AcceleratorState._reset_state(reset_partial_state=True)
+        GradientState._reset_state()
+
+
+class _Window:
+    """Sums of per-sample terms between two log steps (reduced over processes at log time)."""
+
+    def __init__(self):
+        self.sums: dict[str, float] = defaultdict(float)
+        self.counts: dict[str, float] = defaultdict(float)
+        self.samples = 0
+        self.tokens = 0
+        self.last_finite = True
+        self.samples_global = 0.0
+        self.tokens_global = 0.0
+
+    def add(self, terms: dict, n_samples: int, n_tokens: int) -> None:
+        for k, v in terms.items():
+            if isinstance(v, tuple):  # (values, mask)
+                values, mask = v
+                self.sums[k] += float(values[mask].sum())
+                self.counts[k] += float(mask.sum())
+            else:
+                self.sums[k] += float(v.sum())
+                self.counts[k] += float(v.numel())
+        self.last_finite = self.last_finite and math.isfinite(float(terms["loss"].sum()))
+        self.samples += n_samples
+        self.tokens += n_tokens
+
+    def reduce(self, acc, keys: list[str]) -> dict:
+        vec = torch.tensor([self.sums[k] for k in keys] + [self.counts[k] for k in keys]
+                           + [self.samples, self.tokens], dtype=torch.float64, device=acc.device)
+        if acc.num_processes > 1:
+            vec = acc.reduce(vec, reduction="sum")
+        n = len(keys)
+        out = {k: float(vec[i] / vec[n + i]) if vec[n + i] > 0 else float("nan") for i, k in enumerate(keys)}
+        self.samples_global, self.tokens_global = float(vec[2 * n]), float(vec[2 * n + 1])
+        out["_samples"], out["_tokens"] = self.samples_global, self.tokens_global
+        return out
+
+
+class _MetricsLogger:
+    """``metrics.jsonl`` (+ TensorBoard when installed) on the main process."""
+
+    def __init__(self, out: Path, enabled: bool, resume_step: int | None):
+        self.enabled, self.path, self.last_train = enabled, out / "metrics.jsonl", {}
+        self.tb = None
+        if not enabled:
+            return
+        out.mkdir(parents=True, exist_ok=True)
+        if resume_step is not None and self.path.exists():  # drop rows the resumed run will write again
+            kept = [line for line in self.path.read_text().splitlines()
+                    if line.strip() and json.loads(line).get("step", 0) <= resume_step]
+            self.path.write_text("".join(line + "\n" for line in kept))
+        elif resume_step is None and self.path.exists():
+            self.path.unlink()
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(out / "tensorboard"))
+        except Exception:  # tensorboard not installed
+            self.tb = None
+
+    def log(self, step: int, epoch: float, samples_seen: int, record: dict) -> None:
+        if not (self.enabled and record):
+            return
+        if any(k.startswith("train/") for k in record):
+            self.last_train = dict(record)
+        row = {"step": step, "epoch": round(epoch, 4), "samples_seen": samples_seen, **record}
+        with self.path.open("a") as fh:
+            fh.write(json.dumps(row) + "\n")
+        if self.tb is not None:
+            for k, v in record.items():
+                if isinstance(v, (int, float)) and math.isfinite(v):
+                    self.tb.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def train(cfg: RunConfig, *, resume: bool = False) -> dict:
+    """Run one training stage end to end; returns the run summary (also written to ``summary.json``)."""
+    trainer = Trainer(cfg, resume=resume)
+    try:
+        return trainer.train()
+    finally:
+        trainer.close()
+
+
+def resolved_config(cfg: RunConfig) -> dict:
+    """Plain dict of the config (for logs)."""
+    return to_dict(cfg)

@@ -1,0 +1,253 @@
+"""Closed-loop routes: suite config, world physics and scoring, reference agents, policy path, safety."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from data_gen.config_io import ConfigError
+from data_gen.scene import validate_scene
+from pldpo.closed_loop import (
+    EvalSuite,
+    ExpertAgent,
+    NoopAgent,
+    PolicyAgent,
+    RouteConfig,
+    RouteWorld,
+    ScriptedGenerator,
+    load_suite,
+    run_suite,
+)
+from pldpo.leaderboard import PENALTIES, summarize
+
+ROOT = Path(__file__).resolve().parents[2]
+PAPER16 = ROOT / "configs" / "eval" / "paper16.yaml"
+STRAIGHT = "waypoints: (2.0,0.0) (4.0,0.0) (6.0,0.0) (8.0,0.0) (10.0,0.0) speed: 4.0"
+
+
+def short_suite(length: float = 150.0, **kw) -> EvalSuite:
+    suite = load_suite(PAPER16)
+    routes = [dataclasses.replace(r, length_m=length) for r in suite.routes]
+    return dataclasses.replace(suite, routes=routes, **kw)
+
+
+def test_paper16_loads_with_the_paper_weather_mix():
+    suite = load_suite(PAPER16)
+    assert len(suite.routes) == 16
+    towns = [r.town for r in suite.routes]
+    assert len(set(towns)) == 8 and all(towns.count(t) == 2 for t in set(towns))
+    weather = [r.weather for r in suite.routes]
+    assert {w: weather.count(w) for w in set(weather)} == {"night": 4, "rain": 5, "fog": 3, "clear": 4}
+    assert all(200.0 <= r.length_m <= 500.0 for r in suite.routes)
+    assert len({r.seed for r in suite.routes}) == 16
+    assert suite.policy_period_steps == 10
+
+
+def test_suite_check_reports_every_problem(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("repetitions: 0\nroutes:\n  - {name: a, town: town99, weather: snow}\n  - {name: a}\n")
+    with pytest.raises(ConfigError) as exc:
+        load_suite(bad)
+    text = str(exc.value)
+    for needle in ("repetitions", "town99", "snow", "duplicate"):
+        assert needle in text
+
+
+def test_observation_is_a_valid_scene_and_renders():
+    from data_gen.narration import render
+
+    suite = short_suite(100.0)
+    world = RouteWorld(suite, [(r, r.seed) for r in suite.routes[:4]])
+    agent = ExpertAgent()
+    for t in range(200):
+        if t % 50 == 0:
+            for b in range(world.B):
+                scene = world.observe(b)
+                validate_scene(scene)
+                for cond in ("template", "flat", "csn"):
+                    assert render(scene, cond).text
+        world.step(agent.controls(world))
+
+
+def test_expert_high_and_noop_near_zero_on_short_routes():
+    suite = short_suite(150.0)
+    expert = summarize(run_suite(suite, ExpertAgent(), repetitions=1))
+    noop_results = run_suite(suite, NoopAgent(), repetitions=1)
+    noop = summarize(noop_results)
+    assert expert["ds_mean"] >= 85.0, expert
+    assert noop["ds_mean"] <= 1.0 and all(r.termination == "blocked" for r in noop_results)
+    assert expert["ds_ci_low"] <= expert["ds_mean"] <= expert["ds_ci_high"]
+
+
+def lit_route(suite: EvalSuite, before_m: float = 120.0) -> RouteConfig:
+    """The first suite route with a traffic light before ``before_m``, with traffic removed."""
+    for r in suite.routes:
+        world = RouteWorld(suite, [(r, r.seed)])
+        if (world.j_light & (world.j_s0 < before_m)).any():
+            return dataclasses.replace(r, vehicles_per_100m=0.0, oncoming_per_100m=0.0, pedestrians_per_100m=0.0,
+                                       parked_per_100m=0.0)
+    raise AssertionError("no route with an early traffic light")
+
+
+def test_red_light_runner_loses_is_by_the_penalty():
+    """All lights red, no traffic: the runner's IS is exactly 0.7^n (n lights crossed); the expert waits."""
+    suite = short_suite(150.0)
+    route = dataclasses.replace(lit_route(suite), lights="red")
+    suite = dataclasses.replace(suite, routes=[route], blocked_time_s=5.0)
+    world = RouteWorld(suite, [(route, route.seed)])
+    n_lights = int((world.j_light & (world.j_s0 < route.length_m - 3.0)).sum())
+    runner = run_suite(suite, ExpertAgent(ignore_lights=True), repetitions=1)[0]
+    assert runner.termination == "completed" and runner.rc == 100.0
+    reds = runner.infraction_counts()["red_light"]
+    assert reds == n_lights >= 1
+    assert runner.is_ == pytest.approx(PENALTIES["red_light"] ** reds)
+    assert runner.ds == pytest.approx(100.0 * 0.7 ** reds)
+    expert = run_suite(suite, ExpertAgent(), repetitions=1)[0]
+    assert expert.infraction_counts()["red_light"] == 0 and expert.termination == "blocked" and expert.rc < 100.0
+
+
+def test_red_light_runner_with_cycling_lights():
+    """Cycling lights and traffic: every route's IS is the product of its penalties; some reds are run."""
+    suite = short_suite(150.0)
+    results = run_suite(suite, ExpertAgent(ignore_lights=True), repetitions=1)
+    total_red = 0
+    for r in results:
+        counts = r.infraction_counts()
+        total_red += counts["red_light"]
+        expected = np.prod([PENALTIES[k] ** n for k, n in counts.items()]) * (1.0 - r.off_route_share)
+        assert r.is_ == pytest.approx(expected)
+    assert total_red >= 1
+    expert = run_suite(suite, ExpertAgent(), repetitions=1)
+    assert sum(r.infraction_counts()["red_light"] for r in expert) == 0
+
+
+def test_blind_driver_collides_and_is_penalised():
+    """An agent that ignores every hazard (expert steering, full speed) collects collisions."""
+
+    class Blind(ExpertAgent):
+        def controls(self, world):
+            c = super().controls(world)
+            c[:, 1], c[:, 2] = np.clip(0.6 * (world.limit[np.arange(world.B), world.ei] - world.ev), 0, 1), 0.0
+            return c
+
+    suite = short_suite(200.0)
+    blind = run_suite(suite, Blind(), repetitions=1)
+    collisions = sum(n for r in blind for k, n in r.infraction_counts().items() if k.startswith("collision"))
+    assert collisions >= 3
+    assert summarize(blind)["is_mean"] < 0.9
+
+
+def test_repetitions_use_distinct_seeds_and_are_reproducible():
+    suite = short_suite(80.0)
+    routes = [suite.routes[0].name, suite.routes[1].name]
+    a = run_suite(suite, ExpertAgent(), repetitions=2, routes=routes)
+    b = run_suite(suite, ExpertAgent(), repetitions=2, routes=routes, batch_size=1)
+    assert [r.seed for r in a] == [suite.routes[0].seed, suite.routes[1].seed,
+                                   suite.routes[0].seed + 1000, suite.routes[1].seed + 1000]
+    assert [r.to_dict() for r in a] == [r.to_dict() for r in b]  # batching does not change results
+    with pytest.raises(ValueError, match="unknown route"):
+        run_suite(suite, ExpertAgent(), routes=["nope"])
+
+
+def test_policy_unparseable_action_brakes_and_is_counted():
+    suite = short_suite(80.0, blocked_time_s=3.0)
+    gen = ScriptedGenerator("I would rather not drive today.")
+    agent = PolicyAgent(gen, "template")
+    res = run_suite(suite, agent, repetitions=1, routes=[suite.routes[0].name, suite.routes[1].name])
+    for r in res:
+        assert r.termination == "blocked" and r.rc == 0.0
+        assert r.unparseable_actions == gen.calls  # every query failed, one per 10 steps
+    assert gen.calls == int(np.ceil(res[0].steps / 10))
+
+
+def test_policy_drives_from_its_action_text_batched():
+    suite = short_suite(60.0)
+    seen = []
+
+    def fn(prompt: str) -> str:
+        seen.append(prompt)
+        return STRAIGHT
+
+    gen = ScriptedGenerator(fn)
+    runs = [r.name for r in suite.routes[:3]]
+    res = run_suite(suite, PolicyAgent(gen, "csn"), repetitions=1, routes=runs)
+    assert all(r.rc > 5.0 for r in res)  # it moved along the route
+    assert all(r.unparseable_actions == 0 for r in res)
+    assert len(seen) >= 3 * 2 and "[EGO]" in seen[0]  # csn text, one prompt per active run per query
+
+
+def test_policy_conditions_change_the_prompt():
+    suite = short_suite(60.0)
+    route = [suite.routes[0].name]
+    prompts = {}
+    for cond in ("template", "flat", "csn", "csn+noise"):
+        got = []
+        run_suite(suite, PolicyAgent(ScriptedGenerator(lambda p, g=got: g.append(p) or STRAIGHT), cond),
+                  repetitions=1, routes=route)
+        prompts[cond] = got[0]
+    assert len(set(prompts.values())) >= 3
+    with pytest.raises(ValueError, match="condition"):
+        PolicyAgent(ScriptedGenerator(STRAIGHT), "poetry")
+
+
+def test_semantic_supervisor_takes_over_before_turns():
+    """Straight-only waypoints: φ1 fires before junctions with a turn command; each episode is logged."""
+    suite = short_suite(250.0)
+    log: list = []
+    res = run_suite(suite, PolicyAgent(ScriptedGenerator(STRAIGHT), "template"), repetitions=1, safety="semantic",
+                    log=log)
+    reasons = [iv["reason"] for run in log for iv in run["interventions"]]
+    assert "direction" in reasons
+    assert sum(r.interventions for r in res) == len(reasons)
+    assert all(iv["steps"] >= 20 or iv["step"] + iv["steps"] >= r.steps
+               for run, r in zip(log, res) for iv in run["interventions"])
+    with pytest.raises(ValueError, match="waypoints"):
+        run_suite(suite, ExpertAgent(), safety="semantic", routes=[suite.routes[0].name])
+
+
+def test_ttc_monitor_in_the_loop_logs_interventions():
+    suite = short_suite(200.0)
+    fast = "waypoints: (4.0,0.0) (8.0,0.0) (12.0,0.0) (16.0,0.0) (20.0,0.0) speed: 8.0"
+    plain = run_suite(suite, PolicyAgent(ScriptedGenerator(fast), "template"), repetitions=1)
+    ttc = run_suite(suite, PolicyAgent(ScriptedGenerator(fast), "template"), repetitions=1, safety="ttc")
+    assert sum(r.interventions for r in ttc) >= 1
+
+    def hits(results):
+        return sum(r.infraction_counts()["collision_vehicle"] + r.infraction_counts()["collision_pedestrian"]
+                   for r in results)
+
+    assert hits(ttc) <= hits(plain)
+
+
+def test_policy_with_a_real_tiny_model(tiny_model_dir):
+    """The LM path end to end: greedy generation, parsing (or braking), scoring; a few queries only."""
+    from pldpo.closed_loop import LMGenerator
+    from pldpo.model import load_policy
+
+    model, tok = load_policy(str(tiny_model_dir))
+    gen = LMGenerator(model, tok, use_adapter=False, max_new_tokens=48)
+    texts = gen(["[EGO] speed 20 km/h. Go straight.", "Turn left at the junction."])
+    assert len(texts) == 2 and all(isinstance(t, str) for t in texts)
+    suite = short_suite(30.0, blocked_time_s=1.0, timeout_min_speed=0.5)
+    res = run_suite(suite, PolicyAgent(gen, "csn"), repetitions=1, routes=[suite.routes[0].name])
+    assert res[0].steps >= 10 and 0.0 <= res[0].ds <= 100.0
+
+
+@pytest.mark.parametrize("obstacle_s", [12.0, 30.0, 60.0])
+def test_expert_stops_before_an_obstacle_in_its_lane(obstacle_s):
+    """Physics: an obstacle placed in the ego lane is never hit; the expert waits behind it (blocked)."""
+    suite = short_suite(100.0, blocked_time_s=4.0)
+    route = dataclasses.replace(suite.routes[6], vehicles_per_100m=0.0, oncoming_per_100m=0.0,
+                                pedestrians_per_100m=0.0, parked_per_100m=0.0, lights="cycle")
+    world = RouteWorld(dataclasses.replace(suite, routes=[route]), [(route, 0)])
+    world.kind[0, 0], world.as_[0, 0], world.ad[0, 0], world.av[0, 0] = 2, obstacle_s, 0.0, 0.0  # STATIC
+    world.alive[0, 0] = True
+    agent = ExpertAgent()
+    while not world.done:
+        world.step(agent.controls(world))
+    assert world.infractions[0] == []
+    assert world.termination[0] == "blocked"
+    assert obstacle_s - 12.0 < world.es[0] < obstacle_s - 0.5 * 4.6 - 2.0  # stopped a few metres behind it

@@ -1,0 +1,170 @@
+"""Offline evaluation: re-rendering per condition, scoring, metrics and the info/struct decomposition."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pldpo.offline_eval import (
+    OfflineEvalSpec,
+    decompose,
+    evaluate_offline,
+    format_offline_markdown,
+    load_eval_rows,
+)
+from pldpo.tiny_model import TinyModelSpec
+
+#: a ~0.1 M parameter model: fast on 2 cores
+TEST_SPEC = TinyModelSpec(vocab_size=384, hidden_size=64, num_layers=2, num_heads=4, intermediate_size=128)
+
+
+def action_text(speed: float, drift: float = 0.0) -> str:
+    """Five waypoints 0.5 s apart at ``speed`` [m/s] with lateral ``drift`` [m] per step, then the speed."""
+    pts = " ".join(f"({0.5 * k * speed:.1f},{drift * k:.1f})" for k in range(1, 6))
+    return f"waypoints: {pts} speed: {speed:.1f}"
+
+
+def scene(i: int) -> dict:
+    hazard = i % 2 == 0
+    actors = [{"id": 1, "kind": "pedestrian", "x": 8.0 + i % 5, "y": -3.0, "vx": 0.0, "vy": 1.4}] if hazard else []
+    return {"schema": 1, "ego": {"speed": 5.0 + i % 3, "yaw_rate": 0.0, "speed_limit": 8.3},
+            "command": ["left", "right", "straight", "follow"][i % 4],
+            "road": {"junction_ahead_m": 20.0 + i, "in_junction": False, "lanes_left_open": False,
+                     "lanes_right_open": True, "curvature": 0.0},
+            "signal": {"state": "none", "elapsed_s": None, "distance_m": None, "stop_sign": False},
+            "weather": {"precipitation": 0, "fog_density": 0, "wetness": 0, "sun_altitude_deg": 45},
+            "actors": actors}
+
+
+def eval_rows(n: int = 12) -> list[dict]:
+    from data_gen.narration import render
+
+    rows = []
+    for i in range(n):
+        s = scene(i)
+        hazard = bool(s["actors"])
+        chosen = action_text(1.0 if hazard else 7.0)
+        rejected = [action_text(6.0), action_text(10.0), action_text(12.0)] if hazard else [
+            action_text(7.0, drift=0.6), action_text(12.0)]
+        rows.append({"id": f"r{i:03d}", "scene": json.dumps(s), "prompt": render(s, "csn").text,
+                     "chosen": chosen, "rejected": rejected, "scene_type": "pedestrian" if hazard else "normal"})
+    return rows
+
+
+@pytest.fixture(scope="module")
+def eval_setup(tmp_path_factory):
+    """A tiny model built on these rows plus a LoRA adapter with non-zero B (so policy ≠ reference)."""
+    import datasets
+    import torch
+
+    from pldpo.config import LoraConfig
+    from pldpo.model import apply_lora, load_policy
+    from pldpo.tiny_model import build_tiny_model
+
+    root = tmp_path_factory.mktemp("offline")
+    rows = eval_rows()
+    datasets.Dataset.from_list(rows).save_to_disk(str(root / "data"))
+    model_dir = build_tiny_model(root / "data", root / "model", TEST_SPEC)
+    base, _ = load_policy(str(model_dir))
+    peft_model = apply_lora(base, LoraConfig(r=4, alpha=8, dropout=0.0))
+    torch.manual_seed(0)
+    for name, p in peft_model.named_parameters():
+        if "lora_B" in name:
+            torch.nn.init.normal_(p, std=0.5)
+    peft_model.save_pretrained(str(root / "adapter"))
+    model, tok = load_policy(str(model_dir), adapter_dir=str(root / "adapter"))
+    return root, rows, model, tok
+
+
+def test_decompose_hand_computed():
+    """top-1 0.40 / 0.55 / 0.70 → info 0.15, struct 0.15, shares 50 / 50; NLL 2.0 / 1.5 / 1.4 → info +0.5, struct +0.1."""
+    per = {c: {"all": {"top1": t, "full_order": 0.1, "kendall_tau": 0.0, "margin": 0.0, "expert_nll": nll, "n": 4}}
+           for c, t, nll in (("template", 0.40, 2.0), ("flat", 0.55, 1.5), ("csn", 0.70, 1.4))}
+    d = decompose(per)["all"]
+    assert d["top1"]["info"] == pytest.approx(0.15) and d["top1"]["struct"] == pytest.approx(0.15)
+    assert d["top1"]["share_info"] == pytest.approx(0.5) and d["top1"]["share_struct"] == pytest.approx(0.5)
+    assert d["expert_nll"]["info"] == pytest.approx(0.5) and d["expert_nll"]["struct"] == pytest.approx(0.1)
+    assert d["expert_nll"]["share_info"] == pytest.approx(0.5 / 0.6)
+    assert d["full_order"]["share_info"] is None  # no change at all
+    assert decompose({"csn": per["csn"]}) == {}
+
+
+def test_load_eval_rows_split_and_errors(tmp_path):
+    import datasets
+
+    rows = eval_rows(40)
+    datasets.Dataset.from_list(rows).save_to_disk(str(tmp_path / "d"))
+    assert len(load_eval_rows(tmp_path / "d")) == 40
+    held = load_eval_rows(tmp_path / "d", eval_fraction=0.3, seed=1)
+    assert 0 < len(held) < 40 and all("scene" in r for r in held)
+    bare = [{k: v for k, v in r.items() if k != "scene"} for r in rows]
+    datasets.Dataset.from_list(bare).save_to_disk(str(tmp_path / "bare"))
+    with pytest.raises(ValueError, match="scene"):
+        load_eval_rows(tmp_path / "bare")
+    with pytest.raises(FileNotFoundError):
+        load_eval_rows(tmp_path / "missing")
+    (tmp_path / "j").mkdir()
+    (tmp_path / "j" / "data.jsonl").write_text(json.dumps(rows[0]) + "\n{broken\n")
+    with pytest.raises(ValueError, match="line 2"):
+        load_eval_rows(tmp_path / "j")
+
+
+def test_evaluate_offline_per_condition_and_scene_type(eval_setup):
+    _, rows, model, tok = eval_setup
+    report = evaluate_offline(model, tok, rows, OfflineEvalSpec(max_length=512, batch_size=4))
+    assert set(report["conditions"]) == {"template", "flat", "csn"}
+    for cond, groups in report["conditions"].items():
+        assert set(groups) == {"all", "pedestrian", "normal"}, cond
+        m = groups["all"]
+        assert m["n"] == len(rows)
+        assert 0.0 <= m["top1"] <= 1.0 and 0.0 <= m["full_order"] <= m["top1"] + 1e-9
+        assert -1.0 <= m["kendall_tau"] <= 1.0 and m["expert_nll"] > 0
+    # the three prompts really differ, so the scores differ across conditions
+    assert len({report["conditions"][c]["all"]["expert_nll"] for c in ("template", "flat", "csn")}) == 3
+    d = report["decomposition"]["all"]["kendall_tau"]
+    total = report["conditions"]["csn"]["all"]["kendall_tau"] - report["conditions"]["template"]["all"]["kendall_tau"]
+    assert d["info"] + d["struct"] == pytest.approx(total)
+    md = format_offline_markdown(report)
+    assert "| csn | pedestrian |" in md and "Decomposition" in md
+
+
+def test_evaluate_offline_base_model_has_zero_rewards(eval_setup):
+    """Without an adapter the policy is its own reference: r = 0 for all, so top-1 (strict) is 0 and τ = 0."""
+    from pldpo.model import load_policy
+
+    root, rows, _, _ = eval_setup
+    base, tok = load_policy(str(root / "model"))
+    report = evaluate_offline(base, tok, rows[:4], OfflineEvalSpec(conditions=["csn"], max_length=512))
+    assert report["conditions"]["csn"]["all"]["top1"] == 0.0
+    assert report["conditions"]["csn"]["all"]["kendall_tau"] == 0.0
+    assert report["decomposition"] == {}
+
+
+def test_evaluate_offline_noise_changes_prompts_and_is_validated(eval_setup):
+    _, rows, model, tok = eval_setup
+    clean = evaluate_offline(model, tok, rows, OfflineEvalSpec(conditions=["csn"], max_length=512))
+    noisy = evaluate_offline(model, tok, rows, OfflineEvalSpec(conditions=["csn"], max_length=512,
+                                                               noise_distance_sigma=3.0, noise_miss_rate=0.5))
+    assert noisy["noise"]["miss_rate"] == 0.5
+    assert clean["conditions"]["csn"]["pedestrian"]["expert_nll"] != noisy["conditions"]["csn"]["pedestrian"]["expert_nll"]
+    with pytest.raises(ValueError, match="miss_rate"):
+        evaluate_offline(model, tok, rows, OfflineEvalSpec(noise_miss_rate=2.0))
+    with pytest.raises(ValueError, match="conditions"):
+        evaluate_offline(model, tok, rows, OfflineEvalSpec(conditions=["fancy"]))
+
+
+def test_cli_offline_writes_report(eval_setup, capsys):
+    from pldpo.cli import main
+
+    root, rows, _, _ = eval_setup
+    out = root / "report"
+    rc = main(["evaluate", "offline", "--adapter", str(root / "adapter"), "--data", str(root / "data"),
+               "--eval-fraction", "0", "--conditions", "template,csn", "--max-length", "512", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    report = json.loads((out / "offline.json").read_text())
+    assert set(report["conditions"]) == {"template", "csn"} and report["n"] == len(rows)
+    assert "| csn | all |" in (out / "offline.md").read_text()
+    rc = main(["evaluate", "offline", "--adapter", str(root / "adapter"), "--data", str(root / "data"),
+               "--conditions", "csn", "--noise-miss", "3", "--out", str(out)])
+    assert rc == 2 and "miss_rate" in capsys.readouterr().err

@@ -728,12 +728,12 @@ def __getattr__(name: str):
 def pldpo_text_policy(config: CarlaAgentConfig) -> Callable[[str], str]:
     """Greedy-decoding text policy of a pldpo checkpoint (``model_path`` + optional ``adapter_dir``).
 
-    Generation is ``pldpo.closed_loop.LMGenerator`` (prompt tokenised exactly as in
+    Generation is ``pldpo.agents.LMGenerator`` (prompt tokenised exactly as in
     training); returns ``policy(prompt) -> action text``.
     """
     if not config.model_path:
         raise ValueError("pldpo_text_policy needs model_path in the agent config (a model directory)")
-    from pldpo.closed_loop import LMGenerator
+    from pldpo.agents import LMGenerator
     from pldpo.model import load_policy
 
     model, tokenizer = load_policy(config.model_path, config.adapter_dir or None)

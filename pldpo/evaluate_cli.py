@@ -154,7 +154,8 @@ def _noise_config(args):
 
 def _run_closed_loop(args) -> int:
     from data_gen.config_io import save_config
-    from pldpo.closed_loop import ExpertAgent, LMGenerator, NoopAgent, PolicyAgent, load_suite, run_suite
+    from pldpo.agents import ExpertAgent, LMGenerator, NoopAgent, PolicyAgent
+    from pldpo.closed_loop import load_suite, run_suite
     from pldpo.experiments import (
         result_row,
         run_configurations,

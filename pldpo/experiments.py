@@ -221,7 +221,8 @@ def run_configurations(
     ``noise`` is the perception noise of the ``csn+noise`` condition. ``log`` (a dict)
     receives the per-run intervention logs under each configuration id.
     """
-    from pldpo.closed_loop import PolicyAgent, run_suite
+    from pldpo.agents import PolicyAgent
+    from pldpo.closed_loop import run_suite
 
     rows = []
     for cfg in configurations:

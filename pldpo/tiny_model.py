@@ -15,10 +15,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 __all__ = ["TinyModelSpec", "train_tokenizer", "build_tiny_model", "add_arguments", "run"]
+
+#: embedding init std = EMBED_STD_SCALE / √hidden (unit-norm rows; see build_tiny_model)
+EMBED_STD_SCALE = 1.0
 
 SPECIAL_TOKENS = {"pad_token": "<pad>", "bos_token": "<s>", "eos_token": "</s>", "unk_token": "<unk>"}
 
@@ -83,6 +87,12 @@ def build_tiny_model(data_dir: str | Path, out_dir: str | Path, spec: TinyModelS
     )
     torch.manual_seed(spec.seed)
     model = LlamaForCausalLM(config)
+    # The (tied) embedding stays frozen under LoRA, so it bounds every logit: |h·e| ≤ |h| |e| with
+    # |h| = √d after the final RMSNorm. The usual std 0.02 gives |e| ≈ 0.02 √d and logits within about ±2.6
+    # at d = 128, too flat for any peaked prediction (SFT stalls near 4.3 nats/token); std 1/√d gives unit
+    # rows and logits up to √d ≈ 11 (SFT reaches ≈ 1.4 nats/token in 100 steps on a generated dataset).
+    with torch.no_grad():
+        model.get_input_embeddings().weight.normal_(0.0, EMBED_STD_SCALE / math.sqrt(spec.hidden_size))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(out)

@@ -584,7 +584,8 @@ def _candidates(rng, batch, chosen: np.ndarray, cfg: LMDriveImportConfig, round_
 
 def _preference_rows(log: RouteLog, route_idx: int, items: list[tuple[int, dict, str, list[float]]],
                      cfg: LMDriveImportConfig, rng: np.random.Generator, stats: Counter) -> list[dict]:
-    """Ranked samples of one route, with ``pldpo generate``'s acceptance and ranking rules.
+    """Ranked samples of one route, with ``pldpo generate``'s acceptance and ranking rules
+    (``data_gen.engine.accept_riskier``).
 
     In draw order a perturbation is accepted when its severity exceeds the logged expert's by
     more than ``candidates.min_risk_margin`` and its action text is new, until K are accepted
@@ -592,6 +593,7 @@ def _preference_rows(log: RouteLog, route_idx: int, items: list[tuple[int, dict,
     (severity, family, draw order).
     """
     from data_gen import risk
+    from data_gen.engine import Accepted, accept_riskier
     from data_gen.narration import render
     from data_gen.perturbations import FAMILIES
 
@@ -600,7 +602,7 @@ def _preference_rows(log: RouteLog, route_idx: int, items: list[tuple[int, dict,
     batch = scenes_to_batch([sc for _, sc, _, _ in items], log.town, route_idx)
     chosen = round_action(np.asarray([a for _, _, _, a in items], dtype=float), "waypoints")
     need = [cfg.rejected_k[st] for _, _, st, _ in items]
-    accepted: list[list[tuple]] = [[] for _ in items]
+    accepted: list[list[Accepted]] = [[] for _ in items]
     seen = [{tuple(chosen[i])} for i in range(len(items))]
     base: dict[int, tuple] = {}
     todo = np.arange(len(items))
@@ -608,23 +610,16 @@ def _preference_rows(log: RouteLog, route_idx: int, items: list[tuple[int, dict,
         if len(todo) == 0:
             break
         families, actions, comp, sev, lev = _candidates(rng, batch.take(todo), chosen[todo], cfg, r)
-        for j, i in enumerate(todo):
+        for j, i in enumerate(todo):  # column 0 is the logged expert: the baseline, not a candidate
             if i not in base:
                 base[i] = ({c: float(v[j, 0]) for c, v in comp.items()}, float(sev[j, 0]))
-            for c in range(1, actions.shape[1]):
-                if len(accepted[i]) >= need[i]:
-                    break
-                key = tuple(actions[j, c])
-                if sev[j, c] > base[i][1] + cfg.candidates.min_risk_margin and key not in seen[i]:
-                    seen[i].add(key)
-                    accepted[i].append((float(sev[j, c]), int(families[j, c - 1]), r * 1000 + c, actions[j, c],
-                                        {k: float(v[j, c]) for k, v in comp.items()}, int(lev[j, c])))
-                else:
-                    stats["discarded_candidates"] += 1
+        stats["discarded_candidates"] += accept_riskier(
+            todo, families, actions[:, 1:], {c: v[:, 1:] for c, v in comp.items()}, sev[:, 1:], lev[:, 1:], r,
+            accepted, seen, need, [base[i][1] for i in todo], cfg.candidates.min_risk_margin)
         todo = np.array([i for i in todo if len(accepted[i]) < need[i]], dtype=int)
     rows = []
     for i, (t, scene, scene_type, _) in enumerate(items):
-        rej = sorted(accepted[i], key=lambda a: a[:3])
+        rej = sorted(accepted[i], key=lambda a: a[:3])  # (severity, family, draw order)
         if not rej:
             stats["no perturbation riskier than the logged expert"] += 1
             continue
@@ -641,15 +636,15 @@ def _preference_rows(log: RouteLog, route_idx: int, items: list[tuple[int, dict,
             "scene": json.dumps(scene),
             "prompt": render(scene, cfg.condition).text,
             "chosen": format_action(chosen[i]),
-            "rejected": [format_action(a[3]) for a in rej],
+            "rejected": [format_action(a.action) for a in rej],
             "chosen_risk": round(chosen_sev, 6),
-            "rejected_risk": [round(a[0], 6) for a in rej],
-            "rejected_level": [risk.LEVELS[a[5]] for a in rej],
-            "rejected_family": [FAMILIES[a[1]] for a in rej],
-            "risk_components": json.dumps([_rounded(chosen_comp)] + [_rounded(a[4]) for a in rej]),
+            "rejected_risk": [round(a.severity, 6) for a in rej],
+            "rejected_level": [risk.LEVELS[a.level] for a in rej],
+            "rejected_family": [FAMILIES[a.family] for a in rej],
+            "risk_components": json.dumps([_rounded(chosen_comp)] + [_rounded(a.components) for a in rej]),
             "action_format": "waypoints",
             "chosen_action": [float(v) for v in chosen[i]],
-            "rejected_actions": [[float(v) for v in a[3]] for a in rej],
+            "rejected_actions": [[float(v) for v in a.action] for a in rej],
         })
     return rows
 

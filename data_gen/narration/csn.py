@@ -7,6 +7,10 @@ the facts by conflict type, in priority order blocking > temporal > explanatory:
     [<intent>,] YIELD to <actor> [and <actor>] BEFORE <manoeuvre>.   # temporal
     <action> BECAUSE <reason> [and <reason>].         # explanatory
 
+A lead in the ego corridor that the ego closes on blocks ("… is in the path"); one pulling
+away only explains ("Keep the gap BECAUSE the vehicle driving in the lane, ahead at 20 m
+(35 km/h) is pulling away").
+
 e.g. "Turn right at the junction in 15 m, YIELD to the cyclist crossing from the left,
 ahead-right at 9 m (14 km/h, 1.8 s to conflict) BEFORE turning. Reduce speed BECAUSE the road
 is wet." Every quantity is a number with its unit (m, km/h, s); no vague qualifier.
@@ -72,13 +76,15 @@ def _blocker(item: tuple) -> str:
 
 
 _ACTION = {"yellow": "Prepare to stop", "curve": "Reduce speed", "wet": "Reduce speed", "fog": "Reduce speed",
-           "night": "Reduce speed", "actor": "Keep the lateral gap"}
+           "night": "Reduce speed", "lead": "Keep the gap", "actor": "Keep the lateral gap"}
 
 
 def _reason(item: tuple) -> str:
     tag = item[0]
     if tag == "actor":
         return actor_phrase(item[1]) + " is beside the path"
+    if tag == "lead":
+        return actor_phrase(item[1]) + (" is pulling away" if item[2] else " holds its distance")
     if tag == "wet":
         return "the road is wet"
     if tag == "fog":

@@ -9,21 +9,38 @@ Relevance and conflict typing (DESIGN §7), per actor inside the perception rang
 * The intent's conflict zones are ``CONFLICT_ZONES[command]`` (left turn: ahead-left, ahead,
   left; right turn: ahead-right, ahead, right; straight/follow: ahead; lane change: the
   target side, its ahead- zone and ahead).
-* An actor is *in conflict* when its zone is a conflict zone now, or when its own motion
-  p(t) = (x + vx·t, y + vy·t) enters a conflict zone for some 0 < t <= CONFLICT_HORIZON_S
+* A turn's path bends at the junction, so its side zone (ahead-left / ahead-right) is only the
+  *turn stretch* around the junction, not the whole perception range:
+
+      x_min = max(ALONGSIDE_X, j - TURN_ZONE_BEFORE_M),   x_max = min(PERCEPTION_FORWARD_M, j + reach)
+      reach = TURN_REACH_M[command] = turn radius + LANE_WIDTH / 2   (left 12.25 m, right 8.25 m)
+
+  with j = road.junction_ahead_m [m] (0 inside a junction; NO_JUNCTION_ASSUMED_M = 50 m when it
+  is null: no junction is reported within the perception range, and the nearest it can be is
+  the range's edge). The radii are those of ``data_gen.road``: beyond x_max the turn's exit lane
+  has been crossed, before x_min the ego still drives its straight approach. An actor in the
+  side zone outside this stretch is not in conflict with the turn (it may still be explanatory
+  below). The ahead zone (the straight approach) and the alongside zone keep their full extent.
+* An actor is *in conflict* when it is in a conflict zone now, or when its own motion
+  p(t) = (x + vx·t, y + vy·t) enters one for some 0 < t <= CONFLICT_HORIZON_S
   (segment / box clipping, so a fast crosser cannot jump over the path). Actors behind
   the ego are never linked to the intent: the intended path lies ahead.
-* Conflict type: *blocking* when it is in a conflict zone now and stationary (speed <
-  STATIONARY_SPEED, or kind static), or drives along the ego corridor (zone ahead, |vy| <
-  CROSSING_SPEED, vx > 0); *temporal* for every other actor in conflict (crossing, oncoming,
-  entering). A red light, a stop sign and a closed target lane are blocking too.
+* Conflict type of an actor in a conflict zone now: *blocking* when it is stationary (speed <
+  STATIONARY_SPEED, or kind static), or when it drives along the ego corridor (zone ahead,
+  |vy| < CROSSING_SPEED, vx > 0) and the ego closes on it (closing speed > CLOSING_EPS: a
+  slower lead). A lead that does not close (it is faster than the ego or keeps the gap, so its
+  time-to-conflict is infinite) is no conflict: it is *explanatory* ("Keep the gap BECAUSE the
+  vehicle driving in the lane, ahead at 20 m (35 km/h) is pulling away", or "… holds its
+  distance" when |closing| <= CLOSING_EPS); only the nearest one, MAX_LEAD, is stated. Every
+  other actor in conflict (crossing, oncoming, entering) is *temporal*. A red light, a stop
+  sign and a closed target lane are blocking too.
 * *Explanatory* context: a yellow light, speed above the limit, a curve taken above
-  COMFORT_LATERAL_ACC, wet road, fog, night, and near (< 10 m) actors in a side zone that
-  are not in conflict.
+  COMFORT_LATERAL_ACC, wet road, fog, night, a lead that does not close, and near (< 10 m) actors in a
+  side zone that are not in conflict.
 * Urgency ranking: blocking by distance [m]; temporal by time-to-conflict
-  ttc = d / closing speed, closing = -(x·(vx - v_ego) + y·vy) / d [m/s] (actors that do not
-  close rank after, by distance); side actors by distance. At most MAX_BLOCKING,
-  MAX_TEMPORAL and MAX_SIDE actors are kept (the most urgent).
+  ttc = d / closing speed, closing = ((v_ego - vx)·x - vy·y) / d [m/s] (actors that do not
+  close rank after, by distance); leads and side actors by distance. At most MAX_BLOCKING,
+  MAX_TEMPORAL, MAX_LEAD and MAX_SIDE actors are kept (the most urgent).
 """
 
 from __future__ import annotations
@@ -47,6 +64,10 @@ __all__ = [
     "STATIONARY_SPEED",
     "CROSSING_SPEED",
     "CONFLICT_HORIZON_S",
+    "TURN_ZONE_BEFORE_M",
+    "TURN_REACH_M",
+    "NO_JUNCTION_ASSUMED_M",
+    "turn_stretch",
     "TTC_SHOWN_MAX_S",
     "MS_TO_KMH",
 ]
@@ -64,7 +85,20 @@ CURVE_MIN_CURVATURE = 0.005  # [1/m] |curvature| from which a curve is reported 
 COMFORT_LATERAL_ACC = 2.0  # [m/s^2] v² |curvature| above this makes the curve a reason to slow
 MAX_BLOCKING = 3  # most urgent blocking actors stated
 MAX_TEMPORAL = 3  # most urgent temporal actors stated
+MAX_LEAD = 1  # nearest explanatory lead (pulling away in the ego corridor) stated
 MAX_SIDE = 2  # nearest explanatory side actors stated
+
+# the turn stretch (module docstring); radii and lane width mirror data_gen.road (a test checks
+# they agree) so the narration stays free of numpy
+LANE_WIDTH_M = 3.5  # [m] = data_gen.road.LANE_WIDTH
+LEFT_TURN_RADIUS_M = 10.5  # [m] = data_gen.road.LEFT_TURN_RADIUS, centre line of a left turn
+RIGHT_TURN_RADIUS_M = 6.5  # [m] = data_gen.road.RIGHT_TURN_RADIUS
+TURN_ZONE_BEFORE_M = 5.0  # [m] the turn stretch starts this far before the junction entry (corner, crosswalk)
+TURN_REACH_M = {  # [m] the turn stretch ends this far past the junction entry: far edge of the exit lane
+    "left": LEFT_TURN_RADIUS_M + LANE_WIDTH_M / 2,
+    "right": RIGHT_TURN_RADIUS_M + LANE_WIDTH_M / 2,
+}
+NO_JUNCTION_ASSUMED_M = PERCEPTION_FORWARD_M  # [m] junction distance assumed when junction_ahead_m is null
 
 CONFLICT_ZONES: dict[str, tuple[str, ...]] = {
     "left": ("ahead-left", "ahead", "left"),
@@ -86,6 +120,16 @@ _BOX = {
     "right": (-ALONGSIDE_X, ALONGSIDE_X, -PERCEPTION_LATERAL_M, -_W),
 }
 _CONFLICT = {cmd: (frozenset(zones), tuple(_BOX[z] for z in zones)) for cmd, zones in CONFLICT_ZONES.items()}
+_TURN_SIDE = {"left": "ahead-left", "right": "ahead-right"}  # the side zone a turn limits to its stretch
+
+
+def turn_stretch(command: str, junction_ahead_m: float | None, in_junction: bool) -> tuple[float, float]:
+    """(x_min, x_max) [m] of a turn's side conflict zone (module docstring); x_min > x_max when empty.
+
+    e.g. right turn, junction in 15 m: (max(2.5, 15 - 5), min(50, 15 + 6.5 + 1.75)) = (10, 23.25).
+    """
+    j = 0.0 if in_junction else NO_JUNCTION_ASSUMED_M if junction_ahead_m is None else junction_ahead_m
+    return max(ALONGSIDE_X, j - TURN_ZONE_BEFORE_M), min(PERCEPTION_FORWARD_M, j + TURN_REACH_M[command])
 
 NOUN = {"vehicle": "vehicle", "pedestrian": "pedestrian", "bicycle": "cyclist", "static": "obstacle"}
 _STOPPED = {"vehicle": "stopped", "pedestrian": "standing", "bicycle": "stopped", "static": ""}
@@ -119,7 +163,9 @@ class Facts:
     """Everything a narration may state about one scene (formatted numbers, states, zones).
 
     ``blocking`` / ``temporal`` / ``explanatory`` hold tagged tuples in urgency order:
-    ``("actor", ActorFact)``, ``("red", dist)``, ``("stop_sign", dist)``, ``("lane_closed", side)``,
+    ``("actor", ActorFact)``, ``("lead", ActorFact, opening)`` (explanatory only: a lead that does
+    not close; ``opening`` when its gap grows by more than CLOSING_EPS),
+    ``("red", dist)``, ``("stop_sign", dist)``, ``("lane_closed", side)``,
     ``("yellow", dist, elapsed)``, ``("over_limit", speed, limit)``, ``("curve", side, radius)``,
     ``("wet",)``, ``("fog",)``, ``("night",)``.
     """
@@ -253,8 +299,16 @@ def extract_facts(scene: dict) -> Facts:
         explanatory.append(("night",))
 
     zones, boxes = _CONFLICT[command]
+    turn_side = _TURN_SIDE.get(command)
+    tx0 = tx1 = 0.0
+    if turn_side is not None:
+        tx0, tx1 = turn_stretch(command, j, f.in_junction)
+        side_y0, side_y1 = _BOX[turn_side][2:]
+        along = _BOX[command]  # the alongside zone ("left" / "right")
+        boxes = (_BOX["ahead"], (tx0, tx1, side_y0, side_y1), along) if tx0 <= tx1 else (_BOX["ahead"], along)
     block_actors: list = []
     temporal: list = []
+    lead: list = []
     side: list = []
     for a in scene["actors"]:
         x = a["x"]
@@ -269,29 +323,33 @@ def extract_facts(scene: dict) -> Facts:
         vy = a["vy"]
         speed = _sqrt(vx * vx + vy * vy)
         moving = kind != "static" and speed >= STATIONARY_SPEED
-        if zone in zones:
-            if not moving or (zone == "ahead" and vx > 0.0 and -CROSSING_SPEED < vy < CROSSING_SPEED):
+        d = _sqrt(x * x + y * y)
+        closing = ((v_ego - vx) * x - vy * y) / d if moving and d > 0.0 else 0.0
+        if zone in zones and (zone != turn_side or tx0 <= x <= tx1):
+            if not moving:
                 ctype = 0  # blocking
+            elif zone == "ahead" and vx > 0.0 and -CROSSING_SPEED < vy < CROSSING_SPEED:
+                ctype = 0 if closing > CLOSING_EPS else 3  # a lead the ego closes on blocks; else explanatory
             else:
                 ctype = 1  # temporal
         elif moving and _entry_time(x, y, vx, vy, boxes) < _inf:
             ctype = 1
-        elif zone in _SIDE_ZONES and x * x + y * y < NEAR_M * NEAR_M:
+        elif zone in _SIDE_ZONES and d < NEAR_M:
             ctype = 2  # explanatory side actor
         else:
             continue
-        d = _sqrt(x * x + y * y)
         ttc_s = None
         ttc = _inf
-        if moving:
-            closing = ((v_ego - vx) * x - vy * y) / d if d > 0.0 else 0.0
-            if closing > CLOSING_EPS:
-                ttc = d / closing
-                if ttc <= TTC_SHOWN_MAX_S:
-                    ttc_s = f"{ttc:.1f}"
+        if closing > CLOSING_EPS:
+            ttc = d / closing
+            if ttc <= TTC_SHOWN_MAX_S:
+                ttc_s = f"{ttc:.1f}"
         fact = ActorFact(a["id"], kind, zone, f"{d:.0f}", f"{speed * MS_TO_KMH:.0f}" if moving else None,
                          _motion(kind, y, vx, vy, moving), ttc_s, moving, (ttc, d) if ctype == 1 else (d, 0.0))
-        (block_actors, temporal, side)[ctype].append(fact)
+        if ctype == 3:
+            lead.append((d, ("lead", fact, closing < -CLOSING_EPS)))  # opening: the gap grows
+        else:
+            (block_actors, temporal, side)[ctype].append(fact)
 
     if block_actors:
         block_actors.sort(key=_urgency)
@@ -302,6 +360,9 @@ def extract_facts(scene: dict) -> Facts:
     if len(temporal) > 1:
         temporal.sort(key=_urgency)
     f.temporal = [("actor", fa) for fa in temporal[:MAX_TEMPORAL]]
+    if len(lead) > 1:
+        lead.sort(key=_first)
+    explanatory.extend(item for _, item in lead[:MAX_LEAD])
     if len(side) > 1:
         side.sort(key=_urgency)
     explanatory.extend(("actor", fa) for fa in side[:MAX_SIDE])

@@ -59,6 +59,6 @@ def render_flat(f: Facts) -> tuple[str, str]:
         parts.append(f"stop sign {f.signal_dist} m")
     for group in (f.blocking, f.temporal, f.explanatory):
         for item in group:
-            if item[0] == "actor":
+            if item[0] == "actor" or item[0] == "lead":
                 parts.append(_actor(item[1]))
     return "; ".join(parts) + ";", COMMAND_FRAGMENT[f.command] + "."

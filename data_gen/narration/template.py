@@ -100,7 +100,7 @@ def notice_for(f: Facts) -> str:
     for group in (f.blocking, f.temporal, f.explanatory):
         if group:
             item = group[0]
-            return NOTICES[item[1].kind if item[0] == "actor" else item[0]]
+            return NOTICES[item[1].kind if item[0] == "actor" or item[0] == "lead" else item[0]]
     return ""
 
 

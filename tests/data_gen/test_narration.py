@@ -21,6 +21,8 @@ from data_gen.narration import (
     rerender_dataset,
     rerender_prompts,
 )
+from data_gen.narration import facts as facts_mod
+from data_gen.narration.facts import turn_stretch
 from data_gen.narration.template import NOTICES, PARAPHRASES
 from data_gen.scene import ACTOR_KINDS, COMMANDS, SceneError, load_scene
 
@@ -180,6 +182,127 @@ def test_relevance_filter_follows_the_turn_side():
     mirrored = [actor("vehicle", 12.0, 5.0)]
     assert "ahead-left at 13 m blocks" in csn(base("left", mirrored))
     assert csn(base("right", mirrored)) == "Turn right at the junction in 15 m."
+
+
+def test_turn_stretch_hand_computed():
+    """x_min = max(2.5, j - 5), x_max = min(50, j + radius + 3.5 / 2): left reach 12.25 m, right 8.25 m."""
+    assert turn_stretch("right", 15.0, False) == (10.0, 23.25)
+    assert turn_stretch("left", 15.0, False) == (10.0, 27.25)
+    assert turn_stretch("left", 44.0, False) == (39.0, 50.0)  # clipped to the perception range
+    assert turn_stretch("right", 3.0, False) == (2.5, 11.25)  # never starts alongside the ego
+    assert turn_stretch("right", 30.0, True) == (2.5, 8.25)  # inside the junction: j = 0
+    assert turn_stretch("left", None, False) == (45.0, 50.0)  # no junction reported: assumed at 50 m
+    x0, x1 = turn_stretch("right", 60.0, False)
+    assert x0 > x1  # a junction beyond the range leaves no side stretch
+
+
+def test_turn_geometry_mirrors_the_road_model():
+    from data_gen import road
+
+    assert facts_mod.LANE_WIDTH_M == road.LANE_WIDTH
+    assert facts_mod.LEFT_TURN_RADIUS_M == road.LEFT_TURN_RADIUS
+    assert facts_mod.RIGHT_TURN_RADIUS_M == road.RIGHT_TURN_RADIUS
+
+
+def test_turn_side_zone_is_limited_to_the_junction_stretch():
+    """Right turn, junction in 15 m: ahead-right conflicts only for 10 <= x <= 23.25 m."""
+    def right(x, y=-5.0, **edits):
+        return csn(base("right", [actor("vehicle", x, y)], **edits))
+
+    assert right(23.0) == "Turn right at the junction in 15 m BUT the stopped vehicle ahead-right at 24 m blocks the path."
+    assert right(24.0) == right(30.0) == "Turn right at the junction in 15 m."
+    # the reported case: a car parked 49 m away, far beyond a 20 m junction, no longer blocks the turn
+    assert right(48.7, **{"road.junction_ahead_m": 20.0}) == "Turn right at the junction in 20 m."
+    # before the stretch and near (d = 9.4 m < 10 m): explanatory, as any near side actor
+    assert right(8.0) == ("Turn right at the junction in 15 m. Keep the lateral gap BECAUSE the stopped vehicle "
+                          "ahead-right at 9 m is beside the path.")
+    # the left turn reaches farther (radius 10.5 m): x <= 27.25 m
+    assert "ahead-left at 27 m blocks" in csn(base("left", [actor("static", 26.5, 5.0)]))
+    assert csn(base("left", [actor("static", 28.0, 5.0)])) == "Turn left at the junction in 15 m."
+    # the straight approach (ahead) keeps the full range
+    assert "BUT the stopped vehicle ahead at 40 m blocks the path" in csn(base("right", [actor("vehicle", 40.0)]))
+
+
+def test_turn_stretch_without_junction_and_inside_one():
+    """Null junction: the stretch is (45, 50] m; inside a junction: (2.5, 8.25] m for a right turn."""
+    parked, edge = [actor("vehicle", 12.0, -5.0)], [actor("vehicle", 47.0, -5.0)]
+    assert csn(base("right", parked, **{"road.junction_ahead_m": None})) == "Turn right at the next junction."
+    assert "ahead-right at 47 m blocks" in csn(base("right", edge, **{"road.junction_ahead_m": None}))
+    inside = {"road.in_junction": True, "road.junction_ahead_m": 0.0}
+    assert csn(base("right", parked, **inside)) == "Keep turning right through the junction."
+    assert "ahead-right at 7 m blocks" in csn(base("right", [actor("vehicle", 6.0, -4.0)], **inside))
+
+
+def test_actor_moving_into_the_turn_stretch_is_temporal():
+    """Car at (30, -4), out of the stretch [10, 23.25], moving at vx = -5 m/s: x = 23.25 at t = 1.35 s < 3 s.
+
+    Ego stopped: closing = 5·30 / 30.27 = 4.96 m/s, ttc = 30.27 / 4.96 = 6.1 s. At vx = -1 m/s it needs 6.75 s
+    and is not linked.
+    """
+    s = base("right", [actor("vehicle", 30.0, -4.0, -5.0, 0.0)], **{"ego.speed": 0.0})
+    assert csn(s) == ("Turn right at the junction in 15 m, YIELD to the vehicle oncoming, ahead-right at 30 m "
+                      "(18 km/h, 6.1 s to conflict) BEFORE turning.")
+    slow = base("right", [actor("vehicle", 30.0, -4.0, -1.0, 0.0)], **{"ego.speed": 0.0})
+    assert csn(slow) == "Turn right at the junction in 15 m."
+
+
+def test_lead_pulling_away_is_explanatory_not_blocking():
+    """Ego 25 km/h; lead at 20 m doing 35 km/h opens the gap (closing = -2.78 m/s, no time to conflict)."""
+    faster = base("straight", [actor("vehicle", 20.0, 0.0, 35 / 3.6)])
+    assert csn(faster) == ("Go straight through the junction in 15 m. Keep the gap BECAUSE the vehicle driving "
+                           "in the lane, ahead at 20 m (35 km/h) is pulling away.")
+    f = extract_facts(faster)
+    assert f.blocking == [] and f.temporal == [] and f.explanatory[0][0] == "lead"
+    same = base("follow", [actor("vehicle", 20.0, 0.0, 25 / 3.6)])
+    assert csn(same) == ("Follow the lane. Keep the gap BECAUSE the vehicle driving in the lane, ahead at 20 m "
+                         "(25 km/h) holds its distance.")
+    # other context keeps its action first; the lead joins the reasons
+    wet = base("follow", [actor("bicycle", 15.0, 0.3, 30 / 3.6)], **{"weather.wetness": 70})
+    assert csn(wet) == ("Follow the lane. Reduce speed BECAUSE the road is wet and the cyclist moving ahead, "
+                        "ahead at 15 m (30 km/h) is pulling away.")
+
+
+def test_slower_or_stopped_lead_still_blocks():
+    """Lead at 20 m doing 15 km/h, ego 25 km/h: closing = 10 / 3.6 = 2.78 m/s, ttc = 20 / 2.78 = 7.2 s."""
+    slower = base("follow", [actor("vehicle", 20.0, 0.0, 15 / 3.6)])
+    assert csn(slower) == ("Follow the lane BUT the vehicle driving in the lane, ahead at 20 m (15 km/h, 7.2 s to "
+                           "conflict) is in the path.")
+    stopped = base("follow", [actor("vehicle", 20.0, 0.0, 0.2)])  # below STATIONARY_SPEED
+    assert csn(stopped) == "Follow the lane BUT the stopped vehicle ahead at 20 m blocks the path."
+
+
+def test_only_the_nearest_lead_is_stated_and_flat_template_agree():
+    s = base("follow", [actor("vehicle", 35.0, 0.0, 14.0), actor("vehicle", 18.0, 0.5, 12.0)])
+    ins = csn(s)
+    assert "ahead at 18 m (43 km/h) is pulling away" in ins and "35 m" not in ins
+    flat = render(s, "flat").text
+    assert "vehicle driving in the lane ahead 18 m 43 km/h;" in flat and "35 m" not in flat
+    assert render(s, "template").notice == "Vehicle ahead."
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_linked_actors_respect_turn_stretch_and_lead_rule(seed):
+    """Property: a stopped actor in a turn's side zone blocks only inside the turn stretch; a moving actor
+    blocks only when the ego closes on it; a stated lead is in the corridor with no time to conflict."""
+    s = sample_scene(random.Random(seed))
+    f = extract_facts(s)
+    by_id = {a["id"]: a for a in s["actors"]}
+    rd, v = s["road"], s["ego"]["speed"]
+    side = {"left": "ahead-left", "right": "ahead-right"}.get(s["command"])
+    for item in f.blocking:
+        if item[0] != "actor":
+            continue
+        fa, a = item[1], by_id[item[1].id]
+        if fa.zone == side:
+            x0, x1 = turn_stretch(s["command"], rd["junction_ahead_m"], rd["in_junction"])
+            assert x0 <= a["x"] <= x1
+        if fa.moving:
+            closing = ((v - a["vx"]) * a["x"] - a["vy"] * a["y"]) / math.hypot(a["x"], a["y"])
+            assert fa.zone == "ahead" and closing > facts_mod.CLOSING_EPS
+    leads = [e for e in f.explanatory if e[0] == "lead"]
+    assert len(leads) <= facts_mod.MAX_LEAD
+    assert all(e[1].zone == "ahead" and e[1].ttc is None for e in leads)
 
 
 def test_far_side_pedestrian_walking_towards_path_counts():

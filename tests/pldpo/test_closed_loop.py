@@ -10,18 +10,10 @@ import pytest
 
 from data_gen.config_io import ConfigError
 from data_gen.scene import validate_scene
-from pldpo.closed_loop import (
-    EvalSuite,
-    ExpertAgent,
-    NoopAgent,
-    PolicyAgent,
-    RouteConfig,
-    RouteWorld,
-    ScriptedGenerator,
-    load_suite,
-    run_suite,
-)
+from pldpo.agents import ExpertAgent, NoopAgent, PolicyAgent, ScriptedGenerator
+from pldpo.closed_loop import EvalSuite, RouteConfig, load_suite, run_suite
 from pldpo.leaderboard import PENALTIES, summarize
+from pldpo.route_world import RouteWorld
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER16 = ROOT / "configs" / "eval" / "paper16.yaml"
@@ -224,7 +216,7 @@ def test_ttc_monitor_in_the_loop_logs_interventions():
 
 def test_policy_with_a_real_tiny_model(tiny_model_dir):
     """The LM path end to end: greedy generation, parsing (or braking), scoring; a few queries only."""
-    from pldpo.closed_loop import LMGenerator
+    from pldpo.agents import LMGenerator
     from pldpo.model import load_policy
 
     model, tok = load_policy(str(tiny_model_dir))

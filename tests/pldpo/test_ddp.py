@@ -74,7 +74,8 @@ def test_two_process_cpu_ddp(tiny_model_dir, pref_dataset, tmp_path):
     moved = 0.0
     for k, w in weights.items():
         # Adam normalises each update, so gradient round-off (mean of 4 vs mean of two means of 2)
-        # shows up at ~1e-7 on weights of ~1e-2; a wrong data split or missing all-reduce is ~1e-3
+        # shows up at < 0.1 of this tolerance; one process on half of each batch (what a missing
+        # all-reduce would train) is > 1000 times off
         torch.testing.assert_close(w, r0["weights"][k], rtol=1e-3, atol=1e-3 * float(w.abs().max()), msg=k)
         if "lora_B" in k:
             moved = max(moved, float(w.abs().max()))

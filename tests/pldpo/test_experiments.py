@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
+from pldpo.agents import ScriptedGenerator
 from pldpo.cli import main
-from pldpo.closed_loop import ScriptedGenerator, load_suite
+from pldpo.closed_loop import load_suite
 from pldpo.experiments import (
     PAPER_CONFIGURATIONS,
     RESULT_KEYS,

@@ -1,0 +1,345 @@
+"""The whole pipeline end to end on the embedded default (CPU, no download).
+
+    pldpo demo --out runs/demo                # full demo, < 15 min on 2 CPU cores
+    pldpo demo --out runs/quick --quick       # reduced sizes (a couple of minutes)
+    pldpo demo --out runs/demo --set sft.max_steps=400 closed_loop.repetitions=3
+
+Stages, each under ``OUT/<stage>/`` and skipped when its output exists and its
+``stage.json`` key (a hash of the stage's settings and of every stage it reads)
+matches, so re-running the demo is fast and changing one knob redoes only
+what depends on it:
+
+1. ``data``        — ``pldpo generate``: a town01 preference dataset (CSN prompts)
+2. ``tiny_model``  — ``pldpo build-tiny-model``: BPE tokenizer + a small Llama
+3. ``sft``         — LoRA SFT on the chosen actions (gives a meaningful reference policy),
+                     merged into ``sft/merged``
+4. ``pldpo``       — LoRA PL-DPO + λ·NLL (r = 32 on all projections), reference = adapter disabled
+5. ``offline``     — held-out ranking metrics under template / flat / csn text
+6. ``closed_loop`` — short route suite: base vs +PL-DPO-NLL vs +CSN, and the supervisor
+7. ``report.md``   — tables and plots under OUT
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from data_gen.config_io import from_dict, save_config, to_dict, validate
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+@dataclass
+class DemoData:
+    # samples generated in town01 (scene mix and K as in the paper)
+    num_samples: int = 3000
+    # generation seed
+    seed: int = 0
+
+    def check(self) -> list[str]:
+        return [] if self.num_samples >= 50 else [f"num_samples must be >= 50, got {self.num_samples}"]
+
+
+@dataclass
+class DemoModel:
+    # hidden size of the tiny Llama
+    hidden_size: int = 256
+    # transformer layers
+    num_layers: int = 4
+    # attention heads
+    num_heads: int = 4
+    # MLP width
+    intermediate_size: int = 512
+    # BPE vocabulary upper bound
+    vocab_size: int = 2048
+
+
+@dataclass
+class DemoStage:
+    # optimiser steps of this training stage
+    max_steps: int = 300
+    # peak learning rate
+    lr: float = 2.0e-3
+    # samples per step
+    batch_size: int = 8
+
+    def check(self) -> list[str]:
+        return [f"{n} must be > 0" for n in ("max_steps", "lr", "batch_size") if getattr(self, n) <= 0]
+
+
+@dataclass
+class DemoOffline:
+    # text conditions compared offline
+    conditions: list[str] = field(default_factory=lambda: ["template", "flat", "csn"])
+    # held-out samples scored per condition (at most)
+    max_samples: int = 300
+
+
+@dataclass
+class DemoClosedLoop:
+    # configurations (pldpo.experiments ids) driven in closed loop
+    configurations: list[str] = field(
+        default_factory=lambda: ["base", "pldpo", "pldpo+csn", "pldpo+csn+semantic"])
+    # routes of configs/eval/paper16.yaml driven (their ids; empty = all 16)
+    routes: list[str] = field(default_factory=list)
+    # route length [m] (the paper suite's routes are longer)
+    route_length_m: float = 150.0
+    # repetitions with distinct seeds
+    repetitions: int = 2
+    # policy query period [s]
+    policy_period_s: float = 0.5
+
+    def check(self) -> list[str]:
+        return [] if self.repetitions >= 1 else [f"repetitions must be >= 1, got {self.repetitions}"]
+
+
+@dataclass
+class DemoConfig:
+    data: DemoData = field(default_factory=DemoData)
+    model: DemoModel = field(default_factory=DemoModel)
+    sft: DemoStage = field(default_factory=lambda: DemoStage(max_steps=300, lr=3.0e-3))
+    pldpo: DemoStage = field(default_factory=lambda: DemoStage(max_steps=300, lr=1.0e-3))
+    offline: DemoOffline = field(default_factory=DemoOffline)
+    closed_loop: DemoClosedLoop = field(default_factory=DemoClosedLoop)
+
+
+#: the reduced sizes of ``--quick`` (and of the test that runs the demo)
+QUICK = [
+    "data.num_samples=400", "model.hidden_size=64", "model.num_layers=2", "model.intermediate_size=128",
+    "model.vocab_size=1024", "sft.max_steps=20", "pldpo.max_steps=20", "offline.max_samples=40",
+    "closed_loop.configurations=[base,pldpo+csn+semantic]", "closed_loop.routes=[r00-town01,r02-town02]",
+    "closed_loop.route_length_m=60", "closed_loop.repetitions=2", "closed_loop.policy_period_s=1.0",
+]
+
+
+# --------------------------------------------------------------------------- #
+# stage bookkeeping
+# --------------------------------------------------------------------------- #
+def _key(*parts) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class Stage:
+    """An output folder that is rebuilt only when its key changes."""
+
+    def __init__(self, root: Path, name: str, key: str):
+        self.dir, self.name, self.key = root / name, name, key
+        self.stamp = self.dir / "stage.json"
+
+    def done(self) -> bool:
+        if not self.stamp.exists():
+            return False
+        return json.loads(self.stamp.read_text()).get("key") == self.key
+
+    def start(self) -> None:
+        if self.dir.exists():
+            shutil.rmtree(self.dir)  # stale output of another config: never mixed with the new one
+        self.dir.mkdir(parents=True)
+        self.t0 = time.perf_counter()
+
+    def finish(self, **info) -> None:
+        info = {"key": self.key, "seconds": round(time.perf_counter() - self.t0, 1), **info}
+        tmp = self.stamp.with_suffix(".tmp")
+        tmp.write_text(json.dumps(info, indent=2))
+        tmp.replace(self.stamp)
+
+    def info(self) -> dict:
+        return json.loads(self.stamp.read_text())
+
+
+def _banner(i: int, stage: Stage, what: str, skipped: bool) -> None:
+    state = "up to date, skipped" if skipped else "running"
+    print(f"\n[{i}/6] {stage.name}: {what} ({state})", flush=True)
+
+
+# --------------------------------------------------------------------------- #
+# the stages
+# --------------------------------------------------------------------------- #
+def _stage_data(cfg: DemoConfig, stage: Stage) -> None:
+    from data_gen.config_io import load_config
+    from data_gen.generate import format_summary, generate_dataset
+    from data_gen.generation_config import GenerateConfig
+
+    gen = load_config(GenerateConfig, CONFIGS / "data" / "town01.yaml",
+                      [f"num_samples={cfg.data.num_samples}", f"seed={cfg.data.seed}", "batch_size=128"])
+    summary = generate_dataset(gen, stage.dir / "dataset", overwrite=True)
+    print(format_summary(summary))
+    stage.finish(samples=summary.get("samples", cfg.data.num_samples))
+
+
+def _stage_tiny_model(cfg: DemoConfig, data_dir: Path, stage: Stage) -> None:
+    from pldpo.tiny_model import TinyModelSpec, build_tiny_model
+
+    spec = TinyModelSpec(vocab_size=cfg.model.vocab_size, hidden_size=cfg.model.hidden_size,
+                         num_layers=cfg.model.num_layers, num_heads=cfg.model.num_heads,
+                         intermediate_size=cfg.model.intermediate_size)
+    build_tiny_model(data_dir, stage.dir / "model", spec)
+    meta = json.loads((stage.dir / "model" / "tiny_model.json").read_text())
+    print(f"tiny Llama: {meta['parameters']:,} parameters, vocabulary {meta['vocab_size']}")
+    stage.finish(parameters=meta["parameters"])
+
+
+def _train(config_file: str, overrides: list[str]) -> dict:
+    from pldpo.config import load_train_config
+    from pldpo.trainer import train
+
+    return train(load_train_config(str(CONFIGS / "train" / config_file), overrides))
+
+
+def _stage_train(name: str, st: DemoStage, model_dir: Path, data_dir: Path, stage: Stage) -> dict:
+    config_file = "sft_tiny_cpu.yaml" if name == "sft" else "tiny_cpu.yaml"
+    overrides = [f"model.name_or_path={model_dir}", f"data.path={data_dir}", f"train.output_dir={stage.dir}",
+                 f"train.max_steps={st.max_steps}", f"train.lr={st.lr}", f"train.per_device_batch_size={st.batch_size}",
+                 "train.save_every=0", f"train.eval_every={max(st.max_steps // 2, 1)}"]
+    summary = _train(config_file, overrides)
+    stage.finish(summary=_final_metrics(summary))
+    return summary
+
+
+def _final_metrics(summary: dict) -> dict:
+    keep = {}
+    for k, v in (summary.get("final_eval") or {}).items():
+        if isinstance(v, (int, float)):
+            keep[k] = v
+    for k in ("steps", "wall_time_s", "status"):
+        if k in summary:
+            keep[k] = summary[k]
+    return keep
+
+
+def _stage_offline(cfg: DemoConfig, base: Path, adapter: Path, data_dir: Path, stage: Stage) -> dict:
+    from pldpo.model import load_policy
+    from pldpo.offline_eval import OfflineEvalSpec, evaluate_offline, format_offline_markdown, load_eval_rows
+
+    rows = load_eval_rows(data_dir, eval_fraction=0.1, max_rows=cfg.offline.max_samples)
+    model, tok = load_policy(str(base), adapter_dir=str(adapter), dtype="float32")
+    spec = OfflineEvalSpec(conditions=list(cfg.offline.conditions), max_length=512, batch_size=16)
+    report = evaluate_offline(model, tok, rows, spec, progress=True)
+    (stage.dir / "offline.json").write_text(json.dumps(report, indent=2) + "\n")
+    (stage.dir / "offline.md").write_text(format_offline_markdown(report))
+    stage.finish()
+    return report
+
+
+def _stage_closed_loop(cfg: DemoConfig, base: Path, adapter: Path, stage: Stage) -> list[dict]:
+    from pldpo.agents import LMGenerator
+    from pldpo.closed_loop import load_suite
+    from pldpo.experiments import run_configurations, select_configurations, write_experiment_outputs
+    from pldpo.model import load_policy
+
+    c = cfg.closed_loop
+    overrides = [f"policy_period_s={c.policy_period_s}", f"repetitions={c.repetitions}"]
+    suite = load_suite(str(CONFIGS / "eval" / "paper16.yaml"), overrides)
+    for route in suite.routes:
+        route.length_m = min(route.length_m, c.route_length_m)
+    save_config(suite, stage.dir / "suite.yaml")
+    configs = select_configurations(",".join(c.configurations))
+    model, tok = load_policy(str(base), adapter_dir=str(adapter), dtype="float32")
+
+    def factory(use_adapter: bool):
+        return LMGenerator(model, tok, use_adapter=use_adapter)
+
+    log: dict = {}
+    rows = run_configurations(suite, configs, factory, routes=list(c.routes) or None, progress=True, log=log)
+    write_experiment_outputs(rows, stage.dir, title=f"Closed loop ({suite.name}, {c.route_length_m:.0f} m routes)")
+    (stage.dir / "interventions.json").write_text(json.dumps(log, indent=1) + "\n")
+    stage.finish()
+    return rows
+
+
+# --------------------------------------------------------------------------- #
+# report
+# --------------------------------------------------------------------------- #
+def _report(out: Path, stages: dict[str, Stage]) -> Path:
+    from pldpo.experiments import results_markdown
+
+    lines = ["# pldpo demo report", "",
+             "Embedded default: town01 preference data from the built-in simulator, the tiny Llama, LoRA SFT "
+             "then PL-DPO-NLL, offline ranking checks per text condition, and a short closed-loop suite.", ""]
+    ds = json.loads((stages["data"].dir / "dataset" / "summary.json").read_text())
+    shares = ", ".join(f"{t} {v:.1%}" for t, v in ds["scene_type_share"].items())
+    lines += ["## Data", "",
+              f"- {ds['samples']} samples; scene types: {shares}",
+              f"- rejected per sample (K): {ds['k_distribution']}; short of K: {ds['short_of_k_share']:.2%}; "
+              f"perturbations discarded as no riskier than the expert: {ds['discarded_candidates']}",
+              f"- mean chosen risk {ds['chosen_risk_mean']:.3f}", ""]
+    lines += ["## Training", "", "| stage | steps | seconds | final held-out metrics |", "|---|---|---|---|"]
+    for name in ("sft", "pldpo"):
+        info = stages[name].info()
+        summary = info.get("summary", {})
+        metrics = ", ".join(f"{k.split('/')[1]}={v:.3g}" for k, v in summary.items()
+                            if k.count("/") == 1 and not k.endswith("/n"))
+        lines.append(f"| {name} | {summary.get('steps', '?')} | {info.get('seconds')} | {metrics} |")
+    lines += ["", "## Offline ranking checks (held-out)", "", (stages["offline"].dir / "offline.md").read_text(), ""]
+    rows = json.loads((stages["closed_loop"].dir / "results.json").read_text())
+    lines += ["## Closed loop", "", results_markdown(rows, "Driving score per configuration"), ""]
+    for png in sorted(stages["closed_loop"].dir.glob("*.png")):
+        lines.append(f"![{png.stem}]({png.relative_to(out)})")
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# --------------------------------------------------------------------------- #
+# entry point
+# --------------------------------------------------------------------------- #
+def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
+    """Run (or resume) every stage into ``out``; returns the report path."""
+    from data_gen.config_io import apply_overrides
+
+    cfg = validate(from_dict(DemoConfig, apply_overrides(to_dict(DemoConfig()), overrides)))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "demo_config.yaml")
+    t0 = time.perf_counter()
+
+    data = Stage(out, "data", _key(to_dict(cfg.data)))
+    tiny = Stage(out, "tiny_model", _key(to_dict(cfg.model), data.key))
+    sft = Stage(out, "sft", _key(to_dict(cfg.sft), tiny.key))
+    pl = Stage(out, "pldpo", _key(to_dict(cfg.pldpo), sft.key))
+    offline = Stage(out, "offline", _key(to_dict(cfg.offline), pl.key))
+    loop = Stage(out, "closed_loop", _key(to_dict(cfg.closed_loop), pl.key))
+    data_dir = data.dir / "dataset"
+    sft_model = sft.dir / "merged"
+    adapter = pl.dir / "adapter"
+
+    steps = [
+        (data, f"generate {cfg.data.num_samples} town01 samples", lambda: _stage_data(cfg, data)),
+        (tiny, "build the tiny Llama and its tokenizer", lambda: _stage_tiny_model(cfg, data_dir, tiny)),
+        (sft, f"LoRA SFT, {cfg.sft.max_steps} steps",
+         lambda: _stage_train("sft", cfg.sft, tiny.dir / "model", data_dir, sft)),
+        (pl, f"LoRA PL-DPO-NLL, {cfg.pldpo.max_steps} steps",
+         lambda: _stage_train("pldpo", cfg.pldpo, sft_model, data_dir, pl)),
+        (offline, "offline checks: " + ", ".join(cfg.offline.conditions),
+         lambda: _stage_offline(cfg, sft_model, adapter, data_dir, offline)),
+        (loop, "closed loop: " + ", ".join(cfg.closed_loop.configurations),
+         lambda: _stage_closed_loop(cfg, sft_model, adapter, loop)),
+    ]
+    for i, (stage, what, fn) in enumerate(steps, 1):
+        skipped = stage.done()
+        _banner(i, stage, what, skipped)
+        if not skipped:
+            stage.start()
+            fn()
+    stages = {s.name: s for s, _, _ in steps}
+    report = _report(out, stages)
+    print("\n" + (loop.dir / "results.md").read_text())
+    print(f"demo finished in {time.perf_counter() - t0:.0f} s; report: {report}")
+    return report
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
+    parser.add_argument("--quick", action="store_true", help="reduced sizes: a couple of minutes on CPU")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="override demo settings, e.g. sft.max_steps=400 closed_loop.repetitions=3")
+
+
+def run(args: argparse.Namespace) -> int:
+    run_demo(args.out, (QUICK if args.quick else []) + list(args.set))
+    return 0

@@ -1,0 +1,35 @@
+"""`pldpo demo` end to end at reduced size (the README's main command), and its stage skipping."""
+
+import json
+import time
+
+import pytest
+
+from pldpo.demo import QUICK, run_demo
+
+
+@pytest.mark.slow
+def test_quick_demo_runs_end_to_end_and_skips_finished_stages(tmp_path):
+    out = tmp_path / "demo"
+    report = run_demo(out, QUICK)
+    text = report.read_text()
+    for section in ("## Data", "## Training", "## Offline ranking checks", "## Closed loop"):
+        assert section in text
+    rows = json.loads((out / "closed_loop" / "results.json").read_text())
+    assert [r["config"] for r in rows] == ["base", "pldpo+csn+semantic"]
+    assert all(r["n"] == 4 for r in rows)  # 2 routes x 2 repetitions
+    assert (out / "closed_loop" / "ds.png").exists()
+    offline = json.loads((out / "offline" / "offline.json").read_text())
+    assert set(offline["conditions"]) == {"template", "flat", "csn"}
+    assert (out / "pldpo" / "adapter" / "adapter_config.json").exists()
+
+    # a second run with the same settings redoes nothing
+    t0 = time.perf_counter()
+    run_demo(out, QUICK)
+    assert time.perf_counter() - t0 < 10
+    # changing a closed-loop knob redoes only the closed loop
+    stamp = (out / "pldpo" / "stage.json").read_text()
+    run_demo(out, QUICK + ["closed_loop.repetitions=1"])
+    assert (out / "pldpo" / "stage.json").read_text() == stamp
+    rows = json.loads((out / "closed_loop" / "results.json").read_text())
+    assert all(r["n"] == 2 for r in rows)

@@ -29,7 +29,6 @@ scene_type          string              turn | normal | braking | speed_adjust |
 beta                float64             β of the scene type (informational; the trainer has its own table)
 scene               string              JSON of the scene, DESIGN §6 (``"schema": 1``; ego frame, m, m/s)
 prompt              string              ``data_gen.narration.render(scene, prompt_condition).text``
-                                        (``scene_batch.plain_prompt`` when no narration module is present)
 chosen              string              expert action text (``data_gen.actions``)
 rejected            list[string]        rejected action texts, rank order: least risky first
 chosen_risk         float64             severity of the expert's rollout (``data_gen.risk``)

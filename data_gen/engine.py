@@ -31,10 +31,11 @@ from data_gen import risk
 from data_gen.actions import format_action, round_action
 from data_gen.expert import expert_modifiers, plan
 from data_gen.generation_config import GenerateConfig
+from data_gen.narration import render
 from data_gen.perturbations import FAMILIES, draw_families, draw_modifiers
 from data_gen.rollout import rollout
 from data_gen.scenario import classify, sample_scenes
-from data_gen.scene_batch import SCENE_TYPES, SceneBatch, plain_prompt
+from data_gen.scene_batch import SCENE_TYPES, SceneBatch
 from data_gen.simulator import initial_state
 from data_gen.towns import Route, build_route, get_town
 
@@ -55,15 +56,6 @@ def scene_types_for(indices: np.ndarray, shares: list[float]) -> np.ndarray:
 def routes_of(town: str, num_routes: int) -> tuple[Route, ...]:
     family = get_town(town)
     return tuple(build_route(family, i) for i in range(num_routes))
-
-
-def _render_prompt():
-    """The narration module's renderer when it is installed, else the plain fallback."""
-    try:
-        from data_gen.narration import render  # noqa: PLC0415
-    except ImportError:
-        return lambda scene, condition: plain_prompt(scene)
-    return lambda scene, condition: render(scene, condition).text
 
 
 def draw_matching_scenes(rng, types: np.ndarray, cfg: GenerateConfig, route_ids: np.ndarray):
@@ -198,7 +190,6 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
 
 
 def _rows(cfg: GenerateConfig, start: int, batch_seed: int, done: dict, stats: Counter) -> list[dict]:
-    render = _render_prompt()
     fmt = cfg.action_format
     rows = []
     for slot in sorted(done):
@@ -224,7 +215,7 @@ def _rows(cfg: GenerateConfig, start: int, batch_seed: int, done: dict, stats: C
             "scene_type": scene_type,
             "beta": float(cfg.beta_by_scene[scene_type]),
             "scene": json.dumps(d["scene"]),
-            "prompt": render(d["scene"], cfg.prompt_condition),
+            "prompt": render(d["scene"], cfg.prompt_condition).text,
             "chosen": format_action(chosen_action, fmt),
             "rejected": [format_action(r.action, fmt) for r in rej],
             "chosen_risk": round(chosen_sev, 6),

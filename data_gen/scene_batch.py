@@ -167,24 +167,6 @@ class SceneBatch:
         return rows
 
 
-def plain_prompt(scene: dict) -> str:
-    """Fallback prompt when no narration module is installed: the scene facts as one line each.
-
-    Format: ``command: left | ego: 6.9 m/s (limit 8.3 m/s) | junction: 20.0 m | light: red 3.2 s
-    at 18.0 m | actors: pedestrian (5.0, -2.0) v=(0.0, 1.4); …`` (metres, m/s, ego frame).
-    """
-    ego, rd, sig = scene["ego"], scene["road"], scene["signal"]
-    parts = [f"command: {scene['command']}", f"ego: {ego['speed']} m/s (limit {ego['speed_limit']} m/s)"]
-    if rd["junction_ahead_m"] is not None:
-        parts.append(f"junction: {rd['junction_ahead_m']} m")
-    if sig["state"] != "none":
-        parts.append(f"light: {sig['state']} {sig['elapsed_s']} s at {sig['distance_m']} m")
-    actors = "; ".join(f"{a['kind']} ({a['x']}, {a['y']}) v=({a['vx']}, {a['vy']})" for a in scene["actors"])
-    parts.append(f"actors: {actors or 'none'}")
-    return " | ".join(parts)
-
-
-
 def make_scene(*, ego_v: float, speed_limit: float = 8.33, command: str = "follow", junction_m: float | None = None,
                t_junction: bool = False, light: str = "none", light_elapsed: float = 0.0, curvature: float = 0.0,
                lanes_left: int = 0, lanes_right: int = 0, oncoming_lanes: int = 1, wetness: float = 0.0,

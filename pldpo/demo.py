@@ -85,8 +85,8 @@ class DemoClosedLoop:
     # configurations (pldpo.experiments ids) driven in closed loop
     configurations: list[str] = field(
         default_factory=lambda: ["base", "pldpo", "pldpo+csn", "pldpo+csn+semantic"])
-    # routes of configs/eval/paper16.yaml driven (their ids; empty = all 16)
-    routes: list[str] = field(default_factory=list)
+    # routes of configs/eval/paper16.yaml driven (their names; empty = all 16): night, rain, clear, fog
+    routes: list[str] = field(default_factory=lambda: ["r00-town01", "r01-town01", "r02-town02", "r03-town02"])
     # route length [m] (the paper suite's routes are longer)
     route_length_m: float = 150.0
     # repetitions with distinct seeds

@@ -5,8 +5,9 @@
 Trains a byte-level BPE tokenizer (``tokenizers``) on the dataset's prompts and
 action texts, builds a randomly initialised ``LlamaForCausalLM`` from a config
 (defaults: hidden 128, 2 layers, 4 heads, intermediate 512, vocabulary ≤ 2048:
-about 0.8 M parameters, a few seconds per hundred training steps on a laptop
-CPU), and saves both with ``save_pretrained`` plus ``tiny_model.json``
+0.6-0.8 M parameters, so SFT + PL-DPO of 300 steps each take about two minutes
+on two CPU cores; larger sizes via the options), with unit-norm embedding rows
+so that LoRA alone can reach peaked predictions, and saves both with ``save_pretrained`` plus ``tiny_model.json``
 (sizes, parameter count, source dataset). Load it afterwards by path like any
 model: ``model.name_or_path=runs/tiny``. Runs in seconds on CPU.
 """

@@ -16,6 +16,7 @@ configs/accelerate/multi_gpu.yaml -m pldpo.cli train --config ...`.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 __all__ = ["add_arguments", "run"]
@@ -39,6 +40,8 @@ def run(args: argparse.Namespace) -> int:
     except NonFiniteLossError as exc:
         print(f"pldpo train: {exc}", file=sys.stderr)
         return 1
+    if int(os.environ.get("RANK", "0")) != 0:  # multi-process: the main process reports
+        return 0
     ev = summary.get("final_eval") or {}
     shown = ", ".join(f"{k}={ev[k]:.3f}" for k in ("eval/loss", "eval/top1_acc", "eval/kendall_tau") if k in ev)
     print(f"{cfg.stage}: {summary['steps']} steps, {summary['samples_seen']} samples, "

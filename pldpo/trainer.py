@@ -41,7 +41,7 @@ from pathlib import Path
 
 import torch
 
-from data_gen.config_io import save_config, to_dict
+from data_gen.config_io import save_config
 from pldpo.config import RunConfig
 from pldpo.data import SkipCounter, load_rows, prepare_samples, split_train_eval
 from pldpo.loss import dpo_pairs_loss, pl_dpo_loss
@@ -534,8 +534,3 @@ def train(cfg: RunConfig, *, resume: bool = False) -> dict:
         return trainer.train()
     finally:
         trainer.close()
-
-
-def resolved_config(cfg: RunConfig) -> dict:
-    """Plain dict of the config (for logs)."""
-    return to_dict(cfg)

@@ -1,4 +1,5 @@
-"""Two CPU processes (DDP over gloo): the ranks end with identical adapters, equal to one process on the same batches."""
+"""Two CPU processes (DDP over gloo, launched with configs/accelerate/cpu_ddp.yaml): the ranks end with identical
+adapters, equal to one process on the same global batches."""
 
 from __future__ import annotations
 
@@ -48,9 +49,10 @@ def test_two_process_cpu_ddp(tiny_model_dir, pref_dataset, tmp_path):
     script = tmp_path / "probe.py"
     script.write_text(PROBE)
     for _attempt in range(2):  # a fresh port once, should another job take the free one in between
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
-               str(_free_port()), str(script), str(TINY_CONFIG), *args, f"train.output_dir={out}",
-               "train.per_device_batch_size=2"]
+        # the shipped accelerate config for two CPU processes (its launcher path, then gloo)
+        cmd = [sys.executable, "-m", "accelerate.commands.launch", "--config_file",
+               str(REPO / "configs" / "accelerate" / "cpu_ddp.yaml"), "--main_process_port", str(_free_port()),
+               str(script), str(TINY_CONFIG), *args, f"train.output_dir={out}", "train.per_device_batch_size=2"]
         proc = subprocess.run(cmd, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
                               timeout=300)
         if proc.returncode == 0 or "address already in use" not in proc.stderr.lower():

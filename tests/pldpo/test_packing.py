@@ -78,7 +78,9 @@ def test_packed_equals_naive_lora_gradients(tiny_model_dir, gc):
 
     def grads(packed: bool, checkpointing: bool):
         model = _lora_model(tiny_model_dir, "sdpa", gc=checkpointing).train()
-        assert model.base_model.model.is_gradient_checkpointing == checkpointing
+        inner = model.base_model.model
+        flag = getattr(inner, "is_activation_checkpointing", None)  # transformers 5.x name
+        assert (inner.is_gradient_checkpointing if flag is None else flag) == checkpointing
         batch = pack_samples(samples, 0) if packed else pad_samples(samples, 0)
         out = forward_packed(model, batch) if packed else forward_naive(model, batch)
         with torch.no_grad(), model.disable_adapter():

@@ -191,7 +191,7 @@ def test_resume_after_sigkill_gives_the_same_adapter(tiny_model_dir, pref_datase
 def test_accelerate_configs_parse():
     from accelerate.commands.config.config_args import load_config_from_file
 
-    expected = {"single_gpu": "NO", "multi_gpu": "MULTI_GPU", "cpu_ddp": "MULTI_CPU",
+    expected = {"single_gpu": "NO", "multi_gpu": "MULTI_GPU", "cpu_ddp": "MULTI_GPU",
                 "deepspeed_zero2": "DEEPSPEED", "deepspeed_zero3": "DEEPSPEED", "fsdp": "FSDP"}
     found = {p.stem: p for p in (REPO / "configs" / "accelerate").glob("*.yaml")}
     assert set(found) == set(expected)
@@ -199,3 +199,4 @@ def test_accelerate_configs_parse():
         cfg = load_config_from_file(str(found[name]))
         assert str(cfg.distributed_type).endswith(kind), (name, cfg.distributed_type)
     assert load_config_from_file(str(found["deepspeed_zero3"])).deepspeed_config["zero_stage"] == 3
+    assert load_config_from_file(str(found["cpu_ddp"])).num_processes == 2

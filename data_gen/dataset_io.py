@@ -29,6 +29,8 @@ scene_type          string              turn | normal | braking | speed_adjust |
 beta                float64             β of the scene type (informational; the trainer has its own table)
 scene               string              JSON of the scene, DESIGN §6 (``"schema": 1``; ego frame, m, m/s)
 prompt              string              ``data_gen.narration.render(scene, prompt_condition).text``
+prompt_condition    string              template | flat | csn: the condition the prompt was rendered in
+                                        (config ``prompt_condition``; ``mixed`` draws one per sample id)
 chosen              string              expert action text (``data_gen.actions``)
 rejected            list[string]        rejected action texts, rank order: least risky first
 chosen_risk         float64             severity of the expert's rollout (``data_gen.risk``)
@@ -96,7 +98,8 @@ def features():
     return Features({
         "id": Value("string"), "schema_version": Value("int32"), "town": Value("string"), "route": Value("int32"),
         "seed": Value("int64"), "scene_type": Value("string"), "beta": Value("float64"), "scene": Value("string"),
-        "prompt": Value("string"), "chosen": Value("string"), "rejected": text_list,
+        "prompt": Value("string"), "prompt_condition": Value("string"), "chosen": Value("string"),
+        "rejected": text_list,
         "chosen_risk": Value("float64"), "rejected_risk": Sequence(Value("float64")),
         "rejected_level": text_list, "rejected_family": text_list, "risk_components": Value("string"),
         "action_format": Value("string"), "chosen_action": Sequence(Value("float64")),

@@ -21,6 +21,7 @@ process, shard or run makes it.
 from __future__ import annotations
 
 import json
+import zlib
 from collections import Counter
 from functools import lru_cache
 from typing import NamedTuple
@@ -31,7 +32,7 @@ from data_gen import risk
 from data_gen.actions import format_action, round_action
 from data_gen.expert import expert_modifiers, plan
 from data_gen.generation_config import GenerateConfig
-from data_gen.narration import render
+from data_gen.narration import CONDITIONS, render
 from data_gen.perturbations import FAMILIES, draw_families, draw_modifiers
 from data_gen.rollout import rollout
 from data_gen.scenario import classify, sample_scenes
@@ -56,6 +57,16 @@ def scene_types_for(indices: np.ndarray, shares: list[float]) -> np.ndarray:
 def routes_of(town: str, num_routes: int) -> tuple[Route, ...]:
     family = get_town(town)
     return tuple(build_route(family, i) for i in range(num_routes))
+
+
+def prompt_condition_of(sample_id: str, prompt_condition: str) -> str:
+    """The text condition of a sample's prompt; ``mixed`` picks template / flat / csn from the id's CRC32.
+
+    A mixed training set teaches a model to read every condition, so it can be evaluated under each.
+    """
+    if prompt_condition != "mixed":
+        return prompt_condition
+    return CONDITIONS[zlib.crc32(sample_id.encode()) % len(CONDITIONS)]
 
 
 def draw_matching_scenes(rng, types: np.ndarray, cfg: GenerateConfig, route_ids: np.ndarray):
@@ -206,8 +217,10 @@ def _rows(cfg: GenerateConfig, start: int, batch_seed: int, done: dict, stats: C
             stats[f"rejected_count:{rank}"] += 1
             stats[f"level:{risk.LEVELS[r.level]}"] += 1
             stats[f"family:{FAMILIES[r.family]}"] += 1
+        sample_id = f"{cfg.town}-r{d['route']:03d}-{start + slot:06d}"
+        condition = prompt_condition_of(sample_id, cfg.prompt_condition)
         rows.append({
-            "id": f"{cfg.town}-r{d['route']:03d}-{start + slot:06d}",
+            "id": sample_id,
             "schema_version": DATASET_SCHEMA_VERSION,
             "town": cfg.town,
             "route": d["route"],
@@ -215,7 +228,8 @@ def _rows(cfg: GenerateConfig, start: int, batch_seed: int, done: dict, stats: C
             "scene_type": scene_type,
             "beta": float(cfg.beta_by_scene[scene_type]),
             "scene": json.dumps(d["scene"]),
-            "prompt": render(d["scene"], cfg.prompt_condition).text,
+            "prompt": render(d["scene"], condition).text,
+            "prompt_condition": condition,
             "chosen": format_action(chosen_action, fmt),
             "rejected": [format_action(r.action, fmt) for r in rej],
             "chosen_risk": round(chosen_sev, 6),

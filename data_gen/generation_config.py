@@ -122,8 +122,8 @@ class GenerateConfig:
     workers: int = 2
     # action text format: waypoints (5 × 0.5 s + target speed) or controls
     action_format: Literal["waypoints", "controls"] = "waypoints"
-    # narration condition of the prompt column (template | flat | csn)
-    prompt_condition: Literal["template", "flat", "csn"] = "csn"
+    # narration condition of the prompt column (template | flat | csn | mixed: one of the three per sample)
+    prompt_condition: Literal["template", "flat", "csn", "mixed"] = "csn"
     # requested share of each scene type (normalised to sum 1)
     scene_mix: dict[str, float] = field(default_factory=lambda: dict(PAPER_SCENE_MIX))
     # rejected candidates per sample, per scene type

@@ -9,7 +9,7 @@ Stages, each under ``OUT/<stage>/`` and skipped when its output exists and its
 matches, so re-running the demo is fast and changing one knob redoes only
 what depends on it:
 
-1. ``data``        — ``pldpo generate``: a town01 preference dataset (CSN prompts)
+1. ``data``        — ``pldpo generate``: a town01 preference dataset (prompts mixed template / flat / csn)
 2. ``tiny_model``  — ``pldpo build-tiny-model``: BPE tokenizer + a small Llama
 3. ``sft``         — LoRA SFT on the chosen actions (gives a meaningful reference policy),
                      merged into ``sft/merged``
@@ -40,6 +40,9 @@ class DemoData:
     num_samples: int = 3000
     # generation seed
     seed: int = 0
+    # prompt text of the training data: mixed = template / flat / csn per sample, so the model reads
+    # all three and the offline and closed-loop comparisons measure what each condition's text adds
+    prompt_condition: str = "mixed"
 
     def check(self) -> list[str]:
         return [] if self.num_samples >= 50 else [f"num_samples must be >= 50, got {self.num_samples}"]
@@ -102,7 +105,7 @@ class DemoClosedLoop:
 class DemoConfig:
     data: DemoData = field(default_factory=DemoData)
     model: DemoModel = field(default_factory=DemoModel)
-    sft: DemoStage = field(default_factory=lambda: DemoStage(max_steps=300, lr=3.0e-3))
+    sft: DemoStage = field(default_factory=lambda: DemoStage(max_steps=500, lr=3.0e-3))
     pldpo: DemoStage = field(default_factory=lambda: DemoStage(max_steps=300, lr=1.0e-3))
     offline: DemoOffline = field(default_factory=DemoOffline)
     closed_loop: DemoClosedLoop = field(default_factory=DemoClosedLoop)
@@ -166,7 +169,8 @@ def _stage_data(cfg: DemoConfig, stage: Stage) -> None:
     from data_gen.generation_config import GenerateConfig
 
     gen = load_config(GenerateConfig, CONFIGS / "data" / "town01.yaml",
-                      [f"num_samples={cfg.data.num_samples}", f"seed={cfg.data.seed}", "batch_size=128"])
+                      [f"num_samples={cfg.data.num_samples}", f"seed={cfg.data.seed}", "batch_size=128",
+                       f"prompt_condition={cfg.data.prompt_condition}"])
     summary = generate_dataset(gen, stage.dir / "dataset", overwrite=True)
     print(format_summary(summary))
     stage.finish(samples=summary.get("samples", cfg.data.num_samples))

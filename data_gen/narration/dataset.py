@@ -57,11 +57,13 @@ def rerender_dataset(dataset, condition: str = "csn", noise: NoiseConfig | None 
     ids = dataset["id"] if "id" in dataset.column_names else None
     prompts = rerender_prompts(dataset["scene"], condition, noise, ids)
     order = list(dataset.column_names)
-    if "prompt" in order:
-        dataset = dataset.remove_columns("prompt")
-    else:
+    if "prompt" not in order:
         order.append("prompt")
-    return dataset.add_column("prompt", prompts).select_columns(order)  # keep the column order
+    dataset = dataset.remove_columns([c for c in ("prompt", "prompt_condition") if c in dataset.column_names])
+    dataset = dataset.add_column("prompt", prompts)
+    if "prompt_condition" in order:  # schema v1 datasets record the condition of each prompt
+        dataset = dataset.add_column("prompt_condition", [condition] * len(prompts))
+    return dataset.select_columns(order)  # keep the column order
 
 
 def save_dataset_atomic(dataset, out: str | os.PathLike, *, overwrite: bool = False,

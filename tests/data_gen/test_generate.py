@@ -159,3 +159,14 @@ def test_mix_and_short_share_at_10k(tmp_path):
     for t, share in summary["scene_type_requested"].items():
         assert abs(summary["scene_type_share"][t] - share) < 0.01, t
     assert summary["short_of_k_share"] < 0.01
+
+
+def test_mixed_prompt_condition(tmp_path):
+    """`prompt_condition=mixed` renders each prompt in one condition picked from its id, recorded per row."""
+    from data_gen.narration import render
+
+    generate_dataset(small_config("num_samples=60", "prompt_condition=mixed"), tmp_path / "m", progress=False)
+    ds = load_from_disk(str(tmp_path / "m"))
+    assert set(ds["prompt_condition"]) == {"template", "flat", "csn"}
+    for row in ds:
+        assert row["prompt"] == render(json.loads(row["scene"]), row["prompt_condition"]).text

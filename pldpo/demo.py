@@ -15,7 +15,8 @@ what depends on it:
                      merged into ``sft/merged``
 4. ``pldpo``       — LoRA PL-DPO + λ·NLL (r = 32 on all projections), reference = adapter disabled
 5. ``offline``     — held-out ranking metrics under template / flat / csn text
-6. ``closed_loop`` — short route suite: base vs +PL-DPO-NLL vs +CSN, and the supervisor
+6. ``closed_loop`` — short route suite: base vs +PL-DPO-NLL vs +Flat / +CSN, the supervisor on
+                     +CSN, and the expert / do-nothing agents as upper / lower references
 7. ``report.md``   — tables and plots under OUT
 """
 
@@ -87,7 +88,9 @@ class DemoOffline:
 class DemoClosedLoop:
     # configurations (pldpo.experiments ids) driven in closed loop
     configurations: list[str] = field(
-        default_factory=lambda: ["base", "pldpo", "pldpo+csn", "pldpo+csn+semantic"])
+        default_factory=lambda: ["base", "pldpo", "pldpo+flat", "pldpo+csn", "pldpo+csn+semantic"])
+    # also drive the rule-based expert (upper reference) and a do-nothing agent (lower reference)
+    references: bool = True
     # routes of configs/eval/paper16.yaml driven (their names; empty = all 16): night, rain, clear, fog
     routes: list[str] = field(default_factory=lambda: ["r00-town01", "r01-town01", "r02-town02", "r03-town02"])
     # route length [m] (the paper suite's routes are longer)
@@ -231,9 +234,9 @@ def _stage_offline(cfg: DemoConfig, base: Path, adapter: Path, data_dir: Path, s
 
 
 def _stage_closed_loop(cfg: DemoConfig, base: Path, adapter: Path, stage: Stage) -> list[dict]:
-    from pldpo.agents import LMGenerator
-    from pldpo.closed_loop import load_suite
-    from pldpo.experiments import run_configurations, select_configurations, write_experiment_outputs
+    from pldpo.agents import ExpertAgent, LMGenerator, NoopAgent
+    from pldpo.closed_loop import load_suite, run_suite
+    from pldpo.experiments import result_row, run_configurations, select_configurations, write_experiment_outputs
     from pldpo.model import load_policy
 
     c = cfg.closed_loop
@@ -249,7 +252,12 @@ def _stage_closed_loop(cfg: DemoConfig, base: Path, adapter: Path, stage: Stage)
         return LMGenerator(model, tok, use_adapter=use_adapter)
 
     log: dict = {}
-    rows = run_configurations(suite, configs, factory, routes=list(c.routes) or None, progress=True, log=log)
+    routes = list(c.routes) or None
+    rows = run_configurations(suite, configs, factory, routes=routes, progress=True, log=log)
+    if c.references:
+        for name, agent in (("expert", ExpertAgent()), ("noop", NoopAgent())):
+            results = run_suite(suite, agent, routes=routes, progress=True)
+            rows.append(result_row(name, results, suite, label=f"{name} (reference)"))
     write_experiment_outputs(rows, stage.dir, title=f"Closed loop ({suite.name}, {c.route_length_m:.0f} m routes)")
     (stage.dir / "interventions.json").write_text(json.dumps(log, indent=1) + "\n")
     stage.finish()

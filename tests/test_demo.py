@@ -16,8 +16,10 @@ def test_quick_demo_runs_end_to_end_and_skips_finished_stages(tmp_path):
     for section in ("## Data", "## Training", "## Offline ranking checks", "## Closed loop"):
         assert section in text
     rows = json.loads((out / "closed_loop" / "results.json").read_text())
-    assert [r["config"] for r in rows] == ["base", "pldpo+csn+semantic"]
+    assert [r["config"] for r in rows] == ["base", "pldpo+csn+semantic", "expert", "noop"]
     assert all(r["n"] == 4 for r in rows)  # 2 routes x 2 repetitions
+    by_id = {r["config"]: r for r in rows}
+    assert by_id["expert"]["ds_mean"] >= 85 and by_id["noop"]["ds_mean"] <= 5
     assert (out / "closed_loop" / "ds.png").exists()
     offline = json.loads((out / "offline" / "offline.json").read_text())
     assert set(offline["conditions"]) == {"template", "flat", "csn"}

@@ -236,7 +236,12 @@ def _stage_offline(cfg: DemoConfig, base: Path, adapter: Path, data_dir: Path, s
 def _stage_closed_loop(cfg: DemoConfig, base: Path, adapter: Path, stage: Stage) -> list[dict]:
     from pldpo.agents import ExpertAgent, LMGenerator, NoopAgent
     from pldpo.closed_loop import load_suite, run_suite
-    from pldpo.experiments import result_row, run_configurations, select_configurations, write_experiment_outputs
+    from pldpo.experiments import (
+        result_row,
+        run_configurations,
+        select_configurations,
+        write_experiment_outputs,
+    )
     from pldpo.model import load_policy
 
     c = cfg.closed_loop

@@ -18,7 +18,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --disable-pip-version-check "$(TORCH_SPEC)"
-	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev,tensorboard,carla]"
+	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev,tensorboard,carla,bench]"
 	@touch $(STAMP)
 
 test: setup

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from data_gen.config_io import from_dict, save_config, to_dict, validate
+from pldpo.tiny_model import TinyModelSpec
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -47,20 +48,6 @@ class DemoData:
 
     def check(self) -> list[str]:
         return [] if self.num_samples >= 50 else [f"num_samples must be >= 50, got {self.num_samples}"]
-
-
-@dataclass
-class DemoModel:
-    # hidden size of the tiny Llama
-    hidden_size: int = 256
-    # transformer layers
-    num_layers: int = 4
-    # attention heads
-    num_heads: int = 4
-    # MLP width
-    intermediate_size: int = 512
-    # BPE vocabulary upper bound
-    vocab_size: int = 2048
 
 
 @dataclass
@@ -107,7 +94,7 @@ class DemoClosedLoop:
 @dataclass
 class DemoConfig:
     data: DemoData = field(default_factory=DemoData)
-    model: DemoModel = field(default_factory=DemoModel)
+    model: TinyModelSpec = field(default_factory=TinyModelSpec)
     sft: DemoStage = field(default_factory=lambda: DemoStage(max_steps=500, lr=3.0e-3))
     pldpo: DemoStage = field(default_factory=lambda: DemoStage(max_steps=300, lr=1.0e-3))
     offline: DemoOffline = field(default_factory=DemoOffline)
@@ -180,12 +167,9 @@ def _stage_data(cfg: DemoConfig, stage: Stage) -> None:
 
 
 def _stage_tiny_model(cfg: DemoConfig, data_dir: Path, stage: Stage) -> None:
-    from pldpo.tiny_model import TinyModelSpec, build_tiny_model
+    from pldpo.tiny_model import build_tiny_model
 
-    spec = TinyModelSpec(vocab_size=cfg.model.vocab_size, hidden_size=cfg.model.hidden_size,
-                         num_layers=cfg.model.num_layers, num_heads=cfg.model.num_heads,
-                         intermediate_size=cfg.model.intermediate_size)
-    build_tiny_model(data_dir, stage.dir / "model", spec)
+    build_tiny_model(data_dir, stage.dir / "model", cfg.model)
     meta = json.loads((stage.dir / "model" / "tiny_model.json").read_text())
     print(f"tiny Llama: {meta['parameters']:,} parameters, vocabulary {meta['vocab_size']}")
     stage.finish(parameters=meta["parameters"])

@@ -33,8 +33,8 @@ class TinyModelSpec:
     """Sizes of the embedded Llama."""
 
     vocab_size: int = 2048  # upper bound of the BPE vocabulary (the trained one may be smaller)
-    hidden_size: int = 128
-    num_layers: int = 2
+    hidden_size: int = 256
+    num_layers: int = 4
     num_heads: int = 4
     intermediate_size: int = 512
     max_position_embeddings: int = 2048  # [tokens]

@@ -166,11 +166,12 @@ def check_row(row: dict, index: int, beta_by_scene: dict[str, float], source: st
                   "unknown_scene_type")
 
 
-def load_rows(path: str | Path) -> list[dict]:
+def load_rows(path: str | Path, columns: tuple[str, ...] = REQUIRED_COLUMNS, why: str = "") -> list[dict]:
     """Rows of a preference dataset directory (``datasets.save_to_disk``, else ``data.jsonl``).
 
-    Only :data:`REQUIRED_COLUMNS` are read; a dataset without one of them is an
-    error naming the column.
+    Only ``columns`` are read from a saved dataset; one without them is an error naming the
+    columns (plus ``why``, the reason the caller needs them). ``data.jsonl`` rows are returned
+    as they are: their fields are checked row by row by the caller (:func:`check_row`).
     """
     path = Path(path)
     if not path.exists():
@@ -181,10 +182,10 @@ def load_rows(path: str | Path) -> list[dict]:
         ds = datasets.load_from_disk(str(path))
         if isinstance(ds, datasets.DatasetDict):
             ds = ds["train"] if "train" in ds else next(iter(ds.values()))
-        missing = [c for c in REQUIRED_COLUMNS if c not in ds.column_names]
+        missing = [c for c in columns if c not in ds.column_names]
         if missing:
-            raise ValueError(f"dataset {path} has no column(s) {missing} (has {ds.column_names})")
-        return ds.select_columns(list(REQUIRED_COLUMNS)).to_list()
+            raise ValueError(f"dataset {path} has no column(s) {missing} (has {ds.column_names}){why}")
+        return ds.select_columns(list(columns)).to_list()
     jsonl = path / "data.jsonl"
     if jsonl.exists():
         rows = []

@@ -26,7 +26,6 @@ are reported with the sign flipped (a positive utility always means "the text he
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -81,38 +80,13 @@ def load_eval_rows(path: str | Path, *, eval_fraction: float | None = None, seed
     with the same fraction and seed); None keeps every row. A dataset without a ``scene``
     column cannot be re-rendered and is an error naming the column.
     """
-    from pldpo.data import split_train_eval
+    from pldpo.data import load_rows, split_train_eval
 
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"dataset directory {path} does not exist (make one with `pldpo generate`)")
-    if (path / "dataset_info.json").exists() or (path / "state.json").exists():
-        import datasets
-
-        ds = datasets.load_from_disk(str(path))
-        if isinstance(ds, datasets.DatasetDict):
-            ds = ds["train"] if "train" in ds else next(iter(ds.values()))
-        missing = [c for c in EVAL_COLUMNS if c not in ds.column_names]
+    rows = load_rows(path, EVAL_COLUMNS, why="; offline evaluation re-renders prompts from the scene column")
+    for n, row in enumerate(rows):
+        missing = [c for c in EVAL_COLUMNS if c not in row]
         if missing:
-            raise ValueError(f"dataset {path} has no column(s) {missing} (has {ds.column_names}); "
-                             "offline evaluation re-renders prompts from the scene column")
-        rows = ds.select_columns(list(EVAL_COLUMNS)).to_list()
-    elif (path / "data.jsonl").exists():
-        rows = []
-        with (path / "data.jsonl").open() as fh:
-            for n, line in enumerate(fh):
-                if not line.strip():
-                    continue
-                try:
-                    row = json.loads(line)
-                except json.JSONDecodeError as exc:
-                    raise ValueError(f"{path / 'data.jsonl'}: line {n + 1} is not valid JSON: {exc}") from None
-                missing = [c for c in EVAL_COLUMNS if c not in row]
-                if missing:
-                    raise ValueError(f"{path / 'data.jsonl'}: line {n + 1} has no field(s) {missing}")
-                rows.append(row)
-    else:
-        raise FileNotFoundError(f"{path} holds neither a saved datasets.Dataset nor data.jsonl")
+            raise ValueError(f"{path}: row {n} has no field(s) {missing}")
     if eval_fraction is not None:
         _, held = split_train_eval(rows, eval_fraction, seed)
         rows = [rows[i] for i in held]

@@ -1,7 +1,7 @@
 # Two commands for a newcomer (see README):
 #   make demo   - install into .venv, then run the whole pipeline on the embedded default
 #   make test   - install into .venv, then run the whole test suite
-# Both are idempotent: the virtual environment is rebuilt only when pyproject.toml changes.
+# Both are idempotent: the install step reruns only when pyproject.toml or this Makefile changes.
 
 VENV        ?= .venv
 PYTHON      ?= python3
@@ -15,7 +15,7 @@ DEMO_OUT    ?= runs/demo
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --disable-pip-version-check "$(TORCH_SPEC)"
 	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev,tensorboard,carla,bench]"

@@ -213,6 +213,10 @@ def apply_overrides(data: dict, overrides: typing.Iterable[str]) -> dict:
 
 
 def _collect(obj: Any, path: str, problems: list[str]) -> None:
+    if isinstance(obj, (list, tuple)):
+        for i, item in enumerate(obj):  # e.g. a suite's routes: routes[3].town ...
+            _collect(item, f"{path}[{i}]", problems)
+        return
     if not dataclasses.is_dataclass(obj):
         return
     check = getattr(obj, "check", None)

@@ -115,8 +115,6 @@ class EvalSuite:
         problems = []
         if not self.routes:
             problems.append("routes must list at least one route")
-        for i, route in enumerate(self.routes):  # validate() does not walk lists of dataclasses
-            problems += [f"routes[{i}].{msg}" for msg in route.check()]
         names = [r.name for r in self.routes]
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:

@@ -87,3 +87,22 @@ def test_every_shipped_yaml_validates(path):
         return
     assert folder in CONFIG_CLASSES, f"no config class registered for configs/{folder}"
     load_config(_cls(CONFIG_CLASSES[folder]), path)
+
+
+def test_lists_of_dataclasses_are_validated_with_indexed_paths(tmp_path):
+    from dataclasses import dataclass, field
+
+    @dataclass
+    class Item:
+        size: int = 1
+
+        def check(self):
+            return [] if self.size > 0 else [f"size must be > 0, got {self.size}"]
+
+    @dataclass
+    class Box:
+        items: list[Item] = field(default_factory=list)
+
+    with pytest.raises(ConfigError) as err:
+        load_config(Box, None, ["items=[{size: 2}, {size: 0}, {size: -1}]"])
+    assert err.value.problems == ["items[1].size must be > 0, got 0", "items[2].size must be > 0, got -1"]

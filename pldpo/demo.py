@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from data_gen.config_io import from_dict, save_config, to_dict, validate
+from data_gen.config_io import load_config, save_config, to_dict
 from pldpo.tiny_model import TinyModelSpec
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -154,7 +154,6 @@ def _banner(i: int, stage: Stage, what: str, skipped: bool) -> None:
 # the stages
 # --------------------------------------------------------------------------- #
 def _stage_data(cfg: DemoConfig, stage: Stage) -> None:
-    from data_gen.config_io import load_config
     from data_gen.generate import format_summary, generate_dataset
     from data_gen.generation_config import GenerateConfig
 
@@ -291,9 +290,7 @@ def _report(out: Path, stages: dict[str, Stage]) -> Path:
 # --------------------------------------------------------------------------- #
 def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
     """Run (or resume) every stage into ``out``; returns the report path."""
-    from data_gen.config_io import apply_overrides
-
-    cfg = validate(from_dict(DemoConfig, apply_overrides(to_dict(DemoConfig()), overrides)))
+    cfg = load_config(DemoConfig, None, overrides)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "demo_config.yaml")

@@ -54,6 +54,7 @@ from data_gen.scene import (
     PERCEPTION_FORWARD_M,
     PERCEPTION_LATERAL_M,
     PERCEPTION_REAR_M,
+    zone_of,
 )
 
 __all__ = [
@@ -188,49 +189,23 @@ def _entry_time(x: float, y: float, vx: float, vy: float, boxes) -> float:
     """
     best = _inf
     for x0, x1, y0, y1 in boxes:
-        t0, t1 = 0.0, CONFLICT_HORIZON_S
-        if vx == 0.0:
-            if x < x0 or x > x1:
-                continue
-        else:
-            ta, tb = (x0 - x) / vx, (x1 - x) / vx
-            if ta > tb:
-                ta, tb = tb, ta
-            if ta > t0:
-                t0 = ta
-            if tb < t1:
-                t1 = tb
-            if t0 > t1:
-                continue
-        if vy == 0.0:
-            if y < y0 or y > y1:
-                continue
-        else:
-            ta, tb = (y0 - y) / vy, (y1 - y) / vy
-            if ta > tb:
-                ta, tb = tb, ta
-            if ta > t0:
-                t0 = ta
-            if tb < t1:
-                t1 = tb
-            if t0 > t1:
-                continue
-        if t0 < best:
-            best = t0
+        span = _clip_axis(x, vx, x0, x1, 0.0, CONFLICT_HORIZON_S)
+        if span is not None:
+            span = _clip_axis(y, vy, y0, y1, *span)
+            if span is not None and span[0] < best:
+                best = span[0]
     return best
 
 
-def _zone(x: float, y: float) -> str:
-    # inlined copy of data_gen.scene.zone_of (hot path); tests check both agree
-    if x > ALONGSIDE_X:
-        return "ahead-left" if y > _W else ("ahead-right" if y < -_W else "ahead")
-    if x < -ALONGSIDE_X:
-        return "behind"
-    if y > _W:
-        return "left"
-    if y < -_W:
-        return "right"
-    return "ahead" if x >= 0.0 else "behind"
+def _clip_axis(p: float, v: float, lo: float, hi: float, t0: float, t1: float):
+    """Narrow [t0, t1] to the times at which p + v t lies in [lo, hi]; None when empty."""
+    if v == 0.0:
+        return (t0, t1) if lo <= p <= hi else None
+    ta, tb = (lo - p) / v, (hi - p) / v
+    if ta > tb:
+        ta, tb = tb, ta
+    t0, t1 = max(t0, ta), min(t1, tb)
+    return (t0, t1) if t0 <= t1 else None
 
 
 def _motion(kind: str, y: float, vx: float, vy: float, moving: bool) -> str:
@@ -315,7 +290,7 @@ def extract_facts(scene: dict) -> Facts:
         y = a["y"]
         if x > PERCEPTION_FORWARD_M or x < -PERCEPTION_REAR_M or y > PERCEPTION_LATERAL_M or y < -PERCEPTION_LATERAL_M:
             continue
-        zone = _zone(x, y)
+        zone = zone_of(x, y)
         if zone == "behind":
             continue
         kind = a["kind"]

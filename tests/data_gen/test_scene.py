@@ -8,10 +8,7 @@ import math
 import re
 
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
 
-from data_gen.narration.facts import _zone
 from data_gen.scene import (
     Actor,
     Scene,
@@ -150,7 +147,6 @@ def test_extra_keys_ignored_and_non_object_rejected():
 ])
 def test_zone_boundaries(x, y, zone):
     assert zone_of(x, y) == zone
-    assert _zone(x, y) == zone  # the inlined hot-path copy agrees
 
 
 @pytest.mark.parametrize(("d", "band"), [(0.0, "near"), (9.99, "near"), (10.0, "mid"), (24.99, "mid"),
@@ -170,8 +166,3 @@ def test_perception_range(x, y, inside):
 def test_perceived_actors_filters_by_range():
     s = Scene(scene(**{"actors.0.x": 51.0, "actors.1.y": -14.0}))
     assert [a.id for a in s.perceived_actors()] == [7]
-
-
-@given(st.floats(-60, 60), st.floats(-20, 20))
-def test_inlined_zone_matches_zone_of(x, y):
-    assert _zone(x, y) == zone_of(x, y)

@@ -52,20 +52,15 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import shutil
 import tempfile
 from pathlib import Path
 
+from data_gen.config_io import atomic_write_text  # the one atomic writer, re-exported here
+
 CHUNK_DIR = "chunks"
 PAIRWISE_DIR = "pairwise"
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
 
 
 def chunk_paths(out: Path, batch_index: int) -> tuple[Path, Path]:
@@ -119,14 +114,30 @@ def rows_to_dataset(rows: list[dict]):
 
 
 def save_dataset(ds, out: Path) -> None:
-    """``save_to_disk`` into ``out`` via a staging directory, file by file renamed into place."""
+    """``save_to_disk`` into ``out`` so that a reader always finds the old or the new dataset whole.
+
+    The dataset is saved into a staging directory; its Arrow files are moved in under fresh
+    names (``data-<tag>-00000-of-00001.arrow``, never clashing with the files the current
+    ``state.json`` lists), ``dataset_info.json`` follows, and renaming the new ``state.json``
+    into place commits the switch. Only then are the old Arrow files removed: a kill at any
+    point leaves ``load_from_disk(out)`` loading a complete dataset.
+    """
+    out = Path(out)
     stage = Path(tempfile.mkdtemp(dir=out, prefix=".staging-"))
     try:
         ds.save_to_disk(str(stage))
-        for old in out.glob("data-*.arrow"):
-            old.unlink()
-        for f in sorted(stage.iterdir(), key=lambda p: p.name == "state.json"):  # state.json last
-            os.replace(f, out / f.name)
+        old_files = set(out.glob("data-*.arrow"))
+        state = json.loads((stage / "state.json").read_text())
+        tag = secrets.token_hex(4)
+        for entry in state["_data_files"]:
+            name = f"data-{tag}-{entry['filename'].removeprefix('data-')}"
+            os.replace(stage / entry["filename"], out / name)
+            entry["filename"] = name
+        os.replace(stage / "dataset_info.json", out / "dataset_info.json")
+        atomic_write_text(out / "state.json", json.dumps(state, indent=2))  # the commit
+        new_files = {out / e["filename"] for e in state["_data_files"]}
+        for old in old_files - new_files:
+            old.unlink(missing_ok=True)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
 

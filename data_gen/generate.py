@@ -10,7 +10,10 @@ of one config are disjoint and their union is the single run, row for row.
 from __future__ import annotations
 
 import json
-import shutil
+import os
+import signal
+import sys
+import threading
 import time
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
@@ -21,6 +24,7 @@ from data_gen import dataset_io
 from data_gen.config_io import ConfigError, save_config, to_dict
 from data_gen.engine import generate_batch
 from data_gen.generation_config import GenerateConfig
+from data_gen.output_dir import check_writable_dir, mark_output_dir, remove_output_dir
 from data_gen.perturbations import FAMILIES
 from data_gen.risk import LEVELS
 from data_gen.scene_batch import SCENE_TYPES
@@ -43,12 +47,17 @@ def _content(cfg_dict: dict) -> dict:
     return {k: v for k, v in cfg_dict.items() if k not in NOT_CONTENT}
 
 
-def _prepare(out: Path, cfg: GenerateConfig, shard: tuple[int, int], overwrite: bool) -> None:
-    """Check a resumed directory holds the same run; write config and run identity."""
+def _prepare(out: Path, cfg: GenerateConfig, shard: tuple[int, int], overwrite: bool, inputs=()) -> None:
+    """Check a resumed directory holds the same run; write config and run identity.
+
+    ``--overwrite`` deletes only a folder this toolkit made and that holds none of ``inputs``
+    (``data_gen.output_dir``); a non-empty folder it did not make is never written into.
+    """
     run = {"shard": list(shard)}
     cfg_path, run_path = out / "config.yaml", out / "run.json"
     if overwrite and out.exists():
-        shutil.rmtree(out)
+        remove_output_dir(out, inputs)
+    check_writable_dir(out, "--out")
     if cfg_path.exists():
         import yaml
 
@@ -57,9 +66,33 @@ def _prepare(out: Path, cfg: GenerateConfig, shard: tuple[int, int], overwrite: 
         if _content(old) != _content(to_dict(cfg)) or old_run != run:
             raise ConfigError([f"{out} holds a different run (config or shard differ); "
                                "pass another --out, or --overwrite to replace it"])
-    out.mkdir(parents=True, exist_ok=True)
+    mark_output_dir(out, "dataset")
     save_config(cfg, cfg_path)
     dataset_io.atomic_write_text(run_path, json.dumps(run))
+
+
+def _watch_parent(parent_pid: int, period_s: float = 0.5) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(period_s)
+    os._exit(1)
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Worker initializer: the worker exits when its parent goes, even after a ``kill -9`` of it.
+
+    Linux delivers SIGKILL on the parent's death (``prctl(PR_SET_PDEATHSIG)``); a watch thread
+    that polls the parent id covers other systems and a parent that already died.
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True, name="watch-parent").start()
 
 
 def _run_batch(args) -> tuple[int, int, dict]:
@@ -70,13 +103,17 @@ def _run_batch(args) -> tuple[int, int, dict]:
 
 
 def generate_dataset(cfg: GenerateConfig, out: str | Path, *, shard: tuple[int, int] = (0, 1),
-                     formats: tuple[str, ...] = (), overwrite: bool = False, progress: bool = True) -> dict:
-    """Generate (or resume) the dataset of ``cfg`` into ``out``; returns the summary."""
+                     formats: tuple[str, ...] = (), overwrite: bool = False, progress: bool = True,
+                     inputs: tuple = ()) -> dict:
+    """Generate (or resume) the dataset of ``cfg`` into ``out``; returns the summary.
+
+    ``inputs`` (e.g. the config file) are paths ``--overwrite`` must never delete.
+    """
     out = Path(out)
     for fmt in formats:
         if fmt not in ("parquet", "jsonl", "pairwise"):
             raise ValueError(f"unknown --format {fmt!r} (known: parquet, jsonl, pairwise)")
-    _prepare(out, cfg, shard, overwrite)
+    _prepare(out, cfg, shard, overwrite, inputs)
     num_batches = -(-cfg.num_samples // cfg.batch_size)
     mine = [b for b in range(num_batches) if b % shard[1] == shard[0]]
     todo = [b for b in mine if not dataset_io.chunk_done(out, b)]
@@ -90,7 +127,8 @@ def generate_dataset(cfg: GenerateConfig, out: str | Path, *, shard: tuple[int, 
         bar = tqdm(total=total, unit="sample", desc="generate", smoothing=0.1)
     jobs = [(cfg, out, b) for b in todo]
     if cfg.workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=min(cfg.workers, len(jobs)), mp_context=get_context("fork")) as pool:
+        with ProcessPoolExecutor(max_workers=min(cfg.workers, len(jobs)), mp_context=get_context("fork"),
+                                 initializer=_die_with_parent, initargs=(os.getpid(),)) as pool:
             for _, n, _ in pool.map(_run_batch, jobs):
                 made += n
                 bar and bar.update(n)

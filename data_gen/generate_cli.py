@@ -29,7 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shard", default="0/1", help="i/N: generate only shard i of N (default 0/1, all)")
     parser.add_argument("--format", default="", help="extra exports, comma separated: parquet,jsonl,pairwise")
     parser.add_argument("--workers", type=int, default=None, help="override workers (processes)")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing output directory made by pldpo "
+                        "(never a folder it did not create, nor one holding the config)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("overrides", nargs="*", help="config overrides key.sub=value")
 
@@ -42,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(GenerateConfig, args.config, overrides)
     formats = tuple(f.strip() for f in args.format.split(",") if f.strip())
     summary = generate_dataset(cfg, args.out, shard=parse_shard(args.shard), formats=formats,
-                               overwrite=args.overwrite, progress=not args.no_progress)
+                               overwrite=args.overwrite, progress=not args.no_progress,
+                               inputs=(args.config,) if args.config else ())
     print(format_summary(summary))
     print(f"dataset: {args.out} (datasets.load_from_disk)")
     return 0

@@ -18,6 +18,7 @@ import json
 from pathlib import Path
 
 from data_gen.narration import CONDITIONS, NoiseConfig, render, rerender_dataset, save_dataset_atomic
+from data_gen.output_dir import MARKER, check_removable, overlapping_input
 from data_gen.scene import load_scene
 
 __all__ = ["add_arguments", "run"]
@@ -60,15 +61,18 @@ def _rerender(args: argparse.Namespace, noise: NoiseConfig) -> int:
     if not args.out:
         raise ValueError("--data needs --out DIR (the input dataset is never modified in place)")
     out = Path(args.out)
-    if out.resolve() == src.resolve() or src.resolve() in out.resolve().parents:
-        raise ValueError(f"--out {out} must not be --data {src} or inside it")
+    if overlapping_input(out, [src]) is not None:
+        raise ValueError(f"--out {out} must not be --data {src}, contain it or lie inside it")
     if out.exists() and not args.overwrite:
         raise ValueError(f"--out {out} already exists (choose another directory or pass --overwrite)")
+    if out.exists():
+        check_removable(out, [src])  # --overwrite replaces only a folder pldpo made
     dataset = load_from_disk(str(src))
     if not hasattr(dataset, "column_names") or isinstance(dataset.column_names, dict):
         raise ValueError(f"{src}: expected a single datasets.Dataset, not a DatasetDict")
     new = rerender_dataset(dataset, args.condition, None if noise.is_identity else noise)
-    extra = {"narration.json": json.dumps({"condition": args.condition, "source": str(src),
+    extra = {MARKER: json.dumps({"created_by": "pldpo", "kind": "dataset"}) + "\n",
+             "narration.json": json.dumps({"condition": args.condition, "source": str(src),
                                            "noise": {"distance_sigma_m": noise.distance_sigma_m,
                                                      "speed_noise_pct": noise.speed_noise_pct,
                                                      "miss_rate": noise.miss_rate, "seed": noise.seed}},

@@ -7,13 +7,17 @@ the facts by conflict type, in priority order blocking > temporal > explanatory:
     [<intent>,] YIELD to <actor> [and <actor>] BEFORE <manoeuvre>.   # temporal
     <action> BECAUSE <reason> [and <reason>].         # explanatory
 
+Weather (wet road, fog, night) is a reason only while the ego is faster than the weather speed
+(``data_gen.conflict.WEATHER_SPEED_FACTOR`` × the limit), and the action then names that
+speed: "Reduce speed to 24 km/h BECAUSE the road is wet (80 % of the limit)".
+
 A lead in the ego corridor that the ego closes on blocks ("… is in the path"); one pulling
 away only explains ("Keep the gap BECAUSE the vehicle driving in the lane, ahead at 20 m
 (35 km/h) is pulling away").
 
 e.g. "Turn right at the junction in 15 m, YIELD to the cyclist crossing from the left,
-ahead-right at 9 m (14 km/h, 1.8 s to conflict) BEFORE turning. Reduce speed BECAUSE the road
-is wet." Every quantity is a number with its unit (m, km/h, s); no vague qualifier.
+ahead-right at 9 m (14 km/h, 1.8 s to conflict) BEFORE turning. Reduce speed to 24 km/h BECAUSE
+the road is wet (80 % of the limit)." Every quantity is a number with its unit (m, km/h, s); no vague qualifier.
 """
 
 from __future__ import annotations
@@ -75,22 +79,19 @@ def _blocker(item: tuple) -> str:
     return f"the {item[1]} lane is closed"  # lane_closed
 
 
-_ACTION = {"yellow": "Prepare to stop", "curve": "Reduce speed", "wet": "Reduce speed", "fog": "Reduce speed",
-           "night": "Reduce speed", "lead": "Keep the gap", "actor": "Keep the lateral gap"}
+_ACTION = {"yellow": "Prepare to stop", "curve": "Reduce speed", "lead": "Keep the gap", "actor": "Keep the lateral gap"}
+_CONDITION = {"wet": "the road is wet", "fog": "fog limits visibility", "night": "it is night"}
 
 
-def _reason(item: tuple) -> str:
+def _reason(item: tuple, speed_stated: bool = False) -> str:
     tag = item[0]
     if tag == "actor":
         return actor_phrase(item[1]) + " is beside the path"
     if tag == "lead":
         return actor_phrase(item[1]) + (" is pulling away" if item[2] else " holds its distance")
-    if tag == "wet":
-        return "the road is wet"
-    if tag == "fog":
-        return "fog limits visibility"
-    if tag == "night":
-        return "it is night"
+    if tag == "weather":  # ("weather", target km/h, pct of the limit, conditions)
+        speed = "" if speed_stated else f": {item[1]} km/h"
+        return f"{_join([_CONDITION[c] for c in item[3]])} ({item[2]} % of the limit{speed})"
     if tag == "yellow":
         return f"the light at {item[1]} m is yellow for {item[2]} s"
     if tag == "over_limit":
@@ -148,8 +149,16 @@ def instruction_csn(f: Facts) -> str:
         out.append(f"{intent}.")
     if f.explanatory:
         first = f.explanatory[0]
-        action = f"Reduce speed to {first[2]} km/h" if first[0] == "over_limit" else _ACTION[first[0]]
-        out.append(f"{action} BECAUSE {_join([_reason(e) for e in f.explanatory])}.")
+        tag = first[0]
+        stated = False  # the action names the weather speed, so its reason need not repeat it
+        if f.weather is not None and (tag == "over_limit" or tag == "curve" or tag == "weather"):
+            action = f"Reduce speed to {f.weather[1]} km/h"  # the weather speed is below the limit
+            stated = True
+        elif tag == "over_limit":
+            action = f"Reduce speed to {first[2]} km/h"
+        else:
+            action = _ACTION[tag]
+        out.append(f"{action} BECAUSE {_join([_reason(e, stated) for e in f.explanatory])}.")
     return " ".join(out)
 
 

@@ -6,6 +6,11 @@ numbers are already formatted (distances to whole metres, speeds to whole km/h, 
 
 Relevance and conflict typing (DESIGN §7), per actor inside the perception range:
 
+* Lane frame: on a curved road (``road.curvature`` k != 0) every actor's position and velocity
+  are first taken into the lane frame of ``data_gen.conflict.path_frame`` (x := arc length along
+  the ego lane, y := signed offset from its centre line, velocity rotated alike), so the zones,
+  conflict boxes and motions below follow the curve; on a straight road the frame is the ego
+  frame. Stated distances stay Euclidean, d = sqrt(x² + y²) in the ego frame.
 * The intent's conflict zones are ``CONFLICT_ZONES[command]`` (left turn: ahead-left, ahead,
   left; right turn: ahead-right, ahead, right; straight/follow: ahead; lane change: the
   target side, its ahead- zone and ahead).
@@ -22,9 +27,14 @@ Relevance and conflict typing (DESIGN §7), per actor inside the perception rang
   side zone outside this stretch is not in conflict with the turn (it may still be explanatory
   below). The ahead zone (the straight approach) and the alongside zone keep their full extent.
 * An actor is *in conflict* when it is in a conflict zone now, or when its own motion
-  p(t) = (x + vx·t, y + vy·t) enters one for some 0 < t <= CONFLICT_HORIZON_S
-  (segment / box clipping, so a fast crosser cannot jump over the path). Actors behind
-  the ego are never linked to the intent: the intended path lies ahead.
+  p(t) = (x + vx·t, y + vy·t) enters one for some 0 < t <= CONFLICT_HORIZON_S = 6 s
+  (``data_gen.conflict``, the expert's yield horizon; segment / box clipping, so a fast crosser
+  cannot jump over the path). Actors behind the ego are never linked to the intent: the
+  intended path lies ahead.
+* Left turn before the junction: an oncoming vehicle or cyclist the expert yields to
+  (``data_gen.conflict.oncoming_yield``: it reaches the far side of the junction box within
+  ONCOMING_GAP_S = 5 s and has not passed the entry) is temporal wherever it is, so the text
+  names the car the turn waits for ("YIELD to the vehicle oncoming, ahead-left at 38 m …").
 * Conflict type of an actor in a conflict zone now: *blocking* when it is stationary (speed <
   STATIONARY_SPEED, or kind static), or when it drives along the ego corridor (zone ahead,
   |vy| < CROSSING_SPEED, vx > 0) and the ego closes on it (closing speed > CLOSING_EPS: a
@@ -35,8 +45,10 @@ Relevance and conflict typing (DESIGN §7), per actor inside the perception rang
   other actor in conflict (crossing, oncoming, entering) is *temporal*. A red light, a stop
   sign and a closed target lane are blocking too.
 * *Explanatory* context: a yellow light, speed above the limit, a curve taken above
-  COMFORT_LATERAL_ACC, wet road, fog, night, a lead that does not close, and near (< 10 m) actors in a
-  side zone that are not in conflict.
+  COMFORT_LATERAL_ACC, the weather speed (wet road, fog, night: the smallest
+  ``data_gen.conflict.WEATHER_SPEED_FACTOR`` × the limit, stated only when the ego is faster
+  than it), a lead that does not close, and near (< 10 m) actors in a side zone that are not
+  in conflict.
 * Urgency ranking: blocking by distance [m]; temporal by time-to-conflict
   ttc = d / closing speed, closing = ((v_ego - vx)·x - vy·y) / d [m/s] (actors that do not
   close rank after, by distance); leads and side actors by distance. At most MAX_BLOCKING,
@@ -47,6 +59,17 @@ from __future__ import annotations
 
 import math
 
+from data_gen.conflict import (
+    CONFLICT_HORIZON_S,
+    FOG_PCT,
+    NIGHT_SUN_DEG,
+    WET_PCT,
+    oncoming_yield,
+    path_frame,
+    path_velocity,
+    weather_conditions,
+    weather_speed_factor,
+)
 from data_gen.scene import (
     ALONGSIDE_X,
     CORRIDOR_HALF_WIDTH,
@@ -71,17 +94,18 @@ __all__ = [
     "turn_stretch",
     "TTC_SHOWN_MAX_S",
     "MS_TO_KMH",
+    "WET_PCT",
+    "FOG_PCT",
+    "NIGHT_SUN_DEG",
 ]
 
 MS_TO_KMH = 3.6  # [km/h per m/s]
 STATIONARY_SPEED = 0.5  # [m/s] below this an actor counts as stopped
 CROSSING_SPEED = 0.5  # [m/s] |vy| at or above this is lateral (crossing) motion
-CONFLICT_HORIZON_S = 3.0  # [s] how far an actor's own motion is followed into the path
 CLOSING_EPS = 0.1  # [m/s] closing speeds at or below this give no time-to-conflict
 TTC_SHOWN_MAX_S = 20.0  # [s] longer times-to-conflict are not stated
-WET_PCT = 30.0  # [%] wetness or precipitation from which the road counts as wet
-FOG_PCT = 30.0  # [%] fog density from which fog is reported
-NIGHT_SUN_DEG = 0.0  # [deg] sun altitude below this is night
+# CONFLICT_HORIZON_S (6 s) and the weather thresholds WET_PCT, FOG_PCT, NIGHT_SUN_DEG come from
+# data_gen.conflict, shared with the expert and the scene labels
 CURVE_MIN_CURVATURE = 0.005  # [1/m] |curvature| from which a curve is reported (radius <= 200 m)
 COMFORT_LATERAL_ACC = 2.0  # [m/s^2] v² |curvature| above this makes the curve a reason to slow
 MAX_BLOCKING = 3  # most urgent blocking actors stated
@@ -168,12 +192,14 @@ class Facts:
     not close; ``opening`` when its gap grows by more than CLOSING_EPS),
     ``("red", dist)``, ``("stop_sign", dist)``, ``("lane_closed", side)``,
     ``("yellow", dist, elapsed)``, ``("over_limit", speed, limit)``, ``("curve", side, radius)``,
-    ``("wet",)``, ``("fog",)``, ``("night",)``.
+    ``("weather", target, pct, conditions)`` (the weather speed ``target`` [km/h] = ``pct`` [%] of the
+    limit, stated only when the ego is faster; ``conditions`` e.g. ("wet", "night")).
+    ``weather`` is that tuple or None; ``wet`` / ``fog`` / ``night`` state the conditions whatever the speed.
     """
 
     __slots__ = (
         "command", "speed", "limit", "junction", "in_junction", "left_open", "right_open", "curve",
-        "wet", "fog", "night", "signal", "signal_dist", "signal_elapsed", "stop_sign",
+        "wet", "fog", "night", "weather", "signal", "signal_dist", "signal_elapsed", "stop_sign",
         "blocking", "temporal", "explanatory",
     )
 
@@ -239,9 +265,16 @@ def extract_facts(scene: dict) -> Facts:
     f.right_open = road["lanes_right_open"]
     k = road["curvature"]
     f.curve = (("left" if k > 0 else "right"), f"{1.0 / abs(k):.0f}") if abs(k) >= CURVE_MIN_CURVATURE else None
-    f.wet = w["wetness"] >= WET_PCT or w["precipitation"] >= WET_PCT
-    f.fog = w["fog_density"] >= FOG_PCT
-    f.night = w["sun_altitude_deg"] < NIGHT_SUN_DEG
+    conditions = weather_conditions(w)
+    f.wet = "wet" in conditions
+    f.fog = "fog" in conditions
+    f.night = "night" in conditions
+    f.weather = None
+    if conditions:
+        factor = weather_speed_factor(conditions)
+        target_kmh = round(factor * ego["speed_limit"] * MS_TO_KMH)
+        if speed_kmh > target_kmh:
+            f.weather = ("weather", str(target_kmh), f"{100 * factor:.0f}", conditions)
     state = sig["state"]
     f.signal = state
     f.stop_sign = sig["stop_sign"]
@@ -266,12 +299,8 @@ def extract_facts(scene: dict) -> Facts:
         explanatory.append(("over_limit", f.speed, f.limit))
     if f.curve is not None and v_ego * v_ego * abs(k) > COMFORT_LATERAL_ACC:
         explanatory.append(("curve", f.curve[0], f.curve[1]))
-    if f.wet:
-        explanatory.append(("wet",))
-    if f.fog:
-        explanatory.append(("fog",))
-    if f.night:
-        explanatory.append(("night",))
+    if f.weather is not None:
+        explanatory.append(f.weather)
 
     zones, boxes = _CONFLICT[command]
     turn_side = _TURN_SIDE.get(command)
@@ -285,21 +314,26 @@ def extract_facts(scene: dict) -> Facts:
     temporal: list = []
     lead: list = []
     side: list = []
+    left_before = command == "left" and not f.in_junction
     for a in scene["actors"]:
         x = a["x"]
         y = a["y"]
         if x > PERCEPTION_FORWARD_M or x < -PERCEPTION_REAR_M or y > PERCEPTION_LATERAL_M or y < -PERCEPTION_LATERAL_M:
             continue
+        d = _sqrt(x * x + y * y)  # stated distance [m]
+        vx = a["vx"]
+        vy = a["vy"]
+        if k != 0.0:  # lane frame: zones, motion and conflict boxes follow the curve
+            x, y = path_frame(x, y, k)
+            vx, vy = path_velocity(vx, vy, x, k)
         zone = zone_of(x, y)
         if zone == "behind":
             continue
         kind = a["kind"]
-        vx = a["vx"]
-        vy = a["vy"]
         speed = _sqrt(vx * vx + vy * vy)
         moving = kind != "static" and speed >= STATIONARY_SPEED
-        d = _sqrt(x * x + y * y)
-        closing = ((v_ego - vx) * x - vy * y) / d if moving and d > 0.0 else 0.0
+        dp = _sqrt(x * x + y * y)
+        closing = ((v_ego - vx) * x - vy * y) / dp if moving and dp > 0.0 else 0.0
         if zone in zones and (zone != turn_side or tx0 <= x <= tx1):
             if not moving:
                 ctype = 0  # blocking
@@ -309,6 +343,8 @@ def extract_facts(scene: dict) -> Facts:
                 ctype = 1  # temporal
         elif moving and _entry_time(x, y, vx, vy, boxes) < _inf:
             ctype = 1
+        elif left_before and moving and oncoming_yield(kind, x, vx, vy, j, False):
+            ctype = 1  # oncoming traffic a left turn yields to (the expert's gap rule)
         elif zone in _SIDE_ZONES and d < NEAR_M:
             ctype = 2  # explanatory side actor
         else:
@@ -316,7 +352,7 @@ def extract_facts(scene: dict) -> Facts:
         ttc_s = None
         ttc = _inf
         if closing > CLOSING_EPS:
-            ttc = d / closing
+            ttc = dp / closing
             if ttc <= TTC_SHOWN_MAX_S:
                 ttc_s = f"{ttc:.1f}"
         fact = ActorFact(a["id"], kind, zone, f"{d:.0f}", f"{speed * MS_TO_KMH:.0f}" if moving else None,

@@ -49,6 +49,8 @@ def render_flat(f: Facts) -> tuple[str, str]:
         parts.append("fog")
     if f.night:
         parts.append("night")
+    if f.weather is not None:
+        parts.append(f"weather speed {f.weather[1]} km/h {f.weather[2]} % of limit")
     s = f.signal
     if s == "none":
         parts.append("no traffic light")

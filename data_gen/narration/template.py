@@ -100,7 +100,10 @@ def notice_for(f: Facts) -> str:
     for group in (f.blocking, f.temporal, f.explanatory):
         if group:
             item = group[0]
-            return NOTICES[item[1].kind if item[0] == "actor" or item[0] == "lead" else item[0]]
+            tag = item[0]
+            if tag == "weather":  # ("weather", target, pct, conditions): the first condition's notice
+                return NOTICES[item[3][0]]
+            return NOTICES[item[1].kind if tag == "actor" or tag == "lead" else tag]
     return ""
 
 

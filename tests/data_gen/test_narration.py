@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from data_gen.conflict import path_frame, path_velocity
 from data_gen.narration import (
     CONDITIONS,
     NoiseConfig,
@@ -102,8 +103,8 @@ def test_temporal_gives_yield_before():
 
 
 def test_explanatory_gives_because():
-    ins = csn(base("follow", **{"weather.wetness": 80}))
-    assert ins == "Follow the lane. Reduce speed BECAUSE the road is wet."
+    ins = csn(base("follow", **{"weather.wetness": 80}))  # 25 km/h > 0.8 · 30 = 24 km/h
+    assert ins == "Follow the lane. Reduce speed to 24 km/h BECAUSE the road is wet (80 % of the limit)."
     ins = csn(base("follow", **{"ego.speed": 50 / 3.6}))
     assert ins == "Follow the lane. Reduce speed to 30 km/h BECAUSE the speed 50 km/h is above the limit 30 km/h."
     ins = csn(base("straight", [actor("vehicle", 1.0, 3.5, 7.0, 0.0)]))  # alongside, adjacent lane
@@ -129,7 +130,7 @@ def test_design_example_right_turn():
     ins = csn(s)
     assert ins.startswith("Turn right at the junction in 15 m, YIELD to the cyclist crossing from the left")
     assert "at 9 m" in ins
-    assert ins.endswith("BEFORE turning. Reduce speed BECAUSE the road is wet.")
+    assert ins.endswith("BEFORE turning. Reduce speed to 24 km/h BECAUSE the road is wet (80 % of the limit).")
 
 
 # --------------------------------------------------------------------------- #
@@ -258,8 +259,8 @@ def test_lead_pulling_away_is_explanatory_not_blocking():
                          "(25 km/h) holds its distance.")
     # other context keeps its action first; the lead joins the reasons
     wet = base("follow", [actor("bicycle", 15.0, 0.3, 30 / 3.6)], **{"weather.wetness": 70})
-    assert csn(wet) == ("Follow the lane. Reduce speed BECAUSE the road is wet and the cyclist moving ahead, "
-                        "ahead at 15 m (30 km/h) is pulling away.")
+    assert csn(wet) == ("Follow the lane. Reduce speed to 24 km/h BECAUSE the road is wet (80 % of the limit) and "
+                        "the cyclist moving ahead, ahead at 15 m (30 km/h) is pulling away.")
 
 
 def test_slower_or_stopped_lead_still_blocks():
@@ -284,21 +285,25 @@ def test_only_the_nearest_lead_is_stated_and_flat_template_agree():
 @given(st.integers(0, 2**32 - 1))
 def test_linked_actors_respect_turn_stretch_and_lead_rule(seed):
     """Property: a stopped actor in a turn's side zone blocks only inside the turn stretch; a moving actor
-    blocks only when the ego closes on it; a stated lead is in the corridor with no time to conflict."""
+    blocks only when the ego closes on it; a stated lead is in the corridor with no time to conflict.
+    Positions and velocities are measured in the lane frame (``conflict.path_frame``: the road's curve)."""
     s = sample_scene(random.Random(seed))
     f = extract_facts(s)
     by_id = {a["id"]: a for a in s["actors"]}
     rd, v = s["road"], s["ego"]["speed"]
+    k = rd["curvature"]
     side = {"left": "ahead-left", "right": "ahead-right"}.get(s["command"])
     for item in f.blocking:
         if item[0] != "actor":
             continue
         fa, a = item[1], by_id[item[1].id]
+        x, y = path_frame(a["x"], a["y"], k)
+        vx, vy = path_velocity(a["vx"], a["vy"], x, k)
         if fa.zone == side:
             x0, x1 = turn_stretch(s["command"], rd["junction_ahead_m"], rd["in_junction"])
-            assert x0 <= a["x"] <= x1
+            assert x0 <= x <= x1
         if fa.moving:
-            closing = ((v - a["vx"]) * a["x"] - a["vy"] * a["y"]) / math.hypot(a["x"], a["y"])
+            closing = ((v - vx) * x - vy * y) / math.hypot(x, y)
             assert fa.zone == "ahead" and closing > facts_mod.CLOSING_EPS
     leads = [e for e in f.explanatory if e[0] == "lead"]
     assert len(leads) <= facts_mod.MAX_LEAD
@@ -331,7 +336,7 @@ def test_no_vague_qualifiers_and_all_quantities_have_units():
     for _ in range(300):
         text = render(sample_scene(rng), "csn").text
         assert not VAGUE.search(text), text
-        for m in re.finditer(r"(?<![\d.])\d+(?:\.\d+)?(?![\d.])(?! (m\b|km/h|s\b))", text):
+        for m in re.finditer(r"(?<![\d.])\d+(?:\.\d+)?(?![\d.])(?! (m\b|km/h|s\b|%))", text):
             raise AssertionError(f"number without unit {m.group()!r} in {text}")
 
 
@@ -510,3 +515,122 @@ def test_cli_rerenders_a_dataset_atomically(tmp_path, capsys):
     assert main(["narrate", "--data", str(src), "--out", str(out), "--condition", "flat", "--overwrite"]) == 0
     assert load_from_disk(str(out))["prompt"][0].endswith(".") and "command" in load_from_disk(str(out))["prompt"][0]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left behind
+
+
+# --------------------------------------------------------------------------- #
+# one notion of conflict with the expert (data_gen.conflict): curves, horizon, left turns, weather
+# --------------------------------------------------------------------------- #
+def _on_curve(k, s, lat):
+    """Ego-frame point s [m] along a k [1/m] arc, lat [m] to its left (the simulator's placement)."""
+    th = k * s
+    return (math.sin(th) / k - lat * math.sin(th), (1 - math.cos(th)) / k + lat * math.cos(th), th)
+
+
+def test_obstacle_in_the_lane_on_a_curve_is_narrated():
+    """k = 0.01: an obstacle 30 m along the lane lies at (29.55, 4.47), ahead-left in the ego frame, but in the
+    lane (lat = 0): it blocks. d = hypot(29.55, 4.47) = 29.9 -> "30 m"."""
+    x, y, _ = _on_curve(0.01, 30.0, 0.0)
+    s = base("follow", [actor("static", x, y)], **{"road.curvature": 0.01, "road.junction_ahead_m": None})
+    assert csn(s) == "Follow the lane BUT the obstacle ahead at 30 m blocks the path."
+    assert "obstacle ahead 30 m" in render(s, "flat").text
+    right = base("follow", [actor("static", *_on_curve(-0.02, 25.0, 0.0)[:2])],
+                 **{"road.curvature": -0.02, "road.junction_ahead_m": None})
+    assert "BUT the obstacle ahead at 25 m blocks the path" in csn(right)
+
+
+def test_oncoming_car_on_a_curve_is_not_crossing():
+    """k = 0.01: a car in the opposite lane (lat = 3.5 m) at s = 30 m heading 0.3 + pi at 8 m/s has
+    (vx, vy) = (-7.64, -2.36) in the ego frame, which a straight frame reads as crossing from the left;
+    in the lane frame its lateral speed is 0: no conflict, not stated."""
+    x, y, th = _on_curve(0.01, 30.0, 3.5)
+    car = actor("vehicle", x, y, -8 * math.cos(th), -8 * math.sin(th))
+    s = base("follow", [car], **{"road.curvature": 0.01, "road.junction_ahead_m": None})
+    assert csn(s) == "Follow the lane."
+    assert "crossing" not in render(s, "flat").text
+
+
+def test_horizon_is_six_seconds():
+    """Pedestrian at (15, -6) walking left at 0.8 m/s reaches |y| = 1.75 at 4.25 / 0.8 = 5.3 s <= 6 s: linked;
+    at 0.6 m/s it needs 7.1 s: not linked."""
+    assert facts_mod.CONFLICT_HORIZON_S == 6.0
+    assert "YIELD to the pedestrian crossing from the right" in csn(
+        base("straight", [actor("pedestrian", 15.0, -6.0, 0.0, 0.8)]))
+    assert csn(base("straight", [actor("pedestrian", 15.0, -6.0, 0.0, 0.6)])) == \
+        "Go straight through the junction in 15 m."
+
+
+def test_left_turn_yield_names_the_oncoming_car():
+    """Junction in 15 m: an oncoming car at (40, 3.5) doing 8 m/s reaches the box's far side (29 m) in
+    (40 - 29) / 8 = 1.4 s < 5 s, so the expert waits for it and the text names it. Closing speed
+    ((6.94 + 8)·40) / 40.15 = 14.89 m/s -> 2.7 s to conflict.
+
+    A slow oncoming cyclist at (33.5, 3.5) doing 1 m/s: the expert's gap rule (33.5 - 29) / 1 = 4.5 s < 5 s
+    yields although its own motion only reaches the turn stretch (27.25 m) after 6.25 s > 6 s."""
+    s = base("left", [actor("vehicle", 40.0, 3.5, -8.0, 0.0)])
+    assert csn(s) == ("Turn left at the junction in 15 m, YIELD to the vehicle oncoming, ahead-left at 40 m "
+                      "(29 km/h, 2.7 s to conflict) BEFORE turning.")
+    slow = base("left", [actor("bicycle", 33.5, 3.5, -1.0, 0.0)])
+    assert "YIELD to the cyclist oncoming, ahead-left at 34 m" in csn(slow)
+    assert csn(base("right", [actor("bicycle", 33.5, 3.5, -1.0, 0.0)])) == "Turn right at the junction in 15 m."
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_every_oncoming_car_a_left_turn_waits_for_is_named(seed):
+    """Property: left turn before a junction, one oncoming car or cyclist: whenever the expert's gap rule
+    (conflict.oncoming_yield) holds, the csn instruction yields to it."""
+    from data_gen.conflict import oncoming_yield
+
+    rng = random.Random(seed)
+    kind = rng.choice(("vehicle", "bicycle"))
+    x, y, v = rng.uniform(3, 50), rng.uniform(2, 12), rng.uniform(0.6, 14)
+    j = rng.uniform(3, 40)
+    s = base("left", [actor(kind, x, y, -v, 0.0)], **{"road.junction_ahead_m": j, "ego.speed": rng.uniform(0, 12)})
+    if oncoming_yield(kind, x, -v, 0.0, j, False):
+        noun = "vehicle" if kind == "vehicle" else "cyclist"
+        assert f"YIELD to the {noun} oncoming" in csn(s)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_weather_slow_down_only_where_the_factor_applies(seed):
+    """Property: the instruction gives a weather reason exactly when a condition holds and the ego is faster
+    than round(factor × limit) km/h, and then it names that speed; the [ROAD] part states the conditions."""
+    from data_gen.conflict import weather_conditions, weather_speed_factor
+
+    s = sample_scene(random.Random(seed))
+    n = render(s, "csn")
+    conds = weather_conditions(s["weather"])
+    factor = weather_speed_factor(conds)
+    target = round(factor * s["ego"]["speed_limit"] * 3.6)
+    applies = bool(conds) and round(s["ego"]["speed"] * 3.6) > target
+    assert ("% of the limit" in n.instruction) == applies, n.text
+    weather_words = ("the road is wet", "fog limits visibility", "it is night")
+    assert any(w in n.instruction for w in weather_words) == applies
+    if applies:
+        assert f"{100 * factor:.0f} % of the limit" in n.instruction
+        assert f"{target} km/h" in n.instruction
+        assert f"weather speed {target} km/h" in render(s, "flat").text
+    for c, word in (("wet", "wet road"), ("fog", "fog"), ("night", "night")):
+        assert (word in n.notice) == (c in conds)
+
+
+def test_weather_speed_hand_computed():
+    """Limit 30 km/h. Wet: 0.8 × 30 = 24 km/h; wet + fog: 0.7 × 30 = 21 km/h. At 25 km/h both apply; at
+    20 km/h neither does, and the wet road stays in [ROAD] only."""
+    wet = base("follow", **{"weather.wetness": 80})
+    assert csn(wet).endswith("Reduce speed to 24 km/h BECAUSE the road is wet (80 % of the limit).")
+    both = base("follow", **{"weather.wetness": 80, "weather.fog_density": 50})
+    assert csn(both) == ("Follow the lane. Reduce speed to 21 km/h BECAUSE the road is wet and fog limits "
+                         "visibility (70 % of the limit).")
+    slow = base("follow", **{"weather.wetness": 80, "ego.speed": 20 / 3.6})
+    assert csn(slow) == "Follow the lane."
+    assert "wet road" in render(slow, "csn").notice
+    over = base("follow", **{"weather.wetness": 80, "ego.speed": 50 / 3.6})
+    assert csn(over) == ("Follow the lane. Reduce speed to 24 km/h BECAUSE the speed 50 km/h is above the limit "
+                         "30 km/h and the road is wet (80 % of the limit).")
+    yellow = base("straight", **{"weather.wetness": 80, "signal.state": "yellow", "signal.distance_m": 18.0,
+                                 "signal.elapsed_s": 1.0})
+    assert csn(yellow).endswith("Prepare to stop BECAUSE the light at 18 m is yellow for 1.0 s and the road is wet "
+                                "(80 % of the limit: 24 km/h).")
+    assert render(wet, "template").notice == "The road is slippery."

@@ -3,7 +3,9 @@
     pldpo build-tiny-model --data runs/data --out runs/tiny
 
 Trains a byte-level BPE tokenizer (``tokenizers``) on the dataset's prompts and
-action texts, builds a randomly initialised ``LlamaForCausalLM`` from a config
+action texts (number-aware by default: every digit, sign, decimal point and bracket is a
+token of its own, so ``13.1`` is ``1 3 . 1`` and numbers are compositional; ``--numbers
+bpe`` keeps plain BPE, which merges digit runs into opaque number tokens), builds a randomly initialised ``LlamaForCausalLM`` from a config
 (defaults: hidden 128, 2 layers, 4 heads, intermediate 512, vocabulary ≤ 2048:
 0.6-0.8 M parameters, so SFT + PL-DPO of 300 steps each take about two minutes
 on two CPU cores; larger sizes via the options), with unit-norm embedding rows
@@ -25,6 +27,9 @@ __all__ = ["TinyModelSpec", "train_tokenizer", "build_tiny_model", "add_argument
 #: embedding init std = EMBED_STD_SCALE / √hidden (unit-norm rows; see build_tiny_model)
 EMBED_STD_SCALE = 1.0
 
+#: tokenizer number modes (see TinyModelSpec.numbers)
+NUMBER_MODES = ("digits", "bpe")
+
 SPECIAL_TOKENS = {"pad_token": "<pad>", "bos_token": "<s>", "eos_token": "</s>", "unk_token": "<unk>"}
 
 
@@ -39,6 +44,15 @@ class TinyModelSpec:
     intermediate_size: int = 512
     max_position_embeddings: int = 2048  # [tokens]
     seed: int = 0
+    # digits = each digit / sign / decimal point / punctuation mark its own token; bpe = plain byte-level BPE
+    numbers: str = "digits"
+
+    def check(self) -> list[str]:
+        problems = [] if self.numbers in NUMBER_MODES else [f"numbers must be one of {list(NUMBER_MODES)}, "
+                                                             f"got {self.numbers!r}"]
+        if self.hidden_size % self.num_heads:
+            problems.append(f"hidden_size {self.hidden_size} must be a multiple of num_heads {self.num_heads}")
+        return problems
 
 
 def _corpus(rows):
@@ -48,13 +62,22 @@ def _corpus(rows):
         yield from row["rejected"]
 
 
-def train_tokenizer(texts, vocab_size: int):
-    """Byte-level BPE with ``<s> … `` added as BOS, wrapped as a ``PreTrainedTokenizerFast``."""
+def train_tokenizer(texts, vocab_size: int, numbers: str = "digits"):
+    """Byte-level BPE with ``<s> … `` added as BOS, wrapped as a ``PreTrainedTokenizerFast``.
+
+    ``numbers="digits"`` splits every digit and every punctuation mark (sign, decimal point,
+    brackets, comma) into its own pre-token before BPE, so no merge can span them:
+    ``(13.1,-0.4)`` -> ``( 1 3 . 1 , - 0 . 4 )``. ``"bpe"`` is plain byte-level BPE.
+    """
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
     from transformers import PreTrainedTokenizerFast
 
+    if numbers not in NUMBER_MODES:
+        raise ValueError(f"numbers must be one of {list(NUMBER_MODES)}, got {numbers!r}")
     tok = Tokenizer(models.BPE(unk_token=SPECIAL_TOKENS["unk_token"]))
-    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    byte_level = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tok.pre_tokenizer = byte_level if numbers == "bpe" else pre_tokenizers.Sequence(
+        [pre_tokenizers.Digits(individual_digits=True), pre_tokenizers.Punctuation("isolated"), byte_level])
     tok.decoder = decoders.ByteLevel()
     trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=list(SPECIAL_TOKENS.values()),
                                   initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), show_progress=False)
@@ -73,12 +96,13 @@ def build_tiny_model(data_dir: str | Path, out_dir: str | Path, spec: TinyModelS
     from pldpo.data import load_rows
 
     spec = spec or TinyModelSpec()
-    if spec.hidden_size % spec.num_heads:
-        raise ValueError(f"hidden size {spec.hidden_size} must be a multiple of num_heads {spec.num_heads}")
+    problems = spec.check()
+    if problems:
+        raise ValueError("; ".join(problems))
     rows = load_rows(data_dir)
     if not rows:
         raise ValueError(f"dataset {data_dir} is empty")
-    tokenizer = train_tokenizer(_corpus(rows), spec.vocab_size)
+    tokenizer = train_tokenizer(_corpus(rows), spec.vocab_size, spec.numbers)
     config = LlamaConfig(
         vocab_size=len(tokenizer), hidden_size=spec.hidden_size, num_hidden_layers=spec.num_layers,
         num_attention_heads=spec.num_heads, num_key_value_heads=spec.num_heads,
@@ -115,11 +139,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-heads", type=int, default=d.num_heads)
     parser.add_argument("--intermediate-size", type=int, default=d.intermediate_size)
     parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--numbers", choices=NUMBER_MODES, default=d.numbers,
+                        help="digits: each digit, sign and decimal point its own token (default); bpe: plain BPE")
 
 
 def run(args: argparse.Namespace) -> int:
     spec = TinyModelSpec(vocab_size=args.vocab_size, hidden_size=args.hidden_size, num_layers=args.num_layers,
-                         num_heads=args.num_heads, intermediate_size=args.intermediate_size, seed=args.seed)
+                         num_heads=args.num_heads, intermediate_size=args.intermediate_size, seed=args.seed,
+                         numbers=args.numbers)
     out = build_tiny_model(args.data, args.out, spec)
     meta = json.loads((out / "tiny_model.json").read_text())
     print(f"tiny model: {meta['parameters'] / 1e6:.2f} M parameters, vocabulary {meta['vocab_size']} -> {out}")

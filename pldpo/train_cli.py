@@ -9,7 +9,8 @@ On CPU in minutes with the embedded tiny model (after `pldpo generate` and `pldp
 
 Overrides are dotted `key.sub=value` pairs over the YAML (`stage=sft`, `loss.type=dpo_pairs`,
 `train.max_steps=50`, `lora.target_modules=[q_proj,v_proj]`). `--resume` continues from the newest
-checkpoint in train.output_dir. Multi-process: `accelerate launch --config_file
+checkpoint in train.output_dir; a folder that already holds a run is refused without `--resume` or
+`--overwrite` (which deletes only a folder pldpo made). Multi-process: `accelerate launch --config_file
 configs/accelerate/multi_gpu.yaml -m pldpo.cli train --config ...`.
 """
 
@@ -25,7 +26,10 @@ __all__ = ["add_arguments", "run"]
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="training YAML (configs/train/*.yaml); defaults = paper settings")
     parser.add_argument("--resume", action="store_true",
-                        help="continue from the newest checkpoint in train.output_dir")
+                        help="continue the run in train.output_dir from its newest checkpoint (same config; "
+                             "only the run length, logging and saving may change)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="delete the run in train.output_dir first and start over (only a folder pldpo made)")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted config overrides")
 
 
@@ -36,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from pldpo.trainer import NonFiniteLossError, train
 
     try:
-        summary = train(cfg, resume=args.resume)
+        summary = train(cfg, resume=args.resume, overwrite=args.overwrite)
     except NonFiniteLossError as exc:
         print(f"pldpo train: {exc}", file=sys.stderr)
         return 1
@@ -45,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     ev = summary.get("final_eval") or {}
     shown = ", ".join(f"{k}={ev[k]:.3f}" for k in ("eval/loss", "eval/top1_acc", "eval/kendall_tau") if k in ev)
     print(f"{cfg.stage}: {summary['steps']} steps, {summary['samples_seen']} samples, "
-          f"{summary['wall_time_s']:.1f} s; {shown}; adapter -> {summary.get('adapter')}")
+          f"{summary['wall_time_s']:.1f} s; {shown}; {'model' if 'model' in summary else 'adapter'} -> {summary.get('model', summary.get('adapter'))}")
     skipped = {k: v for k, v in summary["skipped"].items() if v}
     if skipped:
         print(f"skipped rows: {skipped}")

@@ -41,7 +41,8 @@ from pathlib import Path
 
 import torch
 
-from data_gen.config_io import save_config
+from data_gen.config_io import atomic_write_text, save_config
+from data_gen.output_dir import mark_output_dir
 from pldpo.config import RunConfig
 from pldpo.data import SkipCounter, load_rows, prepare_samples, split_train_eval
 from pldpo.loss import dpo_pairs_loss, pl_dpo_loss
@@ -49,6 +50,15 @@ from pldpo.metrics import aggregate, ranking_metrics
 from pldpo.model import apply_lora, build_optimizer, load_base_model, load_tokenizer, reference_mode
 from pldpo.packing import collate, forward_logps
 from pldpo.ref_cache import RefCache, cache_key, model_fingerprint
+from pldpo.run_dir import (
+    RunDirError,
+    absolute_base_model,
+    check_checkpoint_files,
+    check_run_dir,
+    load_scheduler,
+    replace_dir,
+    save_scheduler,
+)
 
 __all__ = ["NonFiniteLossError", "Trainer", "train", "latest_checkpoint", "lr_factor"]
 
@@ -85,7 +95,7 @@ def _chosen_nll(out, reduction: str) -> torch.Tensor:
 class Trainer:
     """Sets up data, model and optimiser from a :class:`RunConfig`; :meth:`train` runs the loop."""
 
-    def __init__(self, cfg: RunConfig, *, resume: bool = False):
+    def __init__(self, cfg: RunConfig, *, resume: bool = False, overwrite: bool = False):
         from accelerate import Accelerator
         from accelerate.utils import set_seed
 
@@ -100,6 +110,7 @@ class Trainer:
         acc = self.accelerator
         set_seed(t.seed)
         self.start_time = time.time()
+        self._claim_output_dir(overwrite)  # before anything is loaded or written: never mix two runs
 
         # ---- data ------------------------------------------------------------------------------- #
         self.tokenizer = load_tokenizer(cfg.model.tokenizer or cfg.model.name_or_path,
@@ -142,7 +153,7 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             optimizer, lambda s: lr_factor(s, self.total_steps, self.warmup_steps))
         self.model, self.optimizer = acc.prepare(model, optimizer)
-        acc.register_for_checkpointing(self.scheduler)
+        # the scheduler is checkpointed as JSON by save_checkpoint (never registered: accelerate would pickle it)
         # checkpoints hold the trainable (adapter) tensors only, not a copy of the frozen base
         self._trainable = {n for n, p in self.model.named_parameters() if p.requires_grad}
         acc.register_save_state_pre_hook(self._keep_trainable_weights)
@@ -155,6 +166,27 @@ class Trainer:
         self.ref_cache: RefCache | None = None
 
     # ------------------------------------------------------------------------------------------- #
+    def _claim_output_dir(self, overwrite: bool) -> None:
+        """Refuse a folder holding another run or someone's files; ``overwrite`` deletes ours (``pldpo.run_dir``)."""
+        acc, cfg = self.accelerator, self.cfg
+        inputs = [cfg.data.path, cfg.model.name_or_path, cfg.model.tokenizer, cfg.train.ref_cache_dir]
+        check_run_dir(self.out, cfg, resume=self.resume, overwrite=overwrite, inputs=inputs)
+        acc.wait_for_everyone()  # every process has checked before the main one deletes anything
+        if overwrite and acc.is_main_process and self.out.exists():
+            shutil.rmtree(self.out)
+        acc.wait_for_everyone()
+
+    def _count(self, window: _Window) -> None:
+        """Add the window's samples and tokens not counted yet to ``samples_seen`` / ``tokens_seen`` (collective)."""
+        acc = self.accelerator
+        vec = torch.tensor([window.samples - window.counted_samples, window.tokens - window.counted_tokens],
+                           dtype=torch.float64, device=acc.device)
+        if acc.num_processes > 1:
+            vec = acc.reduce(vec, reduction="sum")
+        self.samples_seen += int(vec[0])
+        self.tokens_seen += int(vec[1])
+        window.counted_samples, window.counted_tokens = window.samples, window.tokens
+
     def _keep_trainable_weights(self, models, weights, output_dir):
         for i, sd in enumerate(weights):
             weights[i] = {k: v for k, v in sd.items() if k in self._trainable}
@@ -210,7 +242,7 @@ class Trainer:
     def train(self) -> dict:
         acc, t = self.accelerator, self.cfg.train
         if acc.is_main_process:
-            self.out.mkdir(parents=True, exist_ok=True)
+            mark_output_dir(self.out, "train")
             save_config(self.cfg, self.out / "config.yaml")
         if self.resume:
             self._load_checkpoint()
@@ -256,8 +288,8 @@ class Trainer:
                 if self.step % t.log_every == 0 or self.step == self.total_steps:
                     elapsed = time.time() - t_window
                     stats = window.reduce(acc, self.term_names)
-                    self.samples_seen += int(stats.pop("_samples"))
-                    self.tokens_seen += int(stats.pop("_tokens"))
+                    self._count(window)
+                    stats.pop("_samples"), stats.pop("_tokens")
                     record = {f"train/{k}": v for k, v in stats.items()}
                     record.update({"train/lr": lr, "train/grad_norm": grad_norm,
                                    "train/samples_per_s": window.samples_global / max(elapsed, 1e-9),
@@ -269,6 +301,7 @@ class Trainer:
                 if t.eval_every and self.step % t.eval_every == 0 and self.step < self.total_steps:
                     logger.log(self.step, self._epoch(micro), self.samples_seen, self.evaluate())
                 if t.save_every and self.step % t.save_every == 0 and self.step < self.total_steps:
+                    self._count(window)  # the checkpoint's counters include the steps since the last log
                     self.save_checkpoint()
             bar.close()
             final_eval = self.evaluate()
@@ -365,6 +398,7 @@ class Trainer:
             tmp.mkdir(parents=True)
         acc.wait_for_everyone()
         acc.save_state(str(tmp))
+        acc.wait_for_everyone()  # every process has written its RNG state into tmp before it is renamed
         state_dict = acc.get_state_dict(self.model)  # collective under sharded setups
         if acc.is_main_process:
             # a stock PEFT adapter directory too, so any checkpoint can be evaluated directly
@@ -373,6 +407,7 @@ class Trainer:
                      "samples_seen": self.samples_seen, "tokens_seen": self.tokens_seen,
                      "total_steps": self.total_steps, "num_processes": acc.num_processes}
             (tmp / STATE_FILE).write_text(json.dumps(state, indent=2) + "\n")
+            save_scheduler(self.scheduler, tmp)
             save_config(self.cfg, tmp / "config.yaml")
             shutil.rmtree(final, ignore_errors=True)
             os.replace(tmp, final)
@@ -391,7 +426,12 @@ class Trainer:
         if state["num_processes"] != self.accelerator.num_processes:
             raise ValueError(f"checkpoint {ckpt} was written by {state['num_processes']} processes; "
                              f"resume with the same number (now {self.accelerator.num_processes})")
-        self.accelerator.load_state(str(ckpt), strict=False)
+        if state["step"] > self.total_steps:
+            raise RunDirError(f"--resume: checkpoint {ckpt} is at step {state['step']}, past this run's "
+                              f"{self.total_steps} steps (train.max_steps / train.epochs)")
+        check_checkpoint_files(ckpt)  # no pickled objects; RNG states load with weights_only
+        self.accelerator.load_state(str(ckpt), strict=False, load_kwargs={"weights_only": True})
+        load_scheduler(self.scheduler, ckpt)
         self.step = state["step"]
         self.samples_seen, self.tokens_seen = state["samples_seen"], state["tokens_seen"]
         self.resumed_from = str(ckpt)
@@ -405,17 +445,24 @@ class Trainer:
         if acc.is_main_process:
             model = acc.unwrap_model(self.model)
             adapter = self.out / "adapter"
-            model.save_pretrained(adapter, state_dict=state_dict)
-            self.tokenizer.save_pretrained(adapter)
-            save_config(self.cfg, adapter / "pldpo_config.yaml")
+            staged = self.out / f".adapter.tmp-{os.getpid()}"  # written whole, then swapped in
+            shutil.rmtree(staged, ignore_errors=True)
+            model.save_pretrained(staged, state_dict=state_dict)
+            self.tokenizer.save_pretrained(staged)
+            save_config(self.cfg, staged / "pldpo_config.yaml")
+            absolute_base_model(staged)
+            replace_dir(staged, adapter)
             paths["adapter"] = str(adapter)
             if merge:
                 if self.cfg.model.load_in_4bit:
                     acc.print("train.merge_adapter: a 4-bit base cannot be merged; skipped (load base + adapter)")
                 else:
                     merged = self.out / "merged"
-                    model.merge_and_unload().save_pretrained(merged)
-                    self.tokenizer.save_pretrained(merged)
+                    staged = self.out / f".merged.tmp-{os.getpid()}"
+                    shutil.rmtree(staged, ignore_errors=True)
+                    model.merge_and_unload().save_pretrained(staged)
+                    self.tokenizer.save_pretrained(staged)
+                    replace_dir(staged, merged)
                     paths["merged"] = str(merged)
         acc.wait_for_everyone()
         return paths
@@ -436,7 +483,7 @@ class Trainer:
         }
         if self.accelerator.is_main_process:
             self.out.mkdir(parents=True, exist_ok=True)
-            (self.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+            atomic_write_text(self.out / "summary.json", json.dumps(summary, indent=2) + "\n")
         return summary
 
     def close(self) -> None:
@@ -458,6 +505,8 @@ class _Window:
         self.counts: dict[str, float] = defaultdict(float)
         self.samples = 0
         self.tokens = 0
+        self.counted_samples = 0  # part of samples / tokens already added to the run's counters (Trainer._count)
+        self.counted_tokens = 0
         self.last_finite = True
         self.samples_global = 0.0
         self.tokens_global = 0.0
@@ -505,7 +554,9 @@ class _MetricsLogger:
         try:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.tb = SummaryWriter(str(out / "tensorboard"))
+            # a resumed run drops the killed run's points after its checkpoint, as metrics.jsonl does
+            purge = resume_step + 1 if resume_step else None
+            self.tb = SummaryWriter(str(out / "tensorboard"), purge_step=purge)
         except Exception:  # tensorboard not installed
             self.tb = None
 
@@ -527,9 +578,13 @@ class _MetricsLogger:
             self.tb.close()
 
 
-def train(cfg: RunConfig, *, resume: bool = False) -> dict:
-    """Run one training stage end to end; returns the run summary (also written to ``summary.json``)."""
-    trainer = Trainer(cfg, resume=resume)
+def train(cfg: RunConfig, *, resume: bool = False, overwrite: bool = False) -> dict:
+    """Run one training stage end to end; returns the run summary (also written to ``summary.json``).
+
+    A ``train.output_dir`` that holds a run needs ``resume`` (continue it, same config) or
+    ``overwrite`` (delete it first; only a folder pldpo made), see :mod:`pldpo.run_dir`.
+    """
+    trainer = Trainer(cfg, resume=resume, overwrite=overwrite)
     try:
         return trainer.train()
     finally:

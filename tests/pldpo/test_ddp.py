@@ -19,9 +19,16 @@ REPO = Path(__file__).resolve().parents[2]
 TINY_CONFIG = REPO / "configs" / "train" / "tiny_cpu.yaml"
 
 PROBE = """
-import sys, torch
+import sys, time, torch
+from accelerate import Accelerator
 from pldpo.config import load_train_config
 from pldpo.trainer import Trainer
+_save_state = Accelerator.save_state
+def _late_save_state(self, *args, **kwargs):  # rank 1 writes its part of each checkpoint late
+    if self.process_index == 1:
+        time.sleep(1.0)
+    return _save_state(self, *args, **kwargs)
+Accelerator.save_state = _late_save_state
 cfg = load_train_config(sys.argv[1], sys.argv[2:])
 tr = Trainer(cfg)
 try:
@@ -63,6 +70,11 @@ def test_two_process_cpu_ddp(tiny_model_dir, pref_dataset, tmp_path):
     for k in r0["weights"]:
         assert torch.equal(r0["weights"][k], r1["weights"][k]), k
     assert (out / "adapter" / "adapter_model.safetensors").exists()
+    # the main process renames a checkpoint only after every process wrote its part into it
+    ckpts = sorted((out / "checkpoints").iterdir())
+    assert [p.name for p in ckpts] == ["step-000002", "step-000004"]
+    for ckpt in ckpts:
+        assert {"random_states_0.pkl", "random_states_1.pkl", "scheduler.json"} <= {p.name for p in ckpt.iterdir()}
 
     # one process with twice the per-device batch sees the same global batches: same weights up to round-off
     cfg = load_train_config(TINY_CONFIG, [*args, f"train.output_dir={tmp_path / 'single'}",

@@ -1,0 +1,179 @@
+"""Reliability of `pldpo train` (issue #14): one run per folder, resume only the same run, atomic final
+artefacts, no pickles on resume, exact counters after resume."""
+
+from __future__ import annotations
+
+import json
+import pickle
+from pathlib import Path
+
+import pytest
+
+from pldpo.cli import main
+from pldpo.config import load_train_config
+from pldpo.run_dir import RunDirError, config_differences
+from pldpo.trainer import Trainer, latest_checkpoint, train
+
+REPO = Path(__file__).resolve().parents[2]
+TINY_CONFIG = REPO / "configs" / "train" / "tiny_cpu.yaml"
+
+
+def overrides(model_dir, data_dir, out, *extra):
+    return [f"model.name_or_path={model_dir}", f"data.path={data_dir}", f"train.output_dir={out}",
+            "data.eval_fraction=0.25", "train.per_device_batch_size=4", "train.log_every=2",
+            "train.eval_every=0", "train.save_every=0", "eval.batch_size=16", "train.optimizer=adamw", *extra]
+
+
+def cfg_of(model_dir, data_dir, out, *extra):
+    return load_train_config(TINY_CONFIG, overrides(model_dir, data_dir, out, *extra))
+
+
+class Killed(Exception):
+    """Stands in for a SIGKILL in the middle of a run."""
+
+
+# --------------------------------------------------------------------------------------------- #
+# items 2 and 3: a run folder is continued only with --resume and the same config
+# --------------------------------------------------------------------------------------------- #
+def test_a_folder_holding_a_run_needs_resume_or_overwrite(tiny_model_dir, pref_dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["train", "--config", str(TINY_CONFIG), *overrides(tiny_model_dir, pref_dataset, out)]
+    assert main([*args, "train.max_steps=4"]) == 0
+    adapter = (out / "adapter" / "adapter_model.safetensors").read_bytes()
+    capsys.readouterr()
+    assert main([*args, "train.max_steps=2"]) == 2
+    err = capsys.readouterr().err
+    assert "already holds a finished run" in err and "--resume" in err and err.count("\n") == 1
+    assert (out / "adapter" / "adapter_model.safetensors").read_bytes() == adapter
+    # a shorter run cannot "resume" from a checkpoint past its end
+    assert main([*args, "train.max_steps=2", "--resume"]) == 2
+    assert "past this run's 2 steps" in capsys.readouterr().err
+    # --overwrite starts over in a folder pldpo made
+    assert main([*args, "train.max_steps=2", "--overwrite"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 2 and summary["resumed_from"] is None
+    assert [p.name for p in (out / "checkpoints").iterdir()] == ["step-000002"]
+
+
+def test_overwrite_never_deletes_someone_elses_folder(tiny_model_dir, pref_dataset, tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    with pytest.raises(ValueError, match="refusing to delete"):
+        train(cfg_of(tiny_model_dir, pref_dataset, mine, "train.max_steps=1"), overwrite=True)
+    with pytest.raises(ValueError, match="not empty and was not created by pldpo"):
+        train(cfg_of(tiny_model_dir, pref_dataset, mine, "train.max_steps=1"))
+    assert (mine / "notes.txt").read_text() == "keep"
+    # nor a folder holding the run's own data
+    with pytest.raises(ValueError, match="contains or lies inside the input"):
+        train(cfg_of(tiny_model_dir, pref_dataset, pref_dataset.parent, "train.max_steps=1"), overwrite=True)
+    assert (pref_dataset / "state.json").exists()
+
+
+def test_resume_refuses_another_config_and_keeps_the_saved_one(tiny_model_dir, pref_dataset, tmp_path):
+    out = tmp_path / "run"
+    train(cfg_of(tiny_model_dir, pref_dataset, out, "train.max_steps=2"))
+    with pytest.raises(RunDirError, match=r"data\.path: saved .*, now .*elsewhere"):
+        train(cfg_of(tiny_model_dir, pref_dataset, out, "train.max_steps=4", f"data.path={tmp_path}/elsewhere"),
+              resume=True)
+    with pytest.raises(RunDirError, match=r"lora\.r: saved 32, now 16.*loss\.beta_by_scene\.turn"):
+        train(cfg_of(tiny_model_dir, pref_dataset, out, "train.max_steps=4", "lora.r=16",
+                     "loss.beta_by_scene.turn=0.4"), resume=True)
+    assert load_train_config(out / "config.yaml").lora.r == 32  # not overwritten by the refused run
+    summary = train(cfg_of(tiny_model_dir, pref_dataset, out, "train.max_steps=4", "train.log_every=1"), resume=True)
+    assert summary["steps"] == 4 and summary["resumed_from"].endswith("step-000002")
+
+
+def test_config_differences_by_hand():
+    saved = {"train": {"max_steps": 4, "lr": 1e-3}, "loss": {"beta_by_scene": {"turn": 0.35}}}
+    now = {"train": {"max_steps": 9, "lr": 2e-3}, "loss": {"beta_by_scene": {"turn": 0.35, "x": 1.0}}}
+    assert config_differences(saved, now) == ["loss.beta_by_scene.x: saved '<absent>', now 1.0",
+                                              "train.lr: saved 0.001, now 0.002"]
+
+
+# --------------------------------------------------------------------------------------------- #
+# item 4: the final adapter is swapped in whole
+# --------------------------------------------------------------------------------------------- #
+def test_kill_while_writing_the_adapter_keeps_the_previous_one(tiny_model_dir, pref_dataset, tmp_path, monkeypatch):
+    import pldpo.trainer as trainer_mod
+
+    out = tmp_path / "run"
+    train(cfg_of(tiny_model_dir, pref_dataset, out, "train.max_steps=2"))
+    before = (out / "adapter" / "adapter_model.safetensors").read_bytes()
+    real = trainer_mod.save_config
+
+    def dying_save_config(cfg, path):
+        if Path(path).name == "pldpo_config.yaml":  # the adapter's weights are written, its config not yet
+            raise Killed()
+        return real(cfg, path)
+
+    monkeypatch.setattr(trainer_mod, "save_config", dying_save_config)
+    with pytest.raises(Killed):
+        train(cfg_of(tiny_model_dir, pref_dataset, out, "train.max_steps=4"), resume=True)
+    assert (out / "adapter" / "adapter_model.safetensors").read_bytes() == before
+    assert (out / "adapter" / "pldpo_config.yaml").exists()
+    cfg = json.loads((out / "adapter" / "adapter_config.json").read_text())
+    assert Path(cfg["base_model_name_or_path"]).is_absolute()  # item 12: evaluable from any folder
+
+
+# --------------------------------------------------------------------------------------------- #
+# item 6: no pickle is ever loaded on resume
+# --------------------------------------------------------------------------------------------- #
+class _Payload:
+    def __init__(self, target: Path):
+        self.target = target
+
+    def __reduce__(self):
+        return (Path.write_text, (self.target, "pwned"))
+
+
+def test_resume_never_unpickles(tiny_model_dir, pref_dataset, tmp_path):
+    out = tmp_path / "run"
+    train(cfg_of(tiny_model_dir, pref_dataset, out, "train.max_steps=2"))
+    ckpt = latest_checkpoint(out)
+    assert (ckpt / "scheduler.json").exists() and not list(ckpt.glob("custom_checkpoint_*.pkl"))
+    pwned = tmp_path / "pwned"
+    (ckpt / "custom_checkpoint_0.pkl").write_bytes(pickle.dumps(_Payload(pwned)))
+    with pytest.raises(RunDirError, match="pickled objects"):
+        train(cfg_of(tiny_model_dir, pref_dataset, out, "train.max_steps=4"), resume=True)
+    (ckpt / "custom_checkpoint_0.pkl").unlink()
+    (ckpt / "random_states_0.pkl").write_bytes(pickle.dumps(_Payload(pwned)))
+    with pytest.raises(RunDirError, match="random_states_0.pkl is not a plain state file"):
+        train(cfg_of(tiny_model_dir, pref_dataset, out, "train.max_steps=4"), resume=True)
+    assert not pwned.exists()
+
+
+# --------------------------------------------------------------------------------------------- #
+# item 14: counters, TensorBoard and loss names after a resume
+# --------------------------------------------------------------------------------------------- #
+def test_counters_and_tensorboard_after_resume(tiny_model_dir, pref_dataset, tmp_path, monkeypatch):
+    import torch.utils.tensorboard as tb
+
+    common = ("train.max_steps=6", "train.save_every=3", "train.log_every=4")
+    straight = train(cfg_of(tiny_model_dir, pref_dataset, tmp_path / "straight", *common))
+
+    real_loss = Trainer._loss
+
+    def dying_loss(self, samples, batch):
+        if self.step == 4:  # after the checkpoint at step 3, before the next log (step 6)
+            raise Killed()
+        return real_loss(self, samples, batch)
+
+    monkeypatch.setattr(Trainer, "_loss", dying_loss)
+    with pytest.raises(Killed):
+        train(cfg_of(tiny_model_dir, pref_dataset, tmp_path / "killed", *common))
+    monkeypatch.setattr(Trainer, "_loss", real_loss)
+    writers = []
+    real_writer = tb.SummaryWriter
+
+    def recording_writer(*args, **kwargs):
+        writers.append(kwargs)
+        return real_writer(*args, **kwargs)
+
+    monkeypatch.setattr(tb, "SummaryWriter", recording_writer)
+    resumed = train(cfg_of(tiny_model_dir, pref_dataset, tmp_path / "killed", *common), resume=True)
+    assert resumed["resumed_from"].endswith("step-000003")
+    assert (resumed["samples_seen"], resumed["tokens_seen"]) == (straight["samples_seen"], straight["tokens_seen"])
+    assert straight["samples_seen"] == 6 * 4
+    assert writers and writers[-1].get("purge_step") == 4
+

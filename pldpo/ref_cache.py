@@ -8,9 +8,11 @@ The cache file is keyed by a SHA-256 over
 
 * the tokenised samples (ids and token ids: changes with the dataset, the
   tokenizer, the chat template and the length budget / truncation),
-* a content fingerprint of the base model (parameter names, shapes, dtypes and
-  a strided sample of every base tensor's values; adapter weights excluded),
-* the batch layout (packed or naive) and the attention implementation,
+* a content fingerprint of the base model (config, parameter names, shapes, dtypes and
+  every byte of every base tensor; adapter weights excluded),
+* the numerics of the forward pass: the batch layout (packed or naive), the attention
+  implementation, bf16 autocast (``train.bf16``), the storage dtype (``model.dtype``), the
+  device type and the torch version,
 
 and stores the key inside; a file whose key differs is never reused (it is
 recomputed and overwritten), so a stale cache cannot leak into a run.
@@ -31,12 +33,12 @@ from pldpo.packing import collate, forward_logps
 
 __all__ = ["model_fingerprint", "cache_key", "RefCache"]
 
-#: values sampled from each base tensor for the fingerprint
-_FINGERPRINT_SAMPLES = 4096
-
-
 def model_fingerprint(model) -> str:
-    """Content digest of the base weights (LoRA tensors excluded) and the model config."""
+    """Content digest of the base weights (every value; LoRA tensors excluded) and the model config.
+
+    Hashing all bytes costs about a second per GB; a sample of the values would miss an in-place
+    edit between its points and reuse a stale cache.
+    """
     h = hashlib.sha256()
     base = getattr(model, "module", model)
     config = getattr(base, "config", None)
@@ -47,15 +49,16 @@ def model_fingerprint(model) -> str:
             continue
         name = name.replace("base_model.model.", "").replace(".base_layer", "")
         h.update(f"{name}:{tuple(p.shape)}:{p.dtype}".encode())
-        flat = p.detach().reshape(-1)
-        step = max(1, flat.numel() // _FINGERPRINT_SAMPLES)
-        h.update(flat[::step].float().cpu().numpy().tobytes())
+        h.update(p.detach().reshape(-1).contiguous().cpu().view(torch.uint8).numpy().tobytes())
     return h.hexdigest()
 
 
-def cache_key(samples, model_fp: str, *, packed: bool, attn_implementation: str) -> str:
+def cache_key(samples, model_fp: str, *, packed: bool, attn_implementation: str, bf16: bool, dtype: str,
+              device_type: str = "cpu") -> str:
+    """SHA-256 over everything that changes the cached numbers (see the module docstring)."""
     payload = json.dumps({"samples": samples_fingerprint(samples), "model": model_fp, "packed": packed,
-                          "attn": attn_implementation}, sort_keys=True)
+                          "attn": attn_implementation, "bf16": bool(bf16), "dtype": dtype,
+                          "device": device_type, "torch": torch.__version__}, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()
 
 

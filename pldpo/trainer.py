@@ -373,7 +373,8 @@ class Trainer:
         acc, t = self.accelerator, self.cfg.train
         directory = Path(t.ref_cache_dir) if t.ref_cache_dir else self.out / "ref_cache"
         key = cache_key(self.train_samples, self.model_fp, packed=t.packed,
-                        attn_implementation=self.cfg.model.attn_implementation)
+                        attn_implementation=self.cfg.model.attn_implementation, bf16=t.bf16,
+                        dtype=self.cfg.model.dtype, device_type=acc.device.type)
         cache = RefCache(directory, key)
         if not cache.load():
             # every process computes all samples (forwards stay collective under sharded setups)

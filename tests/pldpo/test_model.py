@@ -102,7 +102,7 @@ def test_ref_cache_key_and_staleness(tiny_model_dir, tmp_path, pref_rows, tiny_t
     model = _model(tiny_model_dir)
     samples, _ = prepare_samples(pref_rows[:6], tiny_tokenizer, DataConfig(), PAPER_BETA_BY_SCENE)
     fp = model_fingerprint(model)
-    key = cache_key(samples, fp, packed=True, attn_implementation="sdpa")
+    key = cache_key(samples, fp, packed=True, attn_implementation="sdpa", bf16=False, dtype="float32")
     cache = RefCache(tmp_path, key)
     assert not cache.load()
     cache.compute(model, samples, tiny_tokenizer.pad_token_id, batch_size=4, packed=True)
@@ -121,9 +121,11 @@ def test_ref_cache_key_and_staleness(tiny_model_dir, tmp_path, pref_rows, tiny_t
     short, _ = prepare_samples(pref_rows[:6], tiny_tokenizer, DataConfig(max_length=230, protect_prompt_tokens=4),
                                PAPER_BETA_BY_SCENE)
     assert any(s.prompt_tokens_cut for s in short)
-    assert not RefCache(tmp_path, cache_key(short, fp, packed=True, attn_implementation="sdpa")).load()
+    assert not RefCache(tmp_path, cache_key(short, fp, packed=True, attn_implementation="sdpa", bf16=False,
+                                            dtype="float32")).load()
     with torch.no_grad():
         next(p for n, p in base.named_parameters() if "embed" in n)[0, 0] += 1.0
     assert model_fingerprint(base) != model_fingerprint(model)
     assert model_fingerprint(load_base_model(ModelConfig(name_or_path=str(tiny_model_dir), dtype="float32"))) == fp
-    assert not RefCache(tmp_path, cache_key(samples, fp, packed=False, attn_implementation="sdpa")).load()
+    assert not RefCache(tmp_path, cache_key(samples, fp, packed=False, attn_implementation="sdpa", bf16=False,
+                                            dtype="float32")).load()

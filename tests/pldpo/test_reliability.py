@@ -177,3 +177,45 @@ def test_counters_and_tensorboard_after_resume(tiny_model_dir, pref_dataset, tmp
     assert straight["samples_seen"] == 6 * 4
     assert writers and writers[-1].get("purge_step") == 4
 
+
+
+# --------------------------------------------------------------------------------------------- #
+# item 7: the reference cache key covers everything that changes the numbers
+# --------------------------------------------------------------------------------------------- #
+def test_ref_cache_key_covers_numerics_and_every_weight(tiny_model_dir, pref_rows, tiny_tokenizer):
+    import torch
+
+    from pldpo.config import PAPER_BETA_BY_SCENE, DataConfig, ModelConfig
+    from pldpo.data import prepare_samples
+    from pldpo.model import load_base_model
+    from pldpo.ref_cache import cache_key, model_fingerprint
+
+    model = load_base_model(ModelConfig(name_or_path=str(tiny_model_dir), dtype="float32"))
+    fp = model_fingerprint(model)
+    samples, _ = prepare_samples(pref_rows[:4], tiny_tokenizer, DataConfig(), PAPER_BETA_BY_SCENE)
+    key = {"packed": True, "attn_implementation": "sdpa", "bf16": False, "dtype": "float32"}
+    base = cache_key(samples, fp, **key)
+    assert cache_key(samples, fp, **{**key, "bf16": True}) != base
+    assert cache_key(samples, fp, **{**key, "dtype": "bfloat16"}) != base
+    assert cache_key(samples, fp, **key, device_type="cuda") != base
+    # an in-place edit of one value between the points a strided sample would read
+    weight = max((p for n, p in model.named_parameters()), key=lambda p: p.numel())
+    with torch.no_grad():
+        weight.view(-1)[1] += 0.5
+    assert model_fingerprint(model) != fp
+
+
+def test_trainer_keys_the_cache_on_bf16(tiny_model_dir, pref_dataset, tmp_path, monkeypatch):
+    import pldpo.trainer as trainer_mod
+
+    seen = []
+    real = trainer_mod.cache_key
+
+    def recording_key(*args, **kwargs):
+        seen.append(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(trainer_mod, "cache_key", recording_key)
+    train(cfg_of(tiny_model_dir, pref_dataset, tmp_path / "run", "train.max_steps=1", "train.precompute_ref=true",
+                 "train.bf16=false"))
+    assert seen and seen[0]["bf16"] is False and seen[0]["dtype"] == "float32"

@@ -24,6 +24,7 @@ from data_gen import dataset_io
 from data_gen.config_io import ConfigError, save_config, to_dict
 from data_gen.engine import generate_batch
 from data_gen.generation_config import GenerateConfig
+from data_gen.label_checks import checks_from_json, checks_to_json, consistency_checks, format_checks
 from data_gen.output_dir import check_writable_dir, mark_output_dir, remove_output_dir
 from data_gen.perturbations import FAMILIES
 from data_gen.risk import LEVELS
@@ -160,6 +161,7 @@ def generate_dataset(cfg: GenerateConfig, out: str | Path, *, shard: tuple[int, 
     wall = time.perf_counter() - t0
     summary = summarise(cfg, stats, shard=shard, resumed_batches=len(mine) - len(todo),
                         generated_samples=made, generate_seconds=gen_seconds, wall_seconds=wall)
+    summary["label_checks"] = checks_to_json(consistency_checks(rows))  # the dataset card's checks (#13)
     dataset_io.atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary
 
@@ -211,4 +213,6 @@ def format_summary(summary: dict) -> str:
              f"risk: chosen mean {summary['chosen_risk_mean']}, rejected mean by rank "
              f"{summary['rejected_risk_mean_by_rank']}, levels {summary['rejected_level_share']}",
              f"families: {summary['rejected_family_count']}"]
+    if "label_checks" in summary:
+        lines.append(format_checks(checks_from_json(summary["label_checks"])))
     return "\n".join(lines)

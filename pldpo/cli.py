@@ -24,6 +24,7 @@ from pldpo import __version__
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("data_gen.generate_cli", "generate a ranked Plackett-Luce preference dataset in the built-in simulator"),
     "narrate": ("data_gen.narrate_cli", "render a scene (or a dataset's prompts) as template / flat / csn text"),
+    "data-report": ("data_gen.report_cli", "dataset card (report.md + PNGs, label-consistency checks) or one row drawn"),
     "build-tiny-model": ("pldpo.tiny_model", "train a BPE tokenizer and build the small embedded Llama from a dataset"),
     "train": ("pldpo.train_cli", "LoRA training: SFT or listwise PL-DPO + NLL"),
     "evaluate": ("pldpo.evaluate_cli", "offline ranking checks per text condition and closed-loop driving"),

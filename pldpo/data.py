@@ -47,6 +47,7 @@ __all__ = [
     "load_rows",
     "split_train_eval",
     "tokenize_prompt",
+    "tokenize_prompt_spans",
     "truncate_prompt",
     "prepare_samples",
     "samples_fingerprint",
@@ -226,33 +227,66 @@ def tokenize_prompt(tokenizer, text: str, *, use_chat_template: bool, protect_fr
     With ``protect_from`` set, tokens overlapping the last occurrence of that text
     and everything after it are protected (found through the fast tokenizer's
     offset mapping); otherwise the whole prompt is cuttable here and only
-    ``protect_prompt_tokens`` applies (see :func:`truncate_prompt`).
+    ``protect_prompt_tokens`` applies (see :func:`truncate_prompt`). A chat template's
+    header, which must survive too, is given by :func:`tokenize_prompt_spans`.
     """
-    rendered = render_prompt(tokenizer, text, use_chat_template)
-    # a chat template already contains BOS; a plain prompt gets the tokenizer's special tokens
-    enc = tokenizer(rendered, add_special_tokens=not use_chat_template,
-                    return_offsets_mapping=protect_from is not None)
-    ids = list(enc["input_ids"])
-    cuttable = len(ids)
-    if protect_from is not None:
-        start = rendered.rfind(protect_from)
-        if start >= 0:
-            offsets = enc["offset_mapping"]
-            cuttable = next((k for k, (a, b) in enumerate(offsets) if b > start and b > a), len(ids))
+    ids, _head, cuttable = tokenize_prompt_spans(tokenizer, text, use_chat_template=use_chat_template,
+                                                 protect_from=protect_from)
     return ids, cuttable
 
 
+_SENTINEL = "\u2063pldpo-user-content\u2063"
+
+
+def chat_frame(tokenizer) -> tuple[str, str]:
+    """(header, footer): the text a chat template puts before and after the user's content."""
+    framed = render_prompt(tokenizer, _SENTINEL, True)
+    if framed.count(_SENTINEL) != 1:
+        raise ValueError("model.use_chat_template: the tokenizer's chat template does not show the user content once")
+    header, footer = framed.split(_SENTINEL)
+    return header, footer
+
+
+def tokenize_prompt_spans(tokenizer, text: str, *, use_chat_template: bool,
+                          protect_from: str | None) -> tuple[list[int], int, int]:
+    """(ids, head, cuttable): left truncation may cut only ``ids[head:cuttable]``.
+
+    ``head`` covers a chat template's header (role tag, system text, BOS) and ``cuttable``
+    stops before its footer (end of turn, assistant tag) and before ``protect_from``: only the
+    user content is ever cut.
+    """
+    rendered = render_prompt(tokenizer, text, use_chat_template)
+    frame = chat_frame(tokenizer) if use_chat_template else None
+    if frame is not None and not (rendered.startswith(frame[0]) and rendered.endswith(frame[1])):
+        frame = None  # the template rewrites around the content: fall back to the plain rules
+    # a chat template already contains BOS; a plain prompt gets the tokenizer's special tokens
+    want_offsets = protect_from is not None or frame is not None
+    enc = tokenizer(rendered, add_special_tokens=not use_chat_template, return_offsets_mapping=want_offsets)
+    ids = list(enc["input_ids"])
+    offsets = enc["offset_mapping"] if want_offsets else None
+    head, cuttable = 0, len(ids)
+    if frame is not None:
+        start, end = len(frame[0]), len(rendered) - len(frame[1])
+        head = next((k for k, (a, b) in enumerate(offsets) if a >= start and b > a), len(ids))
+        cuttable = next((k for k, (a, b) in enumerate(offsets) if b > end and k >= head), len(ids))
+    if protect_from is not None:
+        start = rendered.rfind(protect_from)
+        if start >= 0:
+            cuttable = min(cuttable, next((k for k, (a, b) in enumerate(offsets) if b > start and b > a), len(ids)))
+    return ids, head, cuttable
+
+
 def truncate_prompt(prompt_ids: list[int], cuttable: int, budget: int, *, protect_tokens: int,
-                    keep_first: bool) -> list[int] | None:
+                    keep_first: bool, keep_head: int = 0) -> list[int] | None:
     """Cut ``prompt_ids`` from the left to at most ``budget`` tokens, or None when it cannot be done.
 
-    ``keep_first`` keeps a leading BOS. Only tokens before index ``cuttable`` and
-    before the last ``protect_tokens`` may go.
+    ``keep_first`` keeps a leading BOS, ``keep_head`` the first N tokens (a chat template's
+    header). Only tokens before index ``cuttable`` and before the last ``protect_tokens`` may go.
     """
     P = len(prompt_ids)
     if P <= budget:
         return list(prompt_ids)
-    head = prompt_ids[:1] if keep_first else []
+    head = prompt_ids[:max(keep_head, 1 if keep_first else 0)]
     body = prompt_ids[len(head):]
     keep = budget - len(head)  # tokens of the body that fit
     n_cut = len(body) - keep
@@ -301,13 +335,13 @@ def prepare_samples(
         seen_ids[row["id"]] = i
         candidates = [row["chosen"]] + ([] if chosen_only else list(row["rejected"]))
         completions = [tokenizer(c, add_special_tokens=False)["input_ids"] + [eos] for c in candidates]
-        prompt_ids, cuttable = tokenize_prompt(tokenizer, row["prompt"], use_chat_template=use_chat_template,
-                                               protect_from=data_cfg.protect_from)
+        prompt_ids, head, cuttable = tokenize_prompt_spans(tokenizer, row["prompt"], use_chat_template=use_chat_template,
+                                                           protect_from=data_cfg.protect_from)
         completion_tokens = sum(len(c) for c in completions)
         budget = data_cfg.max_length - completion_tokens
         keep_first = bos is not None and len(prompt_ids) > 0 and prompt_ids[0] == bos
         kept = truncate_prompt(prompt_ids, cuttable, budget, protect_tokens=data_cfg.protect_prompt_tokens,
-                               keep_first=keep_first)
+                               keep_first=keep_first, keep_head=head)
         if kept is None:
             skipped.add("too_long", f"row {i} (id {row['id']!r}): prompt {len(prompt_ids)} + candidates "
                         f"{completion_tokens} tokens exceed data.max_length="

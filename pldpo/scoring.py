@@ -27,7 +27,7 @@ from __future__ import annotations
 import torch
 
 from pldpo.config import DataConfig
-from pldpo.data import Sample, tokenize_prompt, truncate_prompt
+from pldpo.data import Sample, tokenize_prompt_spans, truncate_prompt
 from pldpo.model import reference_mode
 from pldpo.packing import collate, forward_logps
 
@@ -45,10 +45,11 @@ def tokenize_candidates(tokenizer, prompts, candidates, *, max_length: int, use_
         if not cands:
             raise ValueError(f"prompt {i} has no candidates")
         completions = [tokenizer(c, add_special_tokens=False)["input_ids"] + [eos] for c in cands]
-        ids, cuttable = tokenize_prompt(tokenizer, prompt, use_chat_template=use_chat_template, protect_from=None)
+        ids, head, cuttable = tokenize_prompt_spans(tokenizer, prompt, use_chat_template=use_chat_template,
+                                                    protect_from=None)
         kept = truncate_prompt(ids, cuttable, max_length - sum(len(c) for c in completions),
                                protect_tokens=protect_prompt_tokens,
-                               keep_first=bos is not None and bool(ids) and ids[0] == bos)
+                               keep_first=bos is not None and bool(ids) and ids[0] == bos, keep_head=head)
         if kept is None:
             raise ValueError(f"prompt {i}: prompt + candidates do not fit in max_length={max_length}")
         samples.append(Sample(id=str(i), scene_type="", beta=1.0, prompt_ids=kept, completion_ids=completions,

@@ -219,3 +219,34 @@ def test_trainer_keys_the_cache_on_bf16(tiny_model_dir, pref_dataset, tmp_path, 
     train(cfg_of(tiny_model_dir, pref_dataset, tmp_path / "run", "train.max_steps=1", "train.precompute_ref=true",
                  "train.bf16=false"))
     assert seen and seen[0]["bf16"] is False and seen[0]["dtype"] == "float32"
+
+
+# --------------------------------------------------------------------------------------------- #
+# item 8: truncation under a chat template cuts the user content only
+# --------------------------------------------------------------------------------------------- #
+def test_chat_template_truncation_keeps_header_and_footer(tiny_model_dir, pref_rows):
+    from pldpo.config import PAPER_BETA_BY_SCENE, DataConfig
+    from pldpo.data import chat_frame, prepare_samples
+    from pldpo.model import load_tokenizer
+    from pldpo.scoring import tokenize_candidates
+
+    tok = load_tokenizer(str(tiny_model_dir))
+    tok.chat_template = ("{% for m in messages %}<|system|> drive safely <|user|> {{ m['content'] }} <|end|>"
+                         "{% endfor %}{% if add_generation_prompt %} <|assistant|> {% endif %}")
+    header, footer = chat_frame(tok)
+    head_ids = tok(header, add_special_tokens=False)["input_ids"]
+    foot_ids = tok(footer, add_special_tokens=False)["input_ids"]
+    rows = [dict(r, prompt=" ".join([r["prompt"]] * 6)) for r in pref_rows[:10]]
+    cfg = DataConfig(max_length=330, protect_prompt_tokens=4)
+    samples, skipped = prepare_samples(rows, tok, cfg, PAPER_BETA_BY_SCENE, use_chat_template=True)
+    assert samples and all(s.prompt_tokens_cut > 0 for s in samples), skipped.as_dict()
+    for s in samples:
+        assert s.packed_length <= 330
+        assert s.prompt_ids[:len(head_ids) - 1] == head_ids[:-1]  # the role header survives
+        assert tok.decode(s.prompt_ids).replace(" ", "").endswith(footer.replace(" ", ""))
+        assert "<|user|>" in tok.decode(s.prompt_ids).replace(" ", "")
+    # the evaluation path truncates the same way
+    scored = tokenize_candidates(tok, [r["prompt"] for r in rows[:2]], [[r["chosen"]] for r in rows[:2]],
+                                 max_length=150, use_chat_template=True)
+    assert all("<|user|>" in tok.decode(s.prompt_ids).replace(" ", "") for s in scored)
+    assert foot_ids

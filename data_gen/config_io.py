@@ -24,6 +24,7 @@ the standard library and PyYAML.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
@@ -42,6 +43,7 @@ __all__ = [
     "from_dict",
     "to_dict",
     "apply_overrides",
+    "read_text_file",
     "validate",
     "load_config",
     "save_config",
@@ -183,11 +185,13 @@ def to_dict(obj: Any) -> Any:
 # --------------------------------------------------------------------------- #
 # overrides, validation, files
 # --------------------------------------------------------------------------- #
-def apply_overrides(data: dict, overrides: typing.Iterable[str]) -> dict:
+def apply_overrides(data: dict, overrides: typing.Iterable[str], defaults: dict | None = None) -> dict:
     """Apply ``a.b.c=value`` strings to a nested mapping (returns a new mapping).
 
     Values are parsed as YAML (``1e-5`` -> float, ``false`` -> bool,
-    ``[a,b]`` -> list, ``null`` -> None).
+    ``[a,b]`` -> list, ``null`` -> None). ``defaults`` (the config's default tree) fills a
+    section or table the mapping lacks before one of its keys is set, so
+    ``loss.beta_by_scene.turn=0.40`` changes that key and keeps the rest of the table.
     """
     out = yaml.safe_load(yaml.safe_dump(data)) or {}
     bad = []
@@ -196,21 +200,47 @@ def apply_overrides(data: dict, overrides: typing.Iterable[str]) -> dict:
         if not sep or not key.strip():
             bad.append(f"override {item!r} must look like key.sub=value")
             continue
-        node = out
+        node, default = out, defaults
         parts = key.strip().split(".")
         for part in parts[:-1]:
-            node = node.setdefault(part, {})
+            default = default.get(part) if isinstance(default, dict) else None
+            if part not in node:
+                node[part] = copy.deepcopy(default) if isinstance(default, dict) else {}
+            node = node[part]
             if not isinstance(node, dict):
                 bad.append(f"override {item!r}: {part} is not a section")
                 break
         else:
-            value = yaml.safe_load(raw) if raw.strip() else ""
+            try:
+                value = yaml.safe_load(raw) if raw.strip() else ""
+            except yaml.YAMLError as exc:
+                reason = str(getattr(exc, "problem", None) or exc).splitlines()[0]
+                bad.append(f"override {item!r}: the value is not valid YAML ({reason})")
+                continue
             if isinstance(value, str):
                 value = raw  # keep strings verbatim (e.g. paths with ':')
             node[parts[-1]] = value
     if bad:
         raise ConfigError(bad)
     return out
+
+
+def read_text_file(path: str | os.PathLike, what: str = "file") -> str:
+    """UTF-8 text of ``path``; every failure is a ``ConfigError`` naming the file (and line, when not UTF-8)."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError([f"{what} {path} does not exist"]) from None
+    except IsADirectoryError:
+        raise ConfigError([f"{what} {path} is a directory, not a file"]) from None
+    except OSError as exc:
+        raise ConfigError([f"{what} {path} cannot be read: {exc.strerror or exc}"]) from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ConfigError([f"{what} {path}: line {line} is not valid UTF-8 (byte 0x{raw[exc.start]:02x})"]) from None
 
 
 def _collect(obj: Any, path: str, problems: list[str]) -> None:
@@ -238,20 +268,27 @@ def validate(cfg: Any, *, source: str | None = None) -> Any:
     return cfg
 
 
+def _defaults(cls) -> dict | None:
+    """The default tree of ``cls`` (None when a field has no default)."""
+    try:
+        return to_dict(cls())
+    except TypeError:
+        return None
+
+
 def load_config(cls: type[T], path: str | os.PathLike | None = None, overrides: typing.Iterable[str] = ()) -> T:
     """Load YAML ``path`` (or defaults), apply dotted overrides, convert and validate."""
     data: dict = {}
     source = str(path) if path else None
     if path is not None:
+        text = read_text_file(path, "config file")
         try:
-            data = yaml.safe_load(Path(path).read_text()) or {}
-        except FileNotFoundError:
-            raise ConfigError([f"config file {path} does not exist"]) from None
+            data = yaml.safe_load(text) or {}
         except yaml.YAMLError as exc:
             raise ConfigError([f"config file {path} is not valid YAML: {exc}"]) from None
         if not isinstance(data, dict):
             raise ConfigError([f"config file {path} must hold a mapping at the top level"])
-    data = apply_overrides(data, overrides)
+    data = apply_overrides(data, overrides, defaults=_defaults(cls))
     # Type problems and check() problems are reported together: a field that
     # failed conversion keeps its default, so check() can still run.
     problems: list[str] = []

@@ -218,3 +218,23 @@ def test_generate_workers_die_with_a_killed_parent(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+# --------------------------------------------------------------------------------------------- #
+# item 9: a dotted override sets one key of a table and keeps the rest
+# --------------------------------------------------------------------------------------------- #
+def test_dotted_override_of_a_table_keeps_the_other_keys(tmp_path):
+    from pldpo.config import PAPER_BETA_BY_SCENE, load_train_config
+
+    cfg = load_train_config(None, ["loss.beta_by_scene.turn=0.40"])
+    assert cfg.loss.beta_by_scene == {**PAPER_BETA_BY_SCENE, "turn": 0.40}
+    assert cfg.loss.nll_weight == 0.1  # the rest of the section keeps its defaults too
+    (tmp_path / "c.yaml").write_text("stage: sft\nloss:\n  nll_weight: 0.5\n")
+    cfg = load_train_config(tmp_path / "c.yaml", ["loss.beta_by_scene.junction=0.3"])
+    assert cfg.loss.beta_by_scene == {**PAPER_BETA_BY_SCENE, "junction": 0.3} and cfg.loss.nll_weight == 0.5
+    # a table written out in the file is the file's table: the override changes one key of it
+    (tmp_path / "t.yaml").write_text("loss:\n  beta_by_scene: {turn: 0.3, normal: 0.1}\n")
+    cfg = load_train_config(tmp_path / "t.yaml", ["loss.beta_by_scene.turn=0.4"])
+    assert cfg.loss.beta_by_scene == {"turn": 0.4, "normal": 0.1}
+    gen = load_config(GenerateConfig, None, ["scene_mix.turn=0.5"])
+    assert gen.scene_mix["turn"] == 0.5 and len(gen.scene_mix) == len(GenerateConfig().scene_mix)

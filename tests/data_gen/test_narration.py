@@ -538,6 +538,29 @@ def test_obstacle_in_the_lane_on_a_curve_is_narrated():
     assert "BUT the obstacle ahead at 25 m blocks the path" in csn(right)
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_every_obstacle_in_the_lane_of_a_curve_blocks(seed):
+    """Property: on any curve (radius 25 m to 200 m, either side), a static obstacle or stopped car anywhere in
+    the ego lane (|lat| < 1.5 m, 3 to 45 m along it) inside the perception box blocks the lane-following
+    intent, and no oncoming car that follows the curve in the opposite lane is told as crossing."""
+    rng = random.Random(seed)
+    k = rng.choice((-1, 1)) * rng.uniform(0.005, 0.04)
+    along, lat = rng.uniform(3.0, 45.0), rng.uniform(-1.5, 1.5)
+    x, y, th = _on_curve(k, along, lat)
+    if not (x <= 50.0 and abs(y) <= 15.0):
+        return
+    kind = rng.choice(("static", "vehicle"))
+    s = base("follow", [actor(kind, x, y)], **{"road.curvature": k, "road.junction_ahead_m": None})
+    noun = "obstacle" if kind == "static" else "stopped vehicle"
+    assert f"BUT the {noun} ahead at" in csn(s), csn(s)
+    ox, oy, oth = _on_curve(k, along, 3.5)
+    v = rng.uniform(2.0, 12.0)
+    car = actor("vehicle", ox, oy, -v * math.cos(oth), -v * math.sin(oth))
+    if ox <= 50.0 and abs(oy) <= 15.0:
+        assert "crossing" not in csn(base("follow", [car], **{"road.curvature": k, "road.junction_ahead_m": None}))
+
+
 def test_oncoming_car_on_a_curve_is_not_crossing():
     """k = 0.01: a car in the opposite lane (lat = 3.5 m) at s = 30 m heading 0.3 + pi at 8 m/s has
     (vx, vy) = (-7.64, -2.36) in the ego frame, which a straight frame reads as crossing from the left;

@@ -101,7 +101,8 @@ class LossConfig:
 class DataConfig:
     # preference dataset directory written by `pldpo generate` (datasets.save_to_disk)
     path: str = "runs/demo/data"
-    # share of samples held out for evaluation (split by a seeded hash of the sample id)
+    # share of samples held out for evaluation (split by a hash of the prompt: no seed, the same split for
+    # every stage on this dataset, rows sharing a prompt on one side)
     eval_fraction: float = 0.05
     # length budget in tokens of prompt + all candidates of one sample (packed row)
     max_length: int = 1024

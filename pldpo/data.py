@@ -45,6 +45,7 @@ __all__ = [
     "beta_for_scene",
     "check_row",
     "load_rows",
+    "split_key",
     "split_train_eval",
     "tokenize_prompt",
     "tokenize_prompt_spans",
@@ -167,10 +168,11 @@ def check_row(row: dict, index: int, beta_by_scene: dict[str, float], source: st
                   "unknown_scene_type")
 
 
-def load_rows(path: str | Path, columns: tuple[str, ...] = REQUIRED_COLUMNS, why: str = "") -> list[dict]:
+def load_rows(path: str | Path, columns: tuple[str, ...] = REQUIRED_COLUMNS, why: str = "",
+              optional: tuple[str, ...] = ()) -> list[dict]:
     """Rows of a preference dataset directory (``datasets.save_to_disk``, else ``data.jsonl``).
 
-    Only ``columns`` are read from a saved dataset; one without them is an error naming the
+    Only ``columns`` (and those of ``optional`` it has) are read from a saved dataset; one without them is an error naming the
     columns (plus ``why``, the reason the caller needs them). ``data.jsonl`` rows are returned
     as they are: their fields are checked row by row by the caller (:func:`check_row`).
     """
@@ -186,7 +188,8 @@ def load_rows(path: str | Path, columns: tuple[str, ...] = REQUIRED_COLUMNS, why
         missing = [c for c in columns if c not in ds.column_names]
         if missing:
             raise ValueError(f"dataset {path} has no column(s) {missing} (has {ds.column_names}){why}")
-        return ds.select_columns(list(columns)).to_list()
+        extra = [c for c in optional if c in ds.column_names and c not in columns]
+        return ds.select_columns(list(columns) + extra).to_list()
     jsonl = path / "data.jsonl"
     if jsonl.exists():
         rows = []
@@ -201,11 +204,23 @@ def load_rows(path: str | Path, columns: tuple[str, ...] = REQUIRED_COLUMNS, why
     raise FileNotFoundError(f"{path} holds neither a saved datasets.Dataset nor data.jsonl")
 
 
-def split_train_eval(rows: list[dict], eval_fraction: float, seed: int) -> tuple[list[int], list[int]]:
-    """Indices of train and held-out rows, split by a seeded hash of the sample id (stable under reordering)."""
+def split_key(row: dict) -> str:
+    """What a row is split by: its prompt text (rows sharing a prompt stay on one side), else its id."""
+    prompt = row.get("prompt")
+    return f"prompt:{prompt}" if isinstance(prompt, str) else f"id:{row.get('id')}"
+
+
+def split_train_eval(rows: list[dict], eval_fraction: float) -> tuple[list[int], list[int]]:
+    """Indices of train and held-out rows, split by a hash of :func:`split_key`.
+
+    The key comes from the data only (no seed): every stage trained on the same dataset (SFT,
+    then PL-DPO with another ``train.seed``) and ``pldpo evaluate offline`` hold out the same
+    rows, and rows that share a prompt are never split between train and eval. Stable under
+    reordering.
+    """
     train, held = [], []
     for i, row in enumerate(rows):
-        digest = hashlib.sha256(f"{seed}:{row.get('id')}".encode()).digest()
+        digest = hashlib.sha256(f"pldpo-split:{split_key(row)}".encode()).digest()
         u = int.from_bytes(digest[:8], "big") / 2**64  # uniform in [0, 1)
         (held if u < eval_fraction else train).append(i)
     return train, held

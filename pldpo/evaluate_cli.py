@@ -41,8 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     off.add_argument("--data", required=True, help="preference dataset directory (needs the scene column)")
     off.add_argument("--conditions", default="template,flat,csn", help="comma list of template,flat,csn")
     off.add_argument("--eval-fraction", type=float, default=0.05,
-                     help="the trainer's held-out share (data.eval_fraction); 0 = every row")
-    off.add_argument("--split-seed", type=int, default=0, help="the trainer's split seed (train.seed)")
+                     help="the trainer's held-out share (data.eval_fraction), in [0, 1]; 0 = every row "
+                          "(the split is keyed by the prompt, the same for every training stage)")
     off.add_argument("--max-samples", type=int, default=None, help="evaluate at most this many rows")
     off.add_argument("--max-length", type=int, default=1024, help="token budget of prompt + candidates")
     off.add_argument("--batch-size", type=int, default=8)
@@ -116,15 +116,22 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_offline(args) -> int:
-    from pldpo.offline_eval import OfflineEvalSpec, evaluate_offline, format_offline_markdown, load_eval_rows
+    from pldpo.offline_eval import (
+        OfflineEvalSpec,
+        check_eval_fraction,
+        evaluate_offline,
+        format_offline_markdown,
+        load_eval_rows,
+    )
 
+    check_eval_fraction(args.eval_fraction or None, "--eval-fraction")
     conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
     spec = OfflineEvalSpec(conditions=conditions, max_length=args.max_length, batch_size=args.batch_size,
                            noise_distance_sigma=args.noise_distance or 0.0, noise_speed_pct=args.noise_speed or 0.0,
                            noise_miss_rate=args.noise_miss or 0.0, noise_seed=args.noise_seed)
     spec.noise()  # validate before loading anything
     rows = load_eval_rows(args.data, eval_fraction=args.eval_fraction if args.eval_fraction > 0 else None,
-                          seed=args.split_seed, max_rows=args.max_samples)
+                          max_rows=args.max_samples)
     model, tok = _load(args, need_adapter=False)
     report = evaluate_offline(model, tok, rows, spec, progress=True)
     report["model"], report["adapter"], report["data"] = _base_model(args), args.adapter, str(args.data)

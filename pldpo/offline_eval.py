@@ -26,12 +26,13 @@ are reported with the sign flipped (a positive utility always means "the text he
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from pldpo.config import PAPER_BETA_BY_SCENE
 
-__all__ = ["OfflineEvalSpec", "load_eval_rows", "evaluate_offline", "decompose", "format_offline_markdown"]
+__all__ = ["OfflineEvalSpec", "check_eval_fraction", "load_eval_rows", "evaluate_offline", "decompose", "format_offline_markdown"]
 
 #: Metrics reported per condition and group; the NLL is "lower is better".
 OFFLINE_METRICS = ("top1", "full_order", "kendall_tau", "margin", "expert_nll")
@@ -72,23 +73,32 @@ class OfflineEvalSpec:
         return None if cfg.is_identity else cfg
 
 
-def load_eval_rows(path: str | Path, *, eval_fraction: float | None = None, seed: int = 0,
+def check_eval_fraction(eval_fraction: float | None, name: str = "eval_fraction") -> None:
+    """``eval_fraction`` must be None or in (0, 1]: a share of the rows (1 = all of them)."""
+    if eval_fraction is not None and not (math.isfinite(eval_fraction) and 0.0 < eval_fraction <= 1.0):
+        raise ValueError(f"{name} must be in (0, 1] (the held-out share; 0 / none = every row), got {eval_fraction}")
+
+
+def load_eval_rows(path: str | Path, *, eval_fraction: float | None = None,
                    max_rows: int | None = None) -> list[dict]:
-    """Rows (id, scene, chosen, rejected, scene_type) of a preference dataset directory.
+    """Rows (id, scene, chosen, rejected, scene_type, and prompt when stored) of a preference dataset directory.
 
     ``eval_fraction`` keeps only the trainer's held-out split (``pldpo.data.split_train_eval``
-    with the same fraction and seed); None keeps every row. A dataset without a ``scene``
-    column cannot be re-rendered and is an error naming the column.
+    with the same fraction: keyed by the stored prompt, independent of any seed); None keeps
+    every row. A dataset without a ``scene`` column cannot be re-rendered and is an error
+    naming the column.
     """
     from pldpo.data import load_rows, split_train_eval
 
-    rows = load_rows(path, EVAL_COLUMNS, why="; offline evaluation re-renders prompts from the scene column")
+    check_eval_fraction(eval_fraction)
+    rows = load_rows(path, EVAL_COLUMNS, why="; offline evaluation re-renders prompts from the scene column",
+                     optional=("prompt",))
     for n, row in enumerate(rows):
         missing = [c for c in EVAL_COLUMNS if c not in row]
         if missing:
             raise ValueError(f"{path}: row {n} has no field(s) {missing}")
     if eval_fraction is not None:
-        _, held = split_train_eval(rows, eval_fraction, seed)
+        _, held = split_train_eval(rows, eval_fraction)
         rows = [rows[i] for i in held]
     if max_rows is not None:
         rows = rows[:max_rows]

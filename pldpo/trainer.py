@@ -117,7 +117,7 @@ class Trainer:
                                         trust_remote_code=cfg.model.trust_remote_code)
         self.pad_id = self.tokenizer.pad_token_id
         rows = load_rows(cfg.data.path)
-        train_idx, eval_idx = split_train_eval(rows, cfg.data.eval_fraction, t.seed)
+        train_idx, eval_idx = split_train_eval(rows, cfg.data.eval_fraction)  # data-derived: same for every stage
         if cfg.data.max_samples is not None:
             train_idx = train_idx[: cfg.data.max_samples]
         self.skipped = {"train": SkipCounter(), "eval": SkipCounter()}

@@ -156,12 +156,10 @@ def test_protect_from_marker_keeps_the_instruction(pref_rows, tiny_tokenizer):
     assert tiny_tokenizer.decode(samples[0].prompt_ids).endswith(row["prompt"][row["prompt"].rfind("[SIGNAL]"):])
 
 
-def test_split_is_seeded_disjoint_and_stable(pref_rows):
-    train, held = split_train_eval(pref_rows, 0.25, seed=0)
+def test_split_is_disjoint_and_stable(pref_rows):
+    train, held = split_train_eval(pref_rows, 0.25)
     assert sorted(train + held) == list(range(len(pref_rows))) and 10 < len(held) < 40
     ids = {pref_rows[i]["id"] for i in held}
     rev = pref_rows[::-1]
-    _, held_rev = split_train_eval(rev, 0.25, seed=0)
+    _, held_rev = split_train_eval(rev, 0.25)
     assert {rev[i]["id"] for i in held_rev} == ids
-    _, held_other = split_train_eval(pref_rows, 0.25, seed=1)
-    assert set(held_other) != set(held)

@@ -96,7 +96,7 @@ def test_load_eval_rows_split_and_errors(tmp_path):
     rows = eval_rows(40)
     datasets.Dataset.from_list(rows).save_to_disk(str(tmp_path / "d"))
     assert len(load_eval_rows(tmp_path / "d")) == 40
-    held = load_eval_rows(tmp_path / "d", eval_fraction=0.3, seed=1)
+    held = load_eval_rows(tmp_path / "d", eval_fraction=0.3)
     assert 0 < len(held) < 40 and all("scene" in r for r in held)
     bare = [{k: v for k, v in r.items() if k != "scene"} for r in rows]
     datasets.Dataset.from_list(bare).save_to_disk(str(tmp_path / "bare"))

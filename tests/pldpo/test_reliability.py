@@ -250,3 +250,40 @@ def test_chat_template_truncation_keeps_header_and_footer(tiny_model_dir, pref_r
                                  max_length=150, use_chat_template=True)
     assert all("<|user|>" in tok.decode(s.prompt_ids).replace(" ", "") for s in scored)
     assert foot_ids
+
+
+# --------------------------------------------------------------------------------------------- #
+# items 10 and 11: one data-derived split for every stage; the eval fraction is checked
+# --------------------------------------------------------------------------------------------- #
+def test_split_is_data_derived_and_keeps_prompt_groups(tiny_model_dir, pref_rows, tmp_path):
+    import datasets
+
+    from pldpo.data import split_train_eval
+    from pldpo.offline_eval import load_eval_rows
+
+    rows = [dict(r, prompt=f"prompt {i % 30}", scene="{}") for i, r in enumerate(pref_rows)]  # ~3 rows per prompt
+    train_idx, held_idx = split_train_eval(rows, 0.3)
+    assert held_idx and not {rows[i]["prompt"] for i in train_idx} & {rows[i]["prompt"] for i in held_idx}
+    data = tmp_path / "data"
+    datasets.Dataset.from_list(rows).save_to_disk(str(data))
+    assert [r["id"] for r in load_eval_rows(data, eval_fraction=0.3)] == [rows[i]["id"] for i in held_idx]
+    # two stages with different train.seed hold out the same rows
+    held = []
+    for seed in (0, 7):
+        trainer = Trainer(cfg_of(tiny_model_dir, data, tmp_path / f"s{seed}", f"train.seed={seed}",
+                                 "data.eval_fraction=0.3"))
+        try:
+            held.append(sorted(s.id for s in trainer.eval_samples))
+        finally:
+            trainer.close()
+    assert held[0] == held[1] == sorted(rows[i]["id"] for i in held_idx)
+
+
+def test_evaluate_offline_refuses_an_eval_fraction_outside_0_1(tmp_path, capsys, pref_dataset):
+    for bad in ("1.5", "-0.1", "nan"):
+        code = main(["evaluate", "offline", "--data", str(pref_dataset), "--model", str(tmp_path),
+                     "--eval-fraction", bad, "--out", str(tmp_path / "o")])
+        assert code == 2
+        err = capsys.readouterr().err
+        assert "--eval-fraction must be in (0, 1]" in err and err.count("\n") == 1, err
+    assert not (tmp_path / "o").exists()

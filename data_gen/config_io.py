@@ -57,7 +57,10 @@ class ConfigError(ValueError):
     def __init__(self, problems: list[str], source: str | None = None):
         self.problems = list(problems)
         head = f"invalid configuration{f' ({source})' if source else ''}:"
-        super().__init__("\n  ".join([head, *self.problems]))
+        if len(self.problems) == 1:  # one problem, one line
+            super().__init__(f"{head} {self.problems[0]}")
+        else:
+            super().__init__("\n  ".join([head, *self.problems]))
 
 
 # --------------------------------------------------------------------------- #

@@ -17,9 +17,10 @@ import argparse
 import json
 from pathlib import Path
 
+from data_gen.config_io import read_text_file
 from data_gen.narration import CONDITIONS, NoiseConfig, render, rerender_dataset, save_dataset_atomic
 from data_gen.output_dir import MARKER, check_removable, overlapping_input
-from data_gen.scene import load_scene
+from data_gen.scene import Scene
 
 __all__ = ["add_arguments", "run"]
 
@@ -46,10 +47,22 @@ def run(args: argparse.Namespace) -> int:
     if args.scene is not None:
         if args.out:
             raise ValueError("--out is only used with --data")
-        scene = load_scene(Path(args.scene))
+        scene = _read_scene(args.scene)
         print(render(scene, args.condition, noise=None if noise.is_identity else noise, seed=args.seed).text)
         return 0
     return _rerender(args, noise)
+
+
+def _read_scene(path: str):
+    """The scene of a JSON file; a missing, non-UTF-8 or malformed file is one error naming it (and the line)."""
+    text = read_text_file(path, "scene file")
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"scene file {path}: line {exc.lineno} is not valid JSON ({exc.msg})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"scene file {path} must hold a JSON object, got {type(data).__name__}")
+    return Scene(data, str(path))
 
 
 def _rerender(args: argparse.Namespace, noise: NoiseConfig) -> int:

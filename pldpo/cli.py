@@ -67,10 +67,20 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # user-facing errors print one clear line, not a traceback
         from data_gen.config_io import ConfigError
 
-        if isinstance(exc, (ConfigError, FileNotFoundError, ValueError)) and not _debug():
-            print(f"pldpo {name}: error: {exc}", file=sys.stderr)
+        if isinstance(exc, (ConfigError, OSError, ValueError)) and not _debug():
+            print(f"pldpo {name}: error: {error_line(exc)}", file=sys.stderr)
             return 2
         raise
+
+
+def error_line(exc: BaseException) -> str:
+    """The user-facing text of an error: an operating-system error as ``path: reason`` (a file
+    where a folder was expected, a read-only folder, a full disk), anything else as its message."""
+    if isinstance(exc, OSError) and exc.strerror and exc.errno is not None:
+        where = exc.filename if exc.filename is not None else "writing output"
+        also = f" -> {exc.filename2}" if getattr(exc, "filename2", None) else ""
+        return f"{where}{also}: {exc.strerror}"
+    return str(exc)
 
 
 def _debug() -> bool:

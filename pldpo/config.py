@@ -183,6 +183,8 @@ class TrainConfig:
         problems += _positive("log_every", self.log_every) + _positive("save_total_limit", self.save_total_limit)
         if not 0.0 <= self.warmup_ratio < 1.0:
             problems.append(f"warmup_ratio must be in [0, 1), got {self.warmup_ratio}")
+        if self.weight_decay < 0:
+            problems.append(f"weight_decay must be >= 0, got {self.weight_decay}")
         if self.max_steps is not None and self.max_steps <= 0:
             problems.append(f"max_steps must be > 0 or null, got {self.max_steps}")
         if self.cpu_threads is not None and self.cpu_threads <= 0:

@@ -131,6 +131,11 @@ def _nonempty_str(value: Any) -> bool:
     return isinstance(value, str) and value.strip() != ""
 
 
+def _not_text(value: Any) -> str | None:
+    """How a value that should be text is not (``"a float (nan)"``), or None when it is a string."""
+    return None if isinstance(value, str) else f"must be text, got {type(value).__name__} {value!r}"
+
+
 def check_row(row: dict, index: int, beta_by_scene: dict[str, float], source: str = "") -> None:
     """Raise :class:`BadRowError` when ``row`` cannot be a training sample (see module docstring)."""
     row_id = row.get("id")
@@ -143,6 +148,9 @@ def check_row(row: dict, index: int, beta_by_scene: dict[str, float], source: st
             raise bad(name, "is missing", "missing_field")
     if not _nonempty_str(row["id"]):
         raise bad("id", "must be a non-empty string", "missing_field")
+    for name in ("prompt", "chosen", "scene_type"):  # e.g. a NaN from a spreadsheet, or a list
+        if _not_text(row[name]):
+            raise bad(name, _not_text(row[name]), "bad_type")
     if not _nonempty_str(row["prompt"]):
         raise bad("prompt", "is empty", "empty_prompt")
     if not _nonempty_str(row["chosen"]):
@@ -154,6 +162,8 @@ def check_row(row: dict, index: int, beta_by_scene: dict[str, float], source: st
         raise bad("rejected", "is empty: a sample needs at least 2 candidates (chosen + 1 rejected)",
                   "too_few_candidates")
     for k, text in enumerate(rejected):
+        if _not_text(text):
+            raise bad(f"rejected[{k}]", _not_text(text), "bad_type")
         if not _nonempty_str(text):
             raise bad(f"rejected[{k}]", "is empty", "empty_candidate")
     seen: dict[str, str] = {}
@@ -193,13 +203,21 @@ def load_rows(path: str | Path, columns: tuple[str, ...] = REQUIRED_COLUMNS, why
     jsonl = path / "data.jsonl"
     if jsonl.exists():
         rows = []
-        with jsonl.open() as fh:
-            for n, line in enumerate(fh):
+        with jsonl.open("rb") as fh:
+            for n, raw in enumerate(fh):
+                try:
+                    line = raw.decode("utf-8")
+                except UnicodeDecodeError as exc:
+                    raise ValueError(f"{jsonl}: line {n + 1} is not valid UTF-8 (byte 0x{raw[exc.start]:02x} "
+                                     f"at column {exc.start + 1})") from None
                 if line.strip():
                     try:
                         rows.append(json.loads(line))
                     except json.JSONDecodeError as exc:
                         raise ValueError(f"{jsonl}: line {n + 1} is not valid JSON: {exc}") from None
+                    if not isinstance(rows[-1], dict):
+                        raise ValueError(f"{jsonl}: line {n + 1} must be a JSON object (one row), "
+                                         f"got {type(rows[-1]).__name__}")
         return rows
     raise FileNotFoundError(f"{path} holds neither a saved datasets.Dataset nor data.jsonl")
 

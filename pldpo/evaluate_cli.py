@@ -89,15 +89,16 @@ def _noise_args(p: argparse.ArgumentParser) -> None:
 
 
 def _base_model(args) -> str:
+    """--model, else the adapter's base model; each checked to be loadable from here (pldpo.inputs)."""
+    from pldpo.inputs import adapter_base_model, check_model_dir
+
+    base = adapter_base_model(args.adapter) if args.adapter else None
     if args.model:
+        check_model_dir(args.model, "--model", need_tokenizer=True)
         return args.model
-    if args.adapter:
-        cfg = Path(args.adapter) / "adapter_config.json"
-        if not cfg.exists():
-            raise FileNotFoundError(f"{cfg} not found: is --adapter a PEFT adapter directory?")
-        base = json.loads(cfg.read_text()).get("base_model_name_or_path")
-        if base:
-            return base
+    if base:
+        check_model_dir(base, f"the base model of --adapter {args.adapter}", need_tokenizer=True)
+        return base
     raise ValueError("give --model (the base model directory) or an --adapter that names its base model")
 
 
@@ -125,6 +126,7 @@ def _run_offline(args) -> int:
     )
 
     check_eval_fraction(args.eval_fraction or None, "--eval-fraction")
+    _base_model(args)  # model and adapter paths are checked before the data is read
     conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
     spec = OfflineEvalSpec(conditions=conditions, max_length=args.max_length, batch_size=args.batch_size,
                            noise_distance_sigma=args.noise_distance or 0.0, noise_speed_pct=args.noise_speed or 0.0,

@@ -37,6 +37,14 @@ def run(args: argparse.Namespace) -> int:
     from pldpo.config import load_train_config
 
     cfg = load_train_config(args.config, args.overrides)
+    from pldpo.inputs import check_model_dir
+
+    # one line naming the field for a missing model or tokenizer, before accelerate and the data load
+    if cfg.model.tokenizer:
+        check_model_dir(cfg.model.name_or_path, "model.name_or_path")
+        check_model_dir(cfg.model.tokenizer, "model.tokenizer", need_tokenizer=True)
+    else:
+        check_model_dir(cfg.model.name_or_path, "model.name_or_path", need_tokenizer=True)
     from pldpo.trainer import NonFiniteLossError, train
 
     try:

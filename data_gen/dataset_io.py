@@ -159,7 +159,14 @@ def export(ds, out: Path, formats: list[str]) -> list[Path]:
             tmp = out / ".pairwise.tmp"
             shutil.rmtree(tmp, ignore_errors=True)
             to_pairwise(ds).save_to_disk(str(tmp))
-            shutil.rmtree(target, ignore_errors=True)
+            old = out / ".pairwise.old"  # the previous export stays whole until the new one is in place
+            shutil.rmtree(old, ignore_errors=True)
+            if target.exists():
+                os.replace(target, old)
+            os.replace(tmp, target)
+            shutil.rmtree(old, ignore_errors=True)
+            written.append(target)
+            continue
         else:
             raise ValueError(f"unknown export format {fmt!r} (known: parquet, jsonl, pairwise)")
         os.replace(tmp, target)

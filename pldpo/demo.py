@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -130,9 +129,13 @@ class Stage:
         return json.loads(self.stamp.read_text()).get("key") == self.key
 
     def start(self) -> None:
-        if self.dir.exists():
-            shutil.rmtree(self.dir)  # stale output of another config: never mixed with the new one
-        self.dir.mkdir(parents=True)
+        from data_gen.output_dir import is_marked, mark_output_dir, remove_output_dir
+
+        if self.dir.exists() and self.stamp.exists() and not is_marked(self.dir):
+            mark_output_dir(self.dir, "demo-stage")  # a stage folder of an earlier demo version
+        if self.dir.exists():  # stale output of another config: never mixed with the new one
+            remove_output_dir(self.dir, flag="pldpo demo")  # only a folder pldpo made (data_gen.output_dir)
+        mark_output_dir(self.dir, "demo-stage")
         self.t0 = time.perf_counter()
 
     def finish(self, **info) -> None:

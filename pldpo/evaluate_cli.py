@@ -29,6 +29,8 @@ import argparse
 import json
 from pathlib import Path
 
+from data_gen.config_io import atomic_write_text
+
 __all__ = ["add_arguments", "run"]
 
 
@@ -139,9 +141,9 @@ def _run_offline(args) -> int:
     report["model"], report["adapter"], report["data"] = _base_model(args), args.adapter, str(args.data)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "offline.json").write_text(json.dumps(report, indent=2) + "\n")
+    atomic_write_text(out / "offline.json", json.dumps(report, indent=2) + "\n")
     md = format_offline_markdown(report)
-    (out / "offline.md").write_text(md)
+    atomic_write_text(out / "offline.md", md)
     print(md)
     print(f"wrote {out / 'offline.json'} and {out / 'offline.md'}")
     return 0
@@ -213,7 +215,7 @@ def _run_closed_loop(args) -> int:
         rows = [result_row(name, results, suite, label=args.agent)]
         title = f"Closed-loop evaluation: {suite.name}, agent {name}"
     paths = write_experiment_outputs(rows, out, title=title, plots=not args.no_plots)
-    (out / "interventions.json").write_text(json.dumps(log, indent=1) + "\n")
+    atomic_write_text(out / "interventions.json", json.dumps(log, indent=1) + "\n")
     print(paths["markdown"].read_text())
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0

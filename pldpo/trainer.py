@@ -549,7 +549,7 @@ class _MetricsLogger:
         if resume_step is not None and self.path.exists():  # drop rows the resumed run will write again
             kept = [line for line in self.path.read_text().splitlines()
                     if line.strip() and json.loads(line).get("step", 0) <= resume_step]
-            self.path.write_text("".join(line + "\n" for line in kept))
+            atomic_write_text(self.path, "".join(line + "\n" for line in kept))
         elif resume_step is None and self.path.exists():
             self.path.unlink()
         try:

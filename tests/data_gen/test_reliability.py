@@ -238,3 +238,18 @@ def test_dotted_override_of_a_table_keeps_the_other_keys(tmp_path):
     assert cfg.loss.beta_by_scene == {"turn": 0.4, "normal": 0.1}
     gen = load_config(GenerateConfig, None, ["scene_mix.turn=0.5"])
     assert gen.scene_mix["turn"] == 0.5 and len(gen.scene_mix) == len(GenerateConfig().scene_mix)
+
+
+def test_demo_stage_never_deletes_a_folder_it_did_not_make(tmp_path):
+    from pldpo.demo import Stage
+
+    user = _user_folder(tmp_path / "data")  # `pldpo demo --out .` next to someone's data/ folder
+    with pytest.raises(OutputDirError, match="refusing to delete"):
+        Stage(tmp_path, "data", "k1").start()
+    assert (user / "notes.txt").exists()
+    stage = Stage(tmp_path, "fresh", "k1")
+    stage.start()
+    stage.finish()
+    (stage.dir / "old-output.txt").write_text("x")
+    Stage(tmp_path, "fresh", "k2").start()  # its own stale output is replaced
+    assert not (stage.dir / "old-output.txt").exists() and (stage.dir / MARKER).exists()

@@ -165,7 +165,8 @@ def check_checkpoint_files(ckpt: str | os.PathLike) -> None:
     pickled = sorted(p.name for p in ckpt.glob("custom_checkpoint_*.pkl"))
     if pickled:
         raise RunDirError(f"checkpoint {ckpt} holds pickled objects ({', '.join(pickled)}); pldpo never unpickles "
-                          "them. Start over with --overwrite (this checkpoint predates the JSON scheduler state)")
+                          "them. Start over in another train.output_dir (a checkpoint of an earlier version that "
+                          "pickled its scheduler cannot be resumed)")
     if not (ckpt / SCHEDULER_FILE).exists():
         raise RunDirError(f"checkpoint {ckpt} has no {SCHEDULER_FILE}; it cannot be resumed exactly")
     for rng in sorted(ckpt.glob("random_states_*.pkl")):

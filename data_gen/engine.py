@@ -7,10 +7,15 @@ process, shard or run makes it.
 1. Scene types follow the requested mix by global sample index: sample i gets the type whose
    cumulative-share interval holds frac(i·φ) (φ = golden ratio conjugate, a low-discrepancy
    sequence), so shares are exact to O(log N / N) for any N, shard or prefix.
-2. Scenes are drawn for their type (``scenario.sample_scenes``) and classified
-   (``scenario.classify``); a scene whose label differs is redrawn.
-3. The expert plan and D perturbations per scene are rolled out side by side
-   (``rollout``), scored (``risk``); in draw order, a perturbation is accepted when its
+2. Drives are started for their type (``scenario.sample_scenes``: a leg of the sample's
+   route, an ego start about W s before the branch point, the key actor and background
+   traffic), the expert drives them W s (W drawn per batch, WARMUP_S) in the one world
+   (``world.World``), and the state there, the *branch point*, is classified
+   (``scenario.classify`` of ``scenario.snapshot``); a drive whose label differs is redrawn.
+   Branch points lie anywhere along a route: on straight and curved roads, following a
+   leader, approaching, inside and leaving a junction, standing at a light.
+3. The expert plan and D perturbations per scene are rolled out side by side from the
+   branch state (``rollout``, neighbours reacting), scored (``risk``); in draw order, a perturbation is accepted when its
    severity exceeds the expert's by more than ``min_risk_margin`` (and its action text is new),
    otherwise discarded, until K are accepted; scenes still short draw another round.
    A scene without any accepted candidate after every round is replaced by a fresh scene.
@@ -35,14 +40,16 @@ from data_gen.generation_config import GenerateConfig
 from data_gen.narration import CONDITIONS, render
 from data_gen.perturbations import FAMILIES, draw_families, draw_modifiers
 from data_gen.rollout import rollout
-from data_gen.scenario import classify, sample_scenes
-from data_gen.scene_batch import SCENE_TYPES, SceneBatch
-from data_gen.simulator import initial_state
+from data_gen.scenario import classify, sample_scenes, snapshot
+from data_gen.scene_batch import PHASES, SCENE_TYPES, SceneBatch
+from data_gen.simulator import WorldState, initial_state
 from data_gen.towns import Route, build_route, get_town
+from data_gen.world import ExpertDriver, World
 
 GOLDEN = 0.6180339887498949  # frac(φ), φ = (1 + √5) / 2
 MAX_REPLACEMENTS = 5  # fresh scenes tried for a slot whose scene yields no riskier candidate
 DATASET_SCHEMA_VERSION = 1
+WARMUP_S = (1.0, 3.0)  # [s] range of the expert drive before the branch point (one draw per batch)
 
 
 def scene_types_for(indices: np.ndarray, shares: list[float]) -> np.ndarray:
@@ -69,30 +76,66 @@ def prompt_condition_of(sample_id: str, prompt_condition: str) -> str:
     return CONDITIONS[zlib.crc32(sample_id.encode()) % len(CONDITIONS)]
 
 
-def draw_matching_scenes(rng, types: np.ndarray, cfg: GenerateConfig, route_ids: np.ndarray):
-    """Scenes whose classified type equals the requested one (redrawn up to max_scene_redraws)."""
+class Branches(NamedTuple):
+    """Branch points: the drives' scenes (world frame), their state there, and the scene as it stands."""
+
+    scenes: SceneBatch  # what the world is made of (road window, lights, actors' parameters)
+    state: WorldState  # (S, 1) the expert's drive at the branch time
+    snap: SceneBatch  # the scene at the branch time (``scenario.snapshot``): JSON, classification
+
+
+def warmup_modifiers(scenes: SceneBatch, types: np.ndarray):
+    """(S, 1) plan modifiers of the drive before the branch point: the expert, except that a
+    speed_adjust drive is driven at its (over) speed, as a car that enters a lower speed zone
+    or a curve too fast."""
+    mods = expert_modifiers((len(scenes), 1))
+    fast = (np.asarray(types) == SCENE_TYPES.index("speed_adjust"))[:, None]
+    mods.speed_scale = np.where(fast, np.maximum(scenes.ego_v / scenes.speed_limit, 1.0)[:, None], 1.0)
+    mods.ignore_turn_speed = fast
+    return mods
+
+
+def _drive_to_branch(rng, types, cfg: GenerateConfig, route_ids, warmup: float) -> Branches:
     town = get_town(cfg.town)
     routes = list(routes_of(cfg.town, cfg.num_routes))
-    scenes = sample_scenes(rng, types, town, routes, route_ids)
-    label = classify(scenes)
+    scenes = sample_scenes(rng, types, town, routes, route_ids, warmup_s=warmup)
+    world = World(scenes, initial_state(scenes, 1))
+    world.drive(ExpertDriver(warmup_modifiers(scenes, types)), warmup)
+    return Branches(scenes, world.state, snapshot(scenes, world.state))
+
+
+def draw_matching_scenes(rng, types: np.ndarray, cfg: GenerateConfig, route_ids: np.ndarray,
+                         warmup: float | None = None):
+    """Branch points whose classified type equals the requested one (redrawn up to max_scene_redraws).
+
+    Returns (Branches, label, redraws); ``warmup`` [s] (default: drawn from WARMUP_S).
+    """
+    warmup = float(rng.uniform(*WARMUP_S)) if warmup is None else warmup
+    warmup = round(warmup / 0.05) * 0.05
+    br = _drive_to_branch(rng, types, cfg, route_ids, warmup)
+    label = classify(br.snap)
     redraws = 0
     for _ in range(cfg.max_scene_redraws):
         bad = np.flatnonzero(label != types)
         if len(bad) == 0:
             break
         redraws += len(bad)
-        fresh = sample_scenes(rng, types[bad], town, routes, route_ids[bad])
-        scenes.put(bad, fresh)
-        label[bad] = classify(fresh)
-    return scenes, label, redraws
+        fresh = _drive_to_branch(rng, types[bad], cfg, route_ids[bad], warmup)
+        br.scenes.put(bad, fresh.scenes)
+        br.snap.put(bad, fresh.snap)
+        for name in WorldState.__dataclass_fields__:
+            if name not in ("t", "n"):
+                getattr(br.state, name)[bad] = getattr(fresh.state, name)
+        label[bad] = classify(fresh.snap)
+    return br, label, redraws
 
 
-def _scored(scenes: SceneBatch, actions: np.ndarray, cfg: GenerateConfig, expert_progress: np.ndarray | None):
-    """Roll ``actions`` (S, C, 11) out and score them; ``expert_progress`` (S, 1) is the progress
-    reference (None: column 0 is the expert).  Returns the actions in the configured format,
-    components, severity, level and the progress of each candidate."""
+def _scored(br: Branches, actions: np.ndarray, cfg: GenerateConfig, expert_progress: np.ndarray | None):
+    """Roll ``actions`` (S, C, 11) out from the branch state and score them; ``expert_progress``
+    (S, 1) is the progress reference (None: column 0 is the expert).  Returns the actions in the
+    configured format, components, severity, level and the progress of each candidate."""
     actions = round_action(actions, "waypoints")
-    measures = rollout(scenes, actions, cfg.sim.horizon_s)
+    measures = rollout(br.scenes, actions, cfg.sim.horizon_s, start=br.state.repeat(actions.shape[1]))
     reference = measures.progress[:, :1] if expert_progress is None else expert_progress
     comp = risk.components(measures, reference, cfg.risk.comfort_accel)
     if cfg.action_format == "controls":
@@ -100,12 +143,16 @@ def _scored(scenes: SceneBatch, actions: np.ndarray, cfg: GenerateConfig, expert
     return actions, comp, risk.severity(comp, cfg.risk), risk.level(comp), measures.progress
 
 
-def _perturbed(rng, scenes: SceneBatch, cfg: GenerateConfig, round_index: int):
+def _perturbed(rng, br: Branches, cfg: GenerateConfig, round_index: int):
     """(S, D) family indices and (S, D, 11) actions of one round of perturbation draws."""
     d = cfg.candidates.draws_per_round
-    families = draw_families(rng, len(scenes), d, start=round_index * d)
-    mods = draw_modifiers(rng, scenes, families)
-    return families, plan(scenes, initial_state(scenes, d), mods)
+    families = draw_families(rng, len(br.scenes), d, start=round_index * d)
+    mods = draw_modifiers(rng, br.snap, families)
+    return families, plan(br.scenes, br.state.repeat(d), mods)
+
+
+def _take(br: Branches, idx) -> Branches:
+    return Branches(br.scenes.take(idx), br.state.take(idx), br.snap.take(idx))
 
 
 class Accepted(NamedTuple):
@@ -160,15 +207,16 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
     for _ in range(MAX_REPLACEMENTS + 1):
         if len(pending) == 0:
             break
-        scenes, label, redraws = draw_matching_scenes(rng, types[pending], cfg, route_ids[pending])
+        br, label, redraws = draw_matching_scenes(rng, types[pending], cfg, route_ids[pending])
+        scenes = br.snap
         stats["scene_redraws"] += redraws
         stats["type_mismatch_kept"] += int(np.sum(label != types[pending]))
         need = k_of[label]
         accepted = [[] for _ in range(len(pending))]
         # round 0 rolls the expert out beside the first draws; later rounds reuse its scores
-        families, perturbed = _perturbed(rng, scenes, cfg, 0)
-        expert = plan(scenes, initial_state(scenes, 1), expert_modifiers((len(scenes), 1)))
-        actions, comp, sev, lev, progress = _scored(scenes, np.concatenate([expert, perturbed], axis=1), cfg, None)
+        families, perturbed = _perturbed(rng, br, cfg, 0)
+        expert = plan(br.scenes, br.state, expert_modifiers((len(scenes), 1)))
+        actions, comp, sev, lev, progress = _scored(br, np.concatenate([expert, perturbed], axis=1), cfg, None)
         chosen = [(actions[i, 0], {c: float(v[i, 0]) for c, v in comp.items()}, float(sev[i, 0]))
                   for i in range(len(scenes))]
         seen = [{tuple(actions[i, 0])} for i in range(len(scenes))]
@@ -179,7 +227,7 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
             if r > 0:
                 if len(todo) == 0:
                     break
-                sub = scenes.take(todo)
+                sub = _take(br, todo)
                 families, perturbed = _perturbed(rng, sub, cfg, r)
                 rest = _scored(sub, perturbed, cfg, expert_progress[todo])[:4]
             stats["discarded_candidates"] += accept_riskier(
@@ -187,6 +235,8 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
                 cfg.candidates.min_risk_margin)
             todo = np.array([i for i in todo if len(accepted[i]) < need[i]], dtype=int)
         dicts = scenes.to_dicts()
+        s_ego = scenes.ego_s
+        phase = scenes.phase_at(s_ego)
         still = []
         for i, slot in enumerate(pending):
             if not accepted[i]:
@@ -194,7 +244,10 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
                 stats["replaced_scenes"] += 1
                 continue
             done[int(slot)] = {"scene": dicts[i], "type": int(label[i]), "need": int(need[i]), "route": int(route_ids[slot]),
-                               "chosen": chosen[i], "rejected": sorted(accepted[i], key=lambda a: a[:3])}
+                               "chosen": chosen[i], "rejected": sorted(accepted[i], key=lambda a: a[:3]),
+                               "branch_time_s": round(float(br.state.t), 2),
+                               "route_s": round(float(scenes.route_s[i] + s_ego[i]), 1),
+                               "phase": PHASES[int(phase[i])]}
         pending = np.array(still, dtype=int)
     stats["dropped_samples"] += len(pending)
     return _rows(cfg, start, batch_seed, done, stats), dict(stats)
@@ -209,6 +262,8 @@ def _rows(cfg: GenerateConfig, start: int, batch_seed: int, done: dict, stats: C
         chosen_action, chosen_comp, chosen_sev = d["chosen"]
         rej = d["rejected"]
         stats[f"type:{scene_type}"] += 1
+        stats[f"phase:{d['phase']}"] += 1
+        stats["in_junction"] += bool(d["scene"]["road"]["in_junction"])
         stats[f"k:{len(rej)}"] += 1
         stats["short_of_k"] += len(rej) < d["need"]
         stats["chosen_risk_sum"] += chosen_sev
@@ -224,6 +279,9 @@ def _rows(cfg: GenerateConfig, start: int, batch_seed: int, done: dict, stats: C
             "schema_version": DATASET_SCHEMA_VERSION,
             "town": cfg.town,
             "route": d["route"],
+            "route_s": d["route_s"],
+            "branch_time_s": d["branch_time_s"],
+            "phase": d["phase"],
             "seed": batch_seed,
             "scene_type": scene_type,
             "beta": float(cfg.beta_by_scene[scene_type]),

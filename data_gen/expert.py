@@ -15,8 +15,9 @@ curve speed sqrt(a_lat/|κ|) on curves.  Hazards, all projected on the route pat
 * leaders: vehicles, cyclists and obstacles in the ego lane moving along it (speed v_j);
 * crossers: anything moving across the lane (pedestrians, cyclists, cross traffic) that will
   be inside the ego's swept corridor within YIELD_HORIZON s: a standing leader at its
-  crossing point until it has left the corridor;
-* the stop line of a red light, or of a yellow one that can still be stopped for at B;
+  crossing point until it has left the corridor (cross traffic its own light will hold is not);
+* the stop line of a red light, or of a yellow one that can still be stopped for at B, and of
+  a stop sign until the ego has stood at it;
 * turning left: the junction entry, while oncoming traffic reaches the junction within
   ONCOMING_GAP s (and until it has passed).
 
@@ -36,9 +37,20 @@ import numpy as np
 
 from data_gen import road
 from data_gen.actions import NUM_WAYPOINTS, WAYPOINT_DT
-from data_gen.scenario import A_LAT_COMFORT, curve_speed, light_at
-from data_gen.scene_batch import EGO_LENGTH, EGO_WIDTH, NONE, PEDESTRIAN, RED, YELLOW, SceneBatch
-from data_gen.simulator import DT, EGO_MAX_ACCEL, EGO_MAX_BRAKE, WorldState
+from data_gen.lights import light_at
+from data_gen.scenario import A_LAT_COMFORT, curve_speed
+from data_gen.scene_batch import (
+    EGO_LENGTH,
+    EGO_WIDTH,
+    GREEN,
+    LIGHT_CROSS,
+    NONE,
+    PEDESTRIAN,
+    RED,
+    YELLOW,
+    SceneBatch,
+)
+from data_gen.simulator import DT, EGO_MAX_ACCEL, EGO_MAX_BRAKE, IDM_COMFORT_BRAKE, WorldState
 
 PLAN_ACCEL = 1.5  # [m/s^2] A
 PLAN_BRAKE = 2.5  # [m/s^2] B, comfortable deceleration
@@ -69,9 +81,11 @@ class PlanModifiers:
     lateral_offset: np.ndarray  # [m] left +, reached at the last waypoint, growing as (t / 2.5 s)^1.5
     stop_decel: np.ndarray  # [m/s^2] > 0: brake to a standstill at this rate whatever the scene
     turn: np.ndarray  # road.STRAIGHT / LEFT / RIGHT to take at the junction, −1 = the command's
+    ignore_lights: np.ndarray | None = None  # bool: plan as if no light or stop sign existed (None: False)
 
     def take(self, idx) -> PlanModifiers:
-        return PlanModifiers(*(getattr(self, f.name)[idx] for f in fields(self)))
+        return PlanModifiers(*(None if getattr(self, f.name) is None else getattr(self, f.name)[idx]
+                               for f in fields(self)))
 
 
 def expert_modifiers(shape) -> PlanModifiers:
@@ -80,9 +94,9 @@ def expert_modifiers(shape) -> PlanModifiers:
 
 
 def candidate_paths(scenes: SceneBatch, mods: PlanModifiers) -> road.Path:
-    """(S, C) route path of each candidate (the command's, or the modifier's turn)."""
+    """(S, C) route path of each candidate (the route's, or the modifier's turn)."""
     turn = np.where(mods.turn >= 0, mods.turn, scenes.turn[:, None])
-    return road.junction_path(scenes.k_a[:, None], scenes.l_a[:, None], turn)
+    return scenes.path_of(turn)
 
 
 def _hazards(scenes: SceneBatch, st: WorldState, path: road.Path, s_ego):
@@ -107,20 +121,27 @@ def _hazards(scenes: SceneBatch, st: WorldState, path: road.Path, s_ego):
                      np.where(inside, np.where(np.abs(v_lat) > 0.05, (h - np.abs(lat)) / np.maximum(np.abs(v_lat), 1e-6),
                                                np.inf), -1.0))
     standing_ped = ahead & (kind == PEDESTRIAN) & inside
-    crosser = (ahead & (across | standing_ped) & (t_in < YIELD_HORIZON) & (t_out > 0.0)) | standing_ped
+    # cross traffic that its own red (or stoppable yellow) light will stop is not a crosser
+    t_now = scenes.t0[:, None, None] + st.t
+    cross_light = light_at(scenes.light[:, None, None], scenes.light_elapsed[:, None, None], t_now, cross=True)
+    line_gap = ((scenes.aline_x[:, None, :] - st.ax) * np.cos(st.ayaw)
+                + (scenes.aline_y[:, None, :] - st.ay) * np.sin(st.ayaw))
+    held = (scenes.obeys_light & (scenes.alight == LIGHT_CROSS))[:, None, :] & (cross_light != GREEN) & (
+        line_gap > st.av ** 2 / (2.0 * IDM_COMFORT_BRAKE))
+    crosser = ((ahead & (across | standing_ped) & (t_in < YIELD_HORIZON) & (t_out > 0.0)) & ~held) | standing_ped
     # left turn: yield at the junction entry to oncoming traffic that reaches the junction soon
     l_a = path.l_a[..., None]
     heading_rel = st.ayaw - st.eyaw[..., None]
     oncoming = ((kind == 0) | (kind == 2)) & (np.cos(heading_rel) < -0.7) & (st.av > 0.5)
-    to_box = (st.ax - (l_a + road.JUNCTION_BOX)) / np.maximum(st.av, 0.1)
-    yield_to = (oncoming & (path.k_b[..., None] > 1e-6) & (s_ego[..., None] < l_a) & (st.ax > l_a - 2.0)
+    to_box = (s_j - (l_a + road.JUNCTION_BOX)) / np.maximum(st.av, 0.1)
+    yield_to = (oncoming & (path.k_b[..., None] > 1e-6) & (s_ego[..., None] < l_a) & (s_j > l_a - 2.0)
                 & (to_box < ONCOMING_GAP))
     leader &= ~yield_to
     crosser &= ~yield_to
-    s_j = np.where(yield_to, l_a, s_j)
     v_j = np.where(leader, v_along, 0.0)
     active_until = np.where(leader, np.inf, np.where(crosser, t_out, np.where(
-        yield_to, (st.ax - l_a + 2.0) / np.maximum(st.av, 0.1), -1.0)))
+        yield_to, (s_j - l_a + 2.0) / np.maximum(st.av, 0.1), -1.0)))
+    s_j = np.where(yield_to, l_a, s_j)
     gap0 = np.where(leader, GAP_VEHICLE, np.where(yield_to, GAP_STOP_LINE, GAP_CROSSER))
     half_len = np.where(leader, 0.5 * scenes.alength[:, None, :], np.where(yield_to, 0.0, 0.5))
     return s_j, v_j, half_len, active_until, gap0
@@ -135,7 +156,11 @@ def speed_envelope(scenes: SceneBatch, path: road.Path, s, mods: PlanModifiers):
     past_turn = s > path.l_a + path.l_b
     turn_cap = np.where(turning & ~past_turn, np.sqrt(v_turn ** 2 + 2.0 * PLAN_BRAKE * to_turn), np.inf)
     curve_cap = np.where(s < path.l_a, curve_speed(path.k_a), np.inf)
-    cap = np.where(mods.ignore_turn_speed, np.inf, np.minimum(turn_cap, curve_cap))
+    # the next road's curve, braked for in time: sqrt(v_c² + 2 B d)
+    next_start = path.l_a + path.l_b
+    next_cap = np.where((path.l_c > 0) & (s < next_start + path.l_c),
+                        np.sqrt(curve_speed(path.k_c) ** 2 + 2.0 * PLAN_BRAKE * np.maximum(next_start - s, 0.0)), np.inf)
+    cap = np.where(mods.ignore_turn_speed, np.inf, np.minimum(np.minimum(turn_cap, curve_cap), next_cap))
     return np.minimum(limit, cap)
 
 
@@ -146,10 +171,14 @@ def plan(scenes: SceneBatch, st: WorldState, mods: PlanModifiers) -> np.ndarray:
     v = st.ev.copy()
     s_j, v_j, half_len, active_until, gap0 = _hazards(scenes, st, path, s)
     # stop line (junction entry) of a non-green light
-    light = light_at(scenes.light, scenes.light_elapsed, st.t)[:, None]
+    light = light_at(scenes.light, scenes.light_elapsed, scenes.t0 + st.t)[:, None]
     line_gap = path.l_a - s - 0.5 * EGO_LENGTH
     line = (((light == RED) | ((light == YELLOW) & (v ** 2 / (2.0 * PLAN_BRAKE) <= line_gap - 1.0)))
             & (line_gap > -LINE_COMMITTED) & scenes.has_junction[:, None])
+    # a stop sign: stop at the line until the ego has stood there (``WorldState.stopped``)
+    line |= scenes.stop_sign[:, None] & ~st.stopped & (line_gap > -LINE_COMMITTED)
+    if mods.ignore_lights is not None:
+        line &= ~mods.ignore_lights
     mu = scenes.friction[:, None]
     max_brake = np.minimum(EGO_MAX_BRAKE * mu, mods.decel_cap)
     steps_per_wp = int(round(WAYPOINT_DT / DT))
@@ -200,36 +229,3 @@ def waypoints_on_path(path: road.Path, s_wp: np.ndarray, v_end: np.ndarray, st: 
     out[..., 1:2 * NUM_WAYPOINTS:2] = fy
     out[..., -1] = v_end
     return out
-
-
-@dataclass
-class DriveTrace:
-    """Closed-loop expert drive: (S, T) arrays sampled every physics step."""
-
-    t: np.ndarray  # (T,) [s]
-    x: np.ndarray
-    y: np.ndarray
-    v: np.ndarray
-    collided: np.ndarray  # (S,) bool: the ego overlapped any actor at some step
-
-
-def drive_expert(scenes: SceneBatch, duration_s: float, replan_s: float = WAYPOINT_DT) -> DriveTrace:
-    """Drive every scene closed loop with the expert, re-planning every ``replan_s`` seconds."""
-    from data_gen.simulator import Tracker, initial_state, overlap, step
-
-    st = initial_state(scenes, 1)
-    mods = expert_modifiers((len(scenes), 1))
-    every = max(int(round(replan_s / DT)), 1)
-    xs, ys, vs, ts = [], [], [], []
-    collided = np.zeros(len(scenes), bool)
-    tracker = None
-    for i in range(int(round(duration_s / DT))):
-        if i % every == 0:
-            tracker = Tracker.from_actions(plan(scenes, st, mods), st)
-        accel, steer = tracker.controls(st)
-        new = step(scenes, st, accel, steer)
-        tracker.advance(st, new)
-        st = new
-        collided |= overlap(scenes, st)[:, 0].any(-1)
-        xs.append(st.ex[:, 0]), ys.append(st.ey[:, 0]), vs.append(st.ev[:, 0]), ts.append(st.t)
-    return DriveTrace(np.array(ts), np.stack(xs, 1), np.stack(ys, 1), np.stack(vs, 1), collided)

@@ -5,7 +5,7 @@ with its strength drawn from the generator passed in:
 
 =================  ===========================================================================
 ignore_hazard      plan as if no leader, crosser or light existed
-wrong_direction    take another exit of the junction (no junction: drift a lane to the left)
+wrong_direction    take another exit of the junction ahead (none ahead: drift a lane to the left)
 late_braking       hazards ignored for the first 0.8–2.0 s of the plan
 weak_braking       never decelerate harder than 0.4–1.2 m/s²
 over_speed         1.25–1.6 × the speed limit, no slowing for turns and curves
@@ -55,7 +55,8 @@ def draw_modifiers(rng: np.random.Generator, scenes: SceneBatch, families: np.nd
     first_ok = np.take_along_axis(full, first[..., None], -1)[..., 0]
     second_ok = np.take_along_axis(full, second[..., None], -1)[..., 0]
     wrong = np.where(first_ok & second_ok, np.where(pick < 0.5, first, second), np.where(first_ok, first, second))
-    junction = scenes.has_junction[:, None] & np.broadcast_to(True, shape)
+    # another exit exists only while the junction is still ahead; inside it or past it: drift a lane
+    junction = (scenes.has_junction & (scenes.ego_s < scenes.l_a - 2.0))[:, None] & np.broadcast_to(True, shape)
     mods.turn = np.where(is_(WRONG_DIRECTION) & junction, wrong, -1)
     lateral = np.where(is_(WRONG_DIRECTION) & ~junction, road.LANE_WIDTH * u(0.9, 1.2), 0.0)
     lateral = np.where(is_(LANE_DEPARTURE), np.where(rng.random(shape) < 0.5, 1.0, -1.0) * u(1.5, 3.5), lateral)

@@ -2,11 +2,13 @@
 
 Frame: the ego's pose at scene time, x forward [m], y left [m], heading 0 along +x.
 
-A route path is three pieces joined end to end (DESIGN §8, "road geometry"):
+A route path (one *window* of a route, DESIGN §8 "road geometry") is four pieces joined end
+to end, starting at the pose (x0, y0, θ0) of the scene frame (the origin by default):
 
-    A: curvature k_a [1/m] from the origin, length l_a [m]   (approach: straight or curve)
+    A: curvature k_a [1/m], length l_a [m]                   (approach: straight or curve)
     B: curvature k_b [1/m], length l_b [m]                   (junction: turn arc or straight crossing)
-    C: straight, length EXIT_LENGTH [m]                      (exit road)
+    C: curvature k_c [1/m], length l_c [m]                   (the next road of the route; 0 m by default)
+    D: straight, length EXIT_LENGTH [m]                      (the route continues along the lane)
 
 A constant-curvature piece starting at pose (x0, y0, θ0) reaches, after arc length s,
 
@@ -72,70 +74,132 @@ def _project_piece(px, py, x0, y0, th0, k, length):
 
 @dataclass
 class Path:
-    """A three-piece route path (module doc); every field an array of one shared shape."""
+    """A four-piece route path (module doc); every field an array of one shared shape."""
 
     k_a: np.ndarray  # [1/m] approach curvature
-    l_a: np.ndarray  # [m] approach length (distance to the junction entry, NO_JUNCTION if none)
+    l_a: np.ndarray  # [m] approach length (path start to the junction entry, NO_JUNCTION if none)
     k_b: np.ndarray  # [1/m] curvature through the junction (0 when crossing straight)
     l_b: np.ndarray  # [m] length of the junction piece
+    k_c: np.ndarray  # [1/m] curvature of the next road
+    l_c: np.ndarray  # [m] length of the next road (0: the route goes straight on after the junction)
+    x0: np.ndarray  # [m] start pose of the path in the scene frame
+    y0: np.ndarray
+    th0: np.ndarray  # [rad]
 
     def __getitem__(self, idx) -> Path:
         """Index every field alike, e.g. ``path[:, None]`` to broadcast against (S, A) points."""
-        return Path(self.k_a[idx], self.l_a[idx], self.k_b[idx], self.l_b[idx])
+        return Path(*(getattr(self, f)[idx] for f in _PATH_FIELDS))
 
     def _ends(self):
-        xa, ya, tha = arc_pose(0.0, 0.0, 0.0, self.k_a, self.l_a)
+        xa, ya, tha = arc_pose(self.x0, self.y0, self.th0, self.k_a, self.l_a)
         xb, yb, thb = arc_pose(xa, ya, tha, self.k_b, self.l_b)
-        return (xa, ya, tha), (xb, yb, thb)
+        xc, yc, thc = arc_pose(xb, yb, thb, self.k_c, self.l_c)
+        return (xa, ya, tha), (xb, yb, thb), (xc, yc, thc)
+
+    @property
+    def junction_end(self) -> np.ndarray:
+        """[m] arc length where the junction piece ends (the next road starts)."""
+        return self.l_a + self.l_b
+
+    def curvature_at(self, s) -> np.ndarray:
+        """[1/m] curvature of the piece at arc length ``s``."""
+        s = np.asarray(s, dtype=float)
+        return np.where(s < self.l_a, self.k_a, np.where(s < self.l_a + self.l_b, self.k_b,
+                                                         np.where(s < self.l_a + self.l_b + self.l_c, self.k_c, 0.0)))
 
     def pose(self, s):
         """(x, y, heading) at arc length ``s`` [m] (s broadcasts against the path's shape)."""
         s = np.maximum(np.asarray(s, dtype=float), 0.0)
-        (xa, ya, tha), (xb, yb, thb) = self._ends()
-        pa = arc_pose(0.0, 0.0, 0.0, self.k_a, np.minimum(s, self.l_a))
+        (xa, ya, tha), (xb, yb, thb), (xc, yc, thc) = self._ends()
+        e_b, e_c = self.l_a + self.l_b, self.l_a + self.l_b + self.l_c
+        pa = arc_pose(self.x0, self.y0, self.th0, self.k_a, np.minimum(s, self.l_a))
         pb = arc_pose(xa, ya, tha, self.k_b, np.clip(s - self.l_a, 0.0, self.l_b))
-        pc = arc_pose(xb, yb, thb, 0.0, np.maximum(s - self.l_a - self.l_b, 0.0))
-        in_a = s <= self.l_a
-        in_b = s <= self.l_a + self.l_b
-        return tuple(np.where(in_a, a, np.where(in_b, b, c)) for a, b, c in zip(pa, pb, pc))
+        pc = arc_pose(xb, yb, thb, self.k_c, np.clip(s - e_b, 0.0, self.l_c))
+        pd = arc_pose(xc, yc, thc, 0.0, np.maximum(s - e_c, 0.0))
+        in_a, in_b, in_c = s <= self.l_a, s <= e_b, s <= e_c
+        return tuple(np.where(in_a, a, np.where(in_b, b, np.where(in_c, c, d))) for a, b, c, d in zip(pa, pb, pc, pd))
 
     def project(self, px, py):
         """Arc length s [m], signed lateral offset [m] (left +) of points (px, py) on the path."""
-        (xa, ya, tha), (xb, yb, thb) = self._ends()
-        sa, la, da = _project_piece(px, py, 0.0, 0.0, 0.0, self.k_a, self.l_a)
+        (xa, ya, tha), (xb, yb, thb), (xc, yc, thc) = self._ends()
+        sa, la, da = _project_piece(px, py, self.x0, self.y0, self.th0, self.k_a, self.l_a)
         sb, lb, db = _project_piece(px, py, xa, ya, tha, self.k_b, self.l_b)
-        sc, lc, dc = _project_piece(px, py, xb, yb, thb, 0.0, EXIT_LENGTH)
-        use_a = (da <= db) & (da <= dc)
-        use_b = ~use_a & (db <= dc)
-        s = np.where(use_a, sa, np.where(use_b, self.l_a + sb, self.l_a + self.l_b + sc))
-        lat = np.where(use_a, la, np.where(use_b, lb, lc))
+        e_b = self.l_a + self.l_b
+        if np.any(self.l_c > 0.0):
+            sc, lc, dc = _project_piece(px, py, xb, yb, thb, self.k_c, self.l_c)
+            dc = np.where(self.l_c > 0.0, dc, np.inf)
+        else:
+            sc, lc, dc = 0.0, 0.0, np.inf
+        sd, ld, dd = _project_piece(px, py, xc, yc, thc, 0.0, EXIT_LENGTH)
+        use_a = (da <= db) & (da <= dc) & (da <= dd)
+        use_b = ~use_a & (db <= dc) & (db <= dd)
+        use_c = ~use_a & ~use_b & (dc <= dd)
+        s = np.where(use_a, sa, np.where(use_b, self.l_a + sb, np.where(use_c, e_b + sc, e_b + self.l_c + sd)))
+        lat = np.where(use_a, la, np.where(use_b, lb, np.where(use_c, lc, ld)))
         return s, lat
 
 
-def junction_path(k_a, l_a, turn) -> Path:
-    """Route path for ``turn`` (STRAIGHT / LEFT / RIGHT) at a junction entered after ``l_a`` m."""
+_PATH_FIELDS = ("k_a", "l_a", "k_b", "l_b", "k_c", "l_c", "x0", "y0", "th0")
+
+
+def junction_path(k_a, l_a, turn, k_c=0.0, l_c=0.0, x0=0.0, y0=0.0, th0=0.0, has_junction=None) -> Path:
+    """Route path for ``turn`` (STRAIGHT / LEFT / RIGHT) at a junction entered after ``l_a`` m.
+
+    ``has_junction`` (bool array, default ``l_a < NO_JUNCTION``) False: the road goes on
+    without a junction (piece B is a 0 m straight, so C follows A directly).
+    """
     turn = np.asarray(turn)
     k_b = np.select([turn == LEFT, turn == RIGHT], [1.0 / LEFT_TURN_RADIUS, -1.0 / RIGHT_TURN_RADIUS], 0.0)
     l_b = np.select([turn == LEFT, turn == RIGHT],
                     [np.pi / 2 * LEFT_TURN_RADIUS, np.pi / 2 * RIGHT_TURN_RADIUS], JUNCTION_BOX)
+    if has_junction is not None:
+        k_b, l_b = np.where(has_junction, k_b, 0.0), np.where(has_junction, l_b, 0.0)
     # without a junction the approach is a curve: keep at most half a circle so it never loops
     # back on itself (the straight exit piece continues from there)
     l_a = np.where(np.asarray(l_a) >= NO_JUNCTION, np.minimum(l_a, np.pi / np.maximum(np.abs(k_a), STRAIGHT_CURVATURE)), l_a)
-    shape = np.broadcast_shapes(np.shape(k_a), np.shape(l_a), turn.shape)
-    return Path(*(np.broadcast_to(np.asarray(v, dtype=float), shape).copy() for v in (k_a, l_a, k_b, l_b)))
+    vals = (k_a, l_a, k_b, l_b, k_c, l_c, x0, y0, th0)
+    shape = np.broadcast_shapes(*(np.shape(v) for v in vals), turn.shape)
+    return Path(*(np.broadcast_to(np.asarray(v, dtype=float), shape).copy() for v in vals))
 
 
-def drivable_excess(px, py, k_a, l_a, branches: np.ndarray, left_w, right_w):
+def drivable_excess(px, py, k_a, l_a, branches: np.ndarray, left_w, right_w, **window):
     """How far [m] points lie outside the drivable area (0 inside).
 
     The drivable area is the union, over the junction branches present (``branches``: (..., 3)
     bool for STRAIGHT, LEFT, RIGHT; a road without a junction has only STRAIGHT), of the band
     [−right_w, +left_w] around each branch's path; ``left_w``/``right_w`` are measured from the
-    ego lane centre and include the oncoming lanes and the shoulder.
+    ego lane centre and include the oncoming lanes and the shoulder.  ``window``: the other
+    ``junction_path`` arguments (the next road, the start pose, ``has_junction``); the next
+    road is the route's, so it is exact on the route's branch only.
     """
     best = np.full(np.broadcast_shapes(np.shape(px), np.shape(k_a)), np.inf)
     for turn in (STRAIGHT, LEFT, RIGHT):
-        _, lat = junction_path(k_a, l_a, turn).project(px, py)
+        if not np.any(branches[..., turn]):
+            continue
+        _, lat = junction_path(k_a, l_a, turn, **window).project(px, py)
         excess = np.maximum(np.maximum(lat - left_w, -lat - right_w), 0.0)
         best = np.where(branches[..., turn], np.minimum(best, excess), best)
     return best
+
+
+def cross_lane(entry_x, entry_y, entry_th, from_right, dist, lanes=1):
+    """Pose of a cross-road vehicle ``dist`` [m] before the junction, and its stop line.
+
+    In the approach frame at the junction entry (f forward, l left): the cross road's lane
+    heading left is the ego's left-turn exit lane, f = LEFT_TURN_RADIUS, and traffic in it
+    comes from the right (l = −dist); the lane heading right is the right-turn exit lane,
+    f = RIGHT_TURN_RADIUS, with traffic from the left (l = w + dist, w = the road width left
+    of the ego lane centre).  Stop lines sit 1 m outside the ego road's edges.  Returns
+    (x, y, yaw, line_x, line_y), broadcasting over the inputs.
+    """
+    from_right = np.asarray(from_right)
+    left_edge = LANE_WIDTH * (2 * np.asarray(lanes) - 0.5) + SHOULDER
+    right_edge = 0.5 * LANE_WIDTH + SHOULDER
+    f = np.where(from_right, LEFT_TURN_RADIUS, RIGHT_TURN_RADIUS)
+    lat = np.where(from_right, -right_edge - dist, left_edge + dist)
+    lat_line = np.where(from_right, -right_edge - 1.0, left_edge + 1.0)
+    c, s = np.cos(entry_th), np.sin(entry_th)
+    x, y = entry_x + f * c - lat * s, entry_y + f * s + lat * c
+    lx, ly = entry_x + f * c - lat_line * s, entry_y + f * s + lat_line * c
+    yaw = entry_th + np.where(from_right, np.pi / 2, -np.pi / 2)
+    return x, y, yaw, lx, ly

@@ -4,7 +4,7 @@
 at 20 Hz with the traffic reacting (IDM followers see the ego) and returns the raw measures
 the risk components are made of (``risk``).  Route-relative measures (progress, deviation,
 off-road, the stop line) are taken every MEASURE_EVERY steps, TTC every TTC_EVERY and overlap every COLLISION_EVERY steps;
-traffic re-decides its IDM acceleration every TRAFFIC_EVERY steps.
+traffic decides inside ``simulator.step`` (every TRAFFIC_EVERY steps), exactly as in closed loop.
 """
 
 from __future__ import annotations
@@ -14,12 +14,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from data_gen import road
-from data_gen.scenario import light_at
+from data_gen.lights import light_at
 from data_gen.scene_batch import EGO_LENGTH, RED, SceneBatch
 from data_gen.simulator import (
     DT,
     Tracker,
-    actor_accel,
+    WorldState,
     controls_of,
     initial_state,
     overlap,
@@ -29,7 +29,6 @@ from data_gen.simulator import (
 
 MEASURE_EVERY = 4  # steps between route-relative measures (5 Hz)
 TTC_EVERY = 2  # steps between TTC measures (10 Hz)
-TRAFFIC_EVERY = 4  # steps between traffic (IDM) decisions (5 Hz)
 COLLISION_EVERY = 2  # steps between footprint-overlap checks (10 Hz: < 1.5 m of travel at 15 m/s)
 TTC_CAP = 10.0  # [s] TTC reported when no conflict is predicted
 ON_APPROACH = 3.0  # [m] |lateral| within which crossing the stop line counts as entering
@@ -50,12 +49,20 @@ class RolloutMeasures:
     max_lat_accel: np.ndarray  # [m/s^2] largest |v ω|
     first_controls: np.ndarray  # (S, C, 3) steering, throttle, brake of the first step
     final_speed: np.ndarray  # [m/s]
+    trajectory: np.ndarray | None = None  # (S, C, T, 4) ego x, y, yaw, v after every step
 
 
-def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float) -> RolloutMeasures:
-    """Track ``actions`` (S, C, 11 waypoint numbers, scene frame = ego frame at t = 0)."""
+def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: WorldState | None = None,
+            controls=None) -> RolloutMeasures:
+    """Track ``actions`` (S, C, 11 waypoint numbers in the ego frame of the start state).
+
+    ``start``: the (S, C) world state to branch from (a drive's state at the branch point,
+    ``WorldState.repeat``); None starts at the scene.  ``controls(st) -> (accel, steer)``
+    replaces the tracker (the parity test drives given controls); ``actions`` then only
+    gives the shape.
+    """
     n_s, n_c = actions.shape[:2]
-    st = initial_state(scenes, n_c)
+    st = initial_state(scenes, n_c) if start is None else start
     tracker = Tracker.from_actions(actions, st)
     path = scenes.route_path()[:, None]
     l_a, left_w, right_w = scenes.l_a[:, None], scenes.left_width[:, None], scenes.right_width[:, None]
@@ -71,16 +78,16 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float) -> Rollou
     s_prev, _ = path.project(st.ex, st.ey)
     s_start = s_prev
     first = None
+    trace = []
     for i in range(int(round(horizon_s / DT))):
-        accel, steer = tracker.controls(st)
+        accel, steer = tracker.controls(st) if controls is None else controls(st)
         if first is None:
             first = controls_of(accel, steer, scenes)
-        if i % TRAFFIC_EVERY == 0:
-            actor_a = actor_accel(scenes, st)
-        new = step(scenes, st, accel, steer, actor_a=actor_a)
+        new = step(scenes, st, accel, steer)
         tracker.advance(st, new)
         yaw_rate = (new.eyaw - st.eyaw) / DT
         st = new
+        trace.append((st.ex, st.ey, st.eyaw, st.ev))
         max_a = np.maximum(max_a, np.abs(st.ea))
         max_lat = np.maximum(max_lat, np.abs(st.ev * yaw_rate))
         if (i + 1) % COLLISION_EVERY == 0:
@@ -99,11 +106,14 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float) -> Rollou
             out = np.nonzero(excess > 0.0)
             if len(out[0]):
                 sc = out[0]
+                window = {k: getattr(scenes, k)[sc] for k in ("k_c", "x0", "y0", "th0")}
                 excess[out] = road.drivable_excess(st.ex[out], st.ey[out], scenes.k_a[sc], scenes.l_a[sc],
-                                                   scenes.branches[sc], left_w[sc, 0], right_w[sc, 0])
+                                                   scenes.branches[sc], left_w[sc, 0], right_w[sc, 0],
+                                                   l_c=scenes.l_c[sc], has_junction=scenes.junction[sc], **window)
             off = np.maximum(off, excess)
             front_prev, front_now = s_prev + 0.5 * EGO_LENGTH, s_now + 0.5 * EGO_LENGTH
-            light = light_at(scenes.light, scenes.light_elapsed, st.t)[:, None]
+            light = light_at(scenes.light, scenes.light_elapsed, scenes.t0 + st.t)[:, None]
             red |= (front_prev < l_a) & (front_now >= l_a) & (light == RED) & (np.abs(lat) < ON_APPROACH)
             s_prev = s_now
-    return RolloutMeasures(collided, coll_speed, red, ttc, off, dev, s_prev - s_start, max_a, max_lat, first, st.ev)
+    return RolloutMeasures(collided, coll_speed, red, ttc, off, dev, s_prev - s_start, max_a, max_lat, first, st.ev,
+                           np.stack([np.stack(x, -1) for x in trace], axis=-2))

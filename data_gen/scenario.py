@@ -17,11 +17,15 @@ from __future__ import annotations
 import numpy as np
 
 from data_gen import road
+from data_gen.lights import GREEN_TIME, RED_TIME, YELLOW_TIME, light_at  # noqa: F401  (light_at: re-export)
 from data_gen.scene_batch import (
     BICYCLE,
-    FOLLOW,
+    COMMAND_DISTANCE,
+    EGO_LENGTH,
     GREEN,
+    JUNCTION_EXIT_ZONE,
     LEFT_CMD,
+    LIGHT_CROSS,
     NO_LIGHT,
     NONE,
     PEDESTRIAN,
@@ -35,20 +39,18 @@ from data_gen.scene_batch import (
     SceneBatch,
     perception_range,
 )
-from data_gen.towns import SEGMENT_KINDS, Route, TownFamily
+from data_gen.towns import Route, TownFamily
 
 NUM_SLOTS = 6
 TURN, NORMAL, BRAKING, SPEED_ADJUST, JUNCTION, PEDESTRIAN_T, RED_LIGHT = range(len(SCENE_TYPES))
 A_LAT_COMFORT = 2.0  # [m/s^2] lateral acceleration the expert accepts in turns and curves
 B_FEASIBLE = 3.0  # [m/s^2] deceleration (×μ) a sampled hazard may ask of the expert at most
-GREEN_TIME, YELLOW_TIME, RED_TIME = 12.0, 3.0, 15.0  # [s] light phase durations
 JUNCTION_RELEVANT = 45.0  # [m] a junction or light this close makes a turn / junction / red_light scene
 CORRIDOR_HALF = 0.5 * road.LANE_WIDTH  # [m] half-width of the ego lane
 CROSSING_HORIZON = 6.0  # [s] an actor entering the ego lane within this counts as crossing
 CROSSING_RANGE = 35.0  # [m] crossing conflicts farther along the path are not classified
 
 _KIND_SIZE = {VEHICLE: (4.6, 1.9), PEDESTRIAN: (0.6, 0.6), BICYCLE: (1.8, 0.7), STATIC: (4.2, 1.8)}
-_JUNCTION_KINDS = (SEGMENT_KINDS.index("junction4"), SEGMENT_KINDS.index("tjunction"))
 
 
 def curve_speed(k) -> np.ndarray:
@@ -56,50 +58,55 @@ def curve_speed(k) -> np.ndarray:
     return np.sqrt(A_LAT_COMFORT / np.maximum(np.abs(k), 1e-6))
 
 
-def light_at(light0, elapsed0, t):
-    """Light state after t [s] given state and elapsed time at scene time (cycle G → Y → R → G)."""
-    start = np.select([light0 == GREEN, light0 == YELLOW], [0.0, GREEN_TIME], GREEN_TIME + YELLOW_TIME)
-    phase = np.mod(start + elapsed0 + t, GREEN_TIME + YELLOW_TIME + RED_TIME)
-    state = np.where(phase < GREEN_TIME, GREEN, np.where(phase < GREEN_TIME + YELLOW_TIME, YELLOW, RED))
-    return np.where(light0 == NO_LIGHT, NO_LIGHT, state)
-
-
-def _pick_segments(rng, routes: list[Route], route_ids, types) -> np.ndarray:
-    """Segment index per scene: a junction for turn / junction / red_light, else a road."""
+def _pick_legs(rng, routes: list[Route], route_ids, types) -> np.ndarray:
+    """Leg index per scene: a turning junction for turn, a 4-way crossed straight for junction, a
+    lit junction for red_light (any junction if the route has no light), else any leg."""
     out = np.empty(len(types), dtype=int)
     draws = rng.random(len(types))
     for i, (r, t) in enumerate(zip(route_ids, types)):
-        kinds = routes[r].kind
-        if t == JUNCTION:  # straight through needs a 4-way junction
-            ok = np.flatnonzero(kinds == _JUNCTION_KINDS[0])
-        elif t in (TURN, RED_LIGHT):
-            ok = np.flatnonzero(np.isin(kinds, _JUNCTION_KINDS))
+        rt = routes[r]
+        if t == TURN:
+            ok = np.flatnonzero(rt.junction & (rt.turn != road.STRAIGHT))
+        elif t == JUNCTION:
+            ok = np.flatnonzero(rt.junction & ~rt.t_junction & (rt.turn == road.STRAIGHT))
+            ok = ok if len(ok) else np.flatnonzero(rt.junction)
+        elif t == RED_LIGHT:
+            ok = np.flatnonzero(rt.has_light)
+            ok = ok if len(ok) else np.flatnonzero(rt.junction)
         else:
-            ok = np.flatnonzero(~np.isin(kinds, _JUNCTION_KINDS))
+            ok = np.arange(len(rt.k_a))
         out[i] = ok[int(draws[i] * len(ok))]
     return out
 
 
-def _place(k_a, s, lat):
-    """World position and heading of a point s [m] along the approach piece, lat [m] to the left."""
-    x, y, th = road.arc_pose(0.0, 0.0, 0.0, k_a, s)
-    return x - lat * np.sin(th), y + lat * np.cos(th), th
-
-
 def sample_scenes(rng: np.random.Generator, scene_types: np.ndarray, town: TownFamily, routes: list[Route],
-                  route_ids: np.ndarray) -> SceneBatch:
-    """Draw one scene per entry of ``scene_types`` (indices into SCENE_TYPES), see module doc."""
+                  route_ids: np.ndarray, warmup_s: float = 0.0) -> SceneBatch:
+    """Draw one drive start per entry of ``scene_types`` (indices into SCENE_TYPES), see module doc.
+
+    The scene is placed on a leg of its route (the route window is the scene frame): the ego
+    will reach the *branch* arc length s_b after about ``warmup_s`` s of driving, and the key
+    actor and the background are placed for the ego at s_b (moving actors set back by their
+    own speed × warmup_s).  Turn and junction scenes put s_b in the approach (55 %), inside
+    the junction (30 %) or in its exit (15 %).
+    """
     t = np.asarray(scene_types)
     n = len(t)
     route_ids = np.asarray(route_ids)
-    seg = _pick_segments(rng, routes, route_ids, t)
-    seg_kind = np.array([routes[r].kind[g] for r, g in zip(route_ids, seg)])
-    lanes = np.array([routes[r].lanes[g] for r, g in zip(route_ids, seg)])
-    limit = np.array([routes[r].speed_limit[g] for r, g in zip(route_ids, seg)])
-    seg_k = np.array([routes[r].curvature[g] for r, g in zip(route_ids, seg)])
-    lit = np.array([routes[r].has_light[g] for r, g in zip(route_ids, seg)])
+    leg = _pick_legs(rng, routes, route_ids, t)
+    get = lambda name: np.array([getattr(routes[r], name)[g] for r, g in zip(route_ids, leg)])  # noqa: E731
+    lanes, limit, lit = get("lanes"), get("speed_limit"), get("has_light")
+    is_junction, is_t, stop_sign, turn = get("junction"), get("t_junction"), get("stop_sign"), get("turn")
+    l_a, k_a = get("l_a"), get("k_a")
+    nxt = [min(g + 1, len(routes[r].k_a) - 1) for r, g in zip(route_ids, leg)]
+    last = np.array([g + 1 >= len(routes[r].k_a) for r, g in zip(route_ids, leg)])
+    k_c = np.where(last, 0.0, np.array([routes[r].k_a[g] for r, g in zip(route_ids, nxt)]))
+    l_c = np.where(last, 0.0, np.array([routes[r].l_a[g] for r, g in zip(route_ids, nxt)]))
+    next_j = ~last & np.array([routes[r].junction[g] for r, g in zip(route_ids, nxt)])
+    route_s = get("s0")
     u = lambda lo, hi: rng.uniform(lo, hi, n)  # noqa: E731
     coin = lambda p: rng.random(n) < p  # noqa: E731
+    path = road.junction_path(k_a, l_a, turn, k_c, l_c, has_junction=is_junction)
+    l_b = np.where(is_junction, path.l_b, 0.0)
 
     # ---- weather (town mix): clear, rain, fog, night
     weather = rng.choice(4, n, p=np.array(town.weather_mix) / np.sum(town.weather_mix))
@@ -109,71 +116,89 @@ def sample_scenes(rng: np.random.Generator, scene_types: np.ndarray, town: TownF
     sun = np.where(weather == 3, u(-60, -10), u(15, 70))
     mu = 1.0 - 0.4 * wetness / 100.0
 
-    # ---- geometry
-    is_junction = np.isin(seg_kind, _JUNCTION_KINDS)
-    is_t = seg_kind == _JUNCTION_KINDS[1]
+    # ---- lanes
     lane_idx = (u(0, 1) * lanes).astype(int)  # 0 = rightmost same-direction lane
     lanes_right, lanes_left = lane_idx, lanes - 1 - lane_idx
     oncoming = np.where(coin(0.05) & (lanes > 1), 0, lanes)  # a few multi-lane one-way roads
-    l_a = np.where(is_junction, u(10, 40), road.NO_JUNCTION)
-    l_a = np.select([t == TURN, t == JUNCTION, t == RED_LIGHT], [u(3, 18), u(5, 30), u(15, 45)], l_a)
-    curve_ok = np.abs(seg_k) > 0
-    k_a = np.where(is_junction, 0.0, seg_k)
     branches = np.zeros((n, 3), dtype=bool)
     branches[:, road.STRAIGHT] = ~is_junction | ~is_t
     branches[:, road.LEFT] = is_junction
     branches[:, road.RIGHT] = is_junction
 
-    # ---- command
-    turn_cmd = np.where(coin(0.5), LEFT_CMD, RIGHT_CMD)
-    any_cmd = np.where(is_t, turn_cmd, rng.choice([STRAIGHT_CMD, LEFT_CMD, RIGHT_CMD], n))
-    command = np.select([t == TURN, t == JUNCTION, t == RED_LIGHT], [turn_cmd, STRAIGHT_CMD, any_cmd], FOLLOW)
+    # ---- branch position s_b on the window and the drive phase there
+    phase_draw = rng.random(n)
+    in_box = l_a + u(0.1, 0.95) * np.maximum(l_b, 1.0)
+    exiting = l_a + l_b + u(0.0, JUNCTION_EXIT_ZONE)
+    approach = {TURN: l_a - u(3, 25), JUNCTION: l_a - u(5, 30), RED_LIGHT: l_a - u(12, 45)}
+    s_road = np.where(is_junction, u(0.05, 1.0) * np.maximum(l_a - COMMAND_DISTANCE - 8.0, 5.0), u(0.1, 0.9) * l_a)
+    s_b = s_road
+    for typ, s_app in approach.items():
+        crossing = np.where(phase_draw < 0.55, s_app, np.where(phase_draw < 0.85, in_box, exiting))
+        s_b = np.where(t == typ, crossing if typ != RED_LIGHT else s_app, s_b)
+    # red_light: sometimes already standing at the line
+    standing = (t == RED_LIGHT) & coin(0.3)
+    s_b = np.where(standing, l_a - 0.5 * EGO_LENGTH - u(0.8, 3.0), s_b)
+    s_b = np.maximum(s_b, 2.0)
+    in_junction = is_junction & (s_b + 0.5 * EGO_LENGTH > l_a)
+    ahead_j = np.where(is_junction & (s_b < l_a), l_a - s_b, np.inf)  # [m] junction entry ahead of s_b
 
     # ---- light
     light = np.where(is_junction & lit, GREEN, NO_LIGHT)
     light_elapsed = np.where(light == GREEN, u(0, GREEN_TIME - 4.0), 0.0)
     red = coin(0.7)
     light = np.where(t == RED_LIGHT, np.where(red, RED, YELLOW), light)
-    light_elapsed = np.where(t == RED_LIGHT, np.where(red, u(0, RED_TIME - 6.0), u(0, 1.0)), light_elapsed)
+    light_elapsed = np.where(t == RED_LIGHT, np.where(red, u(0, RED_TIME - 6.0 - warmup_s), u(0, 1.0)), light_elapsed)
+    light_elapsed = np.where(standing, u(0, RED_TIME - 6.0 - warmup_s), light_elapsed)
+    light = np.where(standing, RED, light)
+    # the light's state at t = 0 is the one drawn for the branch time, set back by the warm-up
+    state0, el0 = _light_back(light, light_elapsed, warmup_s)
 
-    # ---- ego speed
-    v_road = np.minimum(limit, np.where(curve_ok & ~is_junction, curve_speed(k_a), np.inf))
+    # ---- ego speed at the branch
+    curve_ok = np.abs(k_a) > 0
+    v_road = np.minimum(limit, np.where(curve_ok, curve_speed(k_a), np.inf))
     v0 = v_road * u(0.7, 1.0)
-    over = coin(0.5) | (curve_speed(seg_k) >= limit) | ~curve_ok
-    v_adjust = np.where(over, limit * u(1.2, 1.5), np.maximum(limit * u(0.85, 1.0), curve_speed(seg_k) * u(1.2, 1.5)))
+    over = coin(0.5) | (curve_speed(k_a) >= limit) | ~curve_ok
+    v_adjust = np.where(over, limit * u(1.2, 1.5), np.maximum(limit * u(0.85, 1.0), curve_speed(k_a) * u(1.2, 1.5)))
     v0 = np.where(t == SPEED_ADJUST, v_adjust, v0)
-    k_a = np.where((t == SPEED_ADJUST) & ~over, seg_k, np.where(t == SPEED_ADJUST, 0.0, k_a))
-    k_a = np.where((t == NORMAL) & (v0 > curve_speed(k_a)), 0.0, k_a)  # a normal scene never over-speeds a curve
-    # turning at the junction ahead: slow enough to reach the turn speed sqrt(a_lat R) in time
-    radius = np.select([command == LEFT_CMD, command == RIGHT_CMD], [road.LEFT_TURN_RADIUS, road.RIGHT_TURN_RADIUS],
-                       np.inf)
-    v_turn_in = np.sqrt(A_LAT_COMFORT * radius + B_FEASIBLE * mu * np.maximum(l_a - 2.0, 0.0))
-    v0 = np.where(is_junction & np.isfinite(radius), np.minimum(v0, v_turn_in), v0)
-    v_stop = np.sqrt(2.0 * B_FEASIBLE * mu * np.maximum(l_a - 4.0, 1.0))
+    radius = np.select([turn == road.LEFT, turn == road.RIGHT], [road.LEFT_TURN_RADIUS, road.RIGHT_TURN_RADIUS], np.inf)
+    v_turn = np.sqrt(A_LAT_COMFORT * radius)
+    v_turn_in = np.sqrt(v_turn ** 2 + B_FEASIBLE * mu * np.maximum(np.where(np.isfinite(ahead_j), ahead_j, 1e3) - 2.0, 0.0))
+    turning = is_junction & np.isfinite(radius) & (s_b < l_a + l_b)
+    v0 = np.where(turning & (t != SPEED_ADJUST), np.minimum(v0, np.where(in_junction, v_turn * u(0.7, 1.0), v_turn_in)), v0)
+    v_stop = np.sqrt(2.0 * B_FEASIBLE * mu * np.maximum(np.where(np.isfinite(ahead_j), ahead_j, 1e3) - 4.0, 1.0))
     v0 = np.where(t == RED_LIGHT, np.minimum(v0, v_stop), v0)
+    v0 = np.where(standing, 0.0, v0)
 
-    # ---- actors
+    # ---- actors, placed for the ego at s_b
     shape = (n, NUM_SLOTS)
     kind = np.full(shape, NONE)
     ax, ay, ayaw, av, av_des, akappa = (np.zeros(shape) for _ in range(6))
+    alane = np.full(shape, np.nan)
     idm = np.zeros(shape, dtype=bool)
     obeys = np.zeros(shape, dtype=bool)
+    lx, ly, _ = path.pose(l_a)
+    line_x, line_y = np.repeat(lx[:, None], NUM_SLOTS, 1), np.repeat(ly[:, None], NUM_SLOTS, 1)
+    alight = np.zeros(shape, int)
 
     def put(slot, mask, k, s=None, lat=None, x=None, y=None, yaw=None, v=0.0, v_des=None, is_idm=False,
-            kappa=0.0, obey=False):
+            obey=False, lane=False):
         if s is not None:
-            x, y, th = _place(k_a, s, lat)
+            px, py, th = path.pose(s_b + s)
+            lat_ = np.broadcast_to(lat, (n,))
+            x, y = px - lat_ * np.sin(th), py + lat_ * np.cos(th)
             yaw = th if yaw is None else th + yaw
+        v = np.broadcast_to(v, (n,))
+        yaw = np.broadcast_to(yaw, (n,))
+        x = np.broadcast_to(x, (n,)) - v * warmup_s * np.cos(yaw)  # where it was when the drive started
+        y = np.broadcast_to(y, (n,)) - v * warmup_s * np.sin(yaw)
         m = mask
         kind[m, slot] = np.broadcast_to(k, (n,))[m]
-        ax[m, slot] = np.broadcast_to(x, (n,))[m]
-        ay[m, slot] = np.broadcast_to(y, (n,))[m]
-        ayaw[m, slot] = np.broadcast_to(yaw, (n,))[m]
-        av[m, slot] = np.broadcast_to(v, (n,))[m]
+        ax[m, slot], ay[m, slot], ayaw[m, slot], av[m, slot] = x[m], y[m], yaw[m], v[m]
         av_des[m, slot] = np.broadcast_to(v if v_des is None else v_des, (n,))[m]
         idm[m, slot] = np.broadcast_to(is_idm, (n,))[m]
-        akappa[m, slot] = np.broadcast_to(kappa, (n,))[m]
         obeys[m, slot] = np.broadcast_to(obey, (n,))[m]
+        lane_m = m & np.broadcast_to(lane, (n,))
+        alane[lane_m, slot] = np.broadcast_to(lat, (n,))[lane_m]
 
     # slot 0, braking: a slow or stopped leader (vehicle, bicycle) or a static obstacle in the lane
     leader_kind = rng.choice([VEHICLE, VEHICLE, VEHICLE, VEHICLE, BICYCLE, STATIC, STATIC], n)
@@ -185,8 +210,8 @@ def sample_scenes(rng: np.random.Generator, scene_types: np.ndarray, town: TownF
     gap_min = v0 ** 2 / (2.0 * B_FEASIBLE * mu) + 6.0
     gap = np.minimum(np.maximum(u(8, 30), gap_min + u(0, 10)), seen_range - 3.0)
     v_lead = np.where((leader_kind == STATIC) | coin(0.5), 0.0, v0 * u(0.1, 0.5))
-    put(0, t == BRAKING, leader_kind, s=gap + 3.0, lat=0.0, v=v_lead, is_idm=leader_kind != STATIC,
-        kappa=k_a, obey=True)
+    put(0, t == BRAKING, leader_kind, s=gap + 3.0, lat=0.0, v=v_lead, is_idm=leader_kind != STATIC, obey=True,
+        lane=leader_kind != STATIC)
     # slot 0, pedestrian: a pedestrian (or cyclist) crossing towards the ego lane
     side = np.where(coin(0.5), 1.0, -1.0)
     crosser = np.where(coin(0.85), PEDESTRIAN, BICYCLE)
@@ -197,62 +222,105 @@ def sample_scenes(rng: np.random.Generator, scene_types: np.ndarray, town: TownF
     v_ped_max = np.sqrt(2.0 * B_FEASIBLE * mu * np.maximum(cross_s - 6.0, 1.0))
     v0 = np.where(t == PEDESTRIAN_T, np.minimum(v0, v_ped_max), v0)
     # slot 0, red_light: sometimes a car already waiting at the stop line
-    put(0, (t == RED_LIGHT) & coin(0.3), VEHICLE, s=l_a - 3.0, lat=0.0, v=0.0, is_idm=True, obey=True)
-    v0 = np.where((t == RED_LIGHT) & (kind[:, 0] == VEHICLE),
-                  np.minimum(v0, np.sqrt(2.0 * B_FEASIBLE * mu * np.maximum(l_a - 12.0, 1.0))), v0)
+    waiting_car = (t == RED_LIGHT) & ~standing & coin(0.3)
+    put(0, waiting_car, VEHICLE, s=np.where(np.isfinite(ahead_j), ahead_j, 0.0) - 3.0, lat=0.0, v=0.0, is_idm=True,
+        obey=True, lane=True)
+    v0 = np.where(waiting_car, np.minimum(v0, np.sqrt(2.0 * B_FEASIBLE * mu * np.maximum(ahead_j - 12.0, 1.0))), v0)
 
     # background traffic
     dens = town.traffic_density
     put(1, coin(min(0.8, 0.3 * dens)), VEHICLE, s=-u(9, 25), lat=0.0, v=v0 * u(0.8, 1.05), v_des=limit,
-        is_idm=True, kappa=k_a, obey=True)
+        is_idm=True, obey=True, lane=True)
     adj_side = np.where(lanes_left > 0, 1.0, -1.0)
     has_adj = (lanes_left + lanes_right) > 0
     put(2, has_adj & coin(min(0.9, 0.4 * dens)), VEHICLE, s=u(-15, 35), lat=adj_side * road.LANE_WIDTH,
-        v=limit * u(0.8, 1.0), is_idm=True, kappa=k_a, obey=True)
-    onc_s = np.where(is_junction, l_a + u(25, 50), u(15, 60))
+        v=limit * u(0.8, 1.0), is_idm=True, obey=True, lane=True)
+    onc_s = np.where(is_junction & (s_b < l_a), ahead_j + l_b + u(25, 50), u(15, 60))
     put(3, (oncoming > 0) & coin(min(0.9, 0.4 * dens)), VEHICLE, s=onc_s,
-        lat=road.LANE_WIDTH * (lanes_left + 1), yaw=np.pi, v=limit * u(0.7, 1.0), is_idm=True, kappa=-k_a)
+        lat=road.LANE_WIDTH * (lanes_left + 1), yaw=np.pi, v=limit * u(0.7, 1.0), is_idm=True, lane=True)
     walk_side = np.where(coin(0.5), 1.0, -1.0)
     edge = np.where(walk_side > 0, road.LANE_WIDTH * (0.5 + lanes_left + oncoming), road.LANE_WIDTH * (0.5 + lanes_right))
     walk_back = coin(0.5)
     put(4, coin(min(0.9, 0.4 * town.pedestrian_density)), PEDESTRIAN, s=u(-10, 45),
-        lat=walk_side * (edge + road.SHOULDER + 1.5), yaw=np.where(walk_back, np.pi, 0.0), v=u(0.8, 1.6),
-        kappa=np.where(walk_back, -k_a, k_a))
-    parked = ~is_junction & coin(0.3)
-    put(5, parked, STATIC, s=u(-5, 45), lat=-(road.LANE_WIDTH * (0.5 + lanes_right) + road.SHOULDER + 1.2))
-    cross_side = np.where(coin(0.5), 1.0, -1.0)
-    put(5, (t == JUNCTION) & coin(0.6), VEHICLE, x=l_a + 0.5 * road.JUNCTION_BOX + cross_side * 1.75,
-        y=-cross_side * (0.5 * road.JUNCTION_BOX + 4.0), yaw=cross_side * np.pi / 2, v=0.0, is_idm=True)
+        lat=walk_side * (edge + road.SHOULDER + 1.5), yaw=np.where(walk_back, np.pi, 0.0), v=u(0.8, 1.6))
+    parked = (~is_junction | (ahead_j > 60.0)) & ~in_junction & coin(0.3)
+    park_s = np.where(is_junction, u(-5, 1) * 0 + u(-5, 45) * (ahead_j > 60.0), u(-5, 45))
+    put(5, parked, STATIC, s=park_s, lat=-(road.LANE_WIDTH * (0.5 + lanes_right) + road.SHOULDER + 1.2))
+    # slot 5 at junctions: cross traffic on the cross road, stopping at its own (cross) light
+    cross = is_junction & ~parked & coin(np.where(t == JUNCTION, 0.7, 0.4))
+    ex_, ey_, eth_ = path.pose(l_a)
+    from_right = coin(0.5)
+    c_x, c_y, c_yaw, c_lx, c_ly = road.cross_lane(ex_, ey_, eth_, from_right, u(6, 40), lanes)
+    c_v = np.where(coin(0.3), 0.0, limit * u(0.6, 0.95))
+    c_obey = lit & is_junction
+    m = cross
+    kind[m, 5], idm[m, 5], obeys[m, 5] = VEHICLE, True, c_obey[m]
+    ax[m, 5], ay[m, 5], ayaw[m, 5], av[m, 5], av_des[m, 5] = c_x[m], c_y[m], c_yaw[m], c_v[m], np.maximum(c_v, limit * 0.8)[m]
+    line_x[m, 5], line_y[m, 5] = c_lx[m], c_ly[m]
+    alight[m, 5] = LIGHT_CROSS
 
+    # ---- the ego starts the drive about warmup_s earlier
+    s_start = np.maximum(s_b - v0 * warmup_s, 1.0)
+    ex, ey, eyaw = path.pose(s_start)
     size = np.zeros((n, NUM_SLOTS, 2))
     for k, (length, width) in _KIND_SIZE.items():
         size[kind == k] = (length, width)
-    return SceneBatch(
-        town=town.name, route=route_ids.astype(int), ego_v=v0, speed_limit=limit, command=command, k_a=k_a, l_a=l_a,
-        branches=branches, lanes_left=lanes_left, lanes_right=lanes_right, oncoming_lanes=oncoming, light=light,
-        light_elapsed=light_elapsed, precipitation=precipitation, fog=fog, wetness=wetness, sun_altitude=sun,
+    scenes = SceneBatch(
+        town=town.name, route=route_ids.astype(int), ego_v=v0, speed_limit=limit, command=np.zeros(n, int), k_a=k_a,
+        l_a=l_a, branches=branches, lanes_left=lanes_left, lanes_right=lanes_right, oncoming_lanes=oncoming,
+        light=state0, light_elapsed=el0, precipitation=precipitation, fog=fog, wetness=wetness, sun_altitude=sun,
         kind=kind, ax=ax, ay=ay, ayaw=ayaw, av=av, alength=size[..., 0], awidth=size[..., 1], idm=idm,
-        av_des=av_des, akappa=akappa, obeys_light=obeys)
+        av_des=av_des, akappa=akappa, obeys_light=obeys, ego_x=ex, ego_y=ey, ego_yaw=eyaw, k_c=k_c, l_c=l_c,
+        junction=is_junction, next_junction=next_j, stop_sign=stop_sign & (t != RED_LIGHT), route_turn=turn,
+        route_s=route_s, aline_x=line_x, aline_y=line_y, alight=alight, alane=alane)
+    scenes.command = scenes.command_at(s_b)
+    return scenes
+
+
+def _light_back(light, elapsed, dt):
+    """(state, elapsed) at t = 0 of a light that shows (light, elapsed) at t = dt [s]."""
+    start = np.select([light == GREEN, light == YELLOW], [0.0, GREEN_TIME], GREEN_TIME + YELLOW_TIME)
+    phase = np.mod(start + elapsed - dt, GREEN_TIME + YELLOW_TIME + RED_TIME)
+    state = np.where(phase < GREEN_TIME, GREEN, np.where(phase < GREEN_TIME + YELLOW_TIME, YELLOW, RED))
+    back = np.select([state == GREEN, state == YELLOW], [phase, phase - GREEN_TIME], phase - GREEN_TIME - YELLOW_TIME)
+    return np.where(light == NO_LIGHT, NO_LIGHT, state), np.where(light == NO_LIGHT, 0.0, back)
+
+
+def snapshot(scenes: SceneBatch, st, candidate: int = 0) -> SceneBatch:
+    """The scenes as they stand in state ``st`` (candidate column ``candidate``): ego and actor
+    poses, speeds, the scene time and the route command there.  Its ``to_dicts`` is the scene
+    JSON of that moment and ``classify`` labels it."""
+    c = candidate
+    out = scenes.take(np.arange(len(scenes)))
+    out.ego_x, out.ego_y, out.ego_yaw = st.ex[:, c].copy(), st.ey[:, c].copy(), st.eyaw[:, c].copy()
+    out.ego_v = st.ev[:, c].copy()
+    out.ax, out.ay, out.ayaw, out.av = (a[:, c].copy() for a in (st.ax, st.ay, st.ayaw, st.av))
+    out.akappa = st.ak[:, c].copy()
+    out.t0 = scenes.t0 + st.t
+    out.command = out.command_at(out.ego_s)
+    return out
 
 
 def classify(scenes: SceneBatch) -> np.ndarray:
     """Scene type of each scene from its perceivable facts (priority top to bottom).
 
-    red_light    a yellow or red light with its stop line ≤ JUNCTION_RELEVANT m ahead
+    red_light    a yellow or red light with its stop line ≤ JUNCTION_RELEVANT m ahead (not yet passed)
     pedestrian   a pedestrian / cyclist crossing the ego lane (in it now or entering within
                  CROSSING_HORIZON s) ≤ CROSSING_RANGE m ahead along the route
     braking      a vehicle / cyclist / obstacle in the ego lane within max(10, 3 v) + 15 m
                  moving slower than 0.7 v along the route
-    turn         command left/right with a junction ≤ JUNCTION_RELEVANT m ahead
-    junction     command straight with a junction ≤ JUNCTION_RELEVANT m ahead
+    turn         command left/right with a junction ≤ JUNCTION_RELEVANT m ahead or the ego in it
+    junction     command straight with a junction ≤ JUNCTION_RELEVANT m ahead or the ego in it
     speed_adjust faster than 1.05 × the limit, or than 1.1 × the curve's comfortable speed
     normal       otherwise
     """
     v = scenes.ego_v
-    near_junction = scenes.l_a <= JUNCTION_RELEVANT
+    s_ego = scenes.ego_s
+    near_junction = scenes.junction_ahead(s_ego) <= JUNCTION_RELEVANT
     path = scenes.route_path()[:, None]
     seen = scenes.perceived
     s_a, lat = path.project(scenes.ax, scenes.ay)  # (S, A)
+    s_a = s_a - s_ego[:, None]  # along the route from the ego
     _, _, th = path.pose(s_a)
     vx, vy = scenes.av * np.cos(scenes.ayaw), scenes.av * np.sin(scenes.ayaw)
     v_along = vx * np.cos(th) + vy * np.sin(th)
@@ -268,8 +336,10 @@ def classify(scenes: SceneBatch) -> np.ndarray:
     blocking = (seen & (scenes.kind != PEDESTRIAN) & (s_a > 0) & (np.abs(lat) < CORRIDOR_HALF)
                 & (s_a < np.maximum(10.0, 3.0 * v)[:, None] + 15.0) & (v_along < 0.7 * v[:, None]))
     turn_cmd = np.isin(scenes.command, (LEFT_CMD, RIGHT_CMD))
-    fast = (v > 1.05 * scenes.speed_limit) | (v > 1.1 * curve_speed(scenes.k_a))
+    fast = (v > 1.05 * scenes.speed_limit) | (v > 1.1 * curve_speed(scenes.route_path().curvature_at(s_ego)))
+    light, _ = scenes.light_now()
+    before_line = scenes.junction & (scenes.l_a - s_ego - 0.5 * EGO_LENGTH > -1.0)
     return np.select(
-        [np.isin(scenes.light, (YELLOW, RED)) & near_junction, crossing.any(axis=1), blocking.any(axis=1),
+        [np.isin(light, (YELLOW, RED)) & near_junction & before_line, crossing.any(axis=1), blocking.any(axis=1),
          turn_cmd & near_junction, (scenes.command == STRAIGHT_CMD) & near_junction, fast],
         [RED_LIGHT, PEDESTRIAN_T, BRAKING, TURN, JUNCTION, SPEED_ADJUST], NORMAL)

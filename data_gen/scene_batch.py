@@ -2,7 +2,12 @@
 
 Scenes are an array dimension S, actor slots a dimension A (``kind == NONE`` marks an empty
 slot), so the simulator, the expert and the scorer process a whole batch per numpy call.
-Ego frame at scene time: x forward [m], y left [m]; speeds in m/s.
+
+Scene frame: any fixed frame (a route leg's frame when the scene is a branch point of a drive,
+the ego frame at scene time for hand-made scenes); the ego's pose in it is ``ego_x, ego_y,
+ego_yaw`` at scene time ``t0`` [s], and ``to_dicts`` exports the DESIGN §6 scene in the ego
+frame (x forward [m], y left [m]; speeds in m/s).  The road is one window of the route
+(``road.Path``): approach, junction, next road, starting at (x0, y0, th0).
 """
 
 from __future__ import annotations
@@ -29,6 +34,12 @@ PERCEPTION_RANGE = 50.0  # [m] forward, clear day
 PERCEPTION_BEHIND = 30.0  # [m]
 PERCEPTION_LATERAL = 15.0  # [m]
 JUNCTION_VISIBLE = 100.0  # [m] a junction farther than this is reported as none (null)
+JUNCTION_EXIT_ZONE = 6.0  # [m] the junction area reaches this far past the end of the turn arc (crosswalk)
+COMMAND_DISTANCE = 40.0  # [m] the junction's command is given this far before its entry
+PHASES = ("road", "approach", "junction", "exit")  # drive phase of the ego (``SceneBatch.phase``)
+ROAD_PHASE, APPROACH_PHASE, JUNCTION_PHASE, EXIT_PHASE = range(4)
+APPROACH_RANGE = 45.0  # [m] a junction entry this close ahead makes the approach phase
+LIGHT_EGO, LIGHT_CROSS = 0, 1  # light group of an actor's stop line: the ego approach's or the cross road's
 
 
 def perception_range(fog, sun_altitude) -> np.ndarray:
@@ -68,7 +79,53 @@ class SceneBatch:
     idm: np.ndarray  # (S, A) bool: speed controlled by IDM (else constant velocity)
     av_des: np.ndarray  # (S, A) [m/s] IDM desired speed
     akappa: np.ndarray  # (S, A) [1/m] curvature the actor follows (yaw rate = v·kappa)
-    obeys_light: np.ndarray  # (S, A) bool: stops at the ego approach's stop line when not green
+    obeys_light: np.ndarray  # (S, A) bool: stops at its stop line (aline_x, aline_y) when not green
+    # ---- optional (None: the defaults of a hand-made scene, ego at the origin at t = 0)
+    ego_x: np.ndarray | None = None  # [m] ego pose in the scene frame at scene time
+    ego_y: np.ndarray | None = None  # [m]
+    ego_yaw: np.ndarray | None = None  # [rad]
+    t0: np.ndarray | None = None  # [s] scene time on the world clock (lights: ``light`` is the state at t = 0)
+    x0: np.ndarray | None = None  # [m] start pose of the road window (road.Path)
+    y0: np.ndarray | None = None  # [m]
+    th0: np.ndarray | None = None  # [rad]
+    k_c: np.ndarray | None = None  # [1/m] curvature of the road after the junction
+    l_c: np.ndarray | None = None  # [m] length of that road (0: straight on)
+    junction: np.ndarray | None = None  # bool: the window has a junction (default l_a < NO_JUNCTION)
+    next_junction: np.ndarray | None = None  # bool: a junction follows the next road (after l_c m)
+    stop_sign: np.ndarray | None = None  # bool: the ego approach has a stop sign at l_a
+    route_turn: np.ndarray | None = None  # road.STRAIGHT / LEFT / RIGHT the route takes (default: the command's)
+    route_s: np.ndarray | None = None  # [m] route arc length at the window start
+    aline_x: np.ndarray | None = None  # (S, A) [m] stop line point of each light-obeying actor
+    aline_y: np.ndarray | None = None  # (S, A) [m]
+    alight: np.ndarray | None = None  # (S, A) LIGHT_EGO / LIGHT_CROSS: which light that line shows
+    alane: np.ndarray | None = None  # (S, A) [m] lane offset from the route (left +) an actor keeps; NaN: none
+    atrigger: np.ndarray | None = None  # (S, A) [m] a waiting actor starts (at av_des) once the ego is this close
+
+    def __post_init__(self) -> None:
+        n, a = len(self.ego_v), self.kind.shape[1]
+        zeros = lambda: np.zeros(n)  # noqa: E731
+        for name in ("ego_x", "ego_y", "ego_yaw", "t0", "x0", "y0", "th0", "k_c", "l_c", "route_s"):
+            if getattr(self, name) is None:
+                setattr(self, name, zeros())
+        if self.junction is None:
+            self.junction = np.asarray(self.l_a) < road.NO_JUNCTION
+        if self.next_junction is None:
+            self.next_junction = np.zeros(n, bool)
+        if self.stop_sign is None:
+            self.stop_sign = np.zeros(n, bool)
+        if self.route_turn is None:
+            self.route_turn = np.select([self.command == LEFT_CMD, self.command == RIGHT_CMD], [road.LEFT, road.RIGHT],
+                                        road.STRAIGHT)
+        if self.aline_x is None or self.aline_y is None:
+            lx, ly, _ = self.route_path().pose(self.l_a)
+            self.aline_x = np.broadcast_to(lx[:, None], (n, a)).copy()
+            self.aline_y = np.broadcast_to(ly[:, None], (n, a)).copy()
+        if self.alight is None:
+            self.alight = np.zeros((n, a), int)
+        if self.alane is None:
+            self.alane = np.full((n, a), np.nan)
+        if self.atrigger is None:
+            self.atrigger = np.zeros((n, a))
 
     def __len__(self) -> int:
         return int(self.ego_v.shape[0])
@@ -93,13 +150,64 @@ class SceneBatch:
     # ---------------------------------------------------------------- derived
     @property
     def has_junction(self) -> np.ndarray:
-        return self.l_a < road.NO_JUNCTION
+        return self.junction
 
     @property
     def turn(self) -> np.ndarray:
-        """Branch the command takes at the junction (road.STRAIGHT / LEFT / RIGHT)."""
-        return np.select([self.command == LEFT_CMD, self.command == RIGHT_CMD], [road.LEFT, road.RIGHT],
-                         road.STRAIGHT)
+        """Branch the route takes at the junction (road.STRAIGHT / LEFT / RIGHT)."""
+        return self.route_turn
+
+    def path_of(self, turn) -> road.Path:
+        """The window's path taking ``turn`` at its junction (any shape broadcasting against (S,))."""
+        shape = np.shape(turn)
+        ex = (slice(None),) + (None,) * (len(shape) - 1)
+        g = lambda v: np.asarray(v)[ex]  # noqa: E731
+        return road.junction_path(g(self.k_a), g(self.l_a), turn, g(self.k_c), np.where(turn == self.route_turn[ex],
+                                  g(self.l_c), 0.0), g(self.x0), g(self.y0), g(self.th0), g(self.junction))
+
+    @property
+    def ego_s(self) -> np.ndarray:
+        """[m] arc length of the ego on the route window at scene time."""
+        return self.route_path().project(self.ego_x, self.ego_y)[0]
+
+    def phase_at(self, s) -> np.ndarray:
+        """Drive phase (index into PHASES) of an ego centre at window arc length ``s`` [m]."""
+        j_end = self.l_a + np.where(self.junction, self.route_path().l_b, 0.0)
+        s = np.asarray(s)
+        j = self.junction.reshape(self.junction.shape + (1,) * (s.ndim - 1))
+        la = self.l_a.reshape(j.shape)
+        je = j_end.reshape(j.shape)
+        return np.select([j & (s >= je), j & (s >= la), j & (la - s <= APPROACH_RANGE)],
+                         [EXIT_PHASE, JUNCTION_PHASE, APPROACH_PHASE], ROAD_PHASE)
+
+    @property
+    def phase(self) -> np.ndarray:
+        return self.phase_at(self.ego_s)
+
+    def in_junction_at(self, s) -> np.ndarray:
+        """bool: an ego centred at arc length ``s`` overlaps the junction area (entry to the exit zone)."""
+        s = np.asarray(s)
+        j = self.junction.reshape(self.junction.shape + (1,) * (s.ndim - 1))
+        la = self.l_a.reshape(j.shape)
+        je = (self.l_a + np.where(self.junction, self.route_path().l_b, 0.0)).reshape(j.shape)
+        return j & (s + 0.5 * EGO_LENGTH > la) & (s < je + JUNCTION_EXIT_ZONE)
+
+    def junction_ahead(self, s=None) -> np.ndarray:
+        """[m] from the ego centre to the next junction entry (0 inside, inf when none ahead)."""
+        s = self.ego_s if s is None else s
+        j_end = self.l_a + np.where(self.junction, self.route_path().l_b, 0.0)
+        nxt = np.where(self.next_junction, j_end + self.l_c - s, np.inf)
+        return np.where(self.junction & (s < self.l_a), self.l_a - s,
+                        np.where(self.in_junction_at(s), 0.0, np.maximum(nxt, 0.0)))
+
+    def command_at(self, s) -> np.ndarray:
+        """Route command (index into COMMANDS) at window arc length ``s``: the junction's turn from
+        COMMAND_DISTANCE m before its entry to the end of its exit zone, else follow."""
+        code = np.select([self.route_turn == road.LEFT, self.route_turn == road.RIGHT], [LEFT_CMD, RIGHT_CMD],
+                         STRAIGHT_CMD)
+        j_end = self.l_a + np.where(self.junction, self.route_path().l_b, 0.0)
+        on = self.junction & (self.l_a - s <= COMMAND_DISTANCE) & (s < j_end + JUNCTION_EXIT_ZONE)
+        return np.where(on, code, FOLLOW)
 
     @property
     def left_width(self) -> np.ndarray:
@@ -120,44 +228,70 @@ class SceneBatch:
     def perception_range(self) -> np.ndarray:
         return perception_range(self.fog, self.sun_altitude)
 
+    def ego_frame(self):
+        """(S, A) actor positions and velocities in the ego frame at scene time: x, y, vx, vy."""
+        c, sn = np.cos(self.ego_yaw)[:, None], np.sin(self.ego_yaw)[:, None]
+        dx, dy = self.ax - self.ego_x[:, None], self.ay - self.ego_y[:, None]
+        rel = self.ayaw - self.ego_yaw[:, None]
+        return dx * c + dy * sn, -dx * sn + dy * c, self.av * np.cos(rel), self.av * np.sin(rel)
+
     @property
     def perceived(self) -> np.ndarray:
         """(S, A) bool: actor present and inside the (weather-reduced) perception box."""
         rng = self.perception_range[:, None]
-        return ((self.kind != NONE) & (self.ax <= rng) & (self.ax >= -PERCEPTION_BEHIND)
-                & (np.abs(self.ay) <= PERCEPTION_LATERAL))
+        fx, fy, _, _ = self.ego_frame()
+        return (self.kind != NONE) & (fx <= rng) & (fx >= -PERCEPTION_BEHIND) & (np.abs(fy) <= PERCEPTION_LATERAL)
 
     def route_path(self) -> road.Path:
-        """The path the command asks for, shape (S,)."""
-        return road.junction_path(self.k_a, self.l_a, self.turn)
+        """The path the route takes through the window, shape (S,)."""
+        return road.junction_path(self.k_a, self.l_a, self.route_turn, self.k_c, self.l_c, self.x0, self.y0, self.th0,
+                                  self.junction)
 
     # ---------------------------------------------------------------- JSON
-    def to_dicts(self) -> list[dict]:
-        """One scene dict per scene, DESIGN §6 (schema 1), perceived actors only."""
+    def light_now(self):
+        """(state, elapsed [s]) of the ego approach's light at scene time t0."""
+        from data_gen.lights import light_phase
+
+        return light_phase(self.light, self.light_elapsed, self.t0)
+
+    def to_dicts(self, yaw_rate: np.ndarray | None = None) -> list[dict]:
+        """One scene dict per scene, DESIGN §6 (schema 1), perceived actors only, in the ego frame.
+
+        ``road.in_junction`` is true while the ego overlaps the junction area, ``road.phase``
+        names the drive phase (PHASES); ``yaw_rate`` [rad/s] defaults to v·κ of the road."""
         seen = self.perceived
-        vx = self.av * np.cos(self.ayaw)
-        vy = self.av * np.sin(self.ayaw)
         rows = []
-        cols = [np.round(a, 2).tolist() for a in (self.ax, self.ay, vx, vy)]
+        cols = [np.round(a, 2).tolist() for a in self.ego_frame()]
+        s_ego = self.ego_s
+        ahead = self.junction_ahead(s_ego)
+        in_j = self.in_junction_at(s_ego)
+        phase = self.phase_at(s_ego)
+        curv = self.route_path().curvature_at(s_ego)
+        yaw_rate = self.ego_v * curv if yaw_rate is None else yaw_rate
+        light, elapsed = self.light_now()
+        to_line = self.l_a - s_ego - 0.5 * EGO_LENGTH
         for i in range(len(self)):
             actors = [{"id": int(j + 1), "kind": ACTOR_KINDS[int(self.kind[i, j])],
                        "x": cols[0][i][j], "y": cols[1][i][j], "vx": cols[2][i][j] + 0.0, "vy": cols[3][i][j] + 0.0}
                       for j in np.flatnonzero(seen[i])]
-            junction = float(self.l_a[i])
+            junction = float(ahead[i])
+            signal_on = bool(self.junction[i]) and not in_j[i] and to_line[i] > -1.0 and junction <= JUNCTION_VISIBLE
+            signal_on = signal_on or (bool(self.light[i] != NO_LIGHT) and not self.junction[i])
             rows.append({
                 "schema": SCHEMA_VERSION,
-                "ego": {"speed": round(float(self.ego_v[i]), 2), "yaw_rate": round(float(self.ego_v[i] * self.k_a[i]), 3),
+                "ego": {"speed": round(float(self.ego_v[i]), 2), "yaw_rate": round(float(yaw_rate[i]), 3),
                         "speed_limit": round(float(self.speed_limit[i]), 2)},
                 "command": COMMANDS[int(self.command[i])],
                 "road": {"junction_ahead_m": round(junction, 1) if junction <= JUNCTION_VISIBLE else None,
-                         "in_junction": False,
+                         "in_junction": bool(in_j[i]),
                          "lanes_left_open": bool(self.lanes_left[i] > 0),
                          "lanes_right_open": bool(self.lanes_right[i] > 0),
-                         "curvature": round(float(self.k_a[i]), 4)},
-                "signal": {"state": LIGHT_STATES[int(self.light[i])],
-                           "elapsed_s": round(float(self.light_elapsed[i]), 1),
-                           "distance_m": round(junction, 1) if self.light[i] != NO_LIGHT else None,
-                           "stop_sign": False},
+                         "curvature": round(float(curv[i]), 4),
+                         "phase": PHASES[int(phase[i])]},
+                "signal": {"state": LIGHT_STATES[int(light[i])] if signal_on else "none",
+                           "elapsed_s": round(float(elapsed[i]), 1) if signal_on else 0.0,
+                           "distance_m": round(junction, 1) if signal_on and (light[i] != NO_LIGHT or self.stop_sign[i]) else None,
+                           "stop_sign": bool(self.stop_sign[i]) and signal_on},
                 "weather": {"precipitation": round(float(self.precipitation[i]), 1),
                             "fog_density": round(float(self.fog[i]), 1),
                             "wetness": round(float(self.wetness[i]), 1),

@@ -24,8 +24,8 @@ import numpy as np
 
 from data_gen import road
 from data_gen.actions import NUM_WAYPOINTS, WAYPOINT_DT
-from data_gen.scenario import light_at
-from data_gen.scene_batch import EGO_LENGTH, EGO_WIDTH, GREEN, NONE, YELLOW, SceneBatch
+from data_gen.lights import light_at
+from data_gen.scene_batch import EGO_LENGTH, EGO_WIDTH, GREEN, LIGHT_CROSS, NONE, YELLOW, SceneBatch
 
 DT = 0.05  # [s] physics step (20 Hz)
 G = 9.81  # [m/s^2]
@@ -51,9 +51,21 @@ IDM_MAX_BRAKE = 7.0  # [m/s^2] traffic braking limit (× μ)
 LANE_MATCH = 1.6  # [m] an object within this lateral offset of an actor's lane is in its lane
 
 
+TRAFFIC_EVERY = 4  # steps between traffic decisions (IDM, lane keeping, start triggers: 5 Hz)
+LANE_K_HEADING = 0.28  # [1/m per rad] lane keeping of actors: curvature per heading error
+LANE_K_OFFSET = 0.02  # [1/m^2] ... per lateral error (with the above: critically damped)
+MAX_ACTOR_CURVATURE = 0.3  # [1/m]
+STOPPED_SPEED = 0.3  # [m/s] below this within STOP_LINE_ZONE m of a stop-sign line the ego has stopped
+STOP_LINE_ZONE = 5.0  # [m]
+
+
 @dataclass
 class WorldState:
-    """Ego (S, C) and actor (S, C, A) state in the scene frame; t [s] since scene time."""
+    """Ego (S, C) and actor (S, C, A) state in the scene frame; t [s] since the scene's start.
+
+    ``n`` counts physics steps: traffic decisions (``act_a``, ``ak``, ``started``) are taken
+    every TRAFFIC_EVERY steps inside ``step``, so whoever steps the world gets the same traffic.
+    """
 
     t: float
     ex: np.ndarray
@@ -65,18 +77,34 @@ class WorldState:
     ay: np.ndarray
     ayaw: np.ndarray
     av: np.ndarray
+    ak: np.ndarray  # (S, C, A) [1/m] curvature an actor follows now (yaw rate v·ak)
+    act_a: np.ndarray  # (S, C, A) [m/s^2] traffic acceleration of the last decision
+    started: np.ndarray  # (S, C, A) bool: a waiting actor (atrigger > 0) has started
+    stopped: np.ndarray  # (S, C) bool: the ego has stood at the stop-sign line
+    n: int = 0
 
     def take(self, idx) -> WorldState:
-        return WorldState(self.t, *(getattr(self, f.name)[idx] for f in fields(self)[1:]))
+        return WorldState(self.t, *(getattr(self, f.name)[idx] for f in fields(self)[1:-1]), self.n)
+
+    def copy(self) -> WorldState:
+        return WorldState(self.t, *(getattr(self, f.name).copy() for f in fields(self)[1:-1]), self.n)
+
+    def repeat(self, num_candidates: int) -> WorldState:
+        """The (S, 1) state of each scene copied to ``num_candidates`` side-by-side candidates."""
+        def rep(a):
+            return np.repeat(a[:, :1], num_candidates, axis=1)
+        return WorldState(self.t, *(rep(getattr(self, f.name)) for f in fields(self)[1:-1]), self.n)
 
 
 def initial_state(scenes: SceneBatch, num_candidates: int) -> WorldState:
-    """Every candidate starts from the scene: ego at the origin heading +x."""
+    """Every candidate starts from the scene: the ego at its pose, the actors where the scene puts them."""
     s, c = len(scenes), num_candidates
     ego = lambda v: np.broadcast_to(np.asarray(v, float)[..., None], (s, c)).copy()  # noqa: E731
     act = lambda a: np.broadcast_to(a[:, None, :], (s, c, a.shape[1])).copy()  # noqa: E731
-    return WorldState(0.0, ego(np.zeros(s)), ego(np.zeros(s)), ego(np.zeros(s)), ego(scenes.ego_v), ego(np.zeros(s)),
-                      act(scenes.ax), act(scenes.ay), act(scenes.ayaw), act(scenes.av))
+    a = scenes.kind.shape[1]
+    return WorldState(0.0, ego(scenes.ego_x), ego(scenes.ego_y), ego(scenes.ego_yaw), ego(scenes.ego_v),
+                      ego(np.zeros(s)), act(scenes.ax), act(scenes.ay), act(scenes.ayaw), act(scenes.av),
+                      act(scenes.akappa), np.zeros((s, c, a)), act(scenes.atrigger <= 0.0), np.zeros((s, c), bool), 0)
 
 
 # --------------------------------------------------------------------------- traffic behaviour
@@ -94,8 +122,9 @@ def actor_accel(scenes: SceneBatch, st: WorldState) -> np.ndarray:
 
     Leaders: the nearest object (ego or actor) ahead within LANE_MATCH of the actor's lane
     (lane bent by its curvature κ: expected offset κ dx²/2); light-obeying actors also see
-    the stop line at x = l_a as a standing leader while the light is not green (yellow only
-    when they can still stop at IDM_COMFORT_BRAKE).
+    their stop line (aline_x, aline_y) as a standing leader while their light (the ego
+    approach's or the cross road's, ``alight``) is not green (yellow only when they can still
+    stop at IDM_COMFORT_BRAKE).
     """
     ox = np.concatenate([st.ax, st.ex[..., None]], axis=-1)[..., None, :]  # (S, C, 1, A+1)
     oy = np.concatenate([st.ay, st.ey[..., None]], axis=-1)[..., None, :]
@@ -107,7 +136,7 @@ def actor_accel(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     c, sn = np.cos(yawi), np.sin(yawi)
     dx = (ox - xi) * c + (oy - yi) * sn
     dy = -(ox - xi) * sn + (oy - yi) * c
-    kappa = scenes.akappa[:, None, :, None]
+    kappa = st.ak[..., None]
     in_lane = present & (dx > 0.0) & (np.abs(dy - 0.5 * kappa * dx ** 2) < LANE_MATCH)
     a_count = st.ax.shape[-1]
     in_lane[..., np.arange(a_count), np.arange(a_count)] = False  # not its own leader
@@ -115,11 +144,14 @@ def actor_accel(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     lead = np.argmin(gap, axis=-1)[..., None]
     gap_min = np.take_along_axis(gap, lead, -1)[..., 0]
     v_lead = np.take_along_axis(ov * np.cos(oyaw - yawi), lead, -1)[..., 0]
-    # stop line of the ego approach
-    light = light_at(scenes.light, scenes.light_elapsed, st.t)[:, None, None]
-    line_gap = scenes.l_a[:, None, None] - st.ax - 0.5 * scenes.alength[:, None, :]
+    # own stop line
+    t = scenes.t0[:, None, None] + st.t
+    light0 = scenes.light[:, None, None]
+    light = light_at(light0, scenes.light_elapsed[:, None, None], t, cross=scenes.alight[:, None, :] == LIGHT_CROSS)
+    line_gap = ((scenes.aline_x[:, None, :] - st.ax) * np.cos(st.ayaw) + (scenes.aline_y[:, None, :] - st.ay)
+                * np.sin(st.ayaw) - 0.5 * scenes.alength[:, None, :])
     stoppable = st.av ** 2 / (2.0 * IDM_COMFORT_BRAKE) < line_gap
-    must_stop = (scenes.obeys_light[:, None, :] & (light != GREEN) & (scenes.light[:, None, None] != 0)
+    must_stop = (scenes.obeys_light[:, None, :] & (light != GREEN) & (light0 != 0)
                  & (line_gap > -0.5) & ((light != YELLOW) | stoppable))
     line_gap = np.where(must_stop, np.maximum(line_gap + IDM_MIN_GAP - 1.0, 0.1), np.inf)
     use_line = line_gap < gap_min
@@ -128,16 +160,59 @@ def actor_accel(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     a = idm_accel(st.av, scenes.av_des[:, None, :], gap_min, np.where(np.isfinite(gap_min), v_lead, st.av))
     mu = scenes.friction[:, None, None]
     a = np.clip(a, -IDM_MAX_BRAKE * mu, IDM_ACCEL)
+    a = np.where(scenes.av_des[:, None, :] < 0.1, -IDM_MAX_BRAKE * mu, a)  # a parked IDM actor stays parked
     return np.where(scenes.idm[:, None, :], a, 0.0)
 
 
-def step(scenes: SceneBatch, st: WorldState, accel: np.ndarray, steer: np.ndarray, dt: float = DT,
-         actor_a: np.ndarray | None = None) -> WorldState:
-    """Advance one step: ego kinematic bicycle under (accel [m/s^2], steer [rad]), actors by IDM.
+def lane_curvature(scenes: SceneBatch, st: WorldState) -> np.ndarray:
+    """(S, C, A) curvature [1/m] that keeps lane-following actors (finite ``alane``) on their lane.
 
-    ``actor_a`` (S, C, A) reuses an actor acceleration computed earlier (traffic decisions at a
-    lower rate than the physics); None computes it now.
+    The lane is the route path offset by ``alane`` d (left +), curvature k / (1 − k d), driven
+    either way (an oncoming actor drives it reversed: −k / (1 − k d)).  Lane keeping
+    κ = κ_lane − LANE_K_HEADING·e_ψ − LANE_K_OFFSET·e_d, with e_ψ the heading error and e_d
+    the offset to the actor's left of its lane.  Actors behind the window start keep theirs.
     """
+    follow = np.isfinite(scenes.alane)[:, None, :] & (scenes.kind != NONE)[:, None, :]
+    if not follow.any():
+        return st.ak
+    path = scenes.route_path()[:, None, None]
+    s, lat = path.project(st.ax, st.ay)
+    _, _, th = path.pose(s)
+    k = path.curvature_at(s)
+    d = np.nan_to_num(scenes.alane)[:, None, :]
+    rev = np.cos(st.ayaw - th) < 0.0
+    sign = np.where(rev, -1.0, 1.0)
+    k_lane = sign * k / np.maximum(1.0 - k * d, 0.2)
+    e_psi = np.angle(np.exp(1j * (st.ayaw - th - np.where(rev, np.pi, 0.0))))
+    e_d = sign * (lat - d)
+    kappa = np.clip(k_lane - LANE_K_HEADING * e_psi - LANE_K_OFFSET * e_d, -MAX_ACTOR_CURVATURE, MAX_ACTOR_CURVATURE)
+    covered = (s > 0.5) & (s < path.l_a + path.l_b + path.l_c + 30.0)  # on the window's modelled pieces
+    return np.where(follow & covered & (np.abs(lat - d) < LANE_MATCH + 1.0), kappa, st.ak)
+
+
+def _ego_at_stop_sign(scenes: SceneBatch, st: WorldState) -> np.ndarray:
+    """(S, C) bool: the ego stands within STOP_LINE_ZONE m before a stop-sign line now."""
+    if not scenes.stop_sign.any():
+        return np.zeros(st.ev.shape, bool)
+    s, _ = scenes.route_path()[:, None].project(st.ex, st.ey)
+    gap = scenes.l_a[:, None] - s - 0.5 * EGO_LENGTH
+    return scenes.stop_sign[:, None] & (st.ev < STOPPED_SPEED) & (gap > -1.0) & (gap < STOP_LINE_ZONE)
+
+
+def step(scenes: SceneBatch, st: WorldState, accel: np.ndarray, steer: np.ndarray, dt: float = DT) -> WorldState:
+    """Advance one step: ego kinematic bicycle under (accel [m/s^2], steer [rad]), actors by traffic.
+
+    Every TRAFFIC_EVERY steps the traffic decides (IDM acceleration, lane-keeping curvature,
+    waiting actors that start once the ego is within ``atrigger`` m, the stop-sign memory).
+    """
+    if st.n % TRAFFIC_EVERY == 0:
+        act_a = actor_accel(scenes, st)
+        ak = lane_curvature(scenes, st)
+        near = np.hypot(st.ax - st.ex[..., None], st.ay - st.ey[..., None]) < scenes.atrigger[:, None, :]
+        started = st.started | near
+        stopped = st.stopped | _ego_at_stop_sign(scenes, st)
+    else:
+        act_a, ak, started, stopped = st.act_a, st.ak, st.started, st.stopped
     mu = scenes.friction[:, None]
     a = np.clip(accel, -EGO_MAX_BRAKE * mu, EGO_MAX_ACCEL)
     a = np.maximum(a, -st.ev / dt)  # braking stops the car, never reverses it
@@ -146,16 +221,19 @@ def step(scenes: SceneBatch, st: WorldState, accel: np.ndarray, steer: np.ndarra
     omega = np.clip(omega, -omega_max, omega_max)
     v_mid = st.ev + 0.5 * a * dt
     yaw_mid = st.eyaw + 0.5 * omega * dt
-    act_a = actor_accel(scenes, st) if actor_a is None else actor_a
-    av_new = np.maximum(st.av + act_a * dt, 0.0)
-    av_mid = 0.5 * (st.av + av_new)
-    ayaw_mid = st.ayaw + 0.5 * av_mid * scenes.akappa[:, None, :] * dt
+    # a waiting actor stands until started; then an IDM actor pulls away under IDM, others move at av_des
+    waiting = scenes.atrigger[:, None, :] > 0.0
+    walker = waiting & started & ~scenes.idm[:, None, :]
+    av = np.where(waiting & ~started, 0.0, np.where(walker, scenes.av_des[:, None, :], st.av))
+    av_new = np.maximum(av + act_a * dt, 0.0)
+    av_mid = 0.5 * (av + av_new)
+    ayaw_mid = st.ayaw + 0.5 * av_mid * ak * dt
     return WorldState(
         st.t + dt,
         st.ex + v_mid * np.cos(yaw_mid) * dt, st.ey + v_mid * np.sin(yaw_mid) * dt, st.eyaw + omega * dt,
         st.ev + a * dt, a,
         st.ax + av_mid * np.cos(ayaw_mid) * dt, st.ay + av_mid * np.sin(ayaw_mid) * dt,
-        st.ayaw + av_mid * scenes.akappa[:, None, :] * dt, av_new)
+        st.ayaw + av_mid * ak * dt, av_new, ak, act_a, started, stopped, st.n + 1)
 
 
 # --------------------------------------------------------------------------- waypoint tracker

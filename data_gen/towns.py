@@ -2,9 +2,9 @@
 
 A *town family* holds the parameters a road network is drawn from (junction spacing, lane
 counts, curvature, speed limits, traffic and pedestrian density, weather mix).  A *route* is
-a seeded sequence of road segments through such a town; data generation draws scenes at
-segments of a route, and closed-loop driving chains the segments into one world polyline
-(``Route.centreline``).  Eight families ship; ``town01`` (CARLA's small town: one lane each
+a seeded sequence of legs through such a town (a road, then a junction with a light, a stop
+sign or neither); data generation and closed-loop driving both drive along routes, one
+window of the route (``Route.window``: this leg, its junction, the next road) at a time.  Eight families ship; ``town01`` (CARLA's small town: one lane each
 way, T-junctions and lights, 30 km/h) is the training family.
 """
 
@@ -18,7 +18,7 @@ import numpy as np
 from data_gen import road
 
 KMH = 1.0 / 3.6  # [m/s per km/h]
-SEGMENT_KINDS = ("straight", "curve", "junction4", "tjunction")
+SEGMENT_KINDS = ("straight", "curve", "junction4", "tjunction")  # kinds of legs
 WEATHERS = ("clear", "rain", "fog", "night")
 
 
@@ -67,32 +67,68 @@ def get_town(name: str) -> TownFamily:
 
 @dataclass(frozen=True)
 class Route:
-    """A seeded sequence of segments; every array has one entry per segment."""
+    """A seeded sequence of *legs*; every array has one entry per leg.
+
+    Leg i is a road (constant curvature ``k_a``, length ``l_a``) followed, where ``junction``
+    is set, by a junction the route crosses taking ``turn``.  Leg i + 1 starts where leg i
+    ends, so ``window(i)`` (leg i, its junction, leg i + 1's road) is the ``road.Path`` of a
+    scene on leg i; ``x0, y0, th0`` are the legs' start poses in the town frame and ``s0``
+    their route arc length.
+    """
 
     town: str
     index: int
-    kind: np.ndarray  # index into SEGMENT_KINDS
-    length: np.ndarray  # [m] along the route
+    k_a: np.ndarray  # [1/m] road curvature
+    l_a: np.ndarray  # [m] road length (to the junction entry)
+    junction: np.ndarray  # bool: a junction ends the leg
+    t_junction: np.ndarray  # bool: it is a T-junction (no straight exit)
+    turn: np.ndarray  # road.STRAIGHT / LEFT / RIGHT taken there
+    has_light: np.ndarray  # bool: traffic light on the approach
+    stop_sign: np.ndarray  # bool: stop sign on the approach (junctions without a light only)
     lanes: np.ndarray  # same-direction lanes
     speed_limit: np.ndarray  # [m/s]
-    curvature: np.ndarray  # [1/m] of curve segments (0 otherwise)
-    has_light: np.ndarray  # bool, junctions only
-    turn: np.ndarray  # road.STRAIGHT / LEFT / RIGHT taken at a junction
+    x0: np.ndarray  # [m] leg start pose in the town frame
+    y0: np.ndarray
+    th0: np.ndarray  # [rad]
+    s0: np.ndarray  # [m] route arc length at the leg start
+
+    @property
+    def kind(self) -> np.ndarray:
+        """Index into SEGMENT_KINDS of each leg."""
+        return np.where(self.junction, np.where(self.t_junction, 3, 2), np.where(self.k_a != 0.0, 1, 0))
+
+    @property
+    def l_b(self) -> np.ndarray:
+        """[m] length of each leg's junction piece (0 without a junction)."""
+        return np.where(self.junction, road.junction_path(0.0, 0.0, self.turn).l_b, 0.0)
+
+    @property
+    def length(self) -> float:
+        """[m] total route length."""
+        return float(self.s0[-1] + self.l_a[-1] + self.l_b[-1])
+
+    def leg_at(self, s) -> np.ndarray:
+        """Index of the leg holding route arc length ``s`` [m]."""
+        return np.clip(np.searchsorted(self.s0, s, side="right") - 1, 0, len(self.s0) - 1)
+
+    def window(self, leg) -> dict:
+        """``road.junction_path`` keyword arguments of the window of ``leg`` (int array)."""
+        leg = np.asarray(leg)
+        nxt = np.minimum(leg + 1, len(self.k_a) - 1)
+        last = leg + 1 >= len(self.k_a)
+        return {"k_a": self.k_a[leg], "l_a": self.l_a[leg], "turn": self.turn[leg],
+                "k_c": np.where(last, 0.0, self.k_a[nxt]), "l_c": np.where(last, 0.0, self.l_a[nxt]),
+                "x0": self.x0[leg], "y0": self.y0[leg], "th0": self.th0[leg], "has_junction": self.junction[leg]}
 
     def centreline(self, spacing: float = 1.0) -> np.ndarray:
-        """(N, 3) world poses (x, y, heading) of the route centre line every ``spacing`` m."""
-        poses, x, y, th = [], 0.0, 0.0, 0.0
-        for kind, length, k, turn in zip(self.kind, self.length, self.curvature, self.turn):
-            if SEGMENT_KINDS[kind] in ("junction4", "tjunction"):
-                path = road.junction_path(0.0, 0.0, turn)
-                k_seg, length = float(path.k_b), float(path.l_b)
-            else:
-                k_seg = float(k)
-            s = np.arange(0.0, length, spacing)
-            px, py, pth = road.arc_pose(x, y, th, k_seg, s)
-            poses.append(np.stack([px, py, pth], axis=-1))
-            x, y, th = (float(v) for v in road.arc_pose(x, y, th, k_seg, length))
-        return np.concatenate(poses, axis=0)
+        """(N, 3) town-frame poses (x, y, heading) of the route centre line every ``spacing`` m."""
+        out = []
+        for i in range(len(self.k_a)):
+            w = self.window(i)
+            path = road.junction_path(**w)
+            s = np.arange(0.0, float(self.l_a[i] + self.l_b[i]), spacing)
+            out.append(np.stack(path.pose(s), axis=-1))
+        return np.concatenate(out, axis=0)
 
 
 def route_seed(town: str, index: int) -> np.random.SeedSequence:
@@ -100,25 +136,49 @@ def route_seed(town: str, index: int) -> np.random.SeedSequence:
     return np.random.SeedSequence([zlib.crc32(town.encode()), int(index)])
 
 
-def build_route(town: TownFamily, index: int, num_segments: int = 24) -> Route:
-    """Draw route ``index`` of ``town``: junctions and (straight | curve) roads in between.
+MAX_CURVE_ANGLE = np.pi / 2  # [rad] a curved road turns at most this much
+LEG_LENGTH = (50.0, 150.0)  # [m] range of road lengths between junctions
 
-    Every route holds at least one 4-way and one T-junction, a straight and a curve, so any
-    scene type can be drawn on any route.
+
+def build_route(town: TownFamily, index: int, num_segments: int = 24) -> Route:
+    """Draw route ``index`` of ``town``: ``num_segments`` legs (road, then maybe a junction).
+
+    Every route holds at least one 4-way and one T-junction, a straight road and a curve, a
+    left and a right turn, so any scene type can be drawn on any route.  Junctions without a
+    light have a stop sign on the approach in half the cases.
     """
     rng = np.random.default_rng(route_seed(town.name, index))
-    is_junction = rng.random(num_segments) < town.junction_share
-    is_t = rng.random(num_segments) < town.t_junction_share
-    is_curve = rng.random(num_segments) < town.curve_share
-    kind = np.where(is_junction, np.where(is_t, 3, 2), np.where(is_curve, 1, 0))
-    kind[:4] = rng.permutation([0, 1, 2, 3])  # guarantee every kind on every route
-    length = np.where(kind >= 2, road.JUNCTION_BOX, rng.uniform(40.0, 160.0, num_segments))
-    lanes = rng.choice(np.array(town.lanes_per_direction), num_segments)
-    limits = rng.choice(np.array(town.speed_limits_kmh), num_segments) * KMH
-    k_mag = rng.uniform(*town.curvature_range, num_segments)
-    curvature = np.where(kind == 1, k_mag * rng.choice([-1.0, 1.0], num_segments), 0.0)
-    has_light = (kind >= 2) & (rng.random(num_segments) < town.light_share)
-    turn = np.where(kind == 3, rng.choice([road.LEFT, road.RIGHT], num_segments),
-                    rng.choice([road.STRAIGHT, road.LEFT, road.RIGHT], num_segments))
-    turn = np.where(kind >= 2, turn, road.STRAIGHT)
-    return Route(town.name, int(index), kind, length, lanes, limits, curvature, has_light, turn)
+    n = num_segments
+    p_junction = float(np.clip(1.6 * town.junction_share, 0.3, 0.95))
+    junction = rng.random(n) < p_junction
+    is_t = rng.random(n) < town.t_junction_share
+    is_curve = rng.random(n) < town.curve_share
+    kind = np.where(junction, np.where(is_t, 3, 2), np.where(is_curve, 1, 0))
+    first = rng.permutation(5)  # every kind on every route: straight, curve, a 4-way crossed straight, T left, T right
+    kind[first] = [0, 1, 2, 3, 3]
+    junction = kind >= 2
+    is_t = kind == 3
+    length = rng.uniform(*LEG_LENGTH, n)
+    k_mag = rng.uniform(*town.curvature_range, n)
+    # curves are roads between junctions (a junction is approached straight), at most MAX_CURVE_ANGLE
+    curved = kind == 1
+    k_a = np.where(curved, k_mag * rng.choice([-1.0, 1.0], n), 0.0)
+    length = np.where(curved, np.minimum(length, MAX_CURVE_ANGLE / np.maximum(np.abs(k_a), 1e-9)), length)
+    lanes = rng.choice(np.array(town.lanes_per_direction), n)
+    limits = rng.choice(np.array(town.speed_limits_kmh), n) * KMH
+    has_light = junction & (rng.random(n) < town.light_share)
+    stop_sign = junction & ~has_light & (rng.random(n) < 0.5)
+    turn = np.where(is_t, rng.choice([road.LEFT, road.RIGHT], n), rng.choice([road.STRAIGHT, road.LEFT, road.RIGHT], n))
+    turn[first[2:]] = [road.STRAIGHT, road.LEFT, road.RIGHT]
+    turn = np.where(junction, turn, road.STRAIGHT)
+    shape = road.junction_path(0.0, 0.0, turn, has_junction=junction)
+    l_b, k_b = shape.l_b, shape.k_b
+    x0, y0, th0, s0 = (np.zeros(n) for _ in range(4))
+    x, y, th, s = 0.0, 0.0, 0.0, 0.0
+    for i in range(n):
+        x0[i], y0[i], th0[i], s0[i] = x, y, th, s
+        x, y, th = road.arc_pose(x, y, th, float(k_a[i]), float(length[i]))
+        x, y, th = (float(v) for v in road.arc_pose(x, y, th, float(k_b[i]), float(l_b[i])))
+        s += float(length[i] + l_b[i])
+    return Route(town.name, int(index), k_a, length, junction, is_t, turn, has_light, stop_sign, lanes, limits,
+                 x0, y0, th0, s0)

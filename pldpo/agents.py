@@ -1,21 +1,24 @@
-"""Agents that drive a :class:`pldpo.route_world.RouteWorld`, and the text generators of the policy.
+"""Agents that drive a :class:`data_gen.route_drive.RouteDrive`, and the text generators of the policy.
 
     from pldpo.agents import ExpertAgent, LMGenerator, PolicyAgent
-    agent = PolicyAgent(LMGenerator(model, tok), "csn")     # or ExpertAgent(), NoopAgent()
+    agent = PolicyAgent(LMGenerator(model, tok), "csn")     # or ExpertAgent(), NoopAgent(), ...
 
-An agent has ``reset(world)``, ``controls(world) -> (B, 3)`` [steer (left +), throttle,
-brake] and optionally ``after_step(world)``; ``pldpo.closed_loop.run_suite`` drives it.
+An agent has ``reset(drive)``, ``controls(drive) -> (B, 3)`` [steer (left +), throttle,
+brake] and optionally ``after_step(drive)``; ``pldpo.closed_loop.run_suite`` drives it.
 
-**Agents.** :class:`ExpertAgent` (rule-based upper reference: IDM along the route with
-every hazard as a leader, pure pursuit on the centre line; ``conservative=True`` is the
-supervisor's baseline: 5 m gap, 40 % lower speed, no lane changes), :class:`NoopAgent`
-(lower reference: never moves), :class:`PolicyAgent` (a text generator: prompt from the
-current observation rendered in the chosen text condition, greedy action text, parsed by
-``data_gen.actions.parse_action`` into waypoints + target speed, tracked by the simulator's
-waypoint tracker — PD on the waypoint timing + pure pursuit; an unparseable action brakes
-until the next query and is counted). The policy is queried every ``policy_period_s``
-(0.5 s = 10 physics steps, the waypoint spacing) rather than every 50 ms: one batched
-``generate`` per query for all runs keeps the CPU cost at 1/10.
+**Agents.** :class:`ExpertAgent` is the one expert (``data_gen.world.ExpertDriver``: the
+data generator's chosen-action planner ``data_gen.expert.plan``, re-planned every 0.5 s and
+tracked by the waypoint tracker); ``conservative=True`` is the supervisor's baseline (40 %
+lower speed), ``ignore_lights=True`` a scripted red-light runner for tests.
+:class:`IgnoreHazardsAgent` is the expert planning as if no leader, crosser or light existed
+(the ``ignore_hazard`` perturbation family, driven closed loop); :class:`StraightAgent`
+keeps its heading at a constant speed; :class:`NoopAgent` never moves (lower reference).
+:class:`PolicyAgent` is a text generator: prompt from the current observation rendered in
+the chosen text condition, greedy action text, parsed by ``data_gen.actions.parse_action``
+into waypoints + target speed, tracked by the same waypoint tracker; an unparseable action
+brakes until the next query and is counted. The policy is queried every
+``policy_period_s`` (0.5 s = 10 physics steps, the waypoint spacing): one batched
+``generate`` per query for all runs.
 
 **Text generators** (``list[str] -> list[str]``, one action text per prompt):
 :class:`LMGenerator` (greedy decoding of a causal LM, adapter on or off) and
@@ -29,111 +32,76 @@ from collections.abc import Callable
 import numpy as np
 
 from data_gen.actions import NUM_WAYPOINTS, parse_action
-from data_gen.scenario import A_LAT_COMFORT
-from data_gen.scene_batch import EGO_LENGTH, RED, YELLOW
-from data_gen.simulator import LOOKAHEAD_MIN, LOOKAHEAD_TIME, WHEELBASE, Tracker, idm_accel
-from pldpo.route_world import (
-    CORRIDOR,
-    EXPERT_ACCEL,
-    EXPERT_BRAKE,
-    LANE,
-    PED_WAIT_MARGIN,
-    PEDESTRIAN,
-    RouteWorld,
-    controls_from_accel,
-)
+from data_gen.expert import expert_modifiers
+from data_gen.simulator import Tracker, controls_of
+from data_gen.world import ExpertDriver
 
-__all__ = ["ExpertAgent", "NoopAgent", "PolicyAgent", "ScriptedGenerator", "LMGenerator"]
+__all__ = ["ExpertAgent", "IgnoreHazardsAgent", "StraightAgent", "NoopAgent", "PolicyAgent", "ScriptedGenerator",
+           "LMGenerator"]
 
 # ---------------------------------------------------------------- constants
-# expert (route-level twin of data_gen.expert's IDM planner; accel / brake limits: pldpo.route_world)
-EXPERT_TIME_GAP = 1.2  # [s]
-EXPERT_GAP = 4.0  # [m] standstill gap to a leader / crosser
-EXPERT_STOP_GAP = 1.0  # [m] standstill gap to a stop line
-CONSERVATIVE_GAP = 5.0  # [m] baseline controller's gap (DESIGN §9)
-CONSERVATIVE_SPEED = 0.6  # [-] baseline controller's speed factor (40 % lower)
-CROSS_HORIZON = 4.0  # [s] a pedestrian entering the corridor within this is yielded to
-LEADER_MATCH = 0.5 * LANE + 0.3  # [m] |d| of a leader in the ego lane
+CONSERVATIVE_SPEED = 0.6  # [-] baseline controller's speed factor (40 % lower, DESIGN §9)
+STRAIGHT_SPEED = 0.9  # [-] the straight agent's speed as a share of the speed limit
+STRAIGHT_GAIN = 1.0  # [1/s] its speed controller: a = gain (v_target − v)
 #: perception noise of the csn+noise condition unless given: σ 1 m, speed ±10 %, 10 % of actors missed
 DEFAULT_NOISE = {"distance_sigma_m": 1.0, "speed_noise_pct": 10.0, "miss_rate": 0.1}
 
 
 # ---------------------------------------------------------------- agents
 class ExpertAgent:
-    """Rule-based expert over the whole route (upper reference and Simplex baseline).
-
-    Longitudinal: IDM (``data_gen.simulator.idm_accel``) towards v0 = min(speed limit, curve
-    speed sqrt(a_lat/|κ|) over the next 25 m) with the nearest hazard as leader: a same-lane
-    vehicle or obstacle, a pedestrian whose path enters the ego corridor within
-    ``CROSS_HORIZON`` s and lies ahead within max(10, 3 v) + 10 m, a red stop line (or a
-    yellow one that can still be taken at the comfortable deceleration). Lateral: pure
-    pursuit on the route centre line, look-ahead max(4 m, 0.8 s · v).
-    ``conservative``: gap 5 m, v0 × 0.6 (the supervisor's baseline); ``ignore_lights``: a
-    scripted red-light runner for tests.
-    """
+    """The one rule-based expert driving the routes (upper reference and Simplex baseline, module doc)."""
 
     name = "expert"
 
-    def __init__(self, conservative: bool = False, ignore_lights: bool = False):
-        self.conservative = conservative
-        self.ignore_lights = ignore_lights
+    def __init__(self, conservative: bool = False, ignore_lights: bool = False, ignore_hazards: bool = False):
+        self.conservative, self.ignore_lights, self.ignore_hazards = conservative, ignore_lights, ignore_hazards
 
-    def reset(self, world: RouteWorld) -> None:
+    def _mods(self, b: int):
+        mods = expert_modifiers((b, 1))
+        if self.conservative:
+            mods.speed_scale = np.full((b, 1), CONSERVATIVE_SPEED)
+        if self.ignore_lights:
+            mods.ignore_lights = np.ones((b, 1), bool)
+        if self.ignore_hazards:
+            mods.ignore_hazards = np.ones((b, 1), bool)
+        return mods
+
+    def reset(self, drive) -> None:
+        self.driver = ExpertDriver(self._mods(drive.B))
+        self._old = None
+
+    def controls(self, drive) -> np.ndarray:
+        st = drive.world.state
+        accel, steer = self.driver.controls(drive.world.scenes, st)
+        self._old = st
+        return controls_of(accel, steer, drive.world.scenes)[:, 0]
+
+    def after_step(self, drive) -> None:
+        if self._old is not None:
+            self.driver.advance(self._old, drive.world.state)
+
+
+class IgnoreHazardsAgent(ExpertAgent):
+    """The expert's route following and speed envelope, blind to leaders, crossers and lights."""
+
+    name = "ignore_hazards"
+
+    def __init__(self):
+        super().__init__(ignore_hazards=True)
+
+
+class StraightAgent:
+    """Keeps its heading (no steering) at STRAIGHT_SPEED × the speed limit."""
+
+    name = "straight"
+
+    def reset(self, drive) -> None:
         pass
 
-    def controls(self, world: RouteWorld) -> np.ndarray:
-        w = world
-        r = np.arange(w.B)
-        v = w.ev
-        # speed envelope: limit and curves over the next 25 m
-        win = np.minimum(w.ei[:, None] + np.arange(0, 25)[None, :], (w.n - 1)[:, None])
-        k_max = np.abs(np.take_along_axis(w.curv, win, 1)).max(axis=1)
-        v0 = np.minimum(w.limit[r, w.ei], np.sqrt(A_LAT_COMFORT / np.maximum(k_max, 1e-6)))
-        gap0 = EXPERT_GAP
-        if self.conservative:
-            v0, gap0 = v0 * CONSERVATIVE_SPEED, CONSERVATIVE_GAP
-        rel = w.as_ - w.es[:, None]  # (B, A)
-        alive = w.alive
-        # leaders in the lane (same-lane traffic, obstacles in the lane)
-        in_lane = alive & (w.kind != PEDESTRIAN) & (np.abs(w.ad - w.ed[:, None]) < LEADER_MATCH) & (rel > 0)
-        gap = np.where(in_lane, rel - EGO_LENGTH, np.inf)  # bumper to bumper; IDM keeps min_gap = gap0
-        vlead = np.where(in_lane, np.maximum(w.adir * w.av, 0.0), 0.0)
-        # crossing pedestrians: inside the corridor now or within the horizon, ahead within range
-        ped = alive & (w.kind == PEDESTRIAN)
-        vd = np.where(w.walking, w.ped_vd * w.av_des, 0.0)
-        d_rel = w.ad - w.ed[:, None]
-        t_in = np.where(np.abs(d_rel) <= CORRIDOR, 0.0,
-                        np.where(vd * d_rel < 0, (np.abs(d_rel) - CORRIDOR) / np.maximum(np.abs(vd), 1e-6), np.inf))
-        t_out = np.where(vd * d_rel < 0, (np.abs(d_rel) + CORRIDOR) / np.maximum(np.abs(vd), 1e-6),
-                         np.where(np.abs(d_rel) <= CORRIDOR, np.inf, -1.0))
-        reach = np.maximum(10.0, 3.0 * v)[:, None] + 10.0
-        # a crossing the ego already stands on is left by driving on (its pedestrian waits, see _actor_step)
-        crossing = (ped & (t_in <= CROSS_HORIZON) & (t_out > 0) & (rel > 0.5 * EGO_LENGTH + PED_WAIT_MARGIN)
-                    & (rel < reach))
-        cross_gap = np.where(crossing, rel - 0.5 * EGO_LENGTH, np.inf)  # front bumper to the crossing line
-        vlead = np.where(cross_gap < gap, 0.0, vlead)
-        gap = np.minimum(gap, cross_gap)
-        k = np.argmin(gap, axis=1)
-        g = gap[r, k]
-        vl = vlead[r, k]
-        if not self.ignore_lights:
-            light = w.light_state()
-            line = w.j_s0 - w.es[:, None] - 0.5 * EGO_LENGTH  # (B, J)
-            stoppable = (v ** 2 / (2.0 * EXPERT_BRAKE))[:, None] < line + 1.0
-            stop = w.j_light & (line > -0.5) & ((light == RED) | ((light == YELLOW) & stoppable))
-            lg = np.where(stop, line - EXPERT_STOP_GAP + gap0, np.inf).min(axis=1)
-            use = lg < g
-            g, vl = np.where(use, lg, g), np.where(use, 0.0, vl)
-        g = np.maximum(g, 0.05)
-        a = idm_accel(v, v0, g, np.where(np.isfinite(g), vl, v), accel=EXPERT_ACCEL, brake=EXPERT_BRAKE,
-                      time_gap=EXPERT_TIME_GAP, min_gap=gap0)
-        # lateral: pure pursuit on the centre line
-        ld = np.maximum(LOOKAHEAD_MIN, LOOKAHEAD_TIME * v)
-        tx, ty = w.centreline_point(w.es + ld)
-        alpha = np.arctan2(ty - w.ey, tx - w.ex) - w.eyaw
-        dist = np.maximum(np.hypot(tx - w.ex, ty - w.ey), 1.0)
-        steer = np.arctan(2.0 * WHEELBASE * np.sin(alpha) / dist)
-        return controls_from_accel(a, steer, w.mu)
+    def controls(self, drive) -> np.ndarray:
+        v_target = STRAIGHT_SPEED * drive.world.scenes.speed_limit
+        accel = STRAIGHT_GAIN * (v_target - drive.ev)
+        return controls_of(accel[:, None], np.zeros((drive.B, 1)), drive.world.scenes)[:, 0]
 
 
 class NoopAgent:
@@ -141,11 +109,11 @@ class NoopAgent:
 
     name = "noop"
 
-    def reset(self, world: RouteWorld) -> None:
+    def reset(self, drive) -> None:
         pass
 
-    def controls(self, world: RouteWorld) -> np.ndarray:
-        out = np.zeros((world.B, 3))
+    def controls(self, drive) -> np.ndarray:
+        out = np.zeros((drive.B, 3))
         out[:, 2] = 1.0
         return out
 
@@ -245,8 +213,8 @@ class PolicyAgent:
         self.period = period
         self.last_texts: list[str] = []
 
-    def reset(self, world: RouteWorld) -> None:
-        self.period_steps = self.period or world.suite.policy_period_steps
+    def reset(self, world) -> None:
+        self.period_steps = self.period or getattr(world, "policy_period_steps", 10)
         self.unparseable = np.zeros(world.B, dtype=np.int64)
         self.queries = 0
         self.tracker: Tracker | None = None
@@ -254,14 +222,15 @@ class PolicyAgent:
         self.waypoints = [[(0.0, 0.0)] * NUM_WAYPOINTS for _ in range(world.B)]  # ego frame at the query
         self._step = 0
 
-    def _query(self, world: RouteWorld) -> None:
+    def _query(self, world) -> None:
         from data_gen.narration import render
 
         active = np.nonzero(world.active)[0]
         prompts = []
-        for b in active:
+        scenes = world.observe_all(active) if len(active) else []
+        for b, scene in zip(active, scenes):
             key = f"{world.runs[b][0].name}/{world.runs[b][1]}/{self.queries}"
-            prompts.append(render(world.observe(int(b)), self.base_condition, noise=self.noise, seed=key).text)
+            prompts.append(render(scene, self.base_condition, noise=self.noise, seed=key).text)
         texts = self.generator(prompts) if prompts else []
         if len(texts) != len(prompts):
             raise ValueError(f"generator returned {len(texts)} texts for {len(prompts)} prompts")
@@ -278,19 +247,19 @@ class PolicyAgent:
             self.braking[b] = False
             actions[b, 0] = a
             self.waypoints[b] = [(float(a[2 * k]), float(a[2 * k + 1])) for k in range(NUM_WAYPOINTS)]
-        self.tracker = Tracker.from_actions(actions, world.state())
+        self.tracker = Tracker.from_actions(actions, world.world.state)
         self.queries += 1
 
-    def controls(self, world: RouteWorld) -> np.ndarray:
+    def controls(self, world) -> np.ndarray:
         if self._step % self.period_steps == 0:
             self._query(world)
         self._step += 1
-        st = world.state()
+        st = world.world.state
         accel, steer = self.tracker.controls(st)
-        out = controls_from_accel(accel[:, 0], steer[:, 0], world.mu)
+        out = controls_of(accel, steer, world.world.scenes)[:, 0]
         out[self.braking] = (0.0, 0.0, 1.0)
         self._last_state = st
         return out
 
-    def after_step(self, world: RouteWorld) -> None:
-        self.tracker.advance(self._last_state, world.state())
+    def after_step(self, world) -> None:
+        self.tracker.advance(self._last_state, world.world.state)

@@ -5,16 +5,18 @@
     suite = load_suite("configs/eval/paper16.yaml")
     results = run_suite(suite, ExpertAgent(), repetitions=1)     # list[leaderboard.RouteResult]
 
-Where things are: the suite config and the runner live here; the world (physics, actors,
-observation, scoring) in ``pldpo.route_world``; the agents (expert, noop, text policy) and
-the text generators in ``pldpo.agents``; the scores in ``pldpo.leaderboard``.
+Where things are: the suite config and the runner live here; the world is the one data
+generation steps (``data_gen.route_drive.RouteDrive``: routes, traffic, observation,
+infractions, on ``data_gen.simulator.step``); the agents (expert, ignore-hazards, straight,
+noop, text policy) and the text generators in ``pldpo.agents``; the scores in
+``pldpo.leaderboard``; route pictures in ``pldpo.route_plot``.
 
 **Suite.** An :class:`EvalSuite` lists routes (town family, route index, weather preset,
 length, seed, traffic densities); ``configs/eval/paper16.yaml`` is the paper's 16 routes over
 the 8 town families with 4 night, 5 rain, 3 dense-fog and 4 clear routes.
 
 **Runner.** :func:`run_suite` steps every route × repetition in a
-:class:`pldpo.route_world.RouteWorld` batch under the agent's controls until each run ends.
+:class:`data_gen.route_drive.RouteDrive` batch under the agent's controls until each run ends.
 
 **Safety.** ``safety="semantic"`` wraps the policy in the Simplex supervisor
 (``pldpo.safety.SemanticSupervisor``, baseline = conservative expert with the takeover
@@ -29,11 +31,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from data_gen.config_io import load_config
+from data_gen.route_drive import WEATHER_PRESETS, RouteDrive
+from data_gen.scene_batch import COMMANDS
 from data_gen.simulator import DT
 from data_gen.towns import TOWNS
 from pldpo.agents import ExpertAgent
-from pldpo.leaderboard import RouteResult
-from pldpo.route_world import WEATHER_PRESETS, RouteWorld
+from pldpo.leaderboard import Infraction, RouteResult, score_route
 from pldpo.safety import SemanticSupervisor, SupervisorConfig, TTCMonitor
 
 __all__ = ["RouteConfig", "EvalSuite", "load_suite", "run_suite"]
@@ -154,12 +157,14 @@ def run_suite(
     batch_size: int | None = None,
     progress: bool = False,
     log: list | None = None,
+    drives: list | None = None,
 ) -> list[RouteResult]:
     """Drive ``agent`` over every route × repetition; one :class:`RouteResult` per run.
 
     ``safety``: none | semantic (Simplex, baseline = conservative expert) | ttc (emergency
     brake). ``batch_size`` runs are stepped together (default: all). ``log`` (a list)
-    receives one dict per run with its interventions (step, reason, duration).
+    receives one dict per run with its interventions (step, reason, duration); ``drives`` (a
+    list) receives each batch's :class:`RouteDrive` with its record (``pldpo.route_plot``).
     """
     if safety not in ("none", "semantic", "ttc"):
         raise ValueError(f"safety must be none, semantic or ttc, got {safety!r}")
@@ -183,14 +188,37 @@ def run_suite(
         bar = tqdm(total=len(runs), desc=f"{getattr(agent, 'name', 'agent')} routes", unit="route")
     for start in range(0, len(runs), size):
         batch = runs[start:start + size]
-        world = RouteWorld(suite, batch)
+        world = make_drive(suite, batch, record=drives is not None)
         results += _drive(world, agent, safety, supervisor_config, bar, log)
+        if drives is not None:
+            drives.append(world)
     if bar is not None:
         bar.close()
     return results
 
 
-def _drive(world: RouteWorld, agent, safety: str, supervisor_config, bar, log) -> list[RouteResult]:
+def make_drive(suite: EvalSuite, runs, record: bool = False) -> RouteDrive:
+    """The world of ``runs`` [(RouteConfig, seed)] under the suite's settings."""
+    drive = RouteDrive(runs, dt=suite.dt, blocked_time_s=suite.blocked_time_s, deviation_m=suite.deviation_m,
+                       timeout_min_speed=suite.timeout_min_speed, record=record)
+    drive.policy_period_steps = suite.policy_period_steps
+    return drive
+
+
+def results_of(world: RouteDrive, interventions, unparseable) -> list[RouteResult]:
+    """Leaderboard scores of every run of a finished drive."""
+    out = []
+    for b, (cfg, seed) in enumerate(world.runs):
+        share = float(world.off_route[b] / world.driven[b]) if world.driven[b] > 1e-6 else 0.0
+        infractions = [Infraction(e.kind, e.step, e.detail) for e in world.infractions(b)]
+        out.append(score_route(cfg.name, seed, float(world.progress[b]), float(world.length[b]), infractions,
+                               off_route_share=min(share, 1.0), termination=world.termination[b],
+                               steps=int(world.steps[b]), interventions=int(interventions[b]),
+                               unparseable_actions=int(unparseable[b])))
+    return out
+
+
+def _drive(world: RouteDrive, agent, safety: str, supervisor_config, bar, log) -> list[RouteResult]:
     agent.reset(world)
     B = world.B
     sups = [SemanticSupervisor(supervisor_config) for _ in range(B)] if safety == "semantic" else None
@@ -198,31 +226,40 @@ def _drive(world: RouteWorld, agent, safety: str, supervisor_config, bar, log) -
     baseline = ExpertAgent(conservative=True) if safety == "semantic" else None
     if sups is not None and not hasattr(agent, "waypoints"):
         raise ValueError(f"safety=semantic needs an agent that predicts waypoints, not {type(agent).__name__}")
+    if baseline is not None:
+        baseline.reset(world)
     finished = np.zeros(B, dtype=bool)
-    max_steps = int(np.ceil(world.timeout.max() / world.suite.dt)) + 1
+    max_steps = int(np.ceil(world.timeout.max() / world.dt)) + 1
     for _ in range(max_steps):
         controls = agent.controls(world)
         if sups is not None:
             waypoints = agent.waypoints
-            command, in_j, dist, _ = world.route_info()
-            base_ctrl = None
+            command, in_j, dist = world.route_info()
+            base_ctrl = baseline.controls(world)  # the baseline follows the drive all along, ready to take over
             for b in np.nonzero(world.active)[0]:
-                d = sups[b].step(waypoints[b], world.command_name(command[b]), bool(in_j[b]),
-                                 float(controls[b, 1]), float(world.ev[b]), junction_ahead_m=float(dist[b]))
+                ahead = float(dist[b]) if np.isfinite(dist[b]) else None
+                before = len(sups[b].interventions)
+                d = sups[b].step(waypoints[b], COMMANDS[int(command[b])], bool(in_j[b]),
+                                 float(controls[b, 1]), float(world.ev[b]), junction_ahead_m=ahead)
+                if len(sups[b].interventions) > before:
+                    world.mark(int(b), "takeover", sups[b].interventions[-1].reason)
                 if d.takeover:
-                    if base_ctrl is None:
-                        base_ctrl = baseline.controls(world)
                     st, th = sups[b].limit_takeover(float(base_ctrl[b, 0]), float(base_ctrl[b, 1]))
                     controls[b] = (st, th, base_ctrl[b, 2])
                 else:
                     controls[b, 0], controls[b, 1] = sups[b].clamp(float(controls[b, 0]), float(controls[b, 1]))
         elif ttcs is not None:
             for b in np.nonzero(world.active)[0]:
+                before = len(ttcs[b].interventions)
                 if ttcs[b].step(float(world.ev[b]), world.actors_ego_frame(int(b))).takeover:
                     controls[b, 1], controls[b, 2] = 0.0, 1.0
+                if len(ttcs[b].interventions) > before:
+                    world.mark(int(b), "takeover", "ttc")
         world.step(controls)
         if hasattr(agent, "after_step"):
             agent.after_step(world)
+        if baseline is not None:
+            baseline.after_step(world)
         if bar is not None:
             newly = ~world.active & ~finished
             bar.update(int(newly.sum()))
@@ -230,7 +267,7 @@ def _drive(world: RouteWorld, agent, safety: str, supervisor_config, bar, log) -
         if world.done:
             break
     for b in np.nonzero(world.active)[0]:
-        world._end(int(b), "timeout")
+        world.end(int(b), "timeout")
     monitors = sups or ttcs
     interventions = [len(m.interventions) for m in monitors] if monitors else [0] * B
     unparseable = getattr(agent, "unparseable", np.zeros(B, dtype=np.int64))
@@ -238,4 +275,4 @@ def _drive(world: RouteWorld, agent, safety: str, supervisor_config, bar, log) -
         for b in range(B):
             log.append({"route": world.runs[b][0].name, "seed": world.runs[b][1],
                         "interventions": [iv.to_dict() for iv in monitors[b].interventions] if monitors else []})
-    return world.results(interventions, unparseable)
+    return results_of(world, interventions, unparseable)

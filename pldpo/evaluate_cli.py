@@ -4,6 +4,8 @@ Closed loop, the references (CPU, seconds):
 
     pldpo evaluate closed-loop --suite configs/eval/paper16.yaml --agent expert --repetitions 1 --out runs/eval/expert
     pldpo evaluate closed-loop --suite configs/eval/paper16.yaml --agent noop --repetitions 1 --out runs/eval/noop
+    pldpo evaluate closed-loop --suite configs/eval/paper16.yaml --agent ignore_hazards --repetitions 1 \
+        --plot --out runs/eval/blind        # + runs/eval/blind/routes/*.png, one picture per route
 
 A trained policy (base + adapter), or the paper's ten configurations (or a subset):
 
@@ -56,7 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cl.add_argument("--suite", default="configs/eval/paper16.yaml", help="suite YAML (pldpo.closed_loop.EvalSuite)")
     cl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a suite field, e.g. --set blocked_time_s=20")
-    cl.add_argument("--agent", choices=("expert", "noop", "policy"), default="policy")
+    cl.add_argument("--agent", choices=("expert", "noop", "straight", "ignore_hazards", "policy"), default="policy",
+                    help="policy (a model), or a reference: expert, noop, straight (constant heading and speed), "
+                         "ignore_hazards (the expert blind to leaders, crossers and lights)")
     _model_args(cl)
     cl.add_argument("--condition", default="csn", choices=("template", "flat", "csn", "csn+noise"),
                     help="prompt text condition of --agent policy")
@@ -71,6 +75,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cl.add_argument("--routes", default=None, help="comma list of route names (default: all)")
     cl.add_argument("--max-new-tokens", type=int, default=64, help="generation budget of one action")
     cl.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    cl.add_argument("--plot", action="store_true",
+                    help="also write a top-down picture per route run into OUT/routes/ (lanes, route, ego speed, "
+                         "actors, infractions, takeovers)")
     cl.add_argument("--no-progress", action="store_true", help="no progress bar")
     _noise_args(cl)
     cl.add_argument("--out", required=True, help="output directory")
@@ -165,7 +172,14 @@ def _noise_config(args):
 
 def _run_closed_loop(args) -> int:
     from data_gen.config_io import save_config
-    from pldpo.agents import ExpertAgent, LMGenerator, NoopAgent, PolicyAgent
+    from pldpo.agents import (
+        ExpertAgent,
+        IgnoreHazardsAgent,
+        LMGenerator,
+        NoopAgent,
+        PolicyAgent,
+        StraightAgent,
+    )
     from pldpo.closed_loop import load_suite, run_suite
     from pldpo.experiments import (
         result_row,
@@ -185,6 +199,10 @@ def _run_closed_loop(args) -> int:
     save_config(suite, out / "suite.yaml")
     progress = not args.no_progress
     log: dict = {}
+    if args.configurations is not None and args.plot:
+        raise ValueError("--plot draws the routes of one agent; run it without --configurations "
+                         "(e.g. --agent policy --adapter DIR --condition csn --plot)")
+    drives: list | None = [] if args.plot else None
     if args.configurations is not None:
         configs = select_configurations(args.configurations)
         model, tok = _load(args, need_adapter=any(c.adapter for c in configs))
@@ -201,6 +219,10 @@ def _run_closed_loop(args) -> int:
             agent, safety, name = ExpertAgent(), "none", "expert"
         elif args.agent == "noop":
             agent, safety, name = NoopAgent(), "none", "noop"
+        elif args.agent == "straight":
+            agent, safety, name = StraightAgent(), "none", "straight"
+        elif args.agent == "ignore_hazards":
+            agent, safety, name = IgnoreHazardsAgent(), "none", "ignore_hazards"
         else:
             model, tok = _load(args, need_adapter=False)
             gen = LMGenerator(model, tok, use_adapter=args.adapter is not None, max_new_tokens=args.max_new_tokens)
@@ -210,11 +232,17 @@ def _run_closed_loop(args) -> int:
             agent.name = name
         run_log: list = []
         results = run_suite(suite, agent, repetitions=args.repetitions, safety=safety, routes=routes,
-                            supervisor_config=sup_cfg, progress=progress, log=run_log)
+                            supervisor_config=sup_cfg, progress=progress, log=run_log, drives=drives)
         log[name] = run_log
         rows = [result_row(name, results, suite, label=args.agent)]
         title = f"Closed-loop evaluation: {suite.name}, agent {name}"
     paths = write_experiment_outputs(rows, out, title=title, plots=not args.no_plots)
+    if drives:
+        from pldpo.route_plot import write_route_plots
+
+        pictures = write_route_plots(drives, out / "routes", prefix=name)
+        paths["routes"] = out / "routes"
+        print(f"wrote {len(pictures)} route pictures to {out / 'routes'}")
     atomic_write_text(out / "interventions.json", json.dumps(log, indent=1) + "\n")
     print(paths["markdown"].read_text())
     print(f"wrote {', '.join(str(p) for p in paths.values())}")

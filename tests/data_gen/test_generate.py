@@ -64,8 +64,8 @@ def test_rows_are_labelled_by_their_scene(small_run):
     assert summary["type_mismatch_kept"] == 0
     rng = np.random.default_rng(7)
     types = np.arange(len(SCENE_TYPES)).repeat(20)
-    scenes, label, _ = draw_matching_scenes(rng, types, cfg, rng.integers(0, cfg.num_routes, len(types)))
-    assert np.array_equal(label, types) and np.array_equal(classify(scenes), types)
+    branches, label, _ = draw_matching_scenes(rng, types, cfg, rng.integers(0, cfg.num_routes, len(types)))
+    assert np.array_equal(label, types) and np.array_equal(classify(branches.snap), types)
 
 
 def test_scenes_pass_the_scene_loader_and_prompts_are_narrated(small_run):

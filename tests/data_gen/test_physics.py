@@ -5,9 +5,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from data_gen.expert import drive_expert
 from data_gen.scene_batch import EGO_LENGTH, SceneBatch, make_scene
 from data_gen.simulator import WHEELBASE, initial_state, step
+from data_gen.world import drive_expert
 
 
 @settings(max_examples=15, deadline=None)

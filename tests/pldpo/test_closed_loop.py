@@ -8,12 +8,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from data_gen import road
 from data_gen.config_io import ConfigError
 from data_gen.scene import validate_scene
-from pldpo.agents import ExpertAgent, NoopAgent, PolicyAgent, ScriptedGenerator
-from pldpo.closed_loop import EvalSuite, RouteConfig, load_suite, run_suite
+from data_gen.scene_batch import STATIC
+from pldpo.agents import (
+    ExpertAgent,
+    IgnoreHazardsAgent,
+    NoopAgent,
+    PolicyAgent,
+    ScriptedGenerator,
+    StraightAgent,
+)
+from pldpo.closed_loop import EvalSuite, RouteConfig, load_suite, make_drive, run_suite
 from pldpo.leaderboard import PENALTIES, summarize
-from pldpo.route_world import RouteWorld
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER16 = ROOT / "configs" / "eval" / "paper16.yaml"
@@ -52,51 +60,75 @@ def test_observation_is_a_valid_scene_and_renders():
     from data_gen.narration import render
 
     suite = short_suite(100.0)
-    world = RouteWorld(suite, [(r, r.seed) for r in suite.routes[:4]])
+    world = make_drive(suite, [(r, r.seed) for r in suite.routes[:4]])
     agent = ExpertAgent()
-    for t in range(200):
-        if t % 50 == 0:
+    agent.reset(world)
+    phases = set()
+    for t in range(400):
+        if t % 25 == 0:
             for b in range(world.B):
                 scene = world.observe(b)
                 validate_scene(scene)
+                phases.add(scene["road"]["phase"])
                 for cond in ("template", "flat", "csn"):
                     assert render(scene, cond).text
         world.step(agent.controls(world))
+        agent.after_step(world)
+    assert {"road", "approach", "junction"} <= phases
 
 
 def test_expert_high_and_noop_near_zero_on_short_routes():
     suite = short_suite(150.0)
-    expert = summarize(run_suite(suite, ExpertAgent(), repetitions=1))
+    expert_results = run_suite(suite, ExpertAgent(), repetitions=1)
+    expert = summarize(expert_results)
     noop_results = run_suite(suite, NoopAgent(), repetitions=1)
     noop = summarize(noop_results)
-    assert expert["ds_mean"] >= 85.0, expert
+    assert min(r.ds for r in expert_results) >= 85.0, [(r.route, r.ds) for r in expert_results]
     assert noop["ds_mean"] <= 1.0 and all(r.termination == "blocked" for r in noop_results)
     assert expert["ds_ci_low"] <= expert["ds_mean"] <= expert["ds_ci_high"]
+
+
+def test_straight_and_hazard_blind_agents_score_clearly_below_the_expert():
+    """Going straight leaves the route at the first turn or curve; ignoring hazards collects infractions."""
+    suite = short_suite(200.0)
+    expert = summarize(run_suite(suite, ExpertAgent(), repetitions=1))["ds_mean"]
+    straight = run_suite(suite, StraightAgent(), repetitions=1)
+    blind = run_suite(suite, IgnoreHazardsAgent(), repetitions=1)
+    assert summarize(straight)["ds_mean"] < expert - 30.0
+    assert summarize(blind)["ds_mean"] < expert - 20.0
+    assert any(r.termination == "route_deviation" for r in straight)
+
+
+def _lights_before(suite: EvalSuite, route: RouteConfig, before_m: float):
+    rt = make_drive(suite, [(route, route.seed)]).routes[0]
+    entry = rt.s0 + rt.l_a
+    return int((rt.has_light & (entry < before_m)).sum()), int((rt.stop_sign & (entry < before_m)).sum())
 
 
 def lit_route(suite: EvalSuite, before_m: float = 120.0) -> RouteConfig:
     """The first suite route with a traffic light before ``before_m``, with traffic removed."""
     for r in suite.routes:
-        world = RouteWorld(suite, [(r, r.seed)])
-        if (world.j_light & (world.j_s0 < before_m)).any():
+        if _lights_before(suite, r, before_m)[0] > 0:
             return dataclasses.replace(r, vehicles_per_100m=0.0, oncoming_per_100m=0.0, pedestrians_per_100m=0.0,
                                        parked_per_100m=0.0)
     raise AssertionError("no route with an early traffic light")
 
 
 def test_red_light_runner_loses_is_by_the_penalty():
-    """All lights red, no traffic: the runner's IS is exactly 0.7^n (n lights crossed); the expert waits."""
+    """All lights red, no traffic: the runner's IS is exactly 0.7^n (n lights crossed; 0.8 per stop sign
+    it does not stop at); the expert waits."""
     suite = short_suite(150.0)
     route = dataclasses.replace(lit_route(suite), lights="red")
     suite = dataclasses.replace(suite, routes=[route], blocked_time_s=5.0)
-    world = RouteWorld(suite, [(route, route.seed)])
-    n_lights = int((world.j_light & (world.j_s0 < route.length_m - 3.0)).sum())
+    n_lights, n_signs = _lights_before(suite, route, route.length_m - 3.0)
     runner = run_suite(suite, ExpertAgent(ignore_lights=True), repetitions=1)[0]
     assert runner.termination == "completed" and runner.rc == 100.0
     reds = runner.infraction_counts()["red_light"]
     assert reds == n_lights >= 1
-    assert runner.is_ == pytest.approx(PENALTIES["red_light"] ** reds)
-    assert runner.ds == pytest.approx(100.0 * 0.7 ** reds)
+    assert runner.infraction_counts()["stop_sign"] == n_signs
+    expected = PENALTIES["red_light"] ** reds * PENALTIES["stop_sign"] ** n_signs
+    assert runner.is_ == pytest.approx(expected)
+    assert runner.ds == pytest.approx(100.0 * expected)
     expert = run_suite(suite, ExpertAgent(), repetitions=1)[0]
     assert expert.infraction_counts()["red_light"] == 0 and expert.termination == "blocked" and expert.rc < 100.0
 
@@ -117,16 +149,10 @@ def test_red_light_runner_with_cycling_lights():
 
 
 def test_blind_driver_collides_and_is_penalised():
-    """An agent that ignores every hazard (expert steering, full speed) collects collisions."""
-
-    class Blind(ExpertAgent):
-        def controls(self, world):
-            c = super().controls(world)
-            c[:, 1], c[:, 2] = np.clip(0.6 * (world.limit[np.arange(world.B), world.ei] - world.ev), 0, 1), 0.0
-            return c
-
+    """An agent that ignores every hazard (the expert's route following, no leaders, crossers, lights)
+    collects collisions, detected with the risk score's rectangles."""
     suite = short_suite(200.0)
-    blind = run_suite(suite, Blind(), repetitions=1)
+    blind = run_suite(suite, IgnoreHazardsAgent(), repetitions=1)
     collisions = sum(n for r in blind for k, n in r.infraction_counts().items() if k.startswith("collision"))
     assert collisions >= 3
     assert summarize(blind)["is_mean"] < 0.9
@@ -228,18 +254,24 @@ def test_policy_with_a_real_tiny_model(tiny_model_dir):
     assert res[0].steps >= 10 and 0.0 <= res[0].ds <= 100.0
 
 
-@pytest.mark.parametrize("obstacle_s", [12.0, 30.0, 60.0])
+@pytest.mark.parametrize("obstacle_s", [12.0, 30.0, 45.0])
 def test_expert_stops_before_an_obstacle_in_its_lane(obstacle_s):
     """Physics: an obstacle placed in the ego lane is never hit; the expert waits behind it (blocked)."""
     suite = short_suite(100.0, blocked_time_s=4.0)
     route = dataclasses.replace(suite.routes[6], vehicles_per_100m=0.0, oncoming_per_100m=0.0,
                                 pedestrians_per_100m=0.0, parked_per_100m=0.0, lights="cycle")
-    world = RouteWorld(dataclasses.replace(suite, routes=[route]), [(route, 0)])
-    world.kind[0, 0], world.as_[0, 0], world.ad[0, 0], world.av[0, 0] = 2, obstacle_s, 0.0, 0.0  # STATIC
-    world.alive[0, 0] = True
+    world = make_drive(dataclasses.replace(suite, routes=[route]), [(route, 0)])
+    sc, st = world.world.scenes, world.world.state
+    sc.kind[0, :] = -1  # no cross traffic either
+    x, y, th = (float(v[0]) for v in sc.route_path().pose(np.array([obstacle_s])))
+    assert obstacle_s < float(sc.l_a[0]) and road.LANE_WIDTH > 0
+    sc.kind[0, 0], sc.alength[0, 0], sc.awidth[0, 0] = STATIC, 4.2, 1.8
+    st.ax[0, 0, 0], st.ay[0, 0, 0], st.ayaw[0, 0, 0], st.av[0, 0, 0] = x, y, th, 0.0
     agent = ExpertAgent()
+    agent.reset(world)
     while not world.done:
         world.step(agent.controls(world))
-    assert world.infractions[0] == []
+        agent.after_step(world)
+    assert world.infractions(0) == []
     assert world.termination[0] == "blocked"
-    assert obstacle_s - 12.0 < world.es[0] < obstacle_s - 0.5 * 4.6 - 2.0  # stopped a few metres behind it
+    assert obstacle_s - 12.0 < world.route_s[0] < obstacle_s - 0.5 * (4.6 + 4.2) - 2.0  # stopped a few metres behind it

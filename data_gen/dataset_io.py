@@ -23,6 +23,9 @@ id                  string              unique, ``<town>-r<route:03d>-<global in
 schema_version      int32               1
 town                string              town family (``data_gen.towns``)
 route               int32               route index in the town, 0 … num_routes − 1
+route_s             float64             route arc length of the ego at the branch point [m] (null: imported)
+branch_time_s       float64             time of the branch point in the expert's drive [s] (null: imported)
+phase               string              drive phase there: road | approach | junction | exit (null: imported)
 seed                int64               seed of the scene's batch: ``generate_batch(cfg, b)`` remakes it
 scene_type          string              turn | normal | braking | speed_adjust | junction | pedestrian |
                                         red_light (``scenario.classify`` of the scene)
@@ -92,6 +95,7 @@ def features():
     text_list = Sequence(Value("string"))
     return Features({
         "id": Value("string"), "schema_version": Value("int32"), "town": Value("string"), "route": Value("int32"),
+        "route_s": Value("float64"), "branch_time_s": Value("float64"), "phase": Value("string"),
         "seed": Value("int64"), "scene_type": Value("string"), "beta": Value("float64"), "scene": Value("string"),
         "prompt": Value("string"), "prompt_condition": Value("string"), "chosen": Value("string"),
         "rejected": text_list,

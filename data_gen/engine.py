@@ -49,7 +49,7 @@ from data_gen.world import ExpertDriver, World
 GOLDEN = 0.6180339887498949  # frac(φ), φ = (1 + √5) / 2
 MAX_REPLACEMENTS = 5  # fresh scenes tried for a slot whose scene yields no riskier candidate
 DATASET_SCHEMA_VERSION = 1
-WARMUP_S = (1.0, 3.0)  # [s] range of the expert drive before the branch point (one draw per batch)
+WARMUP_S = (0.5, 2.0)  # [s] range of the expert drive before the branch point (one draw per batch)
 
 
 def scene_types_for(indices: np.ndarray, shares: list[float]) -> np.ndarray:

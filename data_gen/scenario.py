@@ -1,15 +1,20 @@
 """Scenario sampling (the top simulator layer) and scene-type classification.
 
-``sample_scenes(rng, scene_types, town, routes, route_ids)`` draws one scene per requested
-scene type from the seeded ``numpy.random.Generator`` passed in: geometry from a segment of
-the scene's route, weather from the town's mix, a *key* actor that makes the scene what its
-type asks (a slow leader for ``braking``, a crossing pedestrian for ``pedestrian``, …) and
-background traffic (follower, adjacent-lane and oncoming vehicles, sidewalk pedestrians,
-parked cars).  ``classify`` then labels a scene from its perceivable facts alone; the engine
-redraws a scene whose label differs from the requested type, so every label is honest.
+``sample_scenes(rng, scene_types, town, routes, route_ids, warmup_s)`` draws one *drive
+start* per requested scene type from the seeded ``numpy.random.Generator`` passed in: a leg
+of the sample's route (its window is the scene frame), a branch position on it (roads and
+curves; for turns and junctions the approach, the junction itself or its exit; standing at
+a red light), weather from the town's mix, a *key* actor that makes the scene what its type
+asks (a slow leader for ``braking``, a crossing pedestrian for ``pedestrian``, …) and
+background traffic (follower, adjacent-lane and oncoming vehicles in their lanes, sidewalk
+pedestrians, parked cars, cross traffic held by its own light).  The ego starts about
+``warmup_s`` s before the branch position; the engine lets the expert drive there
+(``world.World``) and ``classify`` labels the state it reached (``snapshot``) from its
+perceivable facts alone; a drive whose label differs from the requested type is redrawn,
+so every label is honest.
 
 Actor slots: 0 key actor, 1 follower, 2 adjacent lane, 3 oncoming, 4 sidewalk pedestrian,
-5 parked car / waiting cross traffic.
+5 parked car / cross traffic.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from data_gen import road
-from data_gen.lights import GREEN_TIME, RED_TIME, YELLOW_TIME, light_at  # noqa: F401  (light_at: re-export)
+from data_gen.lights import GREEN_TIME, RED_TIME, YELLOW_TIME, light_at, light_phase  # noqa: F401  (light_at: re-export)
 from data_gen.scene_batch import (
     BICYCLE,
     COMMAND_DISTANCE,
@@ -151,7 +156,7 @@ def sample_scenes(rng: np.random.Generator, scene_types: np.ndarray, town: TownF
     light_elapsed = np.where(standing, u(0, RED_TIME - 6.0 - warmup_s), light_elapsed)
     light = np.where(standing, RED, light)
     # the light's state at t = 0 is the one drawn for the branch time, set back by the warm-up
-    state0, el0 = _light_back(light, light_elapsed, warmup_s)
+    state0, el0 = light_phase(light, light_elapsed, -warmup_s)
 
     # ---- ego speed at the branch
     curve_ok = np.abs(k_a) > 0
@@ -275,15 +280,6 @@ def sample_scenes(rng: np.random.Generator, scene_types: np.ndarray, town: TownF
         route_s=route_s, aline_x=line_x, aline_y=line_y, alight=alight, alane=alane)
     scenes.command = scenes.command_at(s_b)
     return scenes
-
-
-def _light_back(light, elapsed, dt):
-    """(state, elapsed) at t = 0 of a light that shows (light, elapsed) at t = dt [s]."""
-    start = np.select([light == GREEN, light == YELLOW], [0.0, GREEN_TIME], GREEN_TIME + YELLOW_TIME)
-    phase = np.mod(start + elapsed - dt, GREEN_TIME + YELLOW_TIME + RED_TIME)
-    state = np.where(phase < GREEN_TIME, GREEN, np.where(phase < GREEN_TIME + YELLOW_TIME, YELLOW, RED))
-    back = np.select([state == GREEN, state == YELLOW], [phase, phase - GREEN_TIME], phase - GREEN_TIME - YELLOW_TIME)
-    return np.where(light == NO_LIGHT, NO_LIGHT, state), np.where(light == NO_LIGHT, 0.0, back)
 
 
 def snapshot(scenes: SceneBatch, st, candidate: int = 0) -> SceneBatch:

@@ -143,6 +143,7 @@ class SceneBatch:
 
     def put(self, idx, other: SceneBatch) -> None:
         """Overwrite scenes ``idx`` with ``other`` (same actor slot count)."""
+        self.__dict__.pop("_route_path", None)
         for f in fields(self):
             if f.name != "town":
                 getattr(self, f.name)[idx] = getattr(other, f.name)
@@ -243,9 +244,13 @@ class SceneBatch:
         return (self.kind != NONE) & (fx <= rng) & (fx >= -PERCEPTION_BEHIND) & (np.abs(fy) <= PERCEPTION_LATERAL)
 
     def route_path(self) -> road.Path:
-        """The path the route takes through the window, shape (S,)."""
-        return road.junction_path(self.k_a, self.l_a, self.route_turn, self.k_c, self.l_c, self.x0, self.y0, self.th0,
-                                  self.junction)
+        """The path the route takes through the window, shape (S,) (cached; ``put`` clears it)."""
+        cached = self.__dict__.get("_route_path")
+        if cached is None:
+            cached = road.junction_path(self.k_a, self.l_a, self.route_turn, self.k_c, self.l_c, self.x0, self.y0,
+                                        self.th0, self.junction)
+            self.__dict__["_route_path"] = cached
+        return cached
 
     # ---------------------------------------------------------------- JSON
     def light_now(self):

@@ -172,31 +172,38 @@ def lane_curvature(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     κ = κ_lane − LANE_K_HEADING·e_ψ − LANE_K_OFFSET·e_d, with e_ψ the heading error and e_d
     the offset to the actor's left of its lane.  Actors behind the window start keep theirs.
     """
-    follow = np.isfinite(scenes.alane)[:, None, :] & (scenes.kind != NONE)[:, None, :]
+    follow = np.broadcast_to((np.isfinite(scenes.alane) & (scenes.kind != NONE) & scenes.idm)[:, None, :], st.ak.shape)
     if not follow.any():
         return st.ak
-    path = scenes.route_path()[:, None, None]
-    s, lat = path.project(st.ax, st.ay)
+    i_s, i_c, i_a = np.nonzero(follow)  # only the lane followers: a gather, not the (S, C, A) block
+    path = scenes.route_path()[i_s]
+    yaw = st.ayaw[i_s, i_c, i_a]
+    s, lat = path.project(st.ax[i_s, i_c, i_a], st.ay[i_s, i_c, i_a])
     _, _, th = path.pose(s)
     k = path.curvature_at(s)
-    d = np.nan_to_num(scenes.alane)[:, None, :]
-    rev = np.cos(st.ayaw - th) < 0.0
+    d = scenes.alane[i_s, i_a]
+    rev = np.cos(yaw - th) < 0.0
     sign = np.where(rev, -1.0, 1.0)
     k_lane = sign * k / np.maximum(1.0 - k * d, 0.2)
-    e_psi = np.angle(np.exp(1j * (st.ayaw - th - np.where(rev, np.pi, 0.0))))
+    e_psi = np.angle(np.exp(1j * (yaw - th - np.where(rev, np.pi, 0.0))))
     e_d = sign * (lat - d)
     kappa = np.clip(k_lane - LANE_K_HEADING * e_psi - LANE_K_OFFSET * e_d, -MAX_ACTOR_CURVATURE, MAX_ACTOR_CURVATURE)
     covered = (s > 0.5) & (s < path.l_a + path.l_b + path.l_c + 30.0)  # on the window's modelled pieces
-    return np.where(follow & covered & (np.abs(lat - d) < LANE_MATCH + 1.0), kappa, st.ak)
+    ok = covered & (np.abs(lat - d) < LANE_MATCH + 1.0)
+    out = st.ak.copy()
+    out[i_s[ok], i_c[ok], i_a[ok]] = kappa[ok]
+    return out
 
 
 def _ego_at_stop_sign(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     """(S, C) bool: the ego stands within STOP_LINE_ZONE m before a stop-sign line now."""
-    if not scenes.stop_sign.any():
-        return np.zeros(st.ev.shape, bool)
-    s, _ = scenes.route_path()[:, None].project(st.ex, st.ey)
-    gap = scenes.l_a[:, None] - s - 0.5 * EGO_LENGTH
-    return scenes.stop_sign[:, None] & (st.ev < STOPPED_SPEED) & (gap > -1.0) & (gap < STOP_LINE_ZONE)
+    out = np.zeros(st.ev.shape, bool)
+    i_s, i_c = np.nonzero(scenes.stop_sign[:, None] & (st.ev < STOPPED_SPEED))
+    if len(i_s):
+        s, _ = scenes.route_path()[i_s].project(st.ex[i_s, i_c], st.ey[i_s, i_c])
+        gap = scenes.l_a[i_s] - s - 0.5 * EGO_LENGTH
+        out[i_s, i_c] = (gap > -1.0) & (gap < STOP_LINE_ZONE)
+    return out
 
 
 def step(scenes: SceneBatch, st: WorldState, accel: np.ndarray, steer: np.ndarray, dt: float = DT) -> WorldState:

@@ -53,6 +53,22 @@ def test_every_row_keeps_the_ranking_invariants(small_run):
         assert scene["schema"] == 1 and row["prompt"]
 
 
+def test_rows_are_branch_points_of_drives_along_the_whole_route(small_run):
+    """Rows keep their route, branch time and position; turn rows cover the approach, the
+    junction and its exit, and road.in_junction is true where the ego is in a junction."""
+    _, summary, ds = small_run
+    scenes = [json.loads(s) for s in ds["scene"]]
+    in_j = np.array([s["road"]["in_junction"] for s in scenes])
+    assert in_j.mean() >= 0.08
+    assert all(p == s["road"]["phase"] for p, s in zip(ds["phase"], scenes))
+    assert all(0.5 <= t <= 2.0 for t in ds["branch_time_s"]) and all(r >= 0.0 for r in ds["route_s"])
+    turn_phases = {p for p, t in zip(ds["phase"], ds["scene_type"]) if t == "turn"}
+    assert {"approach", "junction", "exit"} <= turn_phases
+    for scene, phase in zip(scenes, ds["phase"]):
+        if phase == "junction":
+            assert scene["road"]["in_junction"] and scene["road"]["junction_ahead_m"] == 0.0
+
+
 def test_rows_are_labelled_by_their_scene(small_run):
     """Each row holds the type requested for its index, and that is the classifier's verdict on
     the scene (a mismatching scene is redrawn, never relabelled)."""

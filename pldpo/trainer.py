@@ -289,7 +289,7 @@ class Trainer:
                     elapsed = time.time() - t_window
                     stats = window.reduce(acc, self.term_names)
                     self._count(window)
-                    stats.pop("_samples"), stats.pop("_tokens")
+                    del stats["_samples"], stats["_tokens"]
                     record = {f"train/{k}": v for k, v in stats.items()}
                     record.update({"train/lr": lr, "train/grad_norm": grad_norm,
                                    "train/samples_per_s": window.samples_global / max(elapsed, 1e-9),
@@ -410,8 +410,7 @@ class Trainer:
             (tmp / STATE_FILE).write_text(json.dumps(state, indent=2) + "\n")
             save_scheduler(self.scheduler, tmp)
             save_config(self.cfg, tmp / "config.yaml")
-            shutil.rmtree(final, ignore_errors=True)
-            os.replace(tmp, final)
+            replace_dir(tmp, final)  # a checkpoint of the same step (a resumed run's last) stays whole until then
             done = sorted(p for p in root.glob("step-*") if not p.name.endswith(".tmp"))
             for old in done[: -self.cfg.train.save_total_limit]:
                 shutil.rmtree(old, ignore_errors=True)

@@ -4,8 +4,9 @@
     cfg = load_train_config("configs/train/tiny_cpu.yaml", ["lora.r=16", "train.output_dir=runs/x"])
 
 Groups: ``model``, ``lora``, ``loss``, ``data``, ``train``, ``eval``; plus the
-top-level ``stage`` (``sft`` = NLL on the chosen action only, ``pldpo`` =
-PL-DPO + λ·NLL). Defaults are the paper's full-size settings (DESIGN §3-4);
+top-level ``stage`` (``pretrain`` = full-parameter NLL on the chosen action, the stand-in
+for a VLA's own driving training, no LoRA; ``sft`` = LoRA NLL on the chosen action only;
+``pldpo`` = LoRA PL-DPO + λ·NLL). Defaults are the paper's full-size settings (DESIGN §3-4);
 ``configs/train/tiny_cpu.yaml`` scales them down for the embedded model.
 """
 
@@ -34,6 +35,13 @@ LLAMA_PROJECTIONS: list[str] = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_pr
 
 def _positive(name: str, value: float | int) -> list[str]:
     return [] if value > 0 else [f"{name} must be > 0, got {value}"]
+
+
+def _unknown_conditions(name: str, conditions: list[str]) -> list[str]:
+    from data_gen.narration.core import CONDITIONS
+
+    unknown = [c for c in conditions if c not in CONDITIONS]
+    return [f"{name} has unknown entries {unknown} (valid: {', '.join(CONDITIONS)})"] if unknown else []
 
 
 @dataclass
@@ -114,6 +122,9 @@ class DataConfig:
     protect_prompt_tokens: int = 32
     # also protect the prompt from the last occurrence of this text on (null = only protect_prompt_tokens)
     protect_from: str | None = None
+    # re-render every training row's prompt from its `scene` under each listed text condition
+    # (template | flat | csn; one sample per row and condition); empty = the stored prompt
+    prompt_conditions: list[str] = field(default_factory=list)
 
     def check(self) -> list[str]:
         problems = _positive("max_length", self.max_length)
@@ -125,6 +136,9 @@ class DataConfig:
             problems.append(f"protect_prompt_tokens must be >= 0, got {self.protect_prompt_tokens}")
         if self.protect_from == "":
             problems.append("protect_from must be a non-empty text or null")
+        problems += _unknown_conditions("prompt_conditions", self.prompt_conditions)
+        if len(set(self.prompt_conditions)) != len(self.prompt_conditions):
+            problems.append(f"prompt_conditions lists a condition twice: {self.prompt_conditions}")
         return problems
 
 
@@ -209,12 +223,14 @@ class EvalConfig:
     noise_miss_rate: float = 0.0
     # seed of the noise and of closed-loop repetitions
     seed: int = 0
+    # held-out rows whose greedy action is generated under each of `conditions` at every evaluation
+    # and compared with the expert's (pldpo.action_check: turn direction, stop vs go, ADE); 0 = off
+    action_check_samples: int = 0
 
     def check(self) -> list[str]:
-        problems = _positive("batch_size", self.batch_size)
-        unknown = [c for c in self.conditions if c not in ("template", "flat", "csn")]
-        if unknown:
-            problems.append(f"conditions has unknown entries {unknown} (valid: template, flat, csn)")
+        problems = _positive("batch_size", self.batch_size) + _unknown_conditions("conditions", self.conditions)
+        if self.action_check_samples < 0:
+            problems.append(f"action_check_samples must be >= 0, got {self.action_check_samples}")
         for name in ("noise_distance_sigma", "noise_speed"):
             if getattr(self, name) < 0:
                 problems.append(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -225,8 +241,9 @@ class EvalConfig:
 
 @dataclass
 class RunConfig:
-    # sft = NLL on the chosen action only; pldpo = PL-DPO + λ·NLL
-    stage: Literal["sft", "pldpo"] = "pldpo"
+    # pretrain = full-parameter NLL on the chosen action (no LoRA); sft = LoRA NLL on the chosen
+    # action only; pldpo = LoRA PL-DPO + λ·NLL
+    stage: Literal["pretrain", "sft", "pldpo"] = "pldpo"
     model: ModelConfig = field(default_factory=ModelConfig)
     lora: LoraConfig = field(default_factory=LoraConfig)
     loss: LossConfig = field(default_factory=LossConfig)

@@ -1,4 +1,4 @@
-"""The training loop: LoRA SFT or PL-DPO + λ·NLL on ``accelerate`` (DESIGN §2, §4, §5).
+"""The training loop: full-parameter pretraining, LoRA SFT or PL-DPO + λ·NLL on ``accelerate`` (DESIGN §2, §4, §5).
 
     from pldpo.config import load_train_config
     from pldpo.trainer import train
@@ -11,7 +11,7 @@ micro-batches × processes)::
         ref    = log π_ref(y_c | x)             # (B, M) adapter disabled, no grad (or the on-disk cache)
         policy = log π_θ(y_c | x)               # (B, M) same packed batch, adapter enabled
         loss   = mean_b [ L_PL(β_b (policy − ref)) + λ · NLL_b ]       # stage pldpo
-               = mean_b NLL_b                                          # stage sft (chosen only)
+               = mean_b NLL_b                                          # stages pretrain, sft (chosen only)
         backward(loss / accumulation)
     clip global grad norm; AdamW step; warm-up + cosine lr; zero grads
 
@@ -25,7 +25,9 @@ Outputs under ``train.output_dir``: ``config.yaml`` (resolved config),
 installed), ``checkpoints/step-NNNNNN/`` (adapter, optimizer, scheduler, RNG,
 ``trainer_state.json``), ``adapter/`` (final PEFT adapter, loadable with
 ``PeftModel.from_pretrained``), ``merged/`` (optional full model) and
-``summary.json``. A non-finite loss or gradient stops the run before the
+``summary.json``. Stage ``pretrain`` trains every parameter (no adapter) and writes the
+full model and tokenizer to ``model/`` instead of ``adapter/``; with ``eval.action_check_samples``
+the final generated-action check is also written to ``action_check.json``. A non-finite loss or gradient stops the run before the
 optimiser step (:class:`NonFiniteLossError`); checkpoints already written stay intact.
 """
 
@@ -44,7 +46,7 @@ import torch
 from data_gen.config_io import atomic_write_text, save_config
 from data_gen.output_dir import mark_output_dir
 from pldpo.config import RunConfig
-from pldpo.data import SkipCounter, load_rows, prepare_samples, split_train_eval
+from pldpo.data import REQUIRED_COLUMNS, SkipCounter, load_rows, prepare_samples, split_train_eval
 from pldpo.loss import dpo_pairs_loss, pl_dpo_loss
 from pldpo.metrics import aggregate, ranking_metrics
 from pldpo.model import apply_lora, build_optimizer, load_base_model, load_tokenizer, reference_mode
@@ -63,6 +65,7 @@ from pldpo.run_dir import (
 __all__ = ["NonFiniteLossError", "Trainer", "train", "latest_checkpoint", "lr_factor"]
 
 CHECKPOINT_DIR = "checkpoints"
+NLL_STAGES = ("pretrain", "sft")  # stages trained on the chosen action's NLL only
 STATE_FILE = "trainer_state.json"
 
 
@@ -84,6 +87,33 @@ def latest_checkpoint(output_dir: str | Path) -> Path | None:
     done = sorted(p for p in root.glob("step-*") if p.is_dir() and not p.name.endswith(".tmp")
                   and (p / STATE_FILE).exists())
     return done[-1] if done else None
+
+
+def _columns(cfg: RunConfig) -> tuple[str, ...]:
+    """Dataset columns this run reads: the required ones, plus ``scene`` / ``chosen_action`` when re-rendering
+    prompts or checking generated actions."""
+    extra = ()
+    if cfg.data.prompt_conditions or cfg.eval.action_check_samples:
+        extra = ("scene", "chosen_action") if cfg.eval.action_check_samples else ("scene",)
+    return tuple(dict.fromkeys(REQUIRED_COLUMNS + extra))
+
+
+def rerender_rows(rows: list[dict], indices: list[int], conditions: list[str], source: str) -> tuple[list[dict], list[int]]:
+    """``rows`` extended by one copy of each ``rows[indices]`` per text condition, its prompt re-rendered from the
+    row's ``scene`` (id ``<id>/<condition>``); returns (rows, indices of the copies, row-major)."""
+    from data_gen.narration import rerender_prompts
+
+    picked = [rows[i] for i in indices]
+    scenes, ids = [r["scene"] for r in picked], [r["id"] for r in picked]
+    out, new_idx = list(rows), []
+    by_condition = {c: rerender_prompts(scenes, c, ids=ids) for c in conditions}
+    for k, row in enumerate(picked):
+        for c in conditions:
+            new_idx.append(len(out))
+            out.append({**row, "id": f"{row['id']}/{c}", "prompt": by_condition[c][k]})
+    if not new_idx:
+        raise ValueError(f"{source}: no training rows to re-render under data.prompt_conditions")
+    return out, new_idx
 
 
 def _chosen_nll(out, reduction: str) -> torch.Tensor:
@@ -116,18 +146,24 @@ class Trainer:
         self.tokenizer = load_tokenizer(cfg.model.tokenizer or cfg.model.name_or_path,
                                         trust_remote_code=cfg.model.trust_remote_code)
         self.pad_id = self.tokenizer.pad_token_id
-        rows = load_rows(cfg.data.path)
+        rows = load_rows(cfg.data.path, _columns(cfg), why=" (needed by data.prompt_conditions / "
+                         "eval.action_check_samples)")
         train_idx, eval_idx = split_train_eval(rows, cfg.data.eval_fraction)  # data-derived: same for every stage
         if cfg.data.max_samples is not None:
             train_idx = train_idx[: cfg.data.max_samples]
+        self.action_rows = [rows[i] for i in eval_idx[: cfg.eval.action_check_samples]]
+        if cfg.data.prompt_conditions:
+            rows, train_idx = rerender_rows(rows, train_idx, cfg.data.prompt_conditions, str(cfg.data.path))
         self.skipped = {"train": SkipCounter(), "eval": SkipCounter()}
         common = {"use_chat_template": cfg.model.use_chat_template, "source": str(cfg.data.path)}
         self.train_samples, _ = prepare_samples(rows, self.tokenizer, cfg.data, cfg.loss.beta_by_scene,
-                                                indices=train_idx, chosen_only=cfg.stage == "sft",
+                                                indices=train_idx, chosen_only=cfg.stage in NLL_STAGES,
                                                 skipped=self.skipped["train"], **common)
-        # eval always scores every candidate: ranking metrics are meaningful after SFT too
+        # eval scores every candidate (ranking metrics are meaningful after SFT too), except in pretraining:
+        # without an adapter there is no reference, so only the chosen NLL is measured
         self.eval_samples, _ = prepare_samples(rows, self.tokenizer, cfg.data, cfg.loss.beta_by_scene,
-                                               indices=eval_idx, skipped=self.skipped["eval"], **common)
+                                               indices=eval_idx, chosen_only=cfg.stage == "pretrain",
+                                               skipped=self.skipped["eval"], **common)
         B, W = t.per_device_batch_size, acc.num_processes
         self.micro_per_epoch = len(self.train_samples) // (B * W)
         self.steps_per_epoch = self.micro_per_epoch // t.gradient_accumulation_steps
@@ -138,7 +174,7 @@ class Trainer:
                 f"{t.gradient_accumulation_steps} × {W} processes); skipped: {self.skipped['train'].as_dict()}")
         # logged term names, identical on every process (the reduced vectors must match)
         max_m = max(s.num_candidates for s in self.train_samples + self.eval_samples)
-        self.term_names = ["loss", "nll_loss"] if cfg.stage == "sft" else (
+        self.term_names = ["loss", "nll_loss"] if cfg.stage in NLL_STAGES else (
             ["loss", "pl_loss", "nll_loss", "top1_acc", "full_order_acc", "kendall_tau", "margin"]
             + [f"reward_rank{c + 1}" for c in range(max_m)])
         self.total_steps = t.max_steps or max(1, math.ceil(t.epochs * self.steps_per_epoch))
@@ -147,7 +183,13 @@ class Trainer:
         # ---- model, optimiser, schedule --------------------------------------------------------- #
         gc = t.gradient_checkpointing
         base = load_base_model(cfg.model, gradient_checkpointing=gc)
-        model = apply_lora(base, cfg.lora, gradient_checkpointing=gc, quantized=cfg.model.load_in_4bit)
+        if cfg.stage == "pretrain":  # every parameter trains; no adapter, so no reference either
+            if cfg.model.load_in_4bit:
+                raise ValueError("stage pretrain trains every parameter: model.load_in_4bit must be false")
+            model = base
+            model.requires_grad_(True)
+        else:
+            model = apply_lora(base, cfg.lora, gradient_checkpointing=gc, quantized=cfg.model.load_in_4bit)
         self.model_fp = model_fingerprint(model) if (cfg.stage == "pldpo" and t.precompute_ref) else None
         optimizer = build_optimizer(model.parameters(), t)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -217,7 +259,7 @@ class Trainer:
         ref = self._reference_logps(samples, batch) if cfg.stage == "pldpo" else None
         pol = forward_logps(self.model, batch)
         nll = _chosen_nll(pol, cfg.loss.nll_reduction)
-        if cfg.stage == "sft":
+        if cfg.stage in NLL_STAGES:
             return nll, {"loss": nll.detach(), "nll_loss": nll.detach()}
         finite = bool(torch.isfinite(pol.logps[pol.mask]).all())
         if not finite:  # keep the collective backward going; the step is refused below
@@ -304,7 +346,7 @@ class Trainer:
                     self._count(window)  # the checkpoint's counters include the steps since the last log
                     self.save_checkpoint()
             bar.close()
-            final_eval = self.evaluate()
+            final_eval = self.evaluate(action_report=self.out / "action_check.json")
             logger.log(self.step, self._epoch(micro), self.samples_seen, final_eval)
             self.save_checkpoint()
             paths = self._save_final()
@@ -321,11 +363,14 @@ class Trainer:
 
     # ------------------------------------------------------------------------------------------- #
     @torch.no_grad()
-    def evaluate(self) -> dict:
-        """Held-out loss and ranking metrics (overall and per scene type), keys ``eval/...``."""
+    def evaluate(self, action_report: Path | None = None) -> dict:
+        """Held-out loss and ranking metrics (overall and per scene type), keys ``eval/...``, plus the
+        generated-action check (``eval/action/<condition>/<metric>``) when ``eval.action_check_samples``
+        is set; ``action_report`` also receives its full per-scene-type report (JSON)."""
         acc, cfg = self.accelerator, self.cfg
         if not self.eval_samples:
             return {}
+        actions = self._action_check(action_report) if self.action_rows else {}
         was_training = self.model.training
         self.model.eval()
         W, r = acc.num_processes, acc.process_index
@@ -339,9 +384,13 @@ class Trainer:
             chunk = chunk or self.eval_samples[:1]  # filler keeps collective forwards in step
             batch = collate(chunk, self.pad_id, packed=cfg.train.packed).to(acc.device)
             pol = forward_logps(self.model, batch)
+            nll = _chosen_nll(pol, cfg.loss.nll_reduction)
+            if cfg.stage == "pretrain":
+                rows += [{"id": chunk[b].id, "scene_type": chunk[b].scene_type, "nll_loss": float(nll[b])}
+                         for b in range(real)]
+                continue
             with reference_mode(acc.unwrap_model(self.model)):
                 ref = forward_logps(self.model, batch)
-            nll = _chosen_nll(pol, cfg.loss.nll_reduction)
             out = self.loss_fn(pol.logps, ref.logps, batch.beta, mask=batch.mask, chosen_nll=nll,
                                nll_weight=cfg.loss.nll_weight)
             m = ranking_metrics(out.rewards, batch.mask)
@@ -357,16 +406,39 @@ class Trainer:
         rows = list({row["id"]: row for row in rows}.values())
         names = {"loss": "loss", "pl_loss": "pl_loss", "nll_loss": "nll_loss", "top1": "top1_acc",
                  "full_order": "full_order_acc", "kendall_tau": "kendall_tau", "margin": "margin"}
+        if cfg.stage == "pretrain":
+            names = {"nll_loss": "nll_loss"}
         per = {k: torch.tensor([row[k] for row in rows], dtype=torch.float64) for k in names}
         groups = aggregate(per, [row["scene_type"] for row in rows])
         record = {}
         for group, vals in groups.items():
             prefix = "eval/" if group == "all" else f"eval/{group}/"
             for k, name in names.items():
-                if group == "all" or k in ("top1", "full_order", "kendall_tau", "margin"):
+                if group == "all" or k in ("top1", "full_order", "kendall_tau", "margin", "nll_loss"):
                     record[prefix + name] = vals[k]
             record[prefix + "n"] = vals["n"]
+        if cfg.stage in NLL_STAGES:  # the quantity trained is the chosen NLL: log it under the same name
+            for key in [k for k in record if k.endswith("/loss") or k.endswith("/pl_loss")]:
+                record.pop(key)
+            record["eval/loss"] = record["eval/nll_loss"]
+        record.update(actions)
         return record
+
+    def _action_check(self, report_path: Path | None) -> dict:
+        """Greedy actions of the held-out rows per ``eval.conditions`` (main process only; pldpo.action_check)."""
+        from pldpo.action_check import check_actions
+
+        acc, cfg = self.accelerator, self.cfg
+        if not acc.is_main_process:
+            return {}
+        report = check_actions(acc.unwrap_model(self.model), self.tokenizer, self.action_rows,
+                               conditions=cfg.eval.conditions, batch_size=cfg.eval.batch_size,
+                               use_chat_template=cfg.model.use_chat_template)
+        if report_path is not None:
+            report_path.write_text(json.dumps(report, indent=2) + "\n")
+        keys = ("parse_rate", "ade", "fde", "turn_acc", "stop_go_bal_acc")
+        return {f"eval/action/{cond}/{k}": groups["all"][k] for cond, groups in report.items() for k in keys
+                if groups["all"][k] is not None}
 
     # ------------------------------------------------------------------------------------------- #
     def _prepare_ref_cache(self) -> None:
@@ -442,7 +514,13 @@ class Trainer:
         state_dict = acc.get_state_dict(self.model)
         paths = {}
         merge = t.merge_adapter if t.merge_adapter is not None else self.cfg.stage == "sft"
-        if acc.is_main_process:
+        if acc.is_main_process and self.cfg.stage == "pretrain":
+            full = self.out / "model"
+            acc.unwrap_model(self.model).save_pretrained(full, state_dict=state_dict)
+            self.tokenizer.save_pretrained(full)
+            save_config(self.cfg, full / "pldpo_config.yaml")
+            paths["model"] = str(full)
+        elif acc.is_main_process:
             model = acc.unwrap_model(self.model)
             adapter = self.out / "adapter"
             staged = self.out / f".adapter.tmp-{os.getpid()}"  # written whole, then swapped in

@@ -36,6 +36,7 @@ data:
   max_samples: null
   protect_prompt_tokens: 32
   protect_from: null
+  prompt_conditions: []
 train:
   output_dir: runs/pldpo_7b
   lr: 1.0e-5
@@ -66,3 +67,4 @@ eval:
   noise_speed: 0.0
   noise_miss_rate: 0.0
   seed: 0
+  action_check_samples: 0

@@ -30,6 +30,7 @@ data:
   max_samples: null
   protect_prompt_tokens: 32
   protect_from: null
+  prompt_conditions: []
 train:
   output_dir: runs/demo/pldpo
   lr: 2.0e-3
@@ -60,3 +61,4 @@ eval:
   noise_speed: 0.0
   noise_miss_rate: 0.0
   seed: 0
+  action_check_samples: 0

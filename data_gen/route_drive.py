@@ -67,7 +67,7 @@ LANE = road.LANE_WIDTH  # [m]
 OFF_ROUTE_M = LANE  # [m] |lateral| beyond this counts as off-route driving
 DESPAWN_M = 90.0  # [m] actors farther than this from the ego (and not ahead on its window) are removed
 SPAWN_AHEAD_MIN = 25.0  # [m] traffic of the next leg spawns at least this far along it
-PED_TRIGGER = (18.0, 32.0)  # [m] a waiting pedestrian starts crossing when the ego is this close
+PED_TRIGGER_S = (3.0, 4.5)  # [s] a waiting pedestrian starts crossing when the ego is this far at the speed limit
 PED_SPEED = (1.0, 1.6)  # [m/s]
 CROSS_TRIGGER = (45.0, 70.0)  # [m] cross traffic starts towards the junction when the ego is this close
 CROSS_START = (22.0, 40.0)  # [m] from the junction centre where cross traffic waits
@@ -263,7 +263,8 @@ class RouteDrive:
             kerb = -(0.5 * LANE + road.SHOULDER + 1.0) if right else LANE * (lanes - 0.5 + lanes) + road.SHOULDER + 1.0
             x, y, th = pose(s, kerb)
             walk = th + (math.pi / 2 if right else -math.pi / 2)
-            self._put(b, PEDESTRIAN, x, y, walk, 0.0, rng.uniform(*PED_SPEED), trigger=rng.uniform(*PED_TRIGGER))
+            trigger = limit * rng.uniform(*PED_TRIGGER_S) + abs(kerb)
+            self._put(b, PEDESTRIAN, x, y, walk, 0.0, rng.uniform(*PED_SPEED), trigger=trigger)
         # parked cars on the right shoulder (not at the junction)
         for _ in range(rng.poisson(getattr(cfg, "parked_per_100m", 1.0) * span / 100.0)):
             s = rng.uniform(lo, max(l_a - 15.0, lo + 1.0))
@@ -284,7 +285,7 @@ class RouteDrive:
         for b, k in getattr(self, "_new_slots", []):
             st.ax[b, :, k], st.ay[b, :, k], st.ayaw[b, :, k] = sc.ax[b, k], sc.ay[b, k], sc.ayaw[b, k]
             st.av[b, :, k], st.ak[b, :, k] = sc.av[b, k], sc.akappa[b, k]
-            st.act_a[b, :, k], st.started[b, :, k] = 0.0, sc.atrigger[b, k] <= 0.0
+            st.act_a[b, :, k], st.started[b, :, k], st.held[b, :, k] = 0.0, sc.atrigger[b, k] <= 0.0, False
         self._new_slots = []
         return st
 

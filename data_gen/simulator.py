@@ -25,7 +25,7 @@ import numpy as np
 from data_gen import road
 from data_gen.actions import NUM_WAYPOINTS, WAYPOINT_DT
 from data_gen.lights import light_at
-from data_gen.scene_batch import EGO_LENGTH, EGO_WIDTH, GREEN, LIGHT_CROSS, NONE, YELLOW, SceneBatch
+from data_gen.scene_batch import EGO_LENGTH, EGO_WIDTH, GREEN, LIGHT_CROSS, NONE, PEDESTRIAN, YELLOW, SceneBatch
 
 DT = 0.05  # [s] physics step (20 Hz)
 G = 9.81  # [m/s^2]
@@ -81,6 +81,7 @@ class WorldState:
     act_a: np.ndarray  # (S, C, A) [m/s^2] traffic acceleration of the last decision
     started: np.ndarray  # (S, C, A) bool: a waiting actor (atrigger > 0) has started
     stopped: np.ndarray  # (S, C) bool: the ego has stood at the stop-sign line
+    held: np.ndarray  # (S, C, A) bool: a pedestrian waits for the ego standing in its way
     n: int = 0
 
     def take(self, idx) -> WorldState:
@@ -104,7 +105,8 @@ def initial_state(scenes: SceneBatch, num_candidates: int) -> WorldState:
     a = scenes.kind.shape[1]
     return WorldState(0.0, ego(scenes.ego_x), ego(scenes.ego_y), ego(scenes.ego_yaw), ego(scenes.ego_v),
                       ego(np.zeros(s)), act(scenes.ax), act(scenes.ay), act(scenes.ayaw), act(scenes.av),
-                      act(scenes.akappa), np.zeros((s, c, a)), act(scenes.atrigger <= 0.0), np.zeros((s, c), bool), 0)
+                      act(scenes.akappa), np.zeros((s, c, a)), act(scenes.atrigger <= 0.0), np.zeros((s, c), bool),
+                      np.zeros((s, c, a), bool), 0)
 
 
 # --------------------------------------------------------------------------- traffic behaviour
@@ -206,6 +208,22 @@ def _ego_at_stop_sign(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     return out
 
 
+WALK_CLEARANCE = 1.0  # [m] a pedestrian stops when the ego's side is this close ahead of it
+
+
+def pedestrians_held(scenes: SceneBatch, st: WorldState) -> np.ndarray:
+    """(S, C, A) bool: pedestrians that would walk into the ego (its footprint within
+    WALK_CLEARANCE m ahead of them, across their path): they wait instead."""
+    ped = (scenes.kind == PEDESTRIAN)[:, None, :]
+    c, sn = np.cos(st.ayaw), np.sin(st.ayaw)
+    dx, dy = st.ex[..., None] - st.ax, st.ey[..., None] - st.ay
+    ahead, side = dx * c + dy * sn, -dx * sn + dy * c
+    rel = np.abs(np.sin(st.eyaw[..., None] - st.ayaw))  # 1 when the ego stands across the pedestrian's path
+    half_along = 0.5 * EGO_WIDTH * rel + 0.5 * EGO_LENGTH * (1.0 - rel)
+    half_side = 0.5 * EGO_LENGTH * rel + 0.5 * EGO_WIDTH * (1.0 - rel)
+    return ped & (ahead > 0.0) & (ahead < half_along + WALK_CLEARANCE + 0.3) & (np.abs(side) < half_side + 0.3)
+
+
 def step(scenes: SceneBatch, st: WorldState, accel: np.ndarray, steer: np.ndarray, dt: float = DT) -> WorldState:
     """Advance one step: ego kinematic bicycle under (accel [m/s^2], steer [rad]), actors by traffic.
 
@@ -218,8 +236,9 @@ def step(scenes: SceneBatch, st: WorldState, accel: np.ndarray, steer: np.ndarra
         near = np.hypot(st.ax - st.ex[..., None], st.ay - st.ey[..., None]) < scenes.atrigger[:, None, :]
         started = st.started | near
         stopped = st.stopped | _ego_at_stop_sign(scenes, st)
+        held = pedestrians_held(scenes, st)
     else:
-        act_a, ak, started, stopped = st.act_a, st.ak, st.started, st.stopped
+        act_a, ak, started, stopped, held = st.act_a, st.ak, st.started, st.stopped, st.held
     mu = scenes.friction[:, None]
     a = np.clip(accel, -EGO_MAX_BRAKE * mu, EGO_MAX_ACCEL)
     a = np.maximum(a, -st.ev / dt)  # braking stops the car, never reverses it
@@ -228,10 +247,12 @@ def step(scenes: SceneBatch, st: WorldState, accel: np.ndarray, steer: np.ndarra
     omega = np.clip(omega, -omega_max, omega_max)
     v_mid = st.ev + 0.5 * a * dt
     yaw_mid = st.eyaw + 0.5 * omega * dt
-    # a waiting actor stands until started; then an IDM actor pulls away under IDM, others move at av_des
+    # a waiting actor stands until started; then an IDM actor pulls away under IDM, a pedestrian
+    # walks at av_des (standing while the ego is in its way)
     waiting = scenes.atrigger[:, None, :] > 0.0
-    walker = waiting & started & ~scenes.idm[:, None, :]
-    av = np.where(waiting & ~started, 0.0, np.where(walker, scenes.av_des[:, None, :], st.av))
+    walker = (scenes.kind == PEDESTRIAN)[:, None, :] & ~scenes.idm[:, None, :]
+    av = np.where(waiting & ~started, 0.0, st.av)
+    av = np.where(walker & (started | ~waiting), np.where(held, 0.0, scenes.av_des[:, None, :]), av)
     av_new = np.maximum(av + act_a * dt, 0.0)
     av_mid = 0.5 * (av + av_new)
     ayaw_mid = st.ayaw + 0.5 * av_mid * ak * dt
@@ -240,7 +261,7 @@ def step(scenes: SceneBatch, st: WorldState, accel: np.ndarray, steer: np.ndarra
         st.ex + v_mid * np.cos(yaw_mid) * dt, st.ey + v_mid * np.sin(yaw_mid) * dt, st.eyaw + omega * dt,
         st.ev + a * dt, a,
         st.ax + av_mid * np.cos(ayaw_mid) * dt, st.ay + av_mid * np.sin(ayaw_mid) * dt,
-        st.ayaw + av_mid * ak * dt, av_new, ak, act_a, started, stopped, st.n + 1)
+        st.ayaw + av_mid * ak * dt, av_new, ak, act_a, started, stopped, held, st.n + 1)
 
 
 # --------------------------------------------------------------------------- waypoint tracker

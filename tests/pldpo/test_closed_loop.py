@@ -135,8 +135,8 @@ def test_red_light_runner_loses_is_by_the_penalty():
 
 def test_red_light_runner_with_cycling_lights():
     """Cycling lights and traffic: every route's IS is the product of its penalties; some reds are run."""
-    suite = short_suite(150.0)
-    results = run_suite(suite, ExpertAgent(ignore_lights=True), repetitions=1)
+    suite = short_suite(250.0)
+    results = run_suite(suite, ExpertAgent(ignore_lights=True), repetitions=2)
     total_red = 0
     for r in results:
         counts = r.infraction_counts()

@@ -25,7 +25,16 @@ import numpy as np
 from data_gen import road
 from data_gen.actions import NUM_WAYPOINTS, WAYPOINT_DT
 from data_gen.lights import light_at
-from data_gen.scene_batch import EGO_LENGTH, EGO_WIDTH, GREEN, LIGHT_CROSS, NONE, PEDESTRIAN, YELLOW, SceneBatch
+from data_gen.scene_batch import (
+    EGO_LENGTH,
+    EGO_WIDTH,
+    GREEN,
+    LIGHT_CROSS,
+    NONE,
+    PEDESTRIAN,
+    YELLOW,
+    SceneBatch,
+)
 
 DT = 0.05  # [s] physics step (20 Hz)
 G = 9.81  # [m/s^2]

@@ -42,6 +42,26 @@ def _edges(drive, b: int):
     return line, off(-0.5 * w - road.SHOULDER), off(w * (lanes - 0.5)), off(w * (2 * lanes - 0.5) + road.SHOULDER)
 
 
+def _junctions(ax, drive, b: int) -> None:
+    """The cross road of every junction on the drawn route (grey band), its light or stop sign."""
+    route = drive.routes[b]
+    for i in np.flatnonzero(route.junction & (route.s0 + route.l_a < drive.length[b] + 20.0)):
+        path = road.junction_path(**route.window(int(i)))
+        ex, ey, th = (float(v) for v in path.pose(route.l_a[i]))
+        lanes = int(route.lanes[i])
+        c, s = np.cos(th), np.sin(th)
+        f0, f1 = 0.0, road.LEFT_TURN_RADIUS + 0.5 * road.LANE_WIDTH + road.SHOULDER  # the cross road's extent forward
+        far = 30.0
+        lat0, lat1 = -far, road.LANE_WIDTH * (2 * lanes - 0.5) + far
+        corners = [(f0, lat0), (f1, lat0), (f1, lat1), (f0, lat1)]
+        xs = [ex + f * c - l * s for f, l in corners]
+        ys = [ey + f * s + l * c for f, l in corners]
+        ax.fill(xs, ys, color="0.88", zorder=0)
+        mark = "light" if route.has_light[i] else "stop sign" if route.stop_sign[i] else None
+        if mark:
+            ax.annotate(mark, (ex, ey), xytext=(-8, -12), textcoords="offset points", fontsize=7, color="0.35")
+
+
 def plot_drive(drive, b: int, path: str | Path, title: str | None = None) -> Path:
     """Write the picture of run ``b`` of a recorded drive (``RouteDrive(record=True)``) to ``path``."""
     import matplotlib
@@ -55,6 +75,7 @@ def plot_drive(drive, b: int, path: str | Path, title: str | None = None) -> Pat
         raise ValueError("this drive has no record: run it with record=True (run_suite(..., drives=[]))")
     line, right, divider, left = _edges(drive, b)
     fig, ax = plt.subplots(figsize=(8, 8))
+    _junctions(ax, drive, b)
     for edge in (right, left):
         ax.plot(edge[:, 0], edge[:, 1], color="0.2", lw=1.0)
     ax.plot(divider[:, 0], divider[:, 1], color="0.6", lw=0.8, ls="--")

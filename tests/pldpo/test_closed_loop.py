@@ -275,3 +275,15 @@ def test_expert_stops_before_an_obstacle_in_its_lane(obstacle_s):
     assert world.infractions(0) == []
     assert world.termination[0] == "blocked"
     assert obstacle_s - 12.0 < world.route_s[0] < obstacle_s - 0.5 * (4.6 + 4.2) - 2.0  # stopped a few metres behind it
+
+
+def test_route_pictures_are_written_per_run(tmp_path):
+    """--plot: one PNG per route run, with the drive's infractions marked."""
+    from pldpo.route_plot import write_route_plots
+
+    suite = short_suite(120.0)
+    drives: list = []
+    res = run_suite(suite, IgnoreHazardsAgent(), repetitions=1, routes=[r.name for r in suite.routes[:2]], drives=drives)
+    paths = write_route_plots(drives, tmp_path, prefix="blind")
+    assert len(paths) == len(res) == 2 and all(p.stat().st_size > 10_000 for p in paths)
+    assert paths[0].name == f"blind-{res[0].route}-s{res[0].seed}.png"

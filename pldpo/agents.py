@@ -136,12 +136,12 @@ class ScriptedGenerator:
 class LMGenerator:
     """Greedy action text from a causal LM, batched (left padding), adapter on or off.
 
-    The prompt is tokenised exactly like training (``pldpo.data.tokenize_prompt``: the
-    tokenizer's special tokens, then the prompt), cut from the left to ``max_prompt_tokens``;
-    generation stops at EOS or after ``max_new_tokens`` (an action is ~40 tokens).
+    The prompt is tokenised exactly like training and cut from the left to ``max_prompt_tokens``;
+    generation stops at EOS or after ``max_new_tokens`` (a waypoint action is about 70 tokens with
+    the number-aware tokenizer). One implementation: ``pldpo.action_check.generate_texts``.
     """
 
-    def __init__(self, model, tokenizer, *, use_adapter: bool = True, max_new_tokens: int = 64,
+    def __init__(self, model, tokenizer, *, use_adapter: bool = True, max_new_tokens: int = 96,
                  max_prompt_tokens: int = 768, use_chat_template: bool = False, batch_size: int = 32):
         self.model, self.tokenizer = model, tokenizer
         self.use_adapter = use_adapter
@@ -150,40 +150,11 @@ class LMGenerator:
         self.batch_size = batch_size
 
     def __call__(self, prompts: list[str]) -> list[str]:
-        import contextlib
+        from pldpo.action_check import generate_texts
 
-        import torch
-
-        from pldpo.data import tokenize_prompt
-        from pldpo.model import reference_mode
-
-        tok = self.tokenizer
-        pad = tok.pad_token_id if tok.pad_token_id is not None else tok.eos_token_id
-        device = next(self.model.parameters()).device
-        out_texts: list[str] = []
-        ctx = contextlib.nullcontext() if self.use_adapter else reference_mode(self.model)
-        with torch.no_grad(), ctx:
-            for start in range(0, len(prompts), self.batch_size):
-                chunk = prompts[start:start + self.batch_size]
-                ids = []
-                for p in chunk:
-                    x, _ = tokenize_prompt(tok, p, use_chat_template=self.use_chat_template, protect_from=None)
-                    if len(x) > self.max_prompt_tokens:
-                        head = x[:1] if tok.bos_token_id is not None and x[0] == tok.bos_token_id else []
-                        x = head + x[len(x) - (self.max_prompt_tokens - len(head)):]
-                    ids.append(x)
-                T = max(len(x) for x in ids)
-                input_ids = torch.full((len(ids), T), pad, dtype=torch.long)
-                attn = torch.zeros((len(ids), T), dtype=torch.long)
-                for i, x in enumerate(ids):
-                    input_ids[i, T - len(x):] = torch.tensor(x)
-                    attn[i, T - len(x):] = 1
-                gen = self.model.generate(input_ids=input_ids.to(device), attention_mask=attn.to(device),
-                                          do_sample=False, max_new_tokens=self.max_new_tokens,
-                                          pad_token_id=pad, eos_token_id=tok.eos_token_id,
-                                          use_cache=True)  # training loads set config.use_cache=False
-                out_texts += tok.batch_decode(gen[:, T:], skip_special_tokens=True)
-        return [t.strip() for t in out_texts]
+        return generate_texts(self.model, self.tokenizer, prompts, max_new_tokens=self.max_new_tokens,
+                              max_prompt_tokens=self.max_prompt_tokens, use_chat_template=self.use_chat_template,
+                              batch_size=self.batch_size, use_adapter=self.use_adapter)
 
 
 class PolicyAgent:

@@ -162,7 +162,7 @@ class CarlaAgentConfig:
     # LoRA adapter directory for pldpo_text_policy (empty: the base model alone)
     adapter_dir: str = ""
     # generation budget of pldpo_text_policy [tokens]
-    max_new_tokens: int = 64
+    max_new_tokens: int = 96
     # action format the policy emits: waypoints | controls
     action_format: str = "waypoints"
     # query the policy every N control steps and hold its plan in between (LMDrive: 2)

@@ -73,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                          "pldpo+csn, pldpo+csn+semantic, pldpo+flat)")
     cl.add_argument("--repetitions", type=int, default=None, help="repetitions with distinct seeds (default: suite)")
     cl.add_argument("--routes", default=None, help="comma list of route names (default: all)")
-    cl.add_argument("--max-new-tokens", type=int, default=64, help="generation budget of one action")
+    cl.add_argument("--max-new-tokens", type=int, default=96, help="generation budget of one action")
     cl.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     cl.add_argument("--plot", action="store_true",
                     help="also write a top-down picture per route run into OUT/routes/ (lanes, route, ego speed, "

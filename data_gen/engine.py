@@ -42,7 +42,7 @@ from data_gen.perturbations import FAMILIES, draw_families, draw_modifiers
 from data_gen.rollout import rollout
 from data_gen.scenario import classify, sample_scenes, snapshot
 from data_gen.scene_batch import PHASES, SCENE_TYPES, SceneBatch
-from data_gen.simulator import WorldState, initial_state
+from data_gen.simulator import DT, WorldState, initial_state
 from data_gen.towns import Route, build_route, get_town
 from data_gen.world import ExpertDriver, World
 
@@ -82,6 +82,7 @@ class Branches(NamedTuple):
     scenes: SceneBatch  # what the world is made of (road window, lights, actors' parameters)
     state: WorldState  # (S, 1) the expert's drive at the branch time
     snap: SceneBatch  # the scene at the branch time (``scenario.snapshot``): JSON, classification
+    yaw_rate: np.ndarray  # (S,) [rad/s] the ego's yaw rate over the drive's last step
 
 
 def warmup_modifiers(scenes: SceneBatch, types: np.ndarray):
@@ -100,8 +101,9 @@ def _drive_to_branch(rng, types, cfg: GenerateConfig, route_ids, warmup: float) 
     routes = list(routes_of(cfg.town, cfg.num_routes))
     scenes = sample_scenes(rng, types, town, routes, route_ids, warmup_s=warmup)
     world = World(scenes, initial_state(scenes, 1))
-    world.drive(ExpertDriver(warmup_modifiers(scenes, types)), warmup)
-    return Branches(scenes, world.state, snapshot(scenes, world.state))
+    trace = world.drive(ExpertDriver(warmup_modifiers(scenes, types)), warmup)
+    yaw_rate = (trace.yaw[:, -1] - trace.yaw[:, -2]) / DT
+    return Branches(scenes, world.state, snapshot(scenes, world.state), yaw_rate)
 
 
 def draw_matching_scenes(rng, types: np.ndarray, cfg: GenerateConfig, route_ids: np.ndarray,
@@ -111,7 +113,7 @@ def draw_matching_scenes(rng, types: np.ndarray, cfg: GenerateConfig, route_ids:
     Returns (Branches, label, redraws); ``warmup`` [s] (default: drawn from WARMUP_S).
     """
     warmup = float(rng.uniform(*WARMUP_S)) if warmup is None else warmup
-    warmup = round(warmup / 0.05) * 0.05
+    warmup = max(round(warmup / DT), 2) * DT
     br = _drive_to_branch(rng, types, cfg, route_ids, warmup)
     label = classify(br.snap)
     redraws = 0
@@ -123,6 +125,7 @@ def draw_matching_scenes(rng, types: np.ndarray, cfg: GenerateConfig, route_ids:
         fresh = _drive_to_branch(rng, types[bad], cfg, route_ids[bad], warmup)
         br.scenes.put(bad, fresh.scenes)
         br.snap.put(bad, fresh.snap)
+        br.yaw_rate[bad] = fresh.yaw_rate
         for name in WorldState.__dataclass_fields__:
             if name not in ("t", "n"):
                 getattr(br.state, name)[bad] = getattr(fresh.state, name)
@@ -152,7 +155,7 @@ def _perturbed(rng, br: Branches, cfg: GenerateConfig, round_index: int):
 
 
 def _take(br: Branches, idx) -> Branches:
-    return Branches(br.scenes.take(idx), br.state.take(idx), br.snap.take(idx))
+    return Branches(br.scenes.take(idx), br.state.take(idx), br.snap.take(idx), br.yaw_rate[idx])
 
 
 class Accepted(NamedTuple):
@@ -234,7 +237,7 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
                 todo, families, *rest, r, accepted, seen, need, [chosen[i][2] for i in todo],
                 cfg.candidates.min_risk_margin)
             todo = np.array([i for i in todo if len(accepted[i]) < need[i]], dtype=int)
-        dicts = scenes.to_dicts()
+        dicts = scenes.to_dicts(yaw_rate=br.yaw_rate)
         s_ego = scenes.ego_s
         phase = scenes.phase_at(s_ego)
         still = []

@@ -3,11 +3,17 @@
 from types import SimpleNamespace
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as hst
 
+from data_gen import road
+from data_gen.lights import light_at
 from data_gen.rollout import rollout
 from data_gen.route_drive import RouteDrive
 from data_gen.scenario import snapshot
-from data_gen.world import ExpertDriver
+from data_gen.scene_batch import GREEN, RED, make_scene
+from data_gen.simulator import initial_state, step
+from data_gen.world import ExpertDriver, World, drive_expert
 
 
 def _route(**kw):

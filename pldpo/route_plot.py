@@ -54,8 +54,8 @@ def _junctions(ax, drive, b: int) -> None:
         far = 30.0
         lat0, lat1 = -far, road.LANE_WIDTH * (2 * lanes - 0.5) + far
         corners = [(f0, lat0), (f1, lat0), (f1, lat1), (f0, lat1)]
-        xs = [ex + f * c - l * s for f, l in corners]
-        ys = [ey + f * s + l * c for f, l in corners]
+        xs = [ex + f * c - lat * s for f, lat in corners]
+        ys = [ey + f * s + lat * c for f, lat in corners]
         ax.fill(xs, ys, color="0.88", zorder=0)
         mark = "light" if route.has_light[i] else "stop sign" if route.stop_sign[i] else None
         if mark:

@@ -39,6 +39,7 @@ COMMAND_DISTANCE = 40.0  # [m] the junction's command is given this far before i
 PHASES = ("road", "approach", "junction", "exit")  # drive phase of the ego (``SceneBatch.phase``)
 ROAD_PHASE, APPROACH_PHASE, JUNCTION_PHASE, EXIT_PHASE = range(4)
 APPROACH_RANGE = 45.0  # [m] a junction entry this close ahead makes the approach phase
+EXIT_RANGE = 15.0  # [m] the exit phase lasts this far past the end of the junction piece
 LIGHT_EGO, LIGHT_CROSS = 0, 1  # light group of an actor's stop line: the ego approach's or the cross road's
 
 
@@ -178,8 +179,8 @@ class SceneBatch:
         j = self.junction.reshape(self.junction.shape + (1,) * (s.ndim - 1))
         la = self.l_a.reshape(j.shape)
         je = j_end.reshape(j.shape)
-        return np.select([j & (s >= je), j & (s >= la), j & (la - s <= APPROACH_RANGE)],
-                         [EXIT_PHASE, JUNCTION_PHASE, APPROACH_PHASE], ROAD_PHASE)
+        return np.select([j & (s >= je + EXIT_RANGE), j & (s >= je), j & (s >= la), j & (la - s <= APPROACH_RANGE)],
+                         [ROAD_PHASE, EXIT_PHASE, JUNCTION_PHASE, APPROACH_PHASE], ROAD_PHASE)
 
     @property
     def phase(self) -> np.ndarray:

@@ -287,3 +287,15 @@ def test_route_pictures_are_written_per_run(tmp_path):
     paths = write_route_plots(drives, tmp_path, prefix="blind")
     assert len(paths) == len(res) == 2 and all(p.stat().st_size > 10_000 for p in paths)
     assert paths[0].name == f"blind-{res[0].route}-s{res[0].seed}.png"
+
+
+def test_cli_plot_writes_the_route_pictures(tmp_path):
+    from pldpo.cli import main
+
+    out = tmp_path / "blind"
+    rc = main(["evaluate", "closed-loop", "--suite", str(PAPER16), "--agent", "ignore_hazards", "--repetitions", "1",
+               "--routes", "r00-town01,r02-town02", "--set", "blocked_time_s=10", "--plot", "--no-plots",
+               "--no-progress", "--out", str(out)])
+    assert rc == 0
+    assert sorted(p.name for p in (out / "routes").glob("*.png")) == [
+        "ignore_hazards-r00-town01-s1000.png", "ignore_hazards-r02-town02-s1002.png"]

@@ -516,9 +516,12 @@ class Trainer:
         merge = t.merge_adapter if t.merge_adapter is not None else self.cfg.stage == "sft"
         if acc.is_main_process and self.cfg.stage == "pretrain":
             full = self.out / "model"
-            acc.unwrap_model(self.model).save_pretrained(full, state_dict=state_dict)
-            self.tokenizer.save_pretrained(full)
-            save_config(self.cfg, full / "pldpo_config.yaml")
+            staged = self.out / f".model.tmp-{os.getpid()}"  # written whole, then swapped in
+            shutil.rmtree(staged, ignore_errors=True)
+            acc.unwrap_model(self.model).save_pretrained(staged, state_dict=state_dict)
+            self.tokenizer.save_pretrained(staged)
+            save_config(self.cfg, staged / "pldpo_config.yaml")
+            replace_dir(staged, full)
             paths["model"] = str(full)
         elif acc.is_main_process:
             model = acc.unwrap_model(self.model)

@@ -287,3 +287,30 @@ def test_evaluate_offline_refuses_an_eval_fraction_outside_0_1(tmp_path, capsys,
         err = capsys.readouterr().err
         assert "--eval-fraction must be in (0, 1]" in err and err.count("\n") == 1, err
     assert not (tmp_path / "o").exists()
+
+
+def test_sft_logs_the_same_loss_under_the_same_name(tiny_model_dir, pref_dataset, tmp_path):
+    summary = train(cfg_of(tiny_model_dir, pref_dataset, tmp_path / "sft", "stage=sft", "train.max_steps=2",
+                           "train.merge_adapter=false"))
+    ev = summary["final_eval"]
+    assert ev["eval/loss"] == ev["eval/nll_loss"]  # train/loss is the NLL in SFT: eval/loss is too
+    assert "eval/pl_loss" not in ev
+
+
+def test_pretrain_model_is_swapped_in_whole(tiny_model_dir, pref_dataset, tmp_path, monkeypatch):
+    import pldpo.trainer as trainer_mod
+
+    out = tmp_path / "pre"
+    train(cfg_of(tiny_model_dir, pref_dataset, out, "stage=pretrain", "train.max_steps=1"))
+    before = (out / "model" / "model.safetensors").read_bytes()
+    real = trainer_mod.save_config
+
+    def dying_save_config(cfg, path):
+        if Path(path).name == "pldpo_config.yaml":
+            raise Killed()
+        return real(cfg, path)
+
+    monkeypatch.setattr(trainer_mod, "save_config", dying_save_config)
+    with pytest.raises(Killed):
+        train(cfg_of(tiny_model_dir, pref_dataset, out, "stage=pretrain", "train.max_steps=2"), resume=True)
+    assert (out / "model" / "model.safetensors").read_bytes() == before

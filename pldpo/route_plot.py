@@ -110,13 +110,13 @@ def plot_drive(drive, b: int, path: str | Path, title: str | None = None) -> Pat
     fig.colorbar(lc, ax=ax, shrink=0.7, label="ego speed [km/h]")
     ax.scatter(ego[:1, 0], ego[:1, 1], marker="o", color="k", zorder=5, label="start")
     # infractions and takeovers
-    for e in list(drive.events[b]) + list(rec.events):
+    for n, e in enumerate(sorted(list(drive.events[b]) + list(rec.events), key=lambda ev: ev.step)):
         colour = "tab:orange" if e.kind == "takeover" else "tab:red"
         marker = "^" if e.kind == "takeover" else "X"
         ax.scatter([e.x], [e.y], marker=marker, s=120, color=colour, edgecolor="k", zorder=6)
         text = e.kind.replace("collision_", "hit ") + (f" ({e.detail})" if e.kind == "takeover" and e.detail else "")
-        ax.annotate(text, (e.x, e.y), xytext=(6, 6), textcoords="offset points", fontsize=8, color=colour,
-                    zorder=7)
+        ax.annotate(text, (e.x, e.y), xytext=(8, 6 + 11 * (n % 3)), textcoords="offset points", fontsize=8,
+                    color=colour, zorder=7)  # staggered: events close together stay readable
     lo = np.minimum(line[:, :2].min(0), ego[:, :2].min(0)) - _MARGIN
     hi = np.maximum(line[:, :2].max(0), ego[:, :2].max(0)) + _MARGIN
     span = float((hi - lo).max())

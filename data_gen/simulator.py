@@ -137,42 +137,49 @@ def actor_accel(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     approach's or the cross road's, ``alight``) is not green (yellow only when they can still
     stop at IDM_COMFORT_BRAKE).
     """
-    ox = np.concatenate([st.ax, st.ex[..., None]], axis=-1)[..., None, :]  # (S, C, 1, A+1)
-    oy = np.concatenate([st.ay, st.ey[..., None]], axis=-1)[..., None, :]
-    oyaw = np.concatenate([st.ayaw, st.eyaw[..., None]], axis=-1)[..., None, :]
-    ov = np.concatenate([st.av, st.ev[..., None]], axis=-1)[..., None, :]
-    olen = np.concatenate([scenes.alength, np.full((len(scenes), 1), EGO_LENGTH)], axis=-1)[:, None, None, :]
-    present = np.concatenate([scenes.kind != NONE, np.ones((len(scenes), 1), bool)], axis=-1)[:, None, None, :]
-    xi, yi, yawi, vi = (a[..., None] for a in (st.ax, st.ay, st.ayaw, st.av))  # (S, C, A, 1)
+    out = np.zeros(st.ax.shape)
+    i_s, i_a = np.nonzero(scenes.idm & (scenes.kind != NONE))  # only IDM actors decide: a gather, N of them
+    if len(i_s) == 0:
+        return out
+    ox = np.concatenate([st.ax, st.ex[..., None]], axis=-1)[i_s]  # (N, C, A+1) objects of each IDM actor's scene
+    oy = np.concatenate([st.ay, st.ey[..., None]], axis=-1)[i_s]
+    oyaw = np.concatenate([st.ayaw, st.eyaw[..., None]], axis=-1)[i_s]
+    ov = np.concatenate([st.av, st.ev[..., None]], axis=-1)[i_s]
+    olen = np.concatenate([scenes.alength, np.full((len(scenes), 1), EGO_LENGTH)], axis=-1)[i_s][:, None, :]
+    present = np.concatenate([scenes.kind != NONE, np.ones((len(scenes), 1), bool)], axis=-1)[i_s][:, None, :]
+    xi, yi, yawi, vi = (a[i_s, :, i_a][..., None] for a in (st.ax, st.ay, st.ayaw, st.av))  # (N, C, 1)
     c, sn = np.cos(yawi), np.sin(yawi)
     dx = (ox - xi) * c + (oy - yi) * sn
     dy = -(ox - xi) * sn + (oy - yi) * c
-    kappa = st.ak[..., None]
+    kappa = st.ak[i_s, :, i_a][..., None]
     in_lane = present & (dx > 0.0) & (np.abs(dy - 0.5 * kappa * dx ** 2) < LANE_MATCH)
-    a_count = st.ax.shape[-1]
-    in_lane[..., np.arange(a_count), np.arange(a_count)] = False  # not its own leader
-    gap = np.where(in_lane, dx - 0.5 * (scenes.alength[:, None, :, None] + olen), np.inf)
+    in_lane[np.arange(len(i_s)), :, i_a] = False  # not its own leader
+    length = scenes.alength[i_s, i_a][:, None, None]
+    gap = np.where(in_lane, dx - 0.5 * (length + olen), np.inf)
     lead = np.argmin(gap, axis=-1)[..., None]
-    gap_min = np.take_along_axis(gap, lead, -1)[..., 0]
+    gap_min = np.take_along_axis(gap, lead, -1)[..., 0]  # (N, C)
     v_lead = np.take_along_axis(ov * np.cos(oyaw - yawi), lead, -1)[..., 0]
     # own stop line
-    t = scenes.t0[:, None, None] + st.t
-    light0 = scenes.light[:, None, None]
-    light = light_at(light0, scenes.light_elapsed[:, None, None], t, cross=scenes.alight[:, None, :] == LIGHT_CROSS)
-    line_gap = ((scenes.aline_x[:, None, :] - st.ax) * np.cos(st.ayaw) + (scenes.aline_y[:, None, :] - st.ay)
-                * np.sin(st.ayaw) - 0.5 * scenes.alength[:, None, :])
-    stoppable = st.av ** 2 / (2.0 * IDM_COMFORT_BRAKE) < line_gap
-    must_stop = (scenes.obeys_light[:, None, :] & (light != GREEN) & (light0 != 0)
+    x, y, yaw, v = (a[i_s, :, i_a] for a in (st.ax, st.ay, st.ayaw, st.av))
+    t = scenes.t0[i_s][:, None] + st.t
+    light0 = scenes.light[i_s][:, None]
+    light = light_at(light0, scenes.light_elapsed[i_s][:, None], t, cross=(scenes.alight[i_s, i_a] == LIGHT_CROSS)[:, None])
+    line_gap = ((scenes.aline_x[i_s, i_a][:, None] - x) * np.cos(yaw) + (scenes.aline_y[i_s, i_a][:, None] - y)
+                * np.sin(yaw) - 0.5 * length[..., 0])
+    stoppable = v ** 2 / (2.0 * IDM_COMFORT_BRAKE) < line_gap
+    must_stop = (scenes.obeys_light[i_s, i_a][:, None] & (light != GREEN) & (light0 != 0)
                  & (line_gap > -0.5) & ((light != YELLOW) | stoppable))
     line_gap = np.where(must_stop, np.maximum(line_gap + IDM_MIN_GAP - 1.0, 0.1), np.inf)
     use_line = line_gap < gap_min
     gap_min = np.where(use_line, line_gap, gap_min)
     v_lead = np.where(use_line, 0.0, v_lead)
-    a = idm_accel(st.av, scenes.av_des[:, None, :], gap_min, np.where(np.isfinite(gap_min), v_lead, st.av))
-    mu = scenes.friction[:, None, None]
+    v_des = scenes.av_des[i_s, i_a][:, None]
+    a = idm_accel(v, v_des, gap_min, np.where(np.isfinite(gap_min), v_lead, v))
+    mu = scenes.friction[i_s][:, None]
     a = np.clip(a, -IDM_MAX_BRAKE * mu, IDM_ACCEL)
-    a = np.where(scenes.av_des[:, None, :] < 0.1, -IDM_MAX_BRAKE * mu, a)  # a parked IDM actor stays parked
-    return np.where(scenes.idm[:, None, :], a, 0.0)
+    a = np.where(v_des < 0.1, -IDM_MAX_BRAKE * mu, a)  # a parked IDM actor stays parked
+    out[i_s, :, i_a] = a
+    return out
 
 
 def lane_curvature(scenes: SceneBatch, st: WorldState) -> np.ndarray:

@@ -23,6 +23,14 @@ ds_ci_low, ds_ci_high, rc_mean, is_mean, n, interventions`` and more); ``results
 table; ``ds.png`` the DS with 95 % CI whiskers per configuration; ``decomposition.png`` the
 closed-loop info / struct decomposition per model (Utility_info = DS(flat) − DS(template),
 Utility_struct = DS(csn) − DS(flat)).
+
+Paired differences (:func:`paired_differences`, ``pldpo.paired_stats``): every configuration
+drives the same routes, seeds and repetitions, so each difference that matters
+(:data:`PAIRED_COMPARISONS`: PL-DPO-NLL − base, csn − template, csn − flat, +supervisor −
+without, +TTC − without, ...) is taken per (route, seed) pair and bootstrapped over pairs;
+``paired.json`` holds them (mean Δ, 95 % CI, pairs, verdict), ``results.md`` shows them as a
+second table and ``paired.png`` plots them. Decomposition shares of the total gain
+DS(csn) − DS(template) are shown only when that total's paired CI excludes 0.
 """
 
 from __future__ import annotations
@@ -31,6 +39,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from pldpo.paired_stats import N_BOOT, NOT_DISTINGUISHABLE, paired_difference
+
 __all__ = [
     "Configuration",
     "PAPER_CONFIGURATIONS",
@@ -38,8 +48,11 @@ __all__ = [
     "SAFETY_LAYERS",
     "select_configurations",
     "decomposition",
+    "PAIRED_COMPARISONS",
+    "paired_differences",
     "results_markdown",
     "plot_results",
+    "plot_paired",
     "write_experiment_outputs",
     "run_configurations",
     "result_row",
@@ -81,6 +94,21 @@ PAPER_CONFIGURATIONS: tuple[Configuration, ...] = (
 )
 _BY_ID = {c.id: c for c in PAPER_CONFIGURATIONS}
 
+#: The differences that matter, (A, B, label) for A − B; each is reported when both are in the results.
+PAIRED_COMPARISONS: tuple[tuple[str, str, str], ...] = (
+    ("pldpo", "base", "PL-DPO-NLL − base"),
+    ("pldpo+csn", "pldpo", "csn − template"),
+    ("pldpo+csn", "pldpo+flat", "csn − flat"),
+    ("pldpo+flat", "pldpo", "flat − template"),
+    ("pldpo+csn+semantic", "pldpo+csn", "+supervisor − without (csn)"),
+    ("pldpo+semantic", "pldpo", "+supervisor − without (template)"),
+    ("pldpo+ttc", "pldpo", "+TTC − without"),
+    ("base+csn", "base", "csn − template (base model)"),
+    ("base+csn", "base+flat", "csn − flat (base model)"),
+    ("base+flat", "base", "flat − template (base model)"),
+    ("base+semantic", "base", "+supervisor − without (base model)"),
+)
+
 
 def select_configurations(spec: str | None) -> list[Configuration]:
     """``None`` / ``"all"`` → all ten; otherwise a comma list of ids (order kept, unknown ids are an error)."""
@@ -95,13 +123,51 @@ def select_configurations(spec: str | None) -> list[Configuration]:
     return [_BY_ID[i] for i in ids]
 
 
-def decomposition(rows: list[dict]) -> dict[str, dict]:
+def _bootstrap_settings(rows: list[dict], n_boot: int | None, seed: int | None) -> tuple[int, int]:
+    """The suite's bootstrap settings as stored in the rows (``result_row``), unless given."""
+    first = rows[0] if rows else {}
+    return (int(first.get("bootstrap_resamples", N_BOOT)) if n_boot is None else n_boot,
+            int(first.get("bootstrap_seed", 0)) if seed is None else seed)
+
+
+def paired_differences(rows: list[dict], metric: str = "ds", n_boot: int | None = None,
+                       seed: int | None = None) -> list[dict]:
+    """Paired bootstrap differences A − B of :data:`PAIRED_COMPARISONS` present in ``rows``.
+
+    A comparison is reported when both configurations are in ``rows`` with their per-route
+    runs (``"routes"``, as ``result_row`` writes them); the runs are paired by (route, seed)
+    (``pldpo.paired_stats.paired_difference``: Δ = mean_i [m(A, k_i) − m(B, k_i)], percentile
+    bootstrap over the n pairs). One dict per comparison: ``a, b, label`` plus ``metric,
+    mean, ci_low, ci_high, n, verdict, a_mean, b_mean, confidence``. ``n_boot`` / ``seed``
+    default to the suite's bootstrap settings stored in the rows (else 1000 / 0). Runs
+    that do not pair up (a missing or repeated (route, seed)) are a ValueError.
+    """
+    n_boot, seed = _bootstrap_settings(rows, n_boot, seed)
+    by_id = {r["config"]: r for r in rows if r.get("routes")}
+    out = []
+    for a, b, label in PAIRED_COMPARISONS:
+        if a in by_id and b in by_id:
+            d = paired_difference(by_id[a]["routes"], by_id[b]["routes"], metric, n_boot=n_boot, seed=seed,
+                                  names=(a, b))
+            out.append({"a": a, "b": b, "label": label, **d})
+    return out
+
+
+def decomposition(rows: list[dict], n_boot: int | None = None, seed: int | None = None) -> dict[str, dict]:
     """Closed-loop info / struct decomposition of DS per model ("base", "pldpo").
 
     Uses the rows of ``<model>`` (template), ``<model>+flat`` and ``<model>+csn``; a model
     missing one of them is left out. info = DS(flat) − DS(template), struct = DS(csn) −
-    DS(flat), shares over the total DS(csn) − DS(template) (null when the total is 0).
+    DS(flat), total = info + struct, shares info / total and struct / total.
+
+    Guard: when the rows carry per-route runs, the total's paired bootstrap CI over (route,
+    seed) pairs is computed (``total_ci_low, total_ci_high, total_verdict``); a total whose CI
+    spans 0 has no shares (``share_* = None``, ``total_verdict`` = "not distinguishable from
+    0"): a share of a gain that may be zero means nothing (e.g. −32 % / 132 %). Without runs
+    the CI keys are None and the shares are the plain ratios (null when the total is 0);
+    :func:`results_markdown` prints shares only for a total whose CI excludes 0.
     """
+    n_boot, seed = _bootstrap_settings(rows, n_boot, seed)
     by_id = {r["config"]: r for r in rows}
     out = {}
     for model in ("base", "pldpo"):
@@ -111,14 +177,36 @@ def decomposition(rows: list[dict]) -> dict[str, dict]:
         t, f, c = (by_id[i]["ds_mean"] for i in ids)
         info, struct = f - t, c - f
         total = info + struct
-        out[model] = {"template": t, "flat": f, "csn": c, "info": info, "struct": struct, "total": total,
-                      "share_info": info / total if abs(total) > 1e-12 else None,
-                      "share_struct": struct / total if abs(total) > 1e-12 else None}
+        d = {"template": t, "flat": f, "csn": c, "info": info, "struct": struct, "total": total,
+             "share_info": info / total if abs(total) > 1e-12 else None,
+             "share_struct": struct / total if abs(total) > 1e-12 else None,
+             "total_ci_low": None, "total_ci_high": None, "total_verdict": None, "n_pairs": None}
+        if by_id[ids[0]].get("routes") and by_id[ids[2]].get("routes"):
+            p = paired_difference(by_id[ids[2]]["routes"], by_id[ids[0]]["routes"], "ds", n_boot=n_boot,
+                                  seed=seed, names=(ids[2], ids[0]))
+            d.update(total_ci_low=p["ci_low"], total_ci_high=p["ci_high"], total_verdict=p["verdict"],
+                     n_pairs=p["n"])
+            if p["verdict"] == NOT_DISTINGUISHABLE:
+                d["share_info"] = d["share_struct"] = None
+        out[model] = d
     return out
 
 
-def results_markdown(rows: list[dict], title: str = "Closed-loop evaluation") -> str:
-    """The experiment table (DS with 95 % CI, RC, IS, n, interventions) and the decomposition."""
+def _share_cells(d: dict) -> tuple[str, str]:
+    """The two share cells of a decomposition row: shares only when the total's CI excludes 0."""
+    if d.get("total_verdict") is None:
+        return "no paired CI", "–"
+    if d["total_verdict"] == NOT_DISTINGUISHABLE or d["share_info"] is None:
+        return NOT_DISTINGUISHABLE, "–"
+    return f"{round(100 * d['share_info'])} %", f"{round(100 * d['share_struct'])} %"
+
+
+def results_markdown(rows: list[dict], title: str = "Closed-loop evaluation",
+                     paired: list[dict] | None = None) -> str:
+    """The experiment table (DS with 95 % CI, RC, IS, n, interventions), the paired differences, the decomposition.
+
+    ``paired`` defaults to :func:`paired_differences` of ``rows``.
+    """
     lines = [f"# {title}", "",
              "| config | label | DS | 95 % CI | RC | IS | n | interventions | unparseable |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
@@ -126,17 +214,56 @@ def results_markdown(rows: list[dict], title: str = "Closed-loop evaluation") ->
         lines.append(f"| {r['config']} | {r.get('label', '')} | {r['ds_mean']:.1f} | "
                      f"[{r['ds_ci_low']:.1f}, {r['ds_ci_high']:.1f}] | {r['rc_mean']:.1f} | {r['is_mean']:.3f} | "
                      f"{r['n']} | {r['interventions']} | {r.get('unparseable_actions', 0)} |")
+    paired = paired_differences(rows) if paired is None else paired
+    if paired:
+        lines += ["", "## Paired differences of DS (A − B on the same routes and seeds, 95 % bootstrap CI over pairs)",
+                  "", "| difference | A | B | ΔDS | 95 % CI | pairs | verdict |", "|---|---|---|---:|---:|---:|---|"]
+        for p in paired:
+            lines.append(f"| {p['label']} | {p['a']} | {p['b']} | {p['mean']:+.1f} | "
+                         f"[{p['ci_low']:+.1f}, {p['ci_high']:+.1f}] | {p['n']} | {p['verdict']} |")
     dec = decomposition(rows)
     if dec:
         lines += ["", "## Text decomposition of DS (info = flat − template, struct = csn − flat)", "",
-                  "| model | DS template | DS flat | DS csn | info | struct | share info | share struct |",
-                  "|---|---:|---:|---:|---:|---:|---:|---:|"]
+                  "Shares of the total csn − template are shown only when its paired 95 % CI excludes 0.", "",
+                  "| model | DS template | DS flat | DS csn | info | struct | total | total 95 % CI | share info | "
+                  "share struct |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for model, d in dec.items():
-            si = "–" if d["share_info"] is None else f"{round(100 * d['share_info'])} %"
-            ss = "–" if d["share_struct"] is None else f"{round(100 * d['share_struct'])} %"
+            si, ss = _share_cells(d)
+            ci = "–" if d["total_ci_low"] is None else f"[{d['total_ci_low']:+.1f}, {d['total_ci_high']:+.1f}]"
             lines.append(f"| {model} | {d['template']:.1f} | {d['flat']:.1f} | {d['csn']:.1f} | "
-                         f"{d['info']:+.1f} | {d['struct']:+.1f} | {si} | {ss} |")
+                         f"{d['info']:+.1f} | {d['struct']:+.1f} | {d['total']:+.1f} | {ci} | {si} | {ss} |")
     return "\n".join(lines) + "\n"
+
+
+def plot_paired(paired: list[dict], out_dir: str | Path) -> Path | None:
+    """``paired.png``: each paired difference A − B with its 95 % CI and a zero line (None when there are none)."""
+    if not paired:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    y = np.arange(len(paired))[::-1]
+    mean = np.array([p["mean"] for p in paired])
+    err = np.maximum(np.array([[p["mean"] - p["ci_low"] for p in paired],
+                               [p["ci_high"] - p["mean"] for p in paired]]), 0.0)
+    colors = ["#55A868" if p["ci_low"] > 0 else "#C44E52" if p["ci_high"] < 0 else "#8C8C8C" for p in paired]
+    fig, ax = plt.subplots(figsize=(6.5, 0.45 * len(paired) + 1.5))
+    ax.axvline(0.0, color="black", lw=0.8)
+    for yi, m, e0, e1, col in zip(y, mean, err[0], err[1], colors):
+        ax.errorbar(m, yi, xerr=[[e0], [e1]], fmt="o", color=col, capsize=4)
+    ax.set_yticks(y, [f"{p['label']}  ({p['a']} − {p['b']})" for p in paired], fontsize=8)
+    ax.set_xlabel(f"Δ{paired[0]['metric'].upper()} [points], 95 % paired bootstrap CI")
+    ax.set_title("Paired differences (same routes and seeds)")
+    fig.tight_layout()
+    path = out_dir / "paired.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def plot_results(rows: list[dict], out_dir: str | Path) -> list[Path]:
@@ -187,18 +314,25 @@ def plot_results(rows: list[dict], out_dir: str | Path) -> list[Path]:
 
 def write_experiment_outputs(rows: list[dict], out_dir: str | Path, title: str = "Closed-loop evaluation",
                              plots: bool = True) -> dict[str, Path]:
-    """Write ``results.json`` (list of rows), ``results.md`` and the PNG plots into ``out_dir``."""
+    """Write ``results.json`` (list of rows), ``paired.json`` (:func:`paired_differences`), ``results.md``
+    and the PNG plots (``ds``, ``decomposition``, ``paired``) into ``out_dir``; returns the paths by name."""
     for i, r in enumerate(rows):
         missing = [k for k in RESULT_KEYS if k not in r]
         if missing:
             raise ValueError(f"result row {i} ({r.get('config')!r}) lacks {missing}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = {"json": out_dir / "results.json", "markdown": out_dir / "results.md"}
+    paths = {"json": out_dir / "results.json", "paired_json": out_dir / "paired.json",
+             "markdown": out_dir / "results.md"}
     paths["json"].write_text(json.dumps(rows, indent=2) + "\n")
-    paths["markdown"].write_text(results_markdown(rows, title))
+    paired = paired_differences(rows)
+    paths["paired_json"].write_text(json.dumps(paired, indent=2) + "\n")
+    paths["markdown"].write_text(results_markdown(rows, title, paired=paired))
     if plots:
         for p in plot_results(rows, out_dir):
+            paths[p.stem] = p
+        p = plot_paired(paired, out_dir)
+        if p is not None:
             paths[p.stem] = p
     return paths
 
@@ -239,8 +373,14 @@ def run_configurations(
 
 
 def result_row(config: str, results, suite, **extra) -> dict:
-    """A results.json row: the summary of ``results`` (pldpo.leaderboard.summarize) plus per-route rows."""
+    """A results.json row: the summary of ``results`` (pldpo.leaderboard.summarize) plus per-route rows.
+
+    ``routes`` holds one run per (route, seed) (``RouteResult.to_dict``: route, seed, ds, rc,
+    is, ...), the keys the paired differences match on; ``bootstrap_resamples`` /
+    ``bootstrap_seed`` are the suite's bootstrap settings, reused for them.
+    """
     from pldpo.leaderboard import summarize
 
     s = summarize(results, n_resamples=suite.bootstrap_resamples, seed=suite.bootstrap_seed)
-    return {"config": config, **extra, **s, "routes": [r.to_dict() for r in results]}
+    return {"config": config, **extra, **s, "bootstrap_resamples": suite.bootstrap_resamples,
+            "bootstrap_seed": suite.bootstrap_seed, "routes": [r.to_dict() for r in results]}

@@ -22,6 +22,9 @@ Decomposition of what the text brings (per metric m, per group):
 
 (shares are null when the total is 0). For the expert NLL lower is better, so its utilities
 are reported with the sign flipped (a positive utility always means "the text helped").
+The held-out rows are the same under every condition, so the total m(csn) − m(template)
+gets a paired bootstrap CI over rows (``pldpo.paired_stats``); shares are given only when
+that CI excludes 0, otherwise the total is "not distinguishable from 0".
 """
 
 from __future__ import annotations
@@ -140,6 +143,7 @@ def evaluate_offline(model, tokenizer, rows: list[dict], spec: OfflineEvalSpec |
     groups = [r["scene_type"] for r in rows]
     ids = [r["id"] for r in rows]
     out: dict = {"n": len(rows), "noise": None if noise is None else vars(noise), "conditions": {}}
+    samples: dict[str, dict[str, list[float]]] = {}  # per-row metrics per condition, for the paired CIs
     conditions = spec.conditions
     if progress:
         from tqdm import tqdm
@@ -154,17 +158,29 @@ def evaluate_offline(model, tokenizer, rows: list[dict], spec: OfflineEvalSpec |
         metrics = ranking_metrics(rewards, mask)
         metrics["expert_nll"] = -policy[:, 0].double() / counts[:, 0].clamp(min=1).double()  # (B,) nats/token
         out["conditions"][cond] = aggregate(metrics, groups)
-    out["decomposition"] = decompose(out["conditions"])
+        samples[cond] = {m: torch.as_tensor(v).double().tolist() for m, v in metrics.items() if m in OFFLINE_METRICS}
+    out["decomposition"] = decompose(out["conditions"], samples, groups)
     return out
 
 
-def decompose(per_condition: dict[str, dict[str, dict[str, float]]]) -> dict:
+def decompose(per_condition: dict[str, dict[str, dict[str, float]]],
+              samples: dict[str, dict[str, list[float]]] | None = None, groups: list[str] | None = None,
+              n_boot: int = 1000, seed: int = 0) -> dict:
     """Utility_info = m(flat) − m(template), Utility_struct = m(csn) − m(flat) and their shares.
 
     ``per_condition[cond][group][metric]``; needs all three conditions, else returns {}.
     Example: top-1 0.40 (template), 0.55 (flat), 0.70 (csn) → info 0.15, struct 0.15,
     shares 0.5 / 0.5. For "lower is better" metrics the differences are negated.
+
+    Guard: with ``samples[cond][metric]`` (per held-out row, the same rows in every
+    condition) and ``groups`` (each row's scene type), the total gets a paired bootstrap CI
+    over the group's rows, d_i = sign · (m_i(csn) − m_i(template))
+    (``pldpo.paired_stats.bootstrap_difference``): keys ``total_ci_low, total_ci_high,
+    total_verdict``; a CI that spans 0 gives ``share_* = None`` and ``total_verdict`` =
+    "not distinguishable from 0". Without samples the CI keys are None.
     """
+    from pldpo.paired_stats import NOT_DISTINGUISHABLE, bootstrap_difference, verdict
+
     if not all(c in per_condition for c in ("template", "flat", "csn")):
         return {}
     out: dict = {}
@@ -172,6 +188,10 @@ def decompose(per_condition: dict[str, dict[str, dict[str, float]]]) -> dict:
         if group not in per_condition["template"] or group not in per_condition["flat"]:
             continue
         out[group] = {}
+        index = None
+        if samples is not None and "csn" in samples and "template" in samples:
+            n = len(next(iter(samples["csn"].values()), []))
+            index = list(range(n)) if group == "all" else [i for i, g in enumerate(groups or []) if str(g) == group]
         for metric in OFFLINE_METRICS:
             vals = [per_condition[c][group].get(metric) for c in ("template", "flat", "csn")]
             if any(v is None for v in vals):
@@ -180,11 +200,23 @@ def decompose(per_condition: dict[str, dict[str, dict[str, float]]]) -> dict:
             info = sign * (vals[1] - vals[0])
             struct = sign * (vals[2] - vals[1])
             total = info + struct
-            out[group][metric] = {
+            d = {
                 "info": info, "struct": struct, "total": total,
                 "share_info": info / total if abs(total) > 1e-12 else None,
                 "share_struct": struct / total if abs(total) > 1e-12 else None,
+                "total_ci_low": None, "total_ci_high": None, "total_verdict": None,
             }
+            if index and metric in samples["csn"] and metric in samples["template"]:
+                c_i, t_i = samples["csn"][metric], samples["template"][metric]
+                diffs = [sign * (c_i[i] - t_i[i]) for i in index]
+                if not all(math.isfinite(x) for x in diffs):  # no CI rather than a failed evaluation
+                    out[group][metric] = d
+                    continue
+                _, lo, hi = bootstrap_difference(diffs, n_boot, seed=seed)
+                d.update(total_ci_low=lo, total_ci_high=hi, total_verdict=verdict(lo, hi, ("csn", "template")))
+                if d["total_verdict"] == NOT_DISTINGUISHABLE:
+                    d["share_info"] = d["share_struct"] = None
+            out[group][metric] = d
     return out
 
 
@@ -205,10 +237,25 @@ def format_offline_markdown(report: dict) -> str:
     dec = report.get("decomposition") or {}
     if dec:
         lines += ["", "## Decomposition (Utility_info = flat − template, Utility_struct = csn − flat)", "",
-                  "| group | metric | info | struct | share info | share struct |", "|---|---|---:|---:|---:|---:|"]
+                  "Shares of the total csn − template are shown only when its paired 95 % CI over rows excludes 0.",
+                  "", "| group | metric | info | struct | total | total 95 % CI | share info | share struct |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|"]
         for g, per_metric in dec.items():
             for metric, d in per_metric.items():
-                si = "–" if d["share_info"] is None else f"{round(100 * d['share_info'])} %"
-                ss = "–" if d["share_struct"] is None else f"{round(100 * d['share_struct'])} %"
-                lines.append(f"| {g} | {metric} | {d['info']:+.3f} | {d['struct']:+.3f} | {si} | {ss} |")
+                si, ss = _share_cells(d)
+                lo, hi = d.get("total_ci_low"), d.get("total_ci_high")
+                ci = "–" if lo is None else f"[{lo:+.3f}, {hi:+.3f}]"
+                lines.append(f"| {g} | {metric} | {d['info']:+.3f} | {d['struct']:+.3f} | {d['total']:+.3f} | "
+                             f"{ci} | {si} | {ss} |")
     return "\n".join(lines) + "\n"
+
+
+def _share_cells(d: dict) -> tuple[str, str]:
+    """The two share cells of a decomposition row: shares only when the total's CI excludes 0."""
+    from pldpo.paired_stats import NOT_DISTINGUISHABLE
+
+    if d.get("total_verdict") is None:
+        return "no paired CI", "–"
+    if d["total_verdict"] == NOT_DISTINGUISHABLE or d["share_info"] is None:
+        return NOT_DISTINGUISHABLE, "–"
+    return f"{round(100 * d['share_info'])} %", f"{round(100 * d['share_struct'])} %"

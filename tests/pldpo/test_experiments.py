@@ -11,9 +11,11 @@ from pldpo.agents import ScriptedGenerator
 from pldpo.cli import main
 from pldpo.closed_loop import load_suite
 from pldpo.experiments import (
+    PAIRED_COMPARISONS,
     PAPER_CONFIGURATIONS,
     RESULT_KEYS,
     decomposition,
+    paired_differences,
     results_markdown,
     run_configurations,
     select_configurations,
@@ -58,6 +60,14 @@ def row(config: str, ds: float) -> dict:
             "rc_mean": ds, "is_mean": 1.0, "n": 16, "interventions": 0}
 
 
+def routed(config: str, ds_by_run: list[float]) -> dict:
+    """A row with per-route runs on two routes × two repetitions (keys (r0, 0), (r0, 1000), (r1, 5), (r1, 1005))."""
+    keys = [("r0", 0), ("r0", 1000), ("r1", 5), ("r1", 1005)]
+    r = row(config, sum(ds_by_run) / len(ds_by_run))
+    r["routes"] = [{"route": k[0], "seed": k[1], "ds": v} for k, v in zip(keys, ds_by_run)]
+    return r
+
+
 def test_decomposition_hand_computed():
     """DS 40 (template), 50 (flat), 70 (csn): info +10, struct +20, shares 1/3 and 2/3."""
     rows = [row("pldpo", 40.0), row("pldpo+flat", 50.0), row("pldpo+csn", 70.0), row("base", 10.0)]
@@ -98,6 +108,9 @@ def test_run_configurations_with_a_scripted_model(tmp_path):
     assert rows[0]["ds_mean"] == 0.0 and rows[0]["unparseable_actions"] > 0  # "no idea" never parses
     assert rows[1]["rc_mean"] > 0.0
     assert set(log) == {"base", "pldpo", "pldpo+ttc", "pldpo+csn+semantic"}
+    paired = paired_differences(rows)  # the real rows pair up by (route, seed)
+    assert [(p["a"], p["b"], p["n"]) for p in paired] == [("pldpo", "base", 2), ("pldpo+ttc", "pldpo", 2)]
+    assert paired[0]["mean"] == pytest.approx(rows[1]["ds_mean"] - rows[0]["ds_mean"])
 
 
 def test_cli_closed_loop_expert_and_noop(tmp_path, capsys):
@@ -141,3 +154,65 @@ def test_cli_configurations_with_the_tiny_model(tmp_path, tiny_model_dir):
     rows = json.loads((out / "results.json").read_text())
     assert [r["config"] for r in rows] == ["base", "base+semantic"]
     assert (out / "interventions.json").exists()
+
+
+def test_paired_differences_only_for_configurations_present():
+    """pldpo = base + 10 on every run → Δ = +10, CI [10, 10]; csn − template: d = (+20, −20, +20, −20) → Δ 0,
+    CI [−20, 20] (a resample is all +20 with probability 1/16 > 2.5 %) → not distinguishable; no flat, ttc,
+    supervisor rows → those differences are left out."""
+    base = [20.0, 40.0, 60.0, 80.0]
+    rows = [routed("base", base), routed("pldpo", [v + 10 for v in base]),
+            routed("pldpo+csn", [v + 10 + d for v, d in zip(base, (20, -20, 20, -20))])]
+    paired = paired_differences(rows)
+    assert [(p["a"], p["b"]) for p in paired] == [("pldpo", "base"), ("pldpo+csn", "pldpo")]
+    first, second = paired
+    assert (first["mean"], first["ci_low"], first["ci_high"], first["n"]) == (10.0, 10.0, 10.0, 4)
+    assert first["verdict"] == "pldpo better" and first["label"] == "PL-DPO-NLL − base"
+    assert second["mean"] == 0.0 and second["ci_low"] == pytest.approx(-20.0)
+    assert second["ci_high"] == pytest.approx(20.0) and second["verdict"] == "not distinguishable from 0"
+    md = results_markdown(rows)
+    assert "## Paired differences" in md and "| PL-DPO-NLL − base | pldpo | base | +10.0 | [+10.0, +10.0] | 4 |" in md
+    assert {(a, b) for a, b, _ in PAIRED_COMPARISONS} >= {("pldpo+csn", "pldpo+flat"), ("pldpo+ttc", "pldpo"),
+                                                          ("pldpo+csn+semantic", "pldpo+csn"),
+                                                          ("pldpo+semantic", "pldpo")}
+    rows[1]["routes"] = rows[1]["routes"][:3]  # one pair missing: a clear error naming it
+    with pytest.raises(ValueError, match=r"route 'r1', seed 1005\) is in base but not in pldpo"):
+        paired_differences(rows)
+
+
+def test_decomposition_guard_prints_shares_only_for_a_distinguishable_total():
+    """DS template 40 and flat 50 on all four runs (info = +10 both times).
+
+    Case 1: csn = (80, 60, 80, 60), mean 70: total d = (40, 20, 40, 20), Δ = 30, CI inside [20, 40]
+    → shares info 10 / 30 = 33 %, struct 20 / 30 = 67 %.
+    Case 2: csn = (72, 10, 72, 10), mean 41: d = (32, −30, 32, −30), Δ = 1; a resample is all −30
+    (all +32) with probability 1/16 > 2.5 %, so the CI is [−30, 32] and spans 0 → no shares
+    (the plain ratios would be info +10 / 1 = 1000 % and struct −9 / 1 = −900 %).
+    """
+    t, f = routed("pldpo", [40.0] * 4), routed("pldpo+flat", [50.0] * 4)
+    good = decomposition([t, f, routed("pldpo+csn", [80.0, 60.0, 80.0, 60.0])])["pldpo"]
+    assert good["total"] == pytest.approx(30.0) and 20.0 <= good["total_ci_low"] < good["total_ci_high"] <= 40.0
+    assert good["share_info"] == pytest.approx(1 / 3) and good["share_struct"] == pytest.approx(2 / 3)
+    assert good["total_verdict"] == "pldpo+csn better" and good["n_pairs"] == 4
+    rows = [t, f, routed("pldpo+csn", [72.0, 10.0, 72.0, 10.0])]
+    bad = decomposition(rows)["pldpo"]
+    assert bad["total"] == pytest.approx(1.0) and bad["total_ci_low"] < 0.0 < bad["total_ci_high"]
+    assert bad["share_info"] is None and bad["share_struct"] is None
+    assert bad["total_verdict"] == "not distinguishable from 0"
+    md = results_markdown(rows)
+    assert "| not distinguishable from 0 | – |" in md and "1000 %" not in md and "-900 %" not in md
+    assert "| 33 % | 67 % |" in results_markdown([t, f, routed("pldpo+csn", [80.0, 60.0, 80.0, 60.0])])
+    # rows without per-route runs: no paired CI, so no shares are printed either
+    assert "| no paired CI | – |" in results_markdown([row("pldpo", 40.0), row("pldpo+flat", 50.0),
+                                                        row("pldpo+csn", 70.0)])
+
+
+def test_write_outputs_paired_json_and_plot(tmp_path):
+    base = [20.0, 40.0, 60.0, 80.0]
+    rows = [routed("base", base), routed("pldpo", [v + 10 for v in base]), routed("pldpo+ttc", base)]
+    paths = write_experiment_outputs(rows, tmp_path)
+    assert json.loads(paths["json"].read_text()) == rows  # results.json stays the list of rows
+    paired = json.loads(paths["paired_json"].read_text())
+    assert [(p["a"], p["b"], p["mean"]) for p in paired] == [("pldpo", "base", 10.0), ("pldpo+ttc", "pldpo", -10.0)]
+    assert paired[1]["verdict"] == "pldpo better"
+    assert paths["paired"].read_bytes()[:4] == b"\x89PNG" and "Paired differences" in paths["markdown"].read_text()

@@ -90,6 +90,27 @@ def test_decompose_hand_computed():
     assert decompose({"csn": per["csn"]}) == {}
 
 
+def test_decompose_guard_with_per_row_samples():
+    """Four rows (two pedestrian, two normal); top-1 per row template (0, 0, 0, 0), csn (1, 1, 1, 1): total d = 1
+    on every row → CI [1, 1], shares kept. Kendall τ template (0, 0, 0, 0), csn (+1, −1, +1, −0.8): mean total
+    0.05, the CI spans 0 → shares None and "not distinguishable from 0" in the markdown."""
+    groups = ["pedestrian", "pedestrian", "normal", "normal"]
+    samples = {"template": {"top1": [0.0] * 4, "kendall_tau": [0.0] * 4},
+               "flat": {"top1": [0.5] * 4, "kendall_tau": [0.0] * 4},
+               "csn": {"top1": [1.0] * 4, "kendall_tau": [1.0, -1.0, 1.0, -0.8]}}
+    per = {c: {"all": {"top1": sum(v["top1"]) / 4, "kendall_tau": sum(v["kendall_tau"]) / 4, "full_order": 0.0,
+                       "margin": 0.0, "expert_nll": 1.0, "n": 4}} for c, v in samples.items()}
+    d = decompose(per, samples, groups)["all"]
+    assert (d["top1"]["total_ci_low"], d["top1"]["total_ci_high"]) == (1.0, 1.0)
+    assert d["top1"]["share_info"] == pytest.approx(0.5) and d["top1"]["total_verdict"] == "csn better"
+    tau = d["kendall_tau"]
+    assert tau["total"] == pytest.approx(0.05) and tau["total_ci_low"] < 0.0 < tau["total_ci_high"]
+    assert tau["share_info"] is None and tau["total_verdict"] == "not distinguishable from 0"
+    md = format_offline_markdown({"n": 4, "conditions": per, "decomposition": {"all": d}})
+    assert "| all | kendall_tau |" in md and "not distinguishable from 0" in md and "| 50 % | 50 % |" in md
+    assert "no paired CI" in md  # margin etc.: no per-row samples given, so no shares either
+
+
 def test_load_eval_rows_split_and_errors(tmp_path):
     import datasets
 

@@ -16,8 +16,9 @@ curve speed sqrt(a_lat/|κ|) on curves.  Hazards, all projected on the route pat
 * crossers: anything moving across the lane (pedestrians, cyclists, cross traffic) that will
   be inside the ego's swept corridor within YIELD_HORIZON s: a standing leader at its
   crossing point until it has left the corridor (cross traffic its own light will hold is not);
-* the stop line of a red light, or of a yellow one that can still be stopped for at B, and of
-  a stop sign until the ego has stood at it;
+* the stop line of a red light, or of a yellow one that can still be stopped for at B (or,
+  harder, when the ego would not pass it before red), and of a stop sign until the ego has
+  stood at it;
 * turning left: the junction entry, while oncoming traffic reaches the junction within
   ONCOMING_GAP s (and until it has passed).
 
@@ -37,7 +38,7 @@ import numpy as np
 
 from data_gen import road
 from data_gen.actions import NUM_WAYPOINTS, WAYPOINT_DT
-from data_gen.lights import light_at
+from data_gen.lights import YELLOW_TIME, light_at, light_phase
 from data_gen.scenario import A_LAT_COMFORT, curve_speed
 from data_gen.scene_batch import (
     EGO_LENGTH,
@@ -171,9 +172,15 @@ def plan(scenes: SceneBatch, st: WorldState, mods: PlanModifiers) -> np.ndarray:
     v = st.ev.copy()
     s_j, v_j, half_len, active_until, gap0 = _hazards(scenes, st, path, s)
     # stop line (junction entry) of a non-green light
-    light = light_at(scenes.light, scenes.light_elapsed, scenes.t0 + st.t)[:, None]
+    light, in_state = light_phase(scenes.light, scenes.light_elapsed, scenes.t0 + st.t)
+    light, in_state = light[:, None], in_state[:, None]
     line_gap = path.l_a - s - 0.5 * EGO_LENGTH
-    line = (((light == RED) | ((light == YELLOW) & (v ** 2 / (2.0 * PLAN_BRAKE) <= line_gap - 1.0)))
+    # yellow: stop if that is comfortable, or if the front would not pass the line before red and
+    # a harder stop (up to the tyres' limit) still holds it
+    comfortable = v ** 2 / (2.0 * PLAN_BRAKE) <= line_gap - 1.0
+    late = (line_gap / np.maximum(v, 0.1) >= YELLOW_TIME - in_state) & (
+        v ** 2 / (2.0 * EGO_MAX_BRAKE * scenes.friction[:, None]) <= line_gap)
+    line = (((light == RED) | ((light == YELLOW) & (comfortable | late)))
             & (line_gap > -LINE_COMMITTED) & scenes.has_junction[:, None])
     # a stop sign: stop at the line until the ego has stood there (``WorldState.stopped``)
     line |= scenes.stop_sign[:, None] & ~st.stopped & (line_gap > -LINE_COMMITTED)

@@ -10,7 +10,7 @@ leg, its junction, the next road, in the town frame), and ``simulator.step`` mov
 (kinematic bicycle) and the traffic (IDM, lane keeping, lights, start triggers), the same
 code a data-generation rollout runs.  What this module adds is the bookkeeping of a long
 drive: moving the window on when the ego leaves a leg, spawning each leg's actors (IDM
-traffic ahead in the ego lane, oncoming traffic in its own lane, cross traffic at the
+traffic ahead in the ego lane and the other lanes of its direction, oncoming traffic in its own lane, cross traffic at the
 junction that waits until the ego comes near and stops at its own light, pedestrians that
 start crossing when the ego approaches, parked cars), removing actors left far behind, and
 the infractions:
@@ -42,6 +42,7 @@ from data_gen.scene_batch import (
     GREEN,
     JUNCTION_EXIT_ZONE,
     LIGHT_CROSS,
+    LIGHT_EGO,
     NO_LIGHT,
     NONE,
     PEDESTRIAN,
@@ -50,7 +51,15 @@ from data_gen.scene_batch import (
     VEHICLE,
     SceneBatch,
 )
-from data_gen.simulator import DT, EGO_MAX_ACCEL, EGO_MAX_BRAKE, MAX_STEER, initial_state, overlap
+from data_gen.simulator import (
+    DT,
+    EGO_MAX_ACCEL,
+    EGO_MAX_BRAKE,
+    MAX_STEER,
+    TRAFFIC_EVERY,
+    initial_state,
+    overlap,
+)
 from data_gen.towns import Route, build_route, get_town
 from data_gen.world import World
 
@@ -73,6 +82,7 @@ CROSS_TRIGGER = (45.0, 70.0)  # [m] cross traffic starts towards the junction wh
 CROSS_START = (22.0, 40.0)  # [m] from the junction centre where cross traffic waits
 PARKED_OFFSET = 0.5 * LANE + road.SHOULDER + 1.2  # [m] right of the rightmost lane centre
 RECORD_ACTORS_EVERY = 5  # steps between recorded actor positions
+LOST_LANE_M = 3.0  # [m] lane traffic farther than this from its lane inside the window leaves the map
 _SIZE = {VEHICLE: (4.6, 1.9), PEDESTRIAN: (0.6, 0.6), BICYCLE: (1.8, 0.7), STATIC: (4.2, 1.8)}
 
 
@@ -250,12 +260,30 @@ class RouteDrive:
             x, y, th = pose(s, 0.0)
             v = limit * rng.uniform(0.6, 0.9)
             self._put(b, VEHICLE, x, y, th, v, v, idm=True, obey=True, line=(lx, ly), lane=0.0, kappa=float(w["k_a"]))
+        # the other same-direction lanes of a multi-lane road (not before a left turn: the ego turns
+        # left from its right-hand lane, so traffic beside it would cross its turn)
+        for lane in range(1, lanes if not (junction and int(r.turn[leg]) == road.LEFT) else 1):
+            for _ in range(rng.poisson(dens("vehicles_per_100m", town.traffic_density) * span / 100.0)):
+                s = rng.uniform(lo, l_a)
+                lat = LANE * lane
+                x, y, th = pose(s, lat)
+                line_x, line_y, _ = pose(l_a, lat)
+                v = limit * rng.uniform(0.6, 0.95)
+                self._put(b, VEHICLE, x, y, th, v, v, idm=True, obey=True, line=(line_x, line_y), lane=lat,
+                          kappa=float(w["k_a"]))
         onc_lat = LANE * lanes
+        # oncoming traffic drives towards the previous junction (the one the ego crosses before this
+        # leg) and stops at its light there: the ego approach's phase when the route goes straight
+        # (it is the opposite approach), the cross road's when the route turns (it comes from the side)
+        prev_lit = leg >= 1 and bool(r.has_light[leg - 1])
+        onc_light = LIGHT_EGO if leg >= 1 and int(r.turn[leg - 1]) == road.STRAIGHT else LIGHT_CROSS
+        onc_line = pose(1.0, onc_lat)[:2]
         for _ in range(rng.poisson(dens("oncoming_per_100m", town.traffic_density) * span / 100.0)):
             s = rng.uniform(lo, l_a)
             x, y, th = pose(s, onc_lat)
             v = limit * rng.uniform(0.7, 0.9)
-            self._put(b, VEHICLE, x, y, th + math.pi, v, v, idm=True, lane=onc_lat, kappa=-float(w["k_a"]))
+            self._put(b, VEHICLE, x, y, th + math.pi, v, v, idm=True, lane=onc_lat, kappa=-float(w["k_a"]),
+                      obey=prev_lit, line=onc_line, light=onc_light)
         # pedestrians waiting at the kerb, crossing when the ego comes near
         for _ in range(rng.poisson(dens("pedestrians_per_100m", town.pedestrian_density) * span / 100.0)):
             s = rng.uniform(lo, max(l_a - 3.0, lo + 1.0))
@@ -303,13 +331,17 @@ class RouteDrive:
         st.stopped[runs] = False
         self.crossed_line[runs] = False
         path = sc.take(runs).route_path()
-        lx, ly, _ = path.pose(sc.l_a[runs])
+        lx, ly, lth = path.pose(sc.l_a[runs])
         for k, b in enumerate(runs):
             d = np.hypot(st.ax[b, 0] - st.ex[b, 0], st.ay[b, 0] - st.ey[b, 0])
             far = (sc.kind[b] != NONE) & (d > DESPAWN_M)
             sc.kind[b, far] = NONE
-            ahead_lane = (sc.kind[b] != NONE) & (sc.alane[b] == 0.0)  # same-lane traffic: the new junction's line
-            sc.aline_x[b, ahead_lane], sc.aline_y[b, ahead_lane] = lx[k], ly[k]
+            # lane traffic of the ego's direction stops at the new junction's line, in its own lane
+            heading = np.cos(st.ayaw[b, 0] - lth[k]) > 0.0  # the ego's direction (not oncoming traffic)
+            lane = (sc.kind[b] != NONE) & np.isfinite(sc.alane[b]) & sc.obeys_light[b] & heading
+            off = np.nan_to_num(sc.alane[b])
+            sc.aline_x[b, lane] = (lx[k] - off * np.sin(lth[k]))[lane]
+            sc.aline_y[b, lane] = (ly[k] + off * np.cos(lth[k]))[lane]
             self._spawn(int(b), int(self.leg[b]) + 1, ahead_of=None)
         self.world.state = self._with_actors(st)
 
@@ -389,6 +421,8 @@ class RouteDrive:
         self.off_route += np.where(off, step_len, 0.0)
         self.progress = np.where(self.active & ~off, np.maximum(self.progress, np.minimum(self.route_s, self.length)),
                                  self.progress)
+        if new.n % TRAFFIC_EVERY == 0:
+            self._drop_lost_traffic()
         self._infractions(old_s, new)
         if self.recording:
             self._record(new)
@@ -399,6 +433,21 @@ class RouteDrive:
         if len(nxt):
             self._next_leg(nxt)
             self._update_route_coords()
+
+    def _drop_lost_traffic(self) -> None:
+        """Lane traffic more than LOST_LANE_M off its lane inside the window (a car of another
+        road that crossed the junction onto this one) leaves the map: it drives off on a road the
+        window does not model, and must not wander into the ego's lanes."""
+        sc, st = self.world.scenes, self.world.state
+        follow = (sc.kind != NONE) & np.isfinite(sc.alane) & sc.idm
+        i_b, i_a = np.nonzero(follow)
+        if not len(i_b):
+            return
+        path = sc.route_path()[i_b]
+        s, lat = path.project(st.ax[i_b, 0, i_a], st.ay[i_b, 0, i_a])
+        inside = (s > 0.5) & (s < path.l_a + path.l_b + path.l_c)
+        lost = inside & (np.abs(lat - sc.alane[i_b, i_a]) > LOST_LANE_M)
+        sc.kind[i_b[lost], i_a[lost]] = NONE
 
     def _infractions(self, old_s, st) -> None:
         sc = self.world.scenes

@@ -64,6 +64,7 @@ TRAFFIC_EVERY = 4  # steps between traffic decisions (IDM, lane keeping, start t
 LANE_K_HEADING = 0.28  # [1/m per rad] lane keeping of actors: curvature per heading error
 LANE_K_OFFSET = 0.02  # [1/m^2] ... per lateral error (with the above: critically damped)
 MAX_ACTOR_CURVATURE = 0.3  # [1/m]
+MAX_LANE_BEND = 0.5  # [-] |k d| above this: the lane at offset d has no usable offset curve of the turn
 STOPPED_SPEED = 0.3  # [m/s] below this within STOP_LINE_ZONE m of a stop-sign line the ego has stopped
 STOP_LINE_ZONE = 5.0  # [m]
 
@@ -188,7 +189,9 @@ def lane_curvature(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     The lane is the route path offset by ``alane`` d (left +), curvature k / (1 − k d), driven
     either way (an oncoming actor drives it reversed: −k / (1 − k d)).  Lane keeping
     κ = κ_lane − LANE_K_HEADING·e_ψ − LANE_K_OFFSET·e_d, with e_ψ the heading error and e_d
-    the offset to the actor's left of its lane.  Actors behind the window start keep theirs.
+    the offset to the actor's left of its lane.  Actors behind the window start keep theirs; a
+    lane whose offset curve through a junction turn would be too tight (|k d| > MAX_LANE_BEND)
+    is driven straight across the junction (κ = 0).
     """
     follow = np.broadcast_to((np.isfinite(scenes.alane) & (scenes.kind != NONE) & scenes.idm)[:, None, :], st.ak.shape)
     if not follow.any():
@@ -208,6 +211,9 @@ def lane_curvature(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     kappa = np.clip(k_lane - LANE_K_HEADING * e_psi - LANE_K_OFFSET * e_d, -MAX_ACTOR_CURVATURE, MAX_ACTOR_CURVATURE)
     covered = (s > 0.5) & (s < path.l_a + path.l_b + path.l_c + 30.0)  # on the window's modelled pieces
     ok = covered & (np.abs(lat - d) < LANE_MATCH + 1.0)
+    # a lane offset as large as the turn's radius has no offset curve: that lane goes straight across
+    crossing = (np.abs(k * d) > MAX_LANE_BEND) & scenes.junction[i_s] & (s >= path.l_a) & (s < path.l_a + path.l_b)
+    kappa = np.where(crossing, 0.0, kappa)
     out = st.ak.copy()
     out[i_s[ok], i_c[ok], i_a[ok]] = kappa[ok]
     return out

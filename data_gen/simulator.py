@@ -2,8 +2,12 @@
 
 Layers (DESIGN §8): road geometry (``road``) → kinematics (this module: the ego is a
 kinematic bicycle, actors move along their heading with yaw rate v·κ) → behaviours (IDM
-vehicles and cyclists that stop for leaders, the ego and non-green lights; pedestrians at
-constant velocity; static obstacles; light phases) → scenarios (``scenario``).
+vehicles and cyclists that stop for leaders, the ego and their own non-green light; lane
+keeping of lane traffic along the route window; waiting actors started by the ego's
+approach; pedestrians that walk at their speed and wait for a car standing in their way;
+static obstacles; the light cycle of ``lights``) → scenarios (``scenario``).  This is the
+one world: data-generation rollouts and closed-loop routes (``route_drive``) both call
+``step``.
 
 Every state array is (S, C) for the ego and (S, C, A) for actors: S scenes, C candidate
 actions rolled out side by side from the same scene state, A actor slots.  A counterfactual

@@ -2,19 +2,24 @@
 
     pldpo demo --out runs/demo                # full demo, < 15 min on 2 CPU cores
     pldpo demo --out runs/quick --quick       # reduced sizes (a couple of minutes)
-    pldpo demo --out runs/demo --set sft.max_steps=400 closed_loop.repetitions=3
+    pldpo demo --out runs/demo --set pretrain.max_steps=400 closed_loop.repetitions=3
 
 Stages, each under ``OUT/<stage>/`` and skipped when its output exists and its
 ``stage.json`` key (a hash of the stage's settings and of every stage it reads)
 matches, so re-running the demo is fast and changing one knob redoes only
 what depends on it:
 
-1. ``data``        — ``pldpo generate``: a town01 preference dataset (prompts mixed template / flat / csn)
-2. ``tiny_model``  — ``pldpo build-tiny-model``: BPE tokenizer + a small Llama
-3. ``sft``         — LoRA SFT on the chosen actions (gives a meaningful reference policy),
-                     merged into ``sft/merged``
-4. ``pldpo``       — LoRA PL-DPO + λ·NLL (r = 32 on all projections), reference = adapter disabled
-5. ``offline``     — held-out ranking metrics under template / flat / csn text
+1. ``data``        — ``pldpo generate``: a town01 preference dataset (prompts mixed template / flat / csn),
+                     and a smaller test dataset of another seed (fresh scenes for the action check)
+2. ``tiny_model``  — ``pldpo build-tiny-model``: number-aware BPE tokenizer + a small Llama
+3. ``pretrain``    — full-parameter pretraining on prompt + chosen action, every row in all three
+                     text conditions: the base policy, a stand-in for the VLA's own driving training
+                     (``pretrain/model``)
+4. ``pldpo``       — LoRA PL-DPO + λ·NLL (r = 32 on all projections) on the pretrained model,
+                     reference = adapter disabled (= the pretrained model)
+5. ``offline``     — generated actions (greedy) of base and PL-DPO on the test dataset against the
+                     expert and a prompt-blind "straight at cruise speed" baseline, and held-out
+                     ranking metrics, under template / flat / csn text
 6. ``closed_loop`` — short route suite: base vs +PL-DPO-NLL vs +Flat / +CSN, the supervisor on
                      +CSN, and the expert / do-nothing agents as upper / lower references
 7. ``report.md``   — tables and plots under OUT
@@ -26,13 +31,18 @@ import argparse
 import hashlib
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from data_gen.config_io import load_config, save_config, to_dict
 from pldpo.tiny_model import TinyModelSpec
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+TEST_SEED_OFFSET = 1000  # the test dataset's seed = data.seed + this
+#: the demo's model and pretraining budget, chosen by the measured sweep in the README
+#: ("The base policy"): 0.93 M parameters, 1,200 steps of 16 samples
+DEMO_MODEL = TinyModelSpec(hidden_size=128, num_layers=4, num_heads=4, intermediate_size=384)
+PRETRAIN_STEPS = 1200
 
 
 @dataclass
@@ -44,9 +54,12 @@ class DemoData:
     # prompt text of the training data: mixed = template / flat / csn per sample, so the model reads
     # all three and the offline and closed-loop comparisons measure what each condition's text adds
     prompt_condition: str = "mixed"
+    # samples of the test dataset (generated with seed + 1000: scenes no training row shares)
+    test_samples: int = 600
 
     def check(self) -> list[str]:
-        return [] if self.num_samples >= 50 else [f"num_samples must be >= 50, got {self.num_samples}"]
+        problems = [] if self.num_samples >= 50 else [f"num_samples must be >= 50, got {self.num_samples}"]
+        return problems + ([] if self.test_samples >= 10 else [f"test_samples must be >= 10, got {self.test_samples}"])
 
 
 @dataclass
@@ -68,6 +81,8 @@ class DemoOffline:
     conditions: list[str] = field(default_factory=lambda: ["template", "flat", "csn"])
     # held-out samples scored per condition (at most)
     max_samples: int = 300
+    # test-dataset rows whose greedy action is generated per condition (base and PL-DPO)
+    action_rows: int = 300
 
 
 @dataclass
@@ -93,8 +108,8 @@ class DemoClosedLoop:
 @dataclass
 class DemoConfig:
     data: DemoData = field(default_factory=DemoData)
-    model: TinyModelSpec = field(default_factory=TinyModelSpec)
-    sft: DemoStage = field(default_factory=lambda: DemoStage(max_steps=500, lr=3.0e-3))
+    model: TinyModelSpec = field(default_factory=lambda: replace(DEMO_MODEL))
+    pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=PRETRAIN_STEPS, lr=2.0e-3, batch_size=16))
     pldpo: DemoStage = field(default_factory=lambda: DemoStage(max_steps=300, lr=1.0e-3))
     offline: DemoOffline = field(default_factory=DemoOffline)
     closed_loop: DemoClosedLoop = field(default_factory=DemoClosedLoop)
@@ -103,7 +118,8 @@ class DemoConfig:
 #: the reduced sizes of ``--quick`` (and of the test that runs the demo)
 QUICK = [
     "data.num_samples=400", "model.hidden_size=64", "model.num_layers=2", "model.intermediate_size=128",
-    "model.vocab_size=1024", "sft.max_steps=20", "pldpo.max_steps=20", "offline.max_samples=40",
+    "model.vocab_size=1024", "pretrain.max_steps=20", "pldpo.max_steps=20", "offline.max_samples=40",
+    "offline.action_rows=24", "data.test_samples=60",
     "closed_loop.configurations=[base,pldpo+csn+semantic]", "closed_loop.routes=[r00-town01,r02-town02]",
     "closed_loop.route_length_m=60", "closed_loop.repetitions=2", "closed_loop.policy_period_s=1.0",
 ]
@@ -165,6 +181,10 @@ def _stage_data(cfg: DemoConfig, stage: Stage) -> None:
                        f"prompt_condition={cfg.data.prompt_condition}"])
     summary = generate_dataset(gen, stage.dir / "dataset", overwrite=True)
     print(format_summary(summary))
+    test = load_config(GenerateConfig, CONFIGS / "data" / "town01.yaml",
+                       [f"num_samples={cfg.data.test_samples}", f"seed={cfg.data.seed + TEST_SEED_OFFSET}",
+                        "batch_size=128", f"prompt_condition={cfg.data.prompt_condition}"])
+    generate_dataset(test, stage.dir / "test", overwrite=True, progress=False)
     stage.finish(samples=summary.get("samples", cfg.data.num_samples))
 
 
@@ -185,10 +205,12 @@ def _train(config_file: str, overrides: list[str]) -> dict:
 
 
 def _stage_train(name: str, st: DemoStage, model_dir: Path, data_dir: Path, stage: Stage) -> dict:
-    config_file = "sft_tiny_cpu.yaml" if name == "sft" else "tiny_cpu.yaml"
+    config_file = {"pretrain": "pretrain_tiny_cpu.yaml", "sft": "sft_tiny_cpu.yaml"}.get(name, "tiny_cpu.yaml")
     overrides = [f"model.name_or_path={model_dir}", f"data.path={data_dir}", f"train.output_dir={stage.dir}",
                  f"train.max_steps={st.max_steps}", f"train.lr={st.lr}", f"train.per_device_batch_size={st.batch_size}",
                  "train.save_every=0", f"train.eval_every={max(st.max_steps // 2, 1)}"]
+    if name == "pretrain":  # one held-out check at the end; the offline stage checks fresh scenes
+        overrides += ["train.eval_every=0", "eval.action_check_samples=60"]
     summary = _train(config_file, overrides)
     stage.finish(summary=_final_metrics(summary))
     return summary
@@ -205,12 +227,18 @@ def _final_metrics(summary: dict) -> dict:
     return keep
 
 
-def _stage_offline(cfg: DemoConfig, base: Path, adapter: Path, data_dir: Path, stage: Stage) -> dict:
+def _stage_offline(cfg: DemoConfig, base: Path, adapter: Path, data_dir: Path, test_dir: Path, stage: Stage) -> dict:
+    from pldpo.action_check import compare_policies, format_comparison
     from pldpo.model import load_policy
     from pldpo.offline_eval import OfflineEvalSpec, evaluate_offline, format_offline_markdown, load_eval_rows
 
-    rows = load_eval_rows(data_dir, eval_fraction=0.1, max_rows=cfg.offline.max_samples)
     model, tok = load_policy(str(base), adapter_dir=str(adapter), dtype="float32")
+    actions = compare_policies(model, tok, test_dir, conditions=cfg.offline.conditions,
+                               max_rows=cfg.offline.action_rows)
+    (stage.dir / "actions.json").write_text(json.dumps(actions, indent=2) + "\n")
+    (stage.dir / "actions.md").write_text(format_comparison(actions))
+    print(format_comparison(actions))
+    rows = load_eval_rows(data_dir, eval_fraction=0.1, max_rows=cfg.offline.max_samples)
     spec = OfflineEvalSpec(conditions=list(cfg.offline.conditions), max_length=512, batch_size=16)
     report = evaluate_offline(model, tok, rows, spec, progress=True)
     (stage.dir / "offline.json").write_text(json.dumps(report, indent=2) + "\n")
@@ -272,13 +300,15 @@ def _report(out: Path, stages: dict[str, Stage]) -> Path:
               f"perturbations discarded as no riskier than the expert: {ds['discarded_candidates']}",
               f"- mean chosen risk {ds['chosen_risk_mean']:.3f}", ""]
     lines += ["## Training", "", "| stage | steps | seconds | final held-out metrics |", "|---|---|---|---|"]
-    for name in ("sft", "pldpo"):
+    for name in ("pretrain", "pldpo"):
         info = stages[name].info()
         summary = info.get("summary", {})
         metrics = ", ".join(f"{k.split('/')[1]}={v:.3g}" for k, v in summary.items()
                             if k.count("/") == 1 and not k.endswith("/n"))
         lines.append(f"| {name} | {summary.get('steps', '?')} | {info.get('seconds')} | {metrics} |")
-    lines += ["", "## Offline ranking checks (held-out)", "", (stages["offline"].dir / "offline.md").read_text(), ""]
+    lines += ["", "## Generated actions on fresh scenes (test dataset, greedy)", "",
+              (stages["offline"].dir / "actions.md").read_text(), ""]
+    lines += ["## Offline ranking checks (held-out)", "", (stages["offline"].dir / "offline.md").read_text(), ""]
     rows = json.loads((stages["closed_loop"].dir / "results.json").read_text())
     lines += ["## Closed loop", "", results_markdown(rows, "Driving score per configuration"), ""]
     for png in sorted(stages["closed_loop"].dir.glob("*.png")):
@@ -301,25 +331,25 @@ def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
 
     data = Stage(out, "data", _key(to_dict(cfg.data)))
     tiny = Stage(out, "tiny_model", _key(to_dict(cfg.model), data.key))
-    sft = Stage(out, "sft", _key(to_dict(cfg.sft), tiny.key))
-    pl = Stage(out, "pldpo", _key(to_dict(cfg.pldpo), sft.key))
+    pre = Stage(out, "pretrain", _key(to_dict(cfg.pretrain), tiny.key))
+    pl = Stage(out, "pldpo", _key(to_dict(cfg.pldpo), pre.key))
     offline = Stage(out, "offline", _key(to_dict(cfg.offline), pl.key))
     loop = Stage(out, "closed_loop", _key(to_dict(cfg.closed_loop), pl.key))
-    data_dir = data.dir / "dataset"
-    sft_model = sft.dir / "merged"
+    data_dir, test_dir = data.dir / "dataset", data.dir / "test"
+    base_model = pre.dir / "model"
     adapter = pl.dir / "adapter"
 
     steps = [
         (data, f"generate {cfg.data.num_samples} town01 samples", lambda: _stage_data(cfg, data)),
         (tiny, "build the tiny Llama and its tokenizer", lambda: _stage_tiny_model(cfg, data_dir, tiny)),
-        (sft, f"LoRA SFT, {cfg.sft.max_steps} steps",
-         lambda: _stage_train("sft", cfg.sft, tiny.dir / "model", data_dir, sft)),
+        (pre, f"full-parameter pretraining, {cfg.pretrain.max_steps} steps",
+         lambda: _stage_train("pretrain", cfg.pretrain, tiny.dir / "model", data_dir, pre)),
         (pl, f"LoRA PL-DPO-NLL, {cfg.pldpo.max_steps} steps",
-         lambda: _stage_train("pldpo", cfg.pldpo, sft_model, data_dir, pl)),
+         lambda: _stage_train("pldpo", cfg.pldpo, base_model, data_dir, pl)),
         (offline, "offline checks: " + ", ".join(cfg.offline.conditions),
-         lambda: _stage_offline(cfg, sft_model, adapter, data_dir, offline)),
+         lambda: _stage_offline(cfg, base_model, adapter, data_dir, test_dir, offline)),
         (loop, "closed loop: " + ", ".join(cfg.closed_loop.configurations),
-         lambda: _stage_closed_loop(cfg, sft_model, adapter, loop)),
+         lambda: _stage_closed_loop(cfg, base_model, adapter, loop)),
     ]
     for i, (stage, what, fn) in enumerate(steps, 1):
         skipped = stage.done()
@@ -338,7 +368,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
     parser.add_argument("--quick", action="store_true", help="reduced sizes: a couple of minutes on CPU")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                        help="override demo settings, e.g. sft.max_steps=400 closed_loop.repetitions=3")
+                        help="override demo settings, e.g. pretrain.max_steps=400 closed_loop.repetitions=3")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -134,14 +134,17 @@ def _hazards(scenes: SceneBatch, st: WorldState, path: road.Path, s_ego):
     l_a = path.l_a[..., None]
     heading_rel = st.ayaw - st.eyaw[..., None]
     oncoming = ((kind == 0) | (kind == 2)) & (np.cos(heading_rel) < -0.7) & (st.av > 0.5)
-    to_box = (s_j - (l_a + road.JUNCTION_BOX)) / np.maximum(st.av, 0.1)
-    yield_to = (oncoming & (path.k_b[..., None] > 1e-6) & (s_ego[..., None] < l_a) & (s_j > l_a - 2.0)
+    # distance along the approach axis (the straight on through the junction), not the turning path
+    ex, ey, eth = path.pose(path.l_a)
+    s_lin = l_a + (st.ax - ex[..., None]) * np.cos(eth)[..., None] + (st.ay - ey[..., None]) * np.sin(eth)[..., None]
+    to_box = (s_lin - (l_a + road.JUNCTION_BOX)) / np.maximum(st.av, 0.1)
+    yield_to = (oncoming & (path.k_b[..., None] > 1e-6) & (s_ego[..., None] < l_a) & (s_lin > l_a - 2.0)
                 & (to_box < ONCOMING_GAP))
     leader &= ~yield_to
     crosser &= ~yield_to
     v_j = np.where(leader, v_along, 0.0)
     active_until = np.where(leader, np.inf, np.where(crosser, t_out, np.where(
-        yield_to, (s_j - l_a + 2.0) / np.maximum(st.av, 0.1), -1.0)))
+        yield_to, (s_lin - l_a + 2.0) / np.maximum(st.av, 0.1), -1.0)))
     s_j = np.where(yield_to, l_a, s_j)
     gap0 = np.where(leader, GAP_VEHICLE, np.where(yield_to, GAP_STOP_LINE, GAP_CROSSER))
     half_len = np.where(leader, 0.5 * scenes.alength[:, None, :], np.where(yield_to, 0.0, 0.5))

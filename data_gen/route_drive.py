@@ -80,6 +80,7 @@ PED_TRIGGER_S = (3.0, 4.5)  # [s] a waiting pedestrian starts crossing when the 
 PED_SPEED = (1.0, 1.6)  # [m/s]
 CROSS_TRIGGER = (45.0, 70.0)  # [m] cross traffic starts towards the junction when the ego is this close
 CROSS_START = (22.0, 40.0)  # [m] from the junction centre where cross traffic waits
+ONCOMING_AT_LEFT_TURN = 1.0  # expected oncoming cars from the opposite approach of a left turn (× density)
 PARKED_OFFSET = 0.5 * LANE + road.SHOULDER + 1.2  # [m] right of the rightmost lane centre
 RECORD_ACTORS_EVERY = 5  # steps between recorded actor positions
 LOST_LANE_M = 3.0  # [m] lane traffic farther than this from its lane inside the window leaves the map
@@ -298,6 +299,18 @@ class RouteDrive:
             s = rng.uniform(lo, max(l_a - 15.0, lo + 1.0))
             x, y, th = pose(s, -PARKED_OFFSET)
             self._put(b, STATIC, x, y, th, 0.0, 0.0)
+        # before a left turn: oncoming traffic from the opposite approach, straight through the junction
+        # into the approach's oncoming lane (same light phase as the ego); the expert yields to it
+        if junction and int(r.turn[leg]) == road.LEFT:
+            for _ in range(rng.poisson(ONCOMING_AT_LEFT_TURN * (0.5 + 0.5 * town.traffic_density))):
+                c_, s_ = math.cos(lth), math.sin(lth)
+                f, lat = road.JUNCTION_BOX + rng.uniform(*CROSS_START), onc_lat
+                x, y = lx + f * c_ - lat * s_, ly + f * s_ + lat * c_
+                f_line = road.JUNCTION_BOX + 1.0
+                line = (lx + f_line * c_ - lat * s_, ly + f_line * s_ + lat * c_)
+                v = limit * rng.uniform(0.6, 0.9)
+                self._put(b, VEHICLE, x, y, lth + math.pi, 0.0, v, idm=True, obey=lit, line=line, light=LIGHT_EGO,
+                          trigger=rng.uniform(*CROSS_TRIGGER))
         # cross traffic at the junction: waits out of sight, starts when the ego comes near
         if junction and rng.random() < min(1.0, 0.5 + 0.3 * town.traffic_density):
             for from_right in ((True,), (False,), (True, False))[rng.integers(0, 3)]:

@@ -62,6 +62,7 @@ IDM_TIME_GAP = 1.5  # [s]
 IDM_MIN_GAP = 2.5  # [m]
 IDM_MAX_BRAKE = 7.0  # [m/s^2] traffic braking limit (× μ)
 LANE_MATCH = 1.6  # [m] an object within this lateral offset of an actor's lane is in its lane
+FOOTPRINT_MARGIN = 0.3  # [m] ... or whose footprint comes this close to the actor's own
 
 
 TRAFFIC_EVERY = 4  # steps between traffic decisions (IDM, lane keeping, start triggers: 5 Hz)
@@ -157,7 +158,11 @@ def actor_accel(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     dx = (ox - xi) * c + (oy - yi) * sn
     dy = -(ox - xi) * sn + (oy - yi) * c
     kappa = st.ak[i_s, :, i_a][..., None]
-    in_lane = present & (dx > 0.0) & (np.abs(dy - 0.5 * kappa * dx ** 2) < LANE_MATCH)
+    # in its way: within LANE_MATCH of its lane, or a footprint that reaches into its own (a car that
+    # stands across the lane in a junction is a leader too)
+    owid = np.concatenate([scenes.awidth, np.full((len(scenes), 1), EGO_WIDTH)], axis=-1)[i_s][:, None, :]
+    match = np.maximum(LANE_MATCH, 0.5 * (scenes.awidth[i_s, i_a][:, None, None] + owid) + FOOTPRINT_MARGIN)
+    in_lane = present & (dx > 0.0) & (np.abs(dy - 0.5 * kappa * dx ** 2) < match)
     in_lane[np.arange(len(i_s)), :, i_a] = False  # not its own leader
     length = scenes.alength[i_s, i_a][:, None, None]
     gap = np.where(in_lane, dx - 0.5 * (length + olen), np.inf)

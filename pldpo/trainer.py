@@ -426,14 +426,18 @@ class Trainer:
 
     def _action_check(self, report_path: Path | None) -> dict:
         """Greedy actions of the held-out rows per ``eval.conditions`` (main process only; pldpo.action_check)."""
+        from data_gen.narration import NoiseConfig
         from pldpo.action_check import check_actions
 
         acc, cfg = self.accelerator, self.cfg
         if not acc.is_main_process:
             return {}
+        e = cfg.eval  # eval.noise_*: the perception noise of the prompts (noise_speed is a share, 0.1 = ±10 %)
+        noise = NoiseConfig(distance_sigma_m=e.noise_distance_sigma, speed_noise_pct=100.0 * e.noise_speed,
+                            miss_rate=e.noise_miss_rate, seed=e.seed)
         report = check_actions(acc.unwrap_model(self.model), self.tokenizer, self.action_rows,
                                conditions=cfg.eval.conditions, batch_size=cfg.eval.batch_size,
-                               use_chat_template=cfg.model.use_chat_template)
+                               use_chat_template=cfg.model.use_chat_template, noise=None if noise.is_identity else noise)
         if report_path is not None:
             report_path.write_text(json.dumps(report, indent=2) + "\n")
         keys = ("parse_rate", "ade", "fde", "turn_acc", "stop_go_bal_acc")

@@ -30,6 +30,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("pldpo.evaluate_cli", "offline ranking checks per text condition and closed-loop driving"),
     "import-lmdrive": ("data_gen.carla_bridge.lmdrive_import", "import LMDrive logs as scenes and Plackett-Luce preference samples"),
     "demo": ("pldpo.demo", "the whole pipeline end to end on the embedded default (CPU, minutes)"),
+    "experiment": ("pldpo.experiment", "the paper's experiment in miniature: objectives, text conditions, noise"),
 }
 
 

@@ -1,0 +1,55 @@
+# The paper's experiment in miniature (pldpo/experiment.py; mirrors ExperimentConfig), ≤ 30 min on 2 CPU cores:
+#   pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment
+#   pldpo experiment --config configs/experiments/miniature.yaml --out runs/exp-quick --quick
+# Every objective is a LoRA run on the same pretrained base, same data, steps and seed.
+data:
+  num_samples: 2000        # town01 training samples (paper scene mix and K)
+  seed: 0
+  prompt_condition: mixed  # template / flat / csn per sample
+  test_samples: 400        # test dataset of seed + 1000 (fresh scenes for the generated-action checks)
+model:                     # the demo's 0.93 M model, digit tokenizer
+  vocab_size: 2048
+  hidden_size: 128
+  num_layers: 4
+  num_heads: 4
+  intermediate_size: 384
+  max_position_embeddings: 2048
+  seed: 0
+  numbers: digits
+pretrain:                  # full-parameter NLL: the base policy shared by all objectives
+  max_steps: 1000
+  lr: 2.0e-3
+  batch_size: 16
+objectives:
+  names: [sft, dpo_pairs, pl, pl_nll, pl_nll_fixed_beta]
+  max_steps: 150
+  lr: 1.0e-3
+  batch_size: 8
+  seed: 0
+  nll_weight: 0.1          # λ of the +NLL objectives
+  beta_by_scene: {turn: 0.35, normal: 0.12, braking: 0.25, speed_adjust: 0.20, junction: 0.18,
+                  pedestrian: 0.35, red_light: 0.35}
+  fixed_beta: null         # β of pl_nll_fixed_beta for every scene type (null = the table's mean)
+offline:
+  conditions: [template, flat, csn]
+  compare_condition: csn   # text of the objective comparisons
+  action_rows: 200         # test rows generated per policy, condition and noise level
+  ranking_rows: 200        # held-out training rows for the implicit-reward ranking metrics
+  batch_size: 32
+  bootstrap_resamples: 1000
+  bootstrap_seed: 0
+noise:                     # [distance σ m, speed ± %, actor miss rate]
+  levels: {clean: [0.0, 0.0, 0.0], moderate: [1.0, 10.0, 0.1], extreme: [3.0, 30.0, 0.3]}
+  conditions: [csn]
+  policies: [base, sft, dpo_pairs, pl, pl_nll, pl_nll_fixed_beta]
+  seed: 0
+closed_loop:               # the ten configurations: PL-DPO-NLL adapter (pldpo*) vs the base policy (base*)
+  configurations: [base, base+csn, base+flat, base+semantic, pldpo, pldpo+ttc, pldpo+semantic, pldpo+csn,
+                   pldpo+csn+semantic, pldpo+flat]
+  references: true         # expert and do-nothing agents
+  routes: [r00-town01, r01-town01, r02-town02, r03-town02]
+  route_length_m: 120.0
+  repetitions: 2
+  policy_period_s: 0.5
+  noise_level: moderate    # noise level of the csn+noise condition
+  enabled: true

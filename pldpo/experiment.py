@@ -1,0 +1,783 @@
+"""The paper's experiment in miniature: objectives side by side, text conditions, supervisor and noise.
+
+    pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment   # ≤ 30 min, 2 CPU cores
+    pldpo experiment --config configs/experiments/miniature.yaml --out runs/exp-quick --quick   # seconds
+    pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment \\
+        --set objectives.max_steps=300 closed_loop.repetitions=3
+
+Every objective is trained on the same data, for the same steps, with the same seed, as a
+LoRA run on top of one shared full-parameter pretrained base policy, and measured on the
+same fresh scenes (a test dataset of another seed), so every difference can be taken per
+row and bootstrapped over rows (``pldpo.paired_stats``). Stages, each under ``OUT/<stage>/``
+and skipped when its ``stage.json`` key (a hash of its settings and of every stage it
+reads; ``pldpo.demo.Stage``) matches:
+
+1. ``data``            — town01 preference data (one seed) and a test dataset (seed + 1000)
+2. ``tiny_model``      — digit tokenizer + small Llama (``pldpo.tiny_model``)
+3. ``pretrain``        — full-parameter NLL pretraining: the base policy shared by all objectives
+4. ``obj-<name>``      — one LoRA run per objective (:data:`OBJECTIVES`): SFT only; pairwise DPO
+                         (``loss.type=dpo_pairs``, λ = 0); PL-DPO (λ = 0); PL-DPO + λ·NLL with the
+                         scene-adaptive β table; PL-DPO + λ·NLL with one fixed β for every scene type
+5. ``check-<name>``    — per policy (``base`` = the pretrained model, and every objective): greedy
+                         generated actions on the test rows under each text condition and each
+                         perception-noise level (``pldpo.action_check``; per-row records kept for
+                         the paired statistics), and the implicit-reward ranking metrics on the
+                         training data's held-out split (``pldpo.offline_eval``)
+6. ``closed_loop``     — the ten configurations of ``pldpo.experiments`` for the PL-DPO-NLL adapter
+                         vs the base policy on the same routes, seeds and repetitions
+7. ``report.md``       — tables, paired differences with 95 % CIs, plots (rebuilt every run)
+
+Generated-action *risk* (the action rolled out in the world from the row's scene state and
+scored like the data) needs a data_gen function that rebuilds a row's world state; the
+report says "not available" while data_gen has none (a row stores the perceived scene JSON,
+not the drive's state at the branch point), rather than printing a number it cannot measure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from data_gen.config_io import load_config, save_config, to_dict
+from pldpo.config import PAPER_BETA_BY_SCENE
+from pldpo.demo import CONFIGS, DEMO_MODEL, TEST_SEED_OFFSET, DemoData, DemoStage, Stage, _key
+from pldpo.paired_stats import NOT_DISTINGUISHABLE, bootstrap_difference, verdict
+from pldpo.tiny_model import TinyModelSpec
+
+__all__ = ["ExperimentConfig", "OBJECTIVES", "QUICK", "run_experiment", "row_records", "paired_rows",
+           "offline_paired", "add_arguments", "run"]
+
+#: objective id -> (label, training stage, loss.type, uses λ, fixed β). "base" is the pretrained model itself.
+OBJECTIVES: dict[str, tuple[str, str, str, bool, bool]] = {
+    "sft": ("SFT only", "sft", "pl", False, False),
+    "dpo_pairs": ("pairwise DPO", "pldpo", "dpo_pairs", False, False),
+    "pl": ("PL-DPO", "pldpo", "pl", False, False),
+    "pl_nll": ("PL-DPO-NLL (scene-adaptive β)", "pldpo", "pl", True, False),
+    "pl_nll_fixed_beta": ("PL-DPO-NLL, fixed β", "pldpo", "pl", True, True),
+}
+BASE = "base"
+#: the objective whose adapter drives the closed-loop configurations ("pldpo*")
+CLOSED_LOOP_OBJECTIVE = "pl_nll"
+
+#: offline paired comparisons (A, B, condition, label): A − B per test row under one text condition
+#: (condition None = the first of ``conditions_compare``)
+OBJECTIVE_COMPARISONS: tuple[tuple[str, str, str], ...] = (
+    ("pl_nll", "sft", "PL-DPO-NLL − SFT"),
+    ("pl", "dpo_pairs", "PL − pairwise DPO"),
+    ("pl_nll", "pl", "+NLL − without (PL)"),
+    ("pl_nll", "pl_nll_fixed_beta", "scene-adaptive β − fixed β"),
+    ("sft", BASE, "SFT − base"),
+    ("pl_nll", BASE, "PL-DPO-NLL − base"),
+)
+#: text-condition comparisons (A, B) made for every policy
+CONDITION_COMPARISONS: tuple[tuple[str, str], ...] = (("csn", "flat"), ("csn", "template"), ("flat", "template"))
+#: per-row metrics compared: name -> higher is better
+ROW_METRICS: dict[str, bool] = {"ade": False, "turn_hit": True, "stop_go_correct": True}
+RISK_NOT_AVAILABLE = ("not available: data_gen has no function that rolls a given action out from a dataset "
+                      "row's scene state (rows store the perceived scene JSON, not the drive's world state at the "
+                      "branch point), so the generated action's risk is not measured here")
+
+
+@dataclass
+class ExpObjectives:
+    # objectives trained side by side (OBJECTIVES ids: sft, dpo_pairs, pl, pl_nll, pl_nll_fixed_beta)
+    names: list[str] = field(default_factory=lambda: list(OBJECTIVES))
+    # optimiser steps of every objective (the same for all)
+    max_steps: int = 150
+    # peak learning rate of every objective
+    lr: float = 1.0e-3
+    # samples per step
+    batch_size: int = 8
+    # training seed (data order, dropout, adapter init) of every objective
+    seed: int = 0
+    # λ of the "+NLL" objectives
+    nll_weight: float = 0.1
+    # scene-adaptive β table (DESIGN §3)
+    beta_by_scene: dict[str, float] = field(default_factory=lambda: dict(PAPER_BETA_BY_SCENE))
+    # the fixed β of pl_nll_fixed_beta for every scene type (null = the mean of beta_by_scene)
+    fixed_beta: float | None = None
+
+    def check(self) -> list[str]:
+        problems = [f"names has unknown objective {n!r} (known: {', '.join(OBJECTIVES)})"
+                    for n in self.names if n not in OBJECTIVES]
+        if len(set(self.names)) != len(self.names):
+            problems.append(f"names repeats an objective: {self.names}")
+        problems += [f"{n} must be > 0" for n in ("max_steps", "lr", "batch_size") if getattr(self, n) <= 0]
+        if self.nll_weight < 0:
+            problems.append(f"nll_weight must be >= 0, got {self.nll_weight}")
+        if self.fixed_beta is not None and not self.fixed_beta > 0:
+            problems.append(f"fixed_beta must be > 0 or null, got {self.fixed_beta}")
+        return problems
+
+    def beta_fixed(self) -> float:
+        return float(self.fixed_beta if self.fixed_beta is not None else np.mean(list(self.beta_by_scene.values())))
+
+
+@dataclass
+class ExpOffline:
+    # text conditions of the generated-action check (template | flat | csn)
+    conditions: list[str] = field(default_factory=lambda: ["template", "flat", "csn"])
+    # the condition of the objective comparisons (PL-DPO-NLL − SFT, PL − DPO, ...)
+    compare_condition: str = "csn"
+    # test-dataset rows whose greedy action is generated per policy, condition and noise level
+    action_rows: int = 200
+    # held-out training rows scored for the implicit-reward ranking metrics (0 = skip them)
+    ranking_rows: int = 200
+    # generation micro-batch
+    batch_size: int = 32
+    # bootstrap resamples and seed of the paired CIs over rows
+    bootstrap_resamples: int = 1000
+    bootstrap_seed: int = 0
+
+    def check(self) -> list[str]:
+        problems = [] if self.compare_condition in self.conditions else [
+            f"compare_condition {self.compare_condition!r} must be one of conditions {self.conditions}"]
+        if self.action_rows < 2:
+            problems.append(f"action_rows must be >= 2, got {self.action_rows}")
+        return problems
+
+
+@dataclass
+class ExpNoise:
+    # perception-noise levels: name -> [distance σ [m], speed ± [%], actor miss rate]; the first is clean
+    levels: dict[str, list[float]] = field(default_factory=lambda: {
+        "clean": [0.0, 0.0, 0.0], "moderate": [1.0, 10.0, 0.1], "extreme": [3.0, 30.0, 0.3]})
+    # text conditions checked under every noise level (the noise changes only the perceived actors)
+    conditions: list[str] = field(default_factory=lambda: ["csn"])
+    # policies in the ablation (base and OBJECTIVES ids; ones not trained are left out)
+    policies: list[str] = field(default_factory=lambda: [BASE, *OBJECTIVES])
+    # noise seed (combined with each row's id)
+    seed: int = 0
+
+    def check(self) -> list[str]:
+        problems = []
+        for name, v in self.levels.items():
+            if len(v) != 3:
+                problems.append(f"levels.{name} must be [distance σ m, speed %, miss rate], got {v}")
+            elif v[0] < 0 or not 0 <= v[1] <= 100 or not 0 <= v[2] <= 1:
+                problems.append(f"levels.{name} out of range (σ >= 0, 0 <= % <= 100, 0 <= miss <= 1): {v}")
+        return problems
+
+    def config(self, name: str):
+        from data_gen.narration import NoiseConfig
+
+        sigma, pct, miss = self.levels[name]
+        noise = NoiseConfig(distance_sigma_m=sigma, speed_noise_pct=pct, miss_rate=miss, seed=self.seed)
+        return None if noise.is_identity else noise
+
+
+@dataclass
+class ExpClosedLoop:
+    # configurations (pldpo.experiments ids; "pldpo*" = the PL-DPO-NLL adapter, "base*" = the base policy)
+    configurations: list[str] = field(default_factory=lambda: [
+        "base", "base+csn", "base+flat", "base+semantic", "pldpo", "pldpo+ttc", "pldpo+semantic", "pldpo+csn",
+        "pldpo+csn+semantic", "pldpo+flat"])
+    # also drive the expert (upper reference) and a do-nothing agent (lower reference)
+    references: bool = True
+    # routes of configs/eval/paper16.yaml (names; empty = all 16)
+    routes: list[str] = field(default_factory=lambda: ["r00-town01", "r01-town01", "r02-town02", "r03-town02"])
+    # route length [m]
+    route_length_m: float = 120.0
+    # repetitions with distinct seeds
+    repetitions: int = 2
+    # policy query period [s]
+    policy_period_s: float = 0.5
+    # perception-noise level (ExpNoise.levels name) of the csn+noise condition
+    noise_level: str = "moderate"
+    # false = skip the closed loop
+    enabled: bool = True
+
+    def check(self) -> list[str]:
+        return [] if self.repetitions >= 1 else [f"repetitions must be >= 1, got {self.repetitions}"]
+
+
+@dataclass
+class ExperimentConfig:
+    data: DemoData = field(default_factory=lambda: DemoData(num_samples=2000, test_samples=400))
+    model: TinyModelSpec = field(default_factory=lambda: replace(DEMO_MODEL))
+    pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=1000, lr=2.0e-3, batch_size=16))
+    objectives: ExpObjectives = field(default_factory=ExpObjectives)
+    offline: ExpOffline = field(default_factory=ExpOffline)
+    noise: ExpNoise = field(default_factory=ExpNoise)
+    closed_loop: ExpClosedLoop = field(default_factory=ExpClosedLoop)
+
+    def check(self) -> list[str]:
+        if self.closed_loop.noise_level not in self.noise.levels:
+            return [f"closed_loop.noise_level {self.closed_loop.noise_level!r} is not a noise.levels name"]
+        return []
+
+
+#: the reduced sizes of ``--quick`` (and of the test that runs the experiment): two objectives, seconds
+QUICK = [
+    "data.num_samples=120", "data.test_samples=30", "model.hidden_size=32", "model.num_layers=1",
+    "model.num_heads=2", "model.intermediate_size=64", "model.vocab_size=512", "pretrain.max_steps=6",
+    "pretrain.batch_size=8", "objectives.names=[sft,pl_nll]", "objectives.max_steps=4",
+    "objectives.batch_size=4", "offline.action_rows=12", "offline.ranking_rows=8", "offline.conditions=[flat,csn]",
+    "noise.levels={clean: [0, 0, 0], extreme: [3.0, 30, 0.3]}", "noise.policies=[base,pl_nll]",
+    "offline.bootstrap_resamples=200", "closed_loop.configurations=[base,pldpo]", "closed_loop.routes=[r00-town01]",
+    "closed_loop.route_length_m=20", "closed_loop.repetitions=1", "closed_loop.policy_period_s=1.0",
+    "closed_loop.references=false", "closed_loop.noise_level=extreme",
+]
+
+
+# --------------------------------------------------------------------------- #
+# per-row records and paired statistics (pure)
+# --------------------------------------------------------------------------- #
+def row_records(texts, expert_actions, ego_speeds) -> list[dict]:
+    """Per-row scores of generated action ``texts`` against the expert's numbers (``pldpo.action_check`` rules).
+
+    Each record: ``ok`` (parsed), ``ade`` / ``fde`` [m] (None when unparsed), ``turn_row`` and
+    ``turn_hit`` (None off turn rows; an unparsed text on a turn row is a miss), ``stop_go_correct``
+    (None when the ego does not move; an unparsed text is wrong).
+    """
+    from data_gen.actions import NUM_WAYPOINTS, parse_action
+    from pldpo.action_check import MOVING_SPEED, STOP_SPEED, TURN_HIT_M, TURN_LATERAL_M
+
+    out = []
+    for text, exp, ego in zip(texts, expert_actions, ego_speeds):
+        exp = np.asarray(exp, dtype=float)
+        try:
+            gen = parse_action(text)
+        except ValueError:
+            gen = None
+        w_exp = exp[:2 * NUM_WAYPOINTS].reshape(NUM_WAYPOINTS, 2)
+        rec: dict = {"ok": gen is not None, "ade": None, "fde": None}
+        if gen is not None:
+            d = np.linalg.norm(gen[:2 * NUM_WAYPOINTS].reshape(NUM_WAYPOINTS, 2) - w_exp, axis=-1)
+            rec["ade"], rec["fde"] = float(d.mean()), float(d[-1])
+        y_exp = w_exp[-1, 1]
+        turn = abs(y_exp) > TURN_LATERAL_M
+        rec["turn_row"] = bool(turn)
+        y_gen = float(gen[2 * NUM_WAYPOINTS - 1]) if gen is not None else 0.0
+        rec["turn_hit"] = (float(gen is not None and np.sign(y_gen) == np.sign(y_exp) and abs(y_gen) >= TURN_HIT_M)
+                           if turn else None)
+        if ego > MOVING_SPEED:
+            stop_exp = exp[-1] <= STOP_SPEED
+            rec["stop_go_correct"] = float(gen is not None and (gen[-1] <= STOP_SPEED) == stop_exp)
+        else:
+            rec["stop_go_correct"] = None
+        out.append(rec)
+    return out
+
+
+def paired_rows(a: list[dict], b: list[dict], metric: str, *, higher_is_better: bool,
+                names: tuple[str, str] = ("A", "B"), n_boot: int = 1000, seed: int = 0) -> dict | None:
+    """Paired A − B of a per-row ``metric`` over the rows where both have a value; bootstrap over rows.
+
+    ``a`` / ``b``: per-row records of the same rows in the same order (``row_records``). Returns
+    ``{metric, mean, ci_low, ci_high, n, a_mean, b_mean, verdict}`` or None without a common row.
+    """
+    if len(a) != len(b):
+        raise ValueError(f"paired rows need the same rows on both sides, got {len(a)} and {len(b)}")
+    pairs = [(x[metric], y[metric]) for x, y in zip(a, b) if x.get(metric) is not None and y.get(metric) is not None]
+    if not pairs:
+        return None
+    va, vb = np.array(pairs, dtype=float).T
+    mean, lo, hi = bootstrap_difference(va - vb, n_boot, seed=seed)
+    return {"metric": metric, "mean": mean, "ci_low": lo, "ci_high": hi, "n": len(pairs),
+            "a_mean": float(va.mean()), "b_mean": float(vb.mean()),
+            "verdict": verdict(lo, hi, names, higher_is_better)}
+
+
+def offline_paired(records: dict[str, dict[str, list[dict]]], compare_condition: str, n_boot: int = 1000,
+                   seed: int = 0) -> list[dict]:
+    """The offline paired differences of every :data:`OBJECTIVE_COMPARISONS` (under ``compare_condition``)
+    and :data:`CONDITION_COMPARISONS` (for every policy) present in ``records[policy][condition]``."""
+    out = []
+    todo = [(a, b, compare_condition, compare_condition, label) for a, b, label in OBJECTIVE_COMPARISONS]
+    todo += [(p, p, ca, cb, f"{ca} − {cb}") for p in records for ca, cb in CONDITION_COMPARISONS]
+    for pa, pb, ca, cb, label in todo:
+        if ca not in records.get(pa, {}) or cb not in records.get(pb, {}):
+            continue
+        names = (pa, pb) if pa != pb else (ca, cb)
+        for metric, higher in ROW_METRICS.items():
+            d = paired_rows(records[pa][ca], records[pb][cb], metric, higher_is_better=higher, names=names,
+                            n_boot=n_boot, seed=seed)
+            if d is not None:
+                out.append({"label": label, "a": pa, "b": pb, "a_condition": ca, "b_condition": cb, **d})
+    return out
+
+
+# --------------------------------------------------------------------------- #
+# the stages
+# --------------------------------------------------------------------------- #
+def _stage_data(cfg: ExperimentConfig, stage: Stage) -> None:
+    from data_gen.generate import format_summary, generate_dataset
+    from data_gen.generation_config import GenerateConfig
+
+    for name, n, seed in (("dataset", cfg.data.num_samples, cfg.data.seed),
+                          ("test", cfg.data.test_samples, cfg.data.seed + TEST_SEED_OFFSET)):
+        gen = load_config(GenerateConfig, CONFIGS / "data" / "town01.yaml",
+                          [f"num_samples={n}", f"seed={seed}", "batch_size=128",
+                           f"prompt_condition={cfg.data.prompt_condition}"])
+        summary = generate_dataset(gen, stage.dir / name, overwrite=True, progress=name == "dataset")
+        if name == "dataset":
+            print(format_summary(summary))
+    stage.finish()
+
+
+def _stage_tiny_model(cfg: ExperimentConfig, data_dir: Path, stage: Stage) -> None:
+    from pldpo.tiny_model import build_tiny_model
+
+    build_tiny_model(data_dir, stage.dir / "model", cfg.model)
+    meta = json.loads((stage.dir / "model" / "tiny_model.json").read_text())
+    print(f"tiny Llama: {meta['parameters']:,} parameters, vocabulary {meta['vocab_size']}")
+    stage.finish(parameters=meta["parameters"])
+
+
+def _train(config_file: str, overrides: list[str]) -> dict:
+    from pldpo.config import load_train_config
+    from pldpo.trainer import train
+
+    return train(load_train_config(str(CONFIGS / "train" / config_file), overrides))
+
+
+def _final_metrics(summary: dict) -> dict:
+    keep = {k: v for k, v in (summary.get("final_eval") or {}).items() if isinstance(v, (int, float))}
+    keep.update({k: summary[k] for k in ("steps", "wall_time_s", "status") if k in summary})
+    return keep
+
+
+def _stage_pretrain(cfg: ExperimentConfig, model_dir: Path, data_dir: Path, stage: Stage) -> None:
+    st = cfg.pretrain
+    summary = _train("pretrain_tiny_cpu.yaml", [
+        f"model.name_or_path={model_dir}", f"data.path={data_dir}", f"train.output_dir={stage.dir}",
+        f"train.max_steps={st.max_steps}", f"train.lr={st.lr}", f"train.per_device_batch_size={st.batch_size}",
+        "train.save_every=0", "train.eval_every=0", "eval.action_check_samples=0"])
+    stage.finish(summary=_final_metrics(summary))
+
+
+def objective_overrides(name: str, o: ExpObjectives) -> tuple[str, list[str]]:
+    """(train config file, overrides) of one objective; the shared settings are the caller's."""
+    _, stage, loss_type, uses_nll, fixed = OBJECTIVES[name]
+    beta = {s: o.beta_fixed() for s in o.beta_by_scene} if fixed else o.beta_by_scene
+    flow = "{" + ", ".join(f"{s}: {b}" for s, b in beta.items()) + "}"
+    overrides = [f"loss.type={loss_type}", f"loss.nll_weight={o.nll_weight if uses_nll else 0.0}",
+                 f"loss.beta_by_scene={flow}"]
+    if stage == "sft":
+        return "sft_tiny_cpu.yaml", overrides + ["train.merge_adapter=false"]
+    return "tiny_cpu.yaml", overrides
+
+
+def _stage_objective(name: str, cfg: ExperimentConfig, base: Path, data_dir: Path, stage: Stage) -> None:
+    o = cfg.objectives
+    config_file, overrides = objective_overrides(name, o)
+    summary = _train(config_file, overrides + [
+        f"model.name_or_path={base}", f"data.path={data_dir}", f"train.output_dir={stage.dir}",
+        f"train.max_steps={o.max_steps}", f"train.lr={o.lr}", f"train.per_device_batch_size={o.batch_size}",
+        f"train.seed={o.seed}", "train.save_every=0", "train.eval_every=0", "eval.action_check_samples=0"])
+    stage.finish(summary=_final_metrics(summary), overrides=overrides)
+
+
+def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path | None, data_dir: Path,
+                 test_dir: Path, stage: Stage) -> None:
+    """Generated actions (clean conditions + noise levels) and ranking metrics of one policy."""
+    from data_gen.narration import rerender_prompts
+    from pldpo.action_check import action_metrics, generate_texts, load_check_rows
+    from pldpo.model import load_policy
+
+    model, tok = load_policy(str(base), adapter_dir=None if adapter is None else str(adapter), dtype="float32")
+    rows = load_check_rows(test_dir, cfg.offline.action_rows)
+    scenes = [r["scene"] for r in rows]
+    ids = [r["id"] for r in rows]
+    expert = [r["chosen_action"] for r in rows]
+    types = [r["scene_type"] for r in rows]
+    ego = [json.loads(s)["ego"]["speed"] for s in scenes]
+    levels = list(cfg.noise.levels)
+    todo = [(c, levels[0]) for c in cfg.offline.conditions]
+    if policy in cfg.noise.policies:
+        todo += [(c, lv) for lv in levels[1:] for c in cfg.noise.conditions]
+        todo += [(c, levels[0]) for c in cfg.noise.conditions if c not in cfg.offline.conditions]
+    result: dict = {"policy": policy, "rows": len(rows), "ids": ids, "scene_types": types, "actions": {},
+                    "records": {}, "texts": {}}
+    for cond, level in todo:
+        key = cond if level == levels[0] else f"{cond}@{level}"
+        prompts = rerender_prompts(scenes, cond, cfg.noise.config(level), ids)
+        texts = generate_texts(model, tok, prompts, batch_size=cfg.offline.batch_size)
+        result["actions"][key] = action_metrics(texts, expert, types, ego, prompts)
+        result["records"][key] = row_records(texts, expert, ego)
+        result["texts"][key] = texts
+        a = result["actions"][key]["all"]
+        print(f"  {policy:>18} {key:>16}: parse {a['parse_rate']:.2f}  ADE {_num(a['ade'])}  "
+              f"turn {_num(a['turn_acc'])}  stop/go {_num(a['stop_go_bal_acc'])}", flush=True)
+    if adapter is not None and cfg.offline.ranking_rows > 0:
+        from pldpo.offline_eval import OfflineEvalSpec, evaluate_offline, load_eval_rows
+
+        eval_rows = load_eval_rows(data_dir, eval_fraction=0.1, max_rows=cfg.offline.ranking_rows)
+        spec = OfflineEvalSpec(conditions=list(cfg.offline.conditions), max_length=512, batch_size=16,
+                               beta_by_scene=dict(cfg.objectives.beta_by_scene))
+        result["ranking"] = evaluate_offline(model, tok, eval_rows, spec)
+    (stage.dir / "check.json").write_text(json.dumps(result) + "\n")
+    stage.finish()
+
+
+def _stage_closed_loop(cfg: ExperimentConfig, base: Path, adapter: Path, stage: Stage) -> None:
+    from pldpo.agents import ExpertAgent, LMGenerator, NoopAgent
+    from pldpo.closed_loop import load_suite, run_suite
+    from pldpo.experiments import (
+        result_row,
+        run_configurations,
+        select_configurations,
+        write_experiment_outputs,
+    )
+    from pldpo.model import load_policy
+
+    c = cfg.closed_loop
+    suite = load_suite(str(CONFIGS / "eval" / "paper16.yaml"),
+                       [f"policy_period_s={c.policy_period_s}", f"repetitions={c.repetitions}"])
+    for route in suite.routes:
+        route.length_m = min(route.length_m, c.route_length_m)
+    save_config(suite, stage.dir / "suite.yaml")
+    configs = select_configurations(",".join(c.configurations))
+    model, tok = load_policy(str(base), adapter_dir=str(adapter), dtype="float32")
+    log: dict = {}
+    routes = list(c.routes) or None
+    rows = run_configurations(suite, configs, lambda use: LMGenerator(model, tok, use_adapter=use), routes=routes,
+                              noise=cfg.noise.config(c.noise_level), progress=True, log=log)
+    if c.references:
+        for name, agent in (("expert", ExpertAgent()), ("noop", NoopAgent())):
+            results = run_suite(suite, agent, routes=routes, progress=True)
+            rows.append(result_row(name, results, suite, label=f"{name} (reference)"))
+    write_experiment_outputs(rows, stage.dir, title=f"Closed loop ({suite.name}, {c.route_length_m:.0f} m routes, "
+                                                    f"{c.repetitions} repetitions)")
+    (stage.dir / "interventions.json").write_text(json.dumps(log, indent=1) + "\n")
+    stage.finish()
+
+
+# --------------------------------------------------------------------------- #
+# report
+# --------------------------------------------------------------------------- #
+def _num(v, fmt: str = ".2f") -> str:
+    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
+
+
+def _label(policy: str) -> str:
+    return "base (pretrained)" if policy == BASE else OBJECTIVES[policy][0]
+
+
+def _plot_actions(checks: dict, conditions: list[str], out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    width = 0.8 / max(len(conditions), 1)
+    x = np.arange(len(checks))
+    for j, cond in enumerate(conditions):
+        for ax, metric, name in ((axes[0], "ade", "ADE [m] (lower is better)"),
+                                 (axes[1], "turn_acc", "turn accuracy (higher is better)")):
+            vals = [(c["actions"].get(cond, {}).get("all", {}).get(metric) or np.nan) for c in checks.values()]
+            ax.bar(x + (j - (len(conditions) - 1) / 2) * width, vals, width, label=cond)
+            ax.set_ylabel(name)
+    for ax in axes:
+        ax.set_xticks(x, list(checks), rotation=30, ha="right", fontsize=8)
+        ax.legend(fontsize=8)
+    fig.suptitle("Generated actions on fresh scenes, per objective and text condition")
+    fig.tight_layout()
+    path = out / "actions.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _plot_scene_types(checks: dict, cond: str, out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = sorted({g for c in checks.values() for g in c["actions"].get(cond, {}) if g != "all"})
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(groups) + 2), 3.6))
+    width = 0.8 / max(len(checks), 1)
+    for j, (policy, c) in enumerate(checks.items()):
+        vals = [(c["actions"].get(cond, {}).get(g, {}).get("ade") or np.nan) for g in groups]
+        ax.bar(np.arange(len(groups)) + (j - (len(checks) - 1) / 2) * width, vals, width, label=policy)
+    ax.set_xticks(np.arange(len(groups)), groups, fontsize=8)
+    ax.set_ylabel("ADE [m]")
+    ax.legend(fontsize=7)
+    ax.set_title(f"Generated-action ADE per scene type ({cond} text)")
+    fig.tight_layout()
+    path = out / "actions_by_scene_type.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _plot_paired(paired: list[dict], metric: str, out: Path) -> Path | None:
+    sel = [p for p in paired if p["metric"] == metric]
+    if not sel:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    higher = ROW_METRICS[metric]
+    y = np.arange(len(sel))[::-1]
+    fig, ax = plt.subplots(figsize=(7, 0.32 * len(sel) + 1.4))
+    ax.axvline(0.0, color="black", lw=0.8)
+    for yi, p in zip(y, sel):
+        good = p["ci_low"] > 0 if higher else p["ci_high"] < 0
+        bad = p["ci_high"] < 0 if higher else p["ci_low"] > 0
+        col = "#55A868" if good else "#C44E52" if bad else "#8C8C8C"
+        ax.errorbar(p["mean"], yi, xerr=[[max(p["mean"] - p["ci_low"], 0)], [max(p["ci_high"] - p["mean"], 0)]],
+                    fmt="o", color=col, capsize=3)
+    ax.set_yticks(y, [f"{p['label']} ({_pair_name(p)})" for p in sel], fontsize=7)
+    ax.set_xlabel(f"Δ {metric} (A − B), 95 % paired bootstrap CI over test rows; green = A better")
+    fig.tight_layout()
+    path = out / f"paired_{metric}.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _plot_noise(checks: dict, cfg: ExperimentConfig, out: Path) -> Path | None:
+    cond = cfg.noise.conditions[0] if cfg.noise.conditions else None
+    levels = list(cfg.noise.levels)
+    policies = [p for p in checks if p in cfg.noise.policies]
+    if cond is None or not policies or len(levels) < 2:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for policy in policies:
+        acts = checks[policy]["actions"]
+        keys = [cond if i == 0 else f"{cond}@{lv}" for i, lv in enumerate(levels)]
+        for ax, metric in ((axes[0], "ade"), (axes[1], "stop_go_bal_acc")):
+            ax.plot(levels, [(acts.get(k, {}).get("all", {}).get(metric) or np.nan) for k in keys], "o-",
+                    label=policy)
+            ax.set_ylabel(metric)
+    for ax in axes:
+        ax.set_xlabel("perception noise")
+        ax.legend(fontsize=7)
+    fig.suptitle(f"Noise ablation ({cond} text)")
+    fig.tight_layout()
+    path = out / "noise.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _pair_name(p: dict) -> str:
+    if p["a"] == p["b"]:
+        return f"{p['a']}: {p['a_condition']} − {p['b_condition']}"
+    return f"{p['a']} − {p['b']}, {p['a_condition']}"
+
+
+def _paired_table(paired: list[dict]) -> list[str]:
+    lines = ["| difference | A − B | metric | mean A | mean B | Δ | 95 % CI | rows | verdict |",
+             "|---|---|---|---:|---:|---:|---:|---:|---|"]
+    for p in paired:
+        lines.append(f"| {p['label']} | {_pair_name(p)} | {p['metric']} | {p['a_mean']:.3f} | {p['b_mean']:.3f} | "
+                     f"{p['mean']:+.3f} | [{p['ci_low']:+.3f}, {p['ci_high']:+.3f}] | {p['n']} | {p['verdict']} |")
+    return lines
+
+
+def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: dict, seconds: float) -> Path:
+    o, off = cfg.objectives, cfg.offline
+    lines = ["# pldpo experiment report", "",
+             f"Every objective: LoRA on the same pretrained base, {o.max_steps} steps × {o.batch_size} samples at lr "
+             f"{o.lr:g}, seed {o.seed}, λ = {o.nll_weight:g} for the +NLL objectives, fixed β = {o.beta_fixed():.3f}. "
+             f"Generated actions on {checks[next(iter(checks))]['rows']} rows of a test dataset of seed "
+             f"{cfg.data.seed + TEST_SEED_OFFSET} (no training scene). Wall time of this run: {seconds:.0f} s "
+             "(stages reused from an earlier run count 0).", ""]
+    ds = json.loads((stages["data"].dir / "dataset" / "summary.json").read_text())
+    shares = ", ".join(f"{t} {v:.1%}" for t, v in ds["scene_type_share"].items())
+    lines += ["## Data", "", f"- {ds['samples']} town01 samples (seed {cfg.data.seed}); scene types: {shares}",
+              f"- rejected per sample (K): {ds['k_distribution']}; mean chosen risk {ds['chosen_risk_mean']:.3f}",
+              f"- test dataset: {cfg.data.test_samples} samples", ""]
+
+    lines += ["## Training", "", "| stage | objective | steps | seconds | final held-out metrics |",
+              "|---|---|---:|---:|---|"]
+    for name, st in stages.items():
+        if name != "pretrain" and not name.startswith("obj-"):
+            continue
+        info = st.info()
+        s = info.get("summary", {})
+        metrics = ", ".join(f"{k.split('/', 1)[1]}={v:.3g}" for k, v in s.items()
+                            if k.count("/") == 1 and not k.endswith("/n"))
+        label = "full-parameter NLL (base policy)" if name == "pretrain" else OBJECTIVES[name[4:]][0]
+        lines.append(f"| {name} | {label} | {s.get('steps', '?')} | {info.get('seconds')} | {metrics} |")
+
+    cols = ("n", "parse_rate", "ade", "fde", "speed_mae", "turn_acc", "turn_n", "stop_go_bal_acc",
+            "stop_go_bal_acc_reasoned")
+    lines += ["", "## Generated actions per objective × condition (fresh scenes, greedy)", "",
+              "ADE / FDE [m] and speed MAE [m/s] against the expert (parsed rows), turn accuracy on rows whose "
+              "expert turns, stop-vs-go balanced accuracy (also on rows whose prompt names a reason); "
+              "`cond@level` = under that perception-noise level.", "",
+              "| policy | condition | " + " | ".join(cols) + " |", "|---|---|" + "---:|" * len(cols)]
+    for policy, c in checks.items():
+        for key, groups in c["actions"].items():
+            m = groups["all"]
+            lines.append(f"| {policy} | {key} | " + " | ".join(_num(m.get(k)) if k not in ("n", "turn_n")
+                                                              else str(m.get(k)) for k in cols) + " |")
+    cc = off.compare_condition
+    groups = sorted({g for c in checks.values() for g in c["actions"].get(cc, {}) if g != "all"})
+    lines += ["", f"Per scene type ({cc} text): ADE [m] / turn accuracy / stop-go balanced accuracy", "",
+              "| policy | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups)]
+    for policy, c in checks.items():
+        cells = []
+        for g in groups:
+            m = c["actions"].get(cc, {}).get(g)
+            cells.append("–" if m is None else f"{_num(m['ade'])} / {_num(m['turn_acc'])} / "
+                                               f"{_num(m['stop_go_bal_acc'])} (n={m['n']})")
+        lines.append(f"| {policy} | " + " | ".join(cells) + " |")
+    lines += ["", f"![actions]({_plot_actions(checks, off.conditions, out).name})",
+              f"![actions by scene type]({_plot_scene_types(checks, cc, out).name})", ""]
+
+    lines += ["## Generated-action risk (rolled out in the world)", "", f"- {RISK_NOT_AVAILABLE}.", ""]
+
+    lines += ["## Ranking metrics of the implicit reward (held-out training rows)", "",
+              "r_i = β_s (log πθ − log πref), reference = the pretrained base (adapter off); "
+              "for SFT the rewards measure what SFT moved.", "",
+              "| objective | condition | n | top-1 | full order | Kendall τ | margin | expert NLL |",
+              "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for policy, c in checks.items():
+        for cond, g in (c.get("ranking") or {}).get("conditions", {}).items():
+            m = g["all"]
+            lines.append(f"| {policy} | {cond} | {int(m['n'])} | {m['top1']:.3f} | {m['full_order']:.3f} | "
+                         f"{m['kendall_tau']:.3f} | {m['margin']:.3f} | {m['expert_nll']:.3f} |")
+
+    records = {p: c["records"] for p, c in checks.items()}
+    paired = offline_paired(records, cc, off.bootstrap_resamples, off.bootstrap_seed)
+    (out / "paired_offline.json").write_text(json.dumps(paired, indent=2) + "\n")
+    main = [p for p in paired if p["label"] in ("PL-DPO-NLL − SFT", "PL − pairwise DPO")
+            or (p["a"] == p["b"] == CLOSED_LOOP_OBJECTIVE and p["label"] in ("csn − flat", "csn − template"))]
+    lines += ["", "## Paired differences offline (same test rows, 95 % bootstrap CI over rows)", "",
+              f"Per-row metrics: ADE [m] (lower is better; rows where both parse), turn hit (turn rows), stop/go "
+              f"correct (rows where the ego moves). Objective differences under {cc} text; condition differences "
+              f"per policy. A CI that touches 0 is \"{NOT_DISTINGUISHABLE}\".", "",
+              f"### The differences that matter; generated-action risk: {RISK_NOT_AVAILABLE.split(':')[0]}", ""]
+    lines += _paired_table(main) + ["", "### All paired differences", ""] + _paired_table(paired) + [""]
+    for metric in ROW_METRICS:
+        path = _plot_paired(paired, metric, out)
+        if path is not None:
+            lines.append(f"![paired {metric}]({path.name})")
+
+    lines += ["", "## Closed loop", ""]
+    if "closed_loop" in stages:
+        from pldpo.experiments import results_markdown
+
+        loop = stages["closed_loop"].dir
+        rows = json.loads((loop / "results.json").read_text())
+        paired_cl = json.loads((loop / "paired.json").read_text())
+        c = cfg.closed_loop
+        lines += [f"`pldpo*` = base + the {OBJECTIVES[CLOSED_LOOP_OBJECTIVE][0]} adapter, `base*` = the pretrained "
+                  f"base policy; {len(c.routes) or 16} routes × {c.repetitions} repetitions, {c.route_length_m:.0f} m; "
+                  f"csn+noise at the '{c.noise_level}' level.", "",
+                  results_markdown(rows, "Driving score per configuration", paired=paired_cl)
+                  .replace("# ", "### ", 1).replace("\n## ", "\n### ")]
+        for png in sorted(loop.glob("*.png")):
+            lines.append(f"![{png.stem}]({png.relative_to(out)})")
+    else:
+        lines.append("closed loop disabled (`closed_loop.enabled=false`)")
+
+    levels = list(cfg.noise.levels)
+    lines += ["", "## Noise ablation (perception noise on the offline generated-action check)", "",
+              "Levels (distance σ [m], speed ± [%], actor miss rate): "
+              + "; ".join(f"{k} {tuple(v)}" for k, v in cfg.noise.levels.items()), "",
+              "| policy | condition | level | parse | ADE | turn acc | stop/go bal acc | Δ ADE vs clean [95 % CI] |",
+              "|---|---|---|---:|---:|---:|---:|---|"]
+    for policy, c in checks.items():
+        if policy not in cfg.noise.policies:
+            continue
+        for cond in cfg.noise.conditions:
+            for i, lv in enumerate(levels):
+                key = cond if i == 0 else f"{cond}@{lv}"
+                m = c["actions"].get(key, {}).get("all")
+                if m is None:
+                    continue
+                d = "–"
+                if i > 0:
+                    p = paired_rows(c["records"][key], c["records"][cond], "ade", higher_is_better=False,
+                                    names=(lv, levels[0]), n_boot=off.bootstrap_resamples, seed=off.bootstrap_seed)
+                    d = "–" if p is None else f"{p['mean']:+.3f} [{p['ci_low']:+.3f}, {p['ci_high']:+.3f}] {p['verdict']}"
+                lines.append(f"| {policy} | {cond} | {lv} | {_num(m['parse_rate'])} | {_num(m['ade'])} | "
+                             f"{_num(m['turn_acc'])} | {_num(m['stop_go_bal_acc'])} | {d} |")
+    path = _plot_noise(checks, cfg, out)
+    if path is not None:
+        lines += ["", f"![noise]({path.name})"]
+    report = out / "report.md"
+    report.write_text("\n".join(lines) + "\n")
+    return report
+
+
+# --------------------------------------------------------------------------- #
+# entry point
+# --------------------------------------------------------------------------- #
+def run_experiment(out: str | Path, config: str | Path | None = None, overrides=()) -> Path:
+    """Run (or resume) every stage into ``out``; returns the report path."""
+    cfg = load_config(ExperimentConfig, None if config is None else str(config), list(overrides))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "experiment_config.yaml")
+    t0 = time.perf_counter()
+
+    data = Stage(out, "data", _key("experiment", to_dict(cfg.data)))
+    tiny = Stage(out, "tiny_model", _key(to_dict(cfg.model), data.key))
+    pre = Stage(out, "pretrain", _key(to_dict(cfg.pretrain), tiny.key))
+    data_dir, test_dir, base = data.dir / "dataset", data.dir / "test", pre.dir / "model"
+    o = cfg.objectives
+    shared = {k: v for k, v in to_dict(o).items() if k != "names"}
+    steps = [(data, "generate the town01 data and the test dataset", lambda: _stage_data(cfg, data)),
+             (tiny, "build the tiny Llama and its digit tokenizer", lambda: _stage_tiny_model(cfg, data_dir, tiny)),
+             (pre, f"full-parameter pretraining, {cfg.pretrain.max_steps} steps (the base policy)",
+              lambda: _stage_pretrain(cfg, tiny.dir / "model", data_dir, pre))]
+    obj_stages = {}
+    for name in o.names:
+        st = Stage(out, f"obj-{name}", _key(name, shared, pre.key))
+        obj_stages[name] = st
+        steps.append((st, f"LoRA {OBJECTIVES[name][0]}, {o.max_steps} steps",
+                      lambda n=name, s=st: _stage_objective(n, cfg, base, data_dir, s)))
+    check_settings = (to_dict(cfg.offline), to_dict(cfg.noise))
+    checks = {BASE: Stage(out, f"check-{BASE}", _key(check_settings, pre.key, data.key))}
+    checks.update({n: Stage(out, f"check-{n}", _key(check_settings, s.key, data.key)) for n, s in obj_stages.items()})
+    for name, st in checks.items():
+        adapter = None if name == BASE else obj_stages[name].dir / "adapter"
+        steps.append((st, f"offline checks of {_label(name)}",
+                      lambda n=name, s=st, a=adapter: _stage_check(n, cfg, base, a, data_dir, test_dir, s)))
+    if cfg.closed_loop.enabled:
+        if CLOSED_LOOP_OBJECTIVE not in obj_stages:
+            raise ValueError(f"the closed loop drives the {CLOSED_LOOP_OBJECTIVE} adapter: add it to objectives.names "
+                             "or set closed_loop.enabled=false")
+        cl_obj = obj_stages[CLOSED_LOOP_OBJECTIVE]
+        loop = Stage(out, "closed_loop", _key(to_dict(cfg.closed_loop), cfg.noise.levels[cfg.closed_loop.noise_level],
+                                              cfg.noise.seed, cl_obj.key))
+        steps.append((loop, "closed loop: " + ", ".join(cfg.closed_loop.configurations),
+                      lambda: _stage_closed_loop(cfg, base, cl_obj.dir / "adapter", loop)))
+    for i, (stage, what, fn) in enumerate(steps, 1):
+        skipped = stage.done()
+        print(f"\n[{i}/{len(steps)}] {stage.name}: {what} ({'up to date, skipped' if skipped else 'running'})",
+              flush=True)
+        if not skipped:
+            stage.start()
+            fn()
+    stages = {s.name: s for s, _, _ in steps}
+    results = {n: json.loads((st.dir / "check.json").read_text()) for n, st in checks.items()}
+    report = _report(cfg, out, stages, results, time.perf_counter() - t0)
+    print(f"experiment finished in {time.perf_counter() - t0:.0f} s; report: {report}")
+    return report
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default=str(CONFIGS / "experiments" / "miniature.yaml"),
+                        help="experiment YAML (default: configs/experiments/miniature.yaml)")
+    parser.add_argument("--out", default="runs/experiment", help="output folder (default: runs/experiment)")
+    parser.add_argument("--quick", action="store_true", help="reduced sizes: seconds on CPU (the test suite's)")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="override settings, e.g. objectives.max_steps=300 closed_loop.repetitions=3")
+
+
+def run(args: argparse.Namespace) -> int:
+    run_experiment(args.out, args.config, (QUICK if args.quick else []) + list(args.set))
+    return 0

@@ -1,0 +1,118 @@
+"""`pldpo experiment`: the miniature experiment at --quick size, its resume, its YAML and its paired statistics."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import pytest
+
+from data_gen.config_io import ConfigError, load_config
+from pldpo.experiment import (
+    OBJECTIVES,
+    QUICK,
+    ExperimentConfig,
+    ExpObjectives,
+    objective_overrides,
+    offline_paired,
+    paired_rows,
+    row_records,
+    run_experiment,
+)
+from pldpo.paired_stats import NOT_DISTINGUISHABLE
+
+REPO = Path(__file__).resolve().parents[2]
+YAML = REPO / "configs" / "experiments" / "miniature.yaml"
+STRAIGHT = [1.0, 0.0, 2.0, 0.0, 3.0, 0.0, 4.0, 0.0, 5.0, 0.0, 2.0]  # expert: straight at 2 m/s
+
+
+def test_yaml_mirrors_the_config_defaults():
+    assert load_config(ExperimentConfig, str(YAML)) == ExperimentConfig()
+
+
+def test_bad_settings_are_reported_at_once():
+    with pytest.raises(ConfigError) as err:
+        load_config(ExperimentConfig, None, ["objectives.names=[sft,nope]", "closed_loop.noise_level=loud",
+                                             "offline.compare_condition=template", "offline.conditions=[csn]"])
+    text = str(err.value)
+    assert "nope" in text and "loud" in text and "compare_condition" in text
+
+
+def test_objectives_differ_only_in_their_loss():
+    o = ExpObjectives()
+    files = {n: objective_overrides(n, o) for n in OBJECTIVES}
+    assert files["sft"][0] == "sft_tiny_cpu.yaml" and files["pl"][0] == "tiny_cpu.yaml"
+    assert "loss.type=dpo_pairs" in files["dpo_pairs"][1] and "loss.nll_weight=0.0" in files["dpo_pairs"][1]
+    assert "loss.nll_weight=0.0" in files["pl"][1] and "loss.nll_weight=0.1" in files["pl_nll"][1]
+    # fixed β: every scene type the table's mean (0.257...)
+    fixed = [x for x in files["pl_nll_fixed_beta"][1] if x.startswith("loss.beta_by_scene")][0]
+    assert fixed.count(f"{o.beta_fixed()}") == len(o.beta_by_scene) and abs(o.beta_fixed() - 1.8 / 7) < 1e-12
+
+
+def test_row_records_follow_the_action_check_rules():
+    recs = row_records(["waypoints: (1.0,0.0) (2.0,0.0) (3.0,0.0) (4.0,0.0) (6.0,0.0) speed: 0.0", "garbage"],
+                       [STRAIGHT, STRAIGHT], [5.0, 5.0])
+    assert recs[0]["ok"] and recs[0]["ade"] == pytest.approx(0.2) and recs[0]["fde"] == pytest.approx(1.0)
+    assert recs[0]["turn_row"] is False and recs[0]["turn_hit"] is None
+    assert recs[0]["stop_go_correct"] == 0.0  # stopped while the expert goes on
+    assert not recs[1]["ok"] and recs[1]["ade"] is None and recs[1]["stop_go_correct"] == 0.0
+
+
+def test_paired_rows_on_hand_made_numbers():
+    """A: ADE 1, 2, 3, (unparsed); B: 2, 3, 4, 5 → three common rows, every difference −1: Δ = −1, CI [−1, −1]
+    (every resample mean is −1), lower ADE is better so A is better. Equal rows give Δ = 0, not distinguishable."""
+    a = [{"ade": 1.0}, {"ade": 2.0}, {"ade": 3.0}, {"ade": None}]
+    b = [{"ade": 2.0}, {"ade": 3.0}, {"ade": 4.0}, {"ade": 5.0}]
+    d = paired_rows(a, b, "ade", higher_is_better=False, names=("A", "B"))
+    assert (d["mean"], d["ci_low"], d["ci_high"], d["n"]) == (-1.0, -1.0, -1.0, 3)
+    assert d["verdict"] == "A better" and d["a_mean"] == 2.0 and d["b_mean"] == 3.0
+    same = paired_rows(b, b, "ade", higher_is_better=False)
+    assert same["mean"] == 0.0 and same["verdict"] == NOT_DISTINGUISHABLE
+    assert paired_rows([{"ade": None}], [{"ade": 1.0}], "ade", higher_is_better=False) is None
+    with pytest.raises(ValueError, match="same rows"):
+        paired_rows(a, b[:2], "ade", higher_is_better=False)
+
+
+def test_offline_paired_makes_the_comparisons_that_matter():
+    rec = lambda ade: [{"ade": ade, "turn_hit": None, "stop_go_correct": None}] * 3  # noqa: E731
+    records = {"sft": {"csn": rec(2.0), "flat": rec(2.0)}, "pl_nll": {"csn": rec(1.0), "flat": rec(1.5)}}
+    out = {(p["label"], p["a"]): p for p in offline_paired(records, "csn", n_boot=100)}
+    assert out[("PL-DPO-NLL − SFT", "pl_nll")]["mean"] == -1.0
+    assert out[("PL-DPO-NLL − SFT", "pl_nll")]["verdict"] == "pl_nll better"
+    assert out[("csn − flat", "pl_nll")]["mean"] == -0.5 and out[("csn − flat", "sft")]["mean"] == 0.0
+    assert ("PL − pairwise DPO", "pl") not in out  # objectives not trained are left out
+
+
+@pytest.mark.slow
+def test_quick_experiment_runs_end_to_end_and_resumes(tmp_path):
+    out = tmp_path / "exp"
+    report = run_experiment(out, YAML, QUICK)
+    text = report.read_text()
+    for section in ("## Data", "## Training", "## Generated actions per objective × condition",
+                    "## Generated-action risk", "## Ranking metrics of the implicit reward",
+                    "## Paired differences offline", "## Closed loop", "## Noise ablation"):
+        assert section in text, section
+    assert "PL-DPO-NLL − SFT" in text and "Paired differences of DS" in text
+    for name in ("obj-sft", "obj-pl_nll"):
+        assert (out / name / "adapter" / "adapter_config.json").exists()
+    check = json.loads((out / "check-pl_nll" / "check.json").read_text())
+    assert {"flat", "csn", "csn@extreme"} <= set(check["actions"]) and check["ranking"]["n"] > 0
+    assert len(check["records"]["csn"]) == check["rows"] == 12
+    rows = json.loads((out / "closed_loop" / "results.json").read_text())
+    assert [r["config"] for r in rows] == ["base", "pldpo"]
+    assert (out / "actions.png").exists() and (out / "closed_loop" / "ds.png").exists()
+
+    # a second run with the same settings redoes nothing but the report
+    stamps = {p.parent.name: p.read_text() for p in out.glob("*/stage.json")}
+    t0 = time.perf_counter()
+    run_experiment(out, YAML, QUICK)
+    assert time.perf_counter() - t0 < 10
+    assert {p.parent.name: p.read_text() for p in out.glob("*/stage.json")} == stamps
+    # fewer check rows redo the offline checks only: not the training, not the closed loop
+    run_experiment(out, YAML, QUICK + ["offline.action_rows=10"])
+    now = {p.parent.name: p.read_text() for p in out.glob("*/stage.json")}
+    assert all(now[n] == stamps[n] for n in ("data", "tiny_model", "pretrain", "obj-sft", "obj-pl_nll",
+                                             "closed_loop"))
+    assert all(now[n] != stamps[n] for n in ("check-base", "check-sft", "check-pl_nll"))
+    assert json.loads((out / "check-sft" / "check.json").read_text())["rows"] == 10

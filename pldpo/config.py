@@ -60,6 +60,24 @@ class ModelConfig:
     use_chat_template: bool = False
     # allow custom modelling code from the model directory
     trust_remote_code: bool = False
+    # visual prefix before the prompt (pldpo.vision): none = text only | bev = the row's scene rendered as a
+    # BEV raster (data_gen.bev) through a small conv encoder | features = the row's precomputed
+    # `visual_features` (L × F, an external VLA encoder's tokens), optionally through a linear projector
+    vision: Literal["none", "bev", "features"] = "none"
+    # bev: prefix tokens L (a square: the encoder pools its feature map to √L × √L)
+    vision_tokens: int = 16
+    # features: width F of the precomputed tokens (null = the LM's hidden size)
+    vision_feature_dim: int | None = None
+    # features: a trainable linear F -> hidden projector (false = tokens go in as they are; needs F = hidden)
+    vision_projector: bool = True
+
+    def check(self) -> list[str]:
+        problems = _positive("vision_tokens", self.vision_tokens)
+        if self.vision_tokens > 0 and math.isqrt(self.vision_tokens) ** 2 != self.vision_tokens:
+            problems.append(f"vision_tokens must be a square (1, 4, 9, 16, ...), got {self.vision_tokens}")
+        if self.vision_feature_dim is not None and self.vision_feature_dim <= 0:
+            problems.append(f"vision_feature_dim must be > 0 or null, got {self.vision_feature_dim}")
+        return problems
 
 
 @dataclass
@@ -250,6 +268,13 @@ class RunConfig:
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def check(self) -> list[str]:
+        problems = []
+        if self.model.vision != "none" and self.train.precompute_ref:
+            problems.append("train.precompute_ref is not supported with model.vision (the cache key does not cover "
+                            "the visual encoder yet): set train.precompute_ref=false")
+        return problems
 
 
 def load_train_config(path: str | None = None, overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:

@@ -83,6 +83,9 @@ class Sample:
     completion_ids: list[list[int]]
     #: prompt tokens cut from the left by the length budget
     prompt_tokens_cut: int = 0
+    #: visual input (model.vision): (C, 64, 64) uint8 BEV raster of the row's scene, or (L, F) float16
+    #: precomputed visual tokens; None for text only (pldpo.vision)
+    visual: Any = None
 
     @property
     def num_candidates(self) -> int:
@@ -340,11 +343,16 @@ def prepare_samples(
     chosen_only: bool = False,
     skipped: SkipCounter | None = None,
     source: str = "",
+    vision: str = "none",
+    prefix_len: int = 0,
 ) -> tuple[list[Sample], SkipCounter]:
     """Check, tokenise and truncate ``rows[indices]``; returns samples and the skip counts.
 
     ``chosen_only`` keeps only the chosen candidate (SFT stage). Bad rows raise
-    :class:`BadRowError` unless ``data_cfg.on_bad_row == "skip"``.
+    :class:`BadRowError` unless ``data_cfg.on_bad_row == "skip"``. ``vision`` (``bev`` |
+    ``features``) attaches each row's visual input (``pldpo.vision.row_visual``: the raster of its
+    ``scene``, rendered here, or its ``visual_features``); ``prefix_len`` visual prefix slots count
+    against ``data.max_length``.
     """
     skipped = skipped if skipped is not None else SkipCounter()
     indices = list(range(len(rows))) if indices is None else indices
@@ -365,13 +373,25 @@ def prepare_samples(
                 raise
             skipped.add(exc.reason, str(exc))
             continue
+        visual = None
+        if vision != "none":
+            from pldpo.vision import VisualInputError, row_visual
+
+            try:
+                visual = row_visual(row, vision, i)
+            except VisualInputError as exc:
+                if data_cfg.on_bad_row == "error":
+                    raise BadRowError(i, row["id"], "scene" if vision == "bev" else "visual_features",
+                                      f"cannot give a visual input: {exc}", "bad_visual", source) from None
+                skipped.add("bad_visual", str(exc))
+                continue
         seen_ids[row["id"]] = i
         candidates = [row["chosen"]] + ([] if chosen_only else list(row["rejected"]))
         completions = [tokenizer(c, add_special_tokens=False)["input_ids"] + [eos] for c in candidates]
         prompt_ids, head, cuttable = tokenize_prompt_spans(tokenizer, row["prompt"], use_chat_template=use_chat_template,
                                                            protect_from=data_cfg.protect_from)
         completion_tokens = sum(len(c) for c in completions)
-        budget = data_cfg.max_length - completion_tokens
+        budget = data_cfg.max_length - completion_tokens - prefix_len
         keep_first = bos is not None and len(prompt_ids) > 0 and prompt_ids[0] == bos
         kept = truncate_prompt(prompt_ids, cuttable, budget, protect_tokens=data_cfg.protect_prompt_tokens,
                                keep_first=keep_first, keep_head=head)
@@ -383,7 +403,7 @@ def prepare_samples(
         samples.append(Sample(id=row["id"], scene_type=row["scene_type"],
                               beta=beta_for_scene(row["scene_type"], beta_by_scene),
                               prompt_ids=kept, completion_ids=completions,
-                              prompt_tokens_cut=len(prompt_ids) - len(kept)))
+                              prompt_tokens_cut=len(prompt_ids) - len(kept), visual=visual))
     return samples, skipped
 
 
@@ -393,4 +413,6 @@ def samples_fingerprint(samples: list[Sample]) -> str:
     for s in samples:
         h.update(s.id.encode())
         h.update(json.dumps([s.prompt_ids, s.completion_ids]).encode())
+        if s.visual is not None:  # text-only fingerprints are unchanged
+            h.update(s.visual.tobytes())
     return h.hexdigest()

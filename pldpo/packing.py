@@ -27,7 +27,10 @@ Tokens per sample fall from M·(P+R) (naive) to P + Σ_c R_c (packed).
 placed before the prompt (a VLA encoder's visual tokens): it occupies the first
 L slots of every packed row, shared by all candidates exactly like the prompt.
 Pack with ``prefix_len=L``; the slots hold ``pad_id`` and their embeddings are
-replaced by ``prefix_embeds``.
+replaced by ``prefix_embeds``. The naive path (``pad_samples(..., prefix_len=L)``)
+repeats the sample's prefix in front of each of its candidate rows, so a visual
+prefix is encoded once per sample and shared by all M candidates in both layouts
+(and by the reference pass, which reuses the batch); ``pldpo.vision`` builds it.
 """
 
 from __future__ import annotations
@@ -103,6 +106,8 @@ class NaiveBatch(_Batch):
     mask: torch.Tensor  # (B, M) bool
     beta: torch.Tensor  # (B,) float32
     num_tokens: int
+    prefix_len: int = 0  # slots reserved for prefix embeddings at the start of each row
+    sample_index: torch.Tensor | None = None  # (K,) long, the sample b of each row (repeats its prefix)
 
 
 def _targets(samples, M):
@@ -150,31 +155,34 @@ def pack_samples(samples, pad_id: int, *, prefix_len: int = 0) -> PackedBatch:
     )
 
 
-def pad_samples(samples, pad_id: int) -> NaiveBatch:
-    """Naive padded rows ``[prompt | candidate]``, one per real candidate, right-padded."""
+def pad_samples(samples, pad_id: int, *, prefix_len: int = 0) -> NaiveBatch:
+    """Naive padded rows ``[prefix? | prompt | candidate]``, one per real candidate, right-padded."""
     M = max(s.num_candidates for s in samples)
-    rows = [(s.prompt_ids, ids) for s in samples for ids in s.completion_ids]
-    T = max(len(p) + len(c) for p, c in rows)
+    rows = [(b, s.prompt_ids, ids) for b, s in enumerate(samples) for ids in s.completion_ids]
+    T = prefix_len + max(len(p) + len(c) for _, p, c in rows)
     input_ids = torch.full((len(rows), T), pad_id, dtype=torch.long)
     attention_mask = torch.zeros((len(rows), T), dtype=torch.long)
     pred = []
-    for r, (p, c) in enumerate(rows):
-        L = len(p) + len(c)
-        input_ids[r, :L] = torch.tensor(list(p) + list(c), dtype=torch.long)
-        attention_mask[r, :L] = 1
-        pred.extend(r * T + len(p) + k - 1 for k in range(len(c)))
+    for r, (_, p, c) in enumerate(rows):
+        P = prefix_len + len(p)
+        input_ids[r, prefix_len:P + len(c)] = torch.tensor(list(p) + list(c), dtype=torch.long)
+        attention_mask[r, :P + len(c)] = 1
+        pred.extend(r * T + P + k - 1 for k in range(len(c)))
     targets, cand, counts = _targets(samples, M)
     return NaiveBatch(
         input_ids=input_ids, attention_mask=attention_mask, target_ids=targets,
         pred_index=torch.tensor(pred, dtype=torch.long), cand_index=cand, token_counts=counts, mask=counts > 0,
         beta=torch.tensor([s.beta for s in samples], dtype=torch.float32),
-        num_tokens=int(attention_mask.sum()),
+        num_tokens=int(attention_mask.sum()), prefix_len=prefix_len,
+        sample_index=torch.tensor([b for b, _, _ in rows], dtype=torch.long),
     )
 
 
-def collate(samples, pad_id: int, *, packed: bool = True) -> PackedBatch | NaiveBatch:
-    """The batch layout the trainer feeds to :func:`forward_logps`."""
-    return pack_samples(samples, pad_id) if packed else pad_samples(samples, pad_id)
+def collate(samples, pad_id: int, *, packed: bool = True, prefix_len: int = 0) -> PackedBatch | NaiveBatch:
+    """The batch layout the trainer feeds to :func:`forward_logps` (``prefix_len`` slots for a visual prefix)."""
+    if packed:
+        return pack_samples(samples, pad_id, prefix_len=prefix_len)
+    return pad_samples(samples, pad_id, prefix_len=prefix_len)
 
 
 def _compute_dtype(model, device: torch.device) -> torch.dtype:
@@ -214,27 +222,39 @@ def forward_packed(model, batch: PackedBatch, *, prefix_embeds: torch.Tensor | N
     B, T = batch.input_ids.shape
     M = batch.mask.shape[1]
     mask = additive_mask(batch.segment_ids, _compute_dtype(model, device))
-    kwargs = {"input_ids": batch.input_ids}
-    if batch.prefix_len:
-        if prefix_embeds is None or prefix_embeds.shape[:2] != (B, batch.prefix_len):
-            raise ValueError(f"batch reserves {batch.prefix_len} prefix slots: pass prefix_embeds of shape "
-                             f"({B}, {batch.prefix_len}, hidden)")
-        embeds = model.get_input_embeddings()(batch.input_ids)
-        embeds = torch.cat([prefix_embeds.to(embeds.dtype), embeds[:, batch.prefix_len:]], dim=1)
-        kwargs = {"inputs_embeds": embeds}
-    elif prefix_embeds is not None:
-        raise ValueError("prefix_embeds given but the batch was packed with prefix_len=0")
+    kwargs = _model_inputs(model, batch, prefix_embeds, B)
     out = model(**kwargs, attention_mask=mask, position_ids=batch.position_ids, use_cache=False)
     return _gather_logps(out.logits, batch, B, M)
 
 
-def forward_naive(model, batch: NaiveBatch) -> SequenceLogps:
-    """Per-candidate log-probs from the naive padded batch (the reference implementation)."""
+def _model_inputs(model, batch, prefix_embeds: torch.Tensor | None, B: int, rows: torch.Tensor | None = None) -> dict:
+    """``input_ids``, or ``inputs_embeds`` with the first ``prefix_len`` slots replaced by ``prefix_embeds``
+    (B, L, H); ``rows`` (K,) picks the sample of each row (the naive layout repeats a prefix per candidate)."""
+    if not batch.prefix_len:
+        if prefix_embeds is not None:
+            raise ValueError("prefix_embeds given but the batch was packed with prefix_len=0")
+        return {"input_ids": batch.input_ids}
+    if prefix_embeds is None or prefix_embeds.shape[:2] != (B, batch.prefix_len):
+        got = None if prefix_embeds is None else tuple(prefix_embeds.shape)
+        raise ValueError(f"batch reserves {batch.prefix_len} prefix slots: pass prefix_embeds of shape "
+                         f"({B}, {batch.prefix_len}, hidden), got {got}")
+    embeds = model.get_input_embeddings()(batch.input_ids)  # (rows, T, H)
+    prefix = prefix_embeds if rows is None else prefix_embeds.index_select(0, rows)  # (rows, L, H)
+    return {"inputs_embeds": torch.cat([prefix.to(embeds.dtype), embeds[:, batch.prefix_len:]], dim=1)}
+
+
+def forward_naive(model, batch: NaiveBatch, *, prefix_embeds: torch.Tensor | None = None) -> SequenceLogps:
+    """Per-candidate log-probs from the naive padded batch (the reference implementation); ``prefix_embeds``
+    (B, L, H) is repeated in front of each of the sample's candidate rows."""
     B, M = batch.mask.shape
-    out = model(input_ids=batch.input_ids, attention_mask=batch.attention_mask, use_cache=False)
+    rows = batch.sample_index.to(batch.input_ids.device) if batch.prefix_len else None
+    kwargs = _model_inputs(model, batch, prefix_embeds, B, rows)
+    out = model(**kwargs, attention_mask=batch.attention_mask, use_cache=False)
     return _gather_logps(out.logits, batch, B, M)
 
 
-def forward_logps(model, batch: PackedBatch | NaiveBatch) -> SequenceLogps:
-    """Dispatch on the batch layout."""
-    return forward_packed(model, batch) if isinstance(batch, PackedBatch) else forward_naive(model, batch)
+def forward_logps(model, batch: PackedBatch | NaiveBatch, *, prefix_embeds: torch.Tensor | None = None) -> SequenceLogps:
+    """Dispatch on the batch layout; ``prefix_embeds`` (B, L, H) fills the batch's ``prefix_len`` slots."""
+    if isinstance(batch, PackedBatch):
+        return forward_packed(model, batch, prefix_embeds=prefix_embeds)
+    return forward_naive(model, batch, prefix_embeds=prefix_embeds)

@@ -61,6 +61,7 @@ from pldpo.run_dir import (
     replace_dir,
     save_scheduler,
 )
+from pldpo.vision import FEATURES_COLUMN, encoder_for, frozen_copy, prefix_embeds, save_encoder
 
 __all__ = ["NonFiniteLossError", "Trainer", "train", "latest_checkpoint", "lr_factor"]
 
@@ -95,7 +96,13 @@ def _columns(cfg: RunConfig) -> tuple[str, ...]:
     extra = ()
     if cfg.data.prompt_conditions or cfg.eval.action_check_samples:
         extra = ("scene", "chosen_action") if cfg.eval.action_check_samples else ("scene",)
-    return tuple(dict.fromkeys(REQUIRED_COLUMNS + extra))
+    vision = {"none": (), "bev": ("scene",), "features": (FEATURES_COLUMN,)}[cfg.model.vision]
+    return tuple(dict.fromkeys(REQUIRED_COLUMNS + extra + vision))
+
+
+def _logps(model, batch, prefix):
+    """``forward_logps`` with the visual prefix (B, L, H) when there is one (text-only calls are unchanged)."""
+    return forward_logps(model, batch) if prefix is None else forward_logps(model, batch, prefix_embeds=prefix)
 
 
 def rerender_rows(rows: list[dict], indices: list[int], conditions: list[str], source: str) -> tuple[list[dict], list[int]]:
@@ -147,7 +154,7 @@ class Trainer:
                                         trust_remote_code=cfg.model.trust_remote_code)
         self.pad_id = self.tokenizer.pad_token_id
         rows = load_rows(cfg.data.path, _columns(cfg), why=" (needed by data.prompt_conditions / "
-                         "eval.action_check_samples)")
+                         "eval.action_check_samples / model.vision)")
         train_idx, eval_idx = split_train_eval(rows, cfg.data.eval_fraction)  # data-derived: same for every stage
         if cfg.data.max_samples is not None:
             train_idx = train_idx[: cfg.data.max_samples]
@@ -156,6 +163,9 @@ class Trainer:
             rows, train_idx = rerender_rows(rows, train_idx, cfg.data.prompt_conditions, str(cfg.data.path))
         self.skipped = {"train": SkipCounter(), "eval": SkipCounter()}
         common = {"use_chat_template": cfg.model.use_chat_template, "source": str(cfg.data.path)}
+        self.prefix_len = self._prefix_len(rows, train_idx + eval_idx)
+        if cfg.model.vision != "none":
+            common.update(vision=cfg.model.vision, prefix_len=self.prefix_len)
         self.train_samples, _ = prepare_samples(rows, self.tokenizer, cfg.data, cfg.loss.beta_by_scene,
                                                 indices=train_idx, chosen_only=cfg.stage in NLL_STAGES,
                                                 skipped=self.skipped["train"], **common)
@@ -191,13 +201,28 @@ class Trainer:
         else:
             model = apply_lora(base, cfg.lora, gradient_checkpointing=gc, quantized=cfg.model.load_in_4bit)
         self.model_fp = model_fingerprint(model) if (cfg.stage == "pldpo" and t.precompute_ref) else None
-        optimizer = build_optimizer(model.parameters(), t)
+        # visual prefix (model.vision): the encoder trains in every stage; the reference (stages sft, pldpo)
+        # uses a frozen copy of the state it started from (the SFT encoder, saved with SFT's merged/)
+        encoder = encoder_for(cfg.model, base.get_input_embeddings().embedding_dim, cfg.model.name_or_path)
+        if encoder is not None:
+            encoder.requires_grad_(True)
+        self.ref_encoder = frozen_copy(encoder) if cfg.stage != "pretrain" else None
+        params = list(model.parameters()) + (list(encoder.parameters()) if encoder is not None else [])
+        optimizer = build_optimizer(params, t)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             optimizer, lambda s: lr_factor(s, self.total_steps, self.warmup_steps))
-        self.model, self.optimizer = acc.prepare(model, optimizer)
+        if encoder is not None and any(True for _ in encoder.parameters()):
+            self.model, self.encoder, self.optimizer = acc.prepare(model, encoder, optimizer)
+        else:
+            self.model, self.optimizer = acc.prepare(model, optimizer)
+            self.encoder = encoder.to(acc.device) if encoder is not None else None
+        if self.ref_encoder is not None:
+            self.ref_encoder.to(acc.device)
         # the scheduler is checkpointed as JSON by save_checkpoint (never registered: accelerate would pickle it)
         # checkpoints hold the trainable (adapter) tensors only, not a copy of the frozen base
         self._trainable = {n for n, p in self.model.named_parameters() if p.requires_grad}
+        if self.encoder is not None:  # its tensors are accelerate's second model in a checkpoint
+            self._trainable |= set(acc.unwrap_model(self.encoder).state_dict())
         acc.register_save_state_pre_hook(self._keep_trainable_weights)
         self.loss_fn = pl_dpo_loss if cfg.loss.type == "pl" else dpo_pairs_loss
 
@@ -229,6 +254,24 @@ class Trainer:
         self.tokens_seen += int(vec[1])
         window.counted_samples, window.counted_tokens = window.samples, window.tokens
 
+    def _prefix_len(self, rows: list[dict], indices: list[int]) -> int:
+        """L, the visual prefix slots of every packed row (0 = text only); precomputed features must share one L."""
+        model_cfg = self.cfg.model
+        if model_cfg.vision == "bev":
+            return model_cfg.vision_tokens
+        if model_cfg.vision == "features":
+            lengths = {len(rows[i][FEATURES_COLUMN]) for i in indices if rows[i].get(FEATURES_COLUMN) is not None}
+            if len(lengths) > 1:
+                raise ValueError(f"{self.cfg.data.path}: rows' {FEATURES_COLUMN} have different token counts "
+                                 f"{sorted(lengths)}: every row needs the same L")
+            return lengths.pop() if lengths else 0
+        return 0
+
+    def _params(self) -> list:
+        """Every parameter the optimiser sees (the LM's, plus the visual encoder's)."""
+        extra = list(self.encoder.parameters()) if self.encoder is not None else []
+        return list(self.model.parameters()) + extra if extra else self.model.parameters()
+
     def _keep_trainable_weights(self, models, weights, output_dir):
         for i, sd in enumerate(weights):
             weights[i] = {k: v for k, v in sd.items() if k in self._trainable}
@@ -249,7 +292,8 @@ class Trainer:
         was_training = self.model.training
         self.model.eval()
         with torch.no_grad(), reference_mode(self.accelerator.unwrap_model(self.model)):
-            ref = forward_logps(self.model, batch).logps.detach()
+            prefix = prefix_embeds(self.ref_encoder, samples, batch.input_ids.device)  # frozen start state
+            ref = _logps(self.model, batch, prefix).logps.detach()
         self.model.train(was_training)
         return ref
 
@@ -257,7 +301,8 @@ class Trainer:
         """Per-sample loss terms of one micro-batch; returns (loss (B,), terms dict of (B,)/(B, M) tensors)."""
         cfg = self.cfg
         ref = self._reference_logps(samples, batch) if cfg.stage == "pldpo" else None
-        pol = forward_logps(self.model, batch)
+        prefix = prefix_embeds(self.encoder, samples, batch.input_ids.device)  # (B, L, H), once for all M
+        pol = _logps(self.model, batch, prefix)
         nll = _chosen_nll(pol, cfg.loss.nll_reduction)
         if cfg.stage in NLL_STAGES:
             return nll, {"loss": nll.detach(), "nll_loss": nll.detach()}
@@ -304,13 +349,13 @@ class Trainer:
             while self.step < self.total_steps:
                 for _ in range(t.gradient_accumulation_steps):
                     samples = self._micro_batch(micro)
-                    batch = collate(samples, self.pad_id, packed=t.packed).to(acc.device)
+                    batch = collate(samples, self.pad_id, packed=t.packed, prefix_len=self.prefix_len).to(acc.device)
                     with acc.accumulate(self.model):
                         loss, terms = self._loss(samples, batch)
                         acc.backward(loss.mean())
                     window.add(terms, len(samples), batch.num_tokens)
                     micro += 1
-                grad_norm = acc.clip_grad_norm_(self.model.parameters(), t.max_grad_norm)
+                grad_norm = acc.clip_grad_norm_(self._params(), t.max_grad_norm)
                 grad_norm = float(grad_norm) if grad_norm is not None else float("nan")
                 bad = torch.tensor([0.0 if (window.last_finite and math.isfinite(grad_norm)) else 1.0],
                                    device=acc.device)
@@ -382,15 +427,15 @@ class Trainer:
             chunk = shard[k * bs:(k + 1) * bs]
             real = len(chunk)
             chunk = chunk or self.eval_samples[:1]  # filler keeps collective forwards in step
-            batch = collate(chunk, self.pad_id, packed=cfg.train.packed).to(acc.device)
-            pol = forward_logps(self.model, batch)
+            batch = collate(chunk, self.pad_id, packed=cfg.train.packed, prefix_len=self.prefix_len).to(acc.device)
+            pol = _logps(self.model, batch, prefix_embeds(self.encoder, chunk, acc.device))
             nll = _chosen_nll(pol, cfg.loss.nll_reduction)
             if cfg.stage == "pretrain":
                 rows += [{"id": chunk[b].id, "scene_type": chunk[b].scene_type, "nll_loss": float(nll[b])}
                          for b in range(real)]
                 continue
             with reference_mode(acc.unwrap_model(self.model)):
-                ref = forward_logps(self.model, batch)
+                ref = _logps(self.model, batch, prefix_embeds(self.ref_encoder, chunk, acc.device))
             out = self.loss_fn(pol.logps, ref.logps, batch.beta, mask=batch.mask, chosen_nll=nll,
                                nll_weight=cfg.loss.nll_weight)
             m = ranking_metrics(out.rewards, batch.mask)
@@ -480,6 +525,7 @@ class Trainer:
         if acc.is_main_process:
             # a stock PEFT adapter directory too, so any checkpoint can be evaluated directly
             acc.unwrap_model(self.model).save_pretrained(tmp / "adapter", state_dict=state_dict)
+            self._save_vision(tmp / "adapter")
             state = {"step": self.step, "micro_batch": self.step * self.cfg.train.gradient_accumulation_steps,
                      "samples_seen": self.samples_seen, "tokens_seen": self.tokens_seen,
                      "total_steps": self.total_steps, "num_processes": acc.num_processes}
@@ -525,6 +571,7 @@ class Trainer:
             acc.unwrap_model(self.model).save_pretrained(staged, state_dict=state_dict)
             self.tokenizer.save_pretrained(staged)
             save_config(self.cfg, staged / "pldpo_config.yaml")
+            self._save_vision(staged)
             replace_dir(staged, full)
             paths["model"] = str(full)
         elif acc.is_main_process:
@@ -535,6 +582,7 @@ class Trainer:
             model.save_pretrained(staged, state_dict=state_dict)
             self.tokenizer.save_pretrained(staged)
             save_config(self.cfg, staged / "pldpo_config.yaml")
+            self._save_vision(staged)
             absolute_base_model(staged)
             replace_dir(staged, adapter)
             paths["adapter"] = str(adapter)
@@ -547,10 +595,16 @@ class Trainer:
                     shutil.rmtree(staged, ignore_errors=True)
                     model.merge_and_unload().save_pretrained(staged)
                     self.tokenizer.save_pretrained(staged)
+                    self._save_vision(staged)  # the next stage's base carries this stage's encoder
                     replace_dir(staged, merged)
                     paths["merged"] = str(merged)
         acc.wait_for_everyone()
         return paths
+
+    def _save_vision(self, directory: Path) -> None:
+        """``vision.safetensors`` + ``vision.json`` of the trained encoder beside a saved model / adapter."""
+        if self.encoder is not None:
+            save_encoder(self.accelerator.unwrap_model(self.encoder), directory)
 
     def _write_summary(self, status: str, logger, final_eval: dict, paths: dict) -> dict:
         summary = {

@@ -52,12 +52,14 @@ CHECK_COLUMNS = ("id", "scene", "prompt", "scene_type", "chosen_action")
 
 def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: int = 96,
                    max_prompt_tokens: int = 768, use_chat_template: bool = False, batch_size: int = 32,
-                   use_adapter: bool = True) -> list[str]:
+                   use_adapter: bool = True, prefix_embeds=None) -> list[str]:
     """Greedy completions of ``prompts`` (left-padded batches), stopping at EOS or ``max_new_tokens``.
 
     The prompt is tokenised exactly like training (``pldpo.data.tokenize_prompt``) and cut from the
     left to ``max_prompt_tokens`` (a leading BOS is kept). ``use_adapter=False`` generates with
-    the reference policy (adapter disabled).
+    the reference policy (adapter disabled). ``prefix_embeds`` (N, L, H), one per prompt, is a visual
+    prefix placed before each prompt as in training (``pldpo.vision``): the model gets
+    ``inputs_embeds`` = [pads | prefix | prompt], positions counted from the first real slot.
     """
     import torch
 
@@ -86,12 +88,36 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
             for i, x in enumerate(ids):
                 input_ids[i, T - len(x):] = torch.tensor(x)
                 attn[i, T - len(x):] = 1
-            gen = model.generate(input_ids=input_ids.to(device), attention_mask=attn.to(device), do_sample=False,
-                                 max_new_tokens=max_new_tokens, pad_token_id=pad, eos_token_id=tok.eos_token_id,
-                                 use_cache=True)  # training loads set config.use_cache=False
-            texts += tok.batch_decode(gen[:, T:], skip_special_tokens=True)
+            common = {"do_sample": False, "max_new_tokens": max_new_tokens, "pad_token_id": pad,
+                      "eos_token_id": tok.eos_token_id, "use_cache": True}  # training loads set use_cache=False
+            if prefix_embeds is None:
+                gen = model.generate(input_ids=input_ids.to(device), attention_mask=attn.to(device), **common)
+                texts += tok.batch_decode(gen[:, T:], skip_special_tokens=True)
+                continue
+            embeds, attn = _with_prefix(model, input_ids.to(device), attn.to(device),
+                                        prefix_embeds[start:start + len(ids)].to(device))
+            gen = model.generate(inputs_embeds=embeds, attention_mask=attn, **common)  # returns the new tokens only
+            texts += tok.batch_decode(gen, skip_special_tokens=True)
     model.train(was_training)
     return [t.strip() for t in texts]
+
+
+def _with_prefix(model, input_ids, attn, prefix):
+    """Left-padded (b, T) ids -> (b, L + T, H) embeddings [pads | prefix | prompt] and their (b, L + T) mask."""
+    import torch
+
+    emb = model.get_input_embeddings()(input_ids)  # (b, T, H)
+    b, T, _ = emb.shape
+    L = prefix.shape[1]
+    lengths = attn.sum(1).tolist()
+    embeds = torch.cat([emb[:, :1].expand(b, L, -1), emb], dim=1).clone()  # pad embeddings in front
+    mask = torch.zeros(b, L + T, dtype=attn.dtype, device=attn.device)
+    for i, n in enumerate(lengths):
+        first = T - n  # slots [T - n, T - n + L) hold the prefix, right before the prompt's n tokens
+        embeds[i, first:first + L] = prefix[i].to(emb.dtype)
+        embeds[i, first + L:] = emb[i, T - n:]
+        mask[i, first:] = 1
+    return embeds, mask
 
 
 def constant_action(speed: float = 8.3) -> str:
@@ -161,11 +187,13 @@ def action_metrics(texts: Sequence[str], expert_actions, scene_types: Sequence[s
 
 def check_actions(model, tokenizer, rows: list[dict], *, conditions: Sequence[str] = ("template", "flat", "csn"),
                   batch_size: int = 32, use_chat_template: bool = False, use_adapter: bool = True,
-                  noise=None, samples_out: list | None = None) -> dict[str, dict]:
+                  noise=None, samples_out: list | None = None, encoder=None, vision: str = "none") -> dict[str, dict]:
     """:func:`action_metrics` of the policy's greedy actions per text condition, on ``rows``.
 
     ``rows`` need ``CHECK_COLUMNS``; condition ``"prompt"`` uses the row's own prompt as stored.
     ``samples_out`` (a list) receives ``{id, condition, prompt, generated, expert}`` per row.
+    With a visual ``encoder`` (``pldpo.vision``; ``vision`` = bev | features) every generation gets
+    the row's visual prefix, encoded once and shared by all text conditions.
     """
     from data_gen.narration import rerender_prompts
 
@@ -174,11 +202,20 @@ def check_actions(model, tokenizer, rows: list[dict], *, conditions: Sequence[st
     expert = [r["chosen_action"] for r in rows]
     ego = [json.loads(s)["ego"]["speed"] for s in scenes]
     types = [r["scene_type"] for r in rows]
+    prefix = None
+    if encoder is not None:
+        import torch
+
+        from pldpo.vision import row_visual, visual_inputs
+
+        device = next(encoder.parameters(), torch.zeros(0)).device
+        with torch.no_grad():
+            prefix = encoder(visual_inputs([row_visual(r, vision, i) for i, r in enumerate(rows)], device))
     report = {}
     for cond in conditions:
         prompts = [r["prompt"] for r in rows] if cond == "prompt" else rerender_prompts(scenes, cond, noise, ids)
         texts = generate_texts(model, tokenizer, prompts, batch_size=batch_size,
-                               use_chat_template=use_chat_template, use_adapter=use_adapter)
+                               use_chat_template=use_chat_template, use_adapter=use_adapter, prefix_embeds=prefix)
         report[cond] = action_metrics(texts, expert, types, ego, prompts)
         if samples_out is not None:
             samples_out += [{"id": i, "condition": cond, "prompt": p, "generated": g, "expert": format_action(e)}

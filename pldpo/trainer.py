@@ -482,7 +482,9 @@ class Trainer:
                             miss_rate=e.noise_miss_rate, seed=e.seed)
         report = check_actions(acc.unwrap_model(self.model), self.tokenizer, self.action_rows,
                                conditions=cfg.eval.conditions, batch_size=cfg.eval.batch_size,
-                               use_chat_template=cfg.model.use_chat_template, noise=None if noise.is_identity else noise)
+                               use_chat_template=cfg.model.use_chat_template, noise=None if noise.is_identity else noise,
+                               **({} if self.encoder is None else {"encoder": acc.unwrap_model(self.encoder),
+                                                                   "vision": cfg.model.vision}))
         if report_path is not None:
             report_path.write_text(json.dumps(report, indent=2) + "\n")
         keys = ("parse_rate", "ade", "fde", "turn_acc", "stop_go_bal_acc")

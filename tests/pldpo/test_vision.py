@@ -187,3 +187,25 @@ def test_a_row_with_precomputed_features_trains(tiny_model_dir, pref_rows, tmp_p
                                                    "model.vision=features", "model.vision_feature_dim=24"))
     with pytest.raises(ValueError, match="same L"):
         train(cfg)
+
+
+def test_generation_with_a_prefix_equals_the_tokens_it_replaces(tiny_model_dir, tiny_tokenizer):
+    """Greedy generation with prefix embeddings = the embeddings of 3 tokens q gives the text that the ids
+    q + prompt give without a prefix (a left-padded batch of prompts of different lengths)."""
+    from pldpo.action_check import generate_texts
+    from pldpo.data import tokenize_prompt
+
+    tok = tiny_tokenizer
+    model = _lora_model(tiny_model_dir).eval()
+    prompts = ["Turn left, the road ahead is clear for 30 m.",
+               "[EGO] speed 25 km/h, limit 30 km/h. Go straight, BUT a red light is 12 m ahead, so slow down."]
+    q = torch.tensor([[40, 41, 42], [50, 60, 70]])  # (2, 3) the prefix's tokens
+    expected = []
+    for k, p in enumerate(prompts):
+        ids = q[k].tolist() + tokenize_prompt(tok, p, use_chat_template=False, protect_from=None)[0]
+        gen = model.generate(input_ids=torch.tensor([ids]), do_sample=False, max_new_tokens=8,
+                             pad_token_id=tok.pad_token_id, eos_token_id=tok.eos_token_id)
+        expected.append(tok.decode(gen[0, len(ids):], skip_special_tokens=True).strip())
+    with torch.no_grad():
+        prefix = model.get_input_embeddings()(q)  # (2, 3, H)
+    assert generate_texts(model, tok, prompts, max_new_tokens=8, prefix_embeds=prefix) == expected

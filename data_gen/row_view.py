@@ -5,7 +5,8 @@ The picture is drawn from the row alone, in the ego frame (x forward [m] drawn u
 neighbour lanes marked open, the junction box at ``road.junction_ahead_m``, the stop line in the
 light's colour), the perceived actors (kind, id, velocity arrow), the chosen candidate in green
 and each rejected one in red with its rank, family, severity and main risk component, and
-the prompt under it.
+the prompt under it. Top right, the row's BEV raster (``data_gen.bev``, what ``model.vision=bev``
+feeds the model), its channels drawn over each other; :func:`draw_bev` draws every channel.
 
 Trajectories. A row may carry the rolled-out ego path of every candidate in an optional
 field ``ROLLOUT_FIELD = "rollouts"``: a list (or its JSON text), one entry per candidate in the
@@ -26,7 +27,7 @@ from data_gen.actions import parse_action
 from data_gen.label_checks import row_scene
 from data_gen.report import DEFAULT_WEIGHTS, load_run_config, main_component
 
-__all__ = ["ROLLOUT_FIELD", "candidate_paths", "draw_row", "find_row"]
+__all__ = ["ROLLOUT_FIELD", "candidate_paths", "draw_row", "draw_bev", "find_row"]
 
 ROLLOUT_FIELD = "rollouts"  # optional row field: [[x, y], ...] per candidate [chosen, *rejected]
 LANE_W = 3.5  # [m] lane width drawn
@@ -167,11 +168,51 @@ def draw_row(row: dict, out: str | Path, weights: dict | None = None) -> Path:
     ax.set_title(f"{row.get('id', '')}  ({row.get('scene_type', '')}, command {scene['command']}, "
                  f"ego {scene['ego']['speed'] * 3.6:.0f} km/h)", fontsize=9)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(-0.1, -0.07), frameon=False)
+    _bev_inset(fig, scene)
     wrapped = "\n".join(textwrap.wrap(row.get("prompt", ""), 110))
     fig.text(0.04, 0.16, wrapped, fontsize=7.5, va="top", family="monospace")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _bev_inset(fig, scene: dict) -> None:
+    """The scene's BEV raster, top right (x up, y to the left, the picture's orientation)."""
+    from data_gen.bev import DX, DY, bev_rgb, render_bev
+
+    inset = fig.add_axes((0.80, 0.70, 0.18, 0.26))
+    inset.imshow(bev_rgb(render_bev(scene)), interpolation="nearest", aspect=DX / DY)
+    inset.set_title("BEV raster (model input)", fontsize=7)
+    inset.set_xticks([])
+    inset.set_yticks([])
+
+
+def draw_bev(scene: dict | str, out: str | Path, title: str = "") -> Path:
+    """Every channel of the scene's BEV raster (``data_gen.bev``) and their composite, one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from data_gen.bev import CHANNELS, DX, DY, bev_rgb, render_bev
+
+    raster = render_bev(scene)
+    fig, axes = plt.subplots(1, len(CHANNELS) + 1, figsize=(2.0 * (len(CHANNELS) + 1), 3.6))
+    axes[0].imshow(bev_rgb(raster), interpolation="nearest", aspect=DX / DY)
+    axes[0].set_title("composite", fontsize=8)
+    for ax, name, channel in zip(axes[1:], CHANNELS, raster):
+        ax.imshow(channel, cmap="gray", vmin=0, vmax=255, interpolation="nearest", aspect=DX / DY)
+        ax.set_title(name, fontsize=8)
+    for ax in axes:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(title or "BEV raster, ego frame: x forward up (52 m … -12 m), y left to the left (16 m … -16 m)",
+                 fontsize=8)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100, bbox_inches="tight")
     plt.close(fig)
     return out
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import warnings
+from pathlib import Path
 
 import torch
 
@@ -116,13 +117,26 @@ def apply_lora(model, lora: LoraConfig, *, gradient_checkpointing: bool = False,
 
 
 def load_policy(model_path: str, adapter_dir: str | None = None, *, dtype: str = "float32",
-                attn_implementation: str = "sdpa", device: str | torch.device | None = None):
+                attn_implementation: str = "sdpa", device: str | torch.device | None = None,
+                allow_vision: bool = False):
     """(model, tokenizer) for scoring: base model + trained adapter, in eval mode.
 
     ``model_path`` is the base the adapter was trained on (for a PL-DPO run on
     top of SFT: the SFT stage's ``merged`` directory). With ``adapter_dir`` the
     model is a ``PeftModel`` and :func:`reference_mode` gives the reference.
+
+    A policy trained with a visual prefix (``vision.json`` beside the adapter or model) needs its
+    prefix in every forward: a caller that feeds it (``pldpo.vision.load_policy_encoder``, then
+    ``prefix_embeds=``) passes ``allow_vision=True``; any other caller gets a clear error instead of
+    text-only scores of a vision policy.
     """
+    from pldpo.vision import VISION_FILE
+
+    where = [d for d in (adapter_dir, model_path) if d is not None and (Path(d) / VISION_FILE).exists()]
+    if where and not allow_vision:
+        raise ValueError(f"{where[0]} holds a visual encoder ({VISION_FILE}: trained with model.vision): this "
+                         f"evaluation path feeds text only. Load it with load_policy(..., allow_vision=True) and "
+                         f"pldpo.vision.load_policy_encoder, and pass the visual prefix (prefix_embeds=)")
     cfg = ModelConfig(name_or_path=model_path, dtype=dtype, attn_implementation=attn_implementation)
     model = load_base_model(cfg)
     if adapter_dir is not None:

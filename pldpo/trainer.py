@@ -61,7 +61,7 @@ from pldpo.run_dir import (
     replace_dir,
     save_scheduler,
 )
-from pldpo.vision import FEATURES_COLUMN, encoder_for, frozen_copy, prefix_embeds, save_encoder
+from pldpo.vision import FEATURES_COLUMN, VISION_FILE, encoder_for, frozen_copy, prefix_embeds, save_encoder
 
 __all__ = ["NonFiniteLossError", "Trainer", "train", "latest_checkpoint", "lr_factor"]
 
@@ -204,8 +204,15 @@ class Trainer:
         # visual prefix (model.vision): the encoder trains in every stage; the reference (stages sft, pldpo)
         # uses a frozen copy of the state it started from (the SFT encoder, saved with SFT's merged/)
         encoder = encoder_for(cfg.model, base.get_input_embeddings().embedding_dim, cfg.model.name_or_path)
+        self.vision_info = None
         if encoder is not None:
             encoder.requires_grad_(True)
+            saved = (Path(cfg.model.name_or_path) / VISION_FILE).exists()
+            self.vision_info = {**encoder.spec, "prefix_len": self.prefix_len,
+                                "start": str(Path(cfg.model.name_or_path) / VISION_FILE) if saved else "fresh"}
+            if not saved and cfg.stage == "pldpo":
+                acc.print(f"model.vision={cfg.model.vision}: no {VISION_FILE} in {cfg.model.name_or_path}; the "
+                          f"encoder starts fresh and the reference uses that fresh state")
         self.ref_encoder = frozen_copy(encoder) if cfg.stage != "pretrain" else None
         params = list(model.parameters()) + (list(encoder.parameters()) if encoder is not None else [])
         optimizer = build_optimizer(params, t)
@@ -619,7 +626,8 @@ class Trainer:
             "prompt_truncated": sum(s.prompt_tokens_cut > 0 for s in self.train_samples),
             "ref_cache": None if self.ref_cache is None else {"path": str(self.ref_cache.path),
                                                              "reused": self.ref_cache.reused},
-            "resumed_from": self.resumed_from, "final_train": logger.last_train, "final_eval": final_eval,
+            "resumed_from": self.resumed_from, **({"vision": self.vision_info} if self.vision_info else {}),
+            "final_train": logger.last_train, "final_eval": final_eval,
             "wall_time_s": time.time() - self.start_time, **paths,
         }
         if self.accelerator.is_main_process:

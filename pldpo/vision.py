@@ -37,7 +37,7 @@ from torch import nn
 
 __all__ = ["VISION_FILE", "WEIGHTS_FILE", "FEATURES_COLUMN", "BevEncoder", "FeatureProjector", "build_encoder",
            "save_encoder", "load_encoder", "encoder_for", "frozen_copy", "row_visual", "visual_inputs",
-           "prefix_embeds", "VisualInputError"]
+           "prefix_embeds", "scene_prefix", "load_policy_encoder", "VisualInputError"]
 
 VISION_FILE = "vision.json"
 WEIGHTS_FILE = "vision.safetensors"
@@ -213,3 +213,25 @@ def prefix_embeds(encoder: nn.Module | None, samples, device) -> torch.Tensor | 
     if encoder is None:
         return None
     return encoder(visual_inputs([s.visual for s in samples], device))
+
+
+def load_policy_encoder(model_path: str | Path, adapter_dir: str | Path | None = None) -> nn.Module | None:
+    """The trained encoder of a policy: the one beside its adapter, else beside its model (eval mode), or None."""
+    for d in (adapter_dir, model_path):
+        if d is not None:
+            encoder = load_encoder(d)
+            if encoder is not None:
+                return encoder.eval()
+    return None
+
+
+@torch.no_grad()
+def scene_prefix(encoder: nn.Module, scenes: list, device=None) -> torch.Tensor:
+    """(N, L, H) visual prefix of perceived scene dicts (closed loop: the policy observes scenes): each scene's
+    BEV raster through a ``bev`` encoder; pass it to ``pldpo.action_check.generate_texts(prefix_embeds=)``."""
+    from data_gen.bev import render_bev
+
+    if encoder.spec["kind"] != "bev":
+        raise ValueError(f"scene_prefix needs a bev encoder; a {encoder.spec['kind']} encoder reads precomputed "
+                         f"features, which closed loop does not have")
+    return encoder(visual_inputs([render_bev(s) for s in scenes], device))

@@ -11,6 +11,10 @@ model:
   load_in_4bit: false
   use_chat_template: false
   trust_remote_code: false
+  vision: none                  # none | bev (BEV raster of the scene, pldpo.vision) | features (visual_features column)
+  vision_tokens: 16             # bev: prefix tokens L (a square)
+  vision_feature_dim: null      # features: token width F (null = the LM's hidden size)
+  vision_projector: true        # features: trainable linear F -> hidden projector
 lora:
   r: 32
   alpha: 32

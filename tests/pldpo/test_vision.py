@@ -141,10 +141,12 @@ def test_sft_then_pldpo_save_load_and_frozen_reference_encoder(tiny_model_dir, b
     sft = tmp_path / "sft"
     for where in ("adapter", "merged"):
         assert (sft / where / "vision.safetensors").exists() and (sft / where / "vision.json").exists()
-    model, _ = load_policy(str(tiny_model_dir), str(sft / "adapter"))
+    model, _ = load_policy(str(tiny_model_dir), str(sft / "adapter"), allow_vision=True)
+    with pytest.raises(ValueError, match="visual encoder"):
+        load_policy(str(tiny_model_dir), str(sft / "adapter"))
     torch.testing.assert_close(_batch_logps(model, load_encoder(sft / "adapter"), samples, trainer.pad_id),
                                trained, rtol=1e-6, atol=1e-5)
-    merged, _ = load_policy(str(sft / "merged"))
+    merged, _ = load_policy(str(sft / "merged"), allow_vision=True)
     sft_encoder = load_encoder(sft / "merged")
     torch.testing.assert_close(_batch_logps(merged, sft_encoder, samples, trainer.pad_id), trained,
                                rtol=1e-6, atol=1e-4)

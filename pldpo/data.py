@@ -83,8 +83,8 @@ class Sample:
     completion_ids: list[list[int]]
     #: prompt tokens cut from the left by the length budget
     prompt_tokens_cut: int = 0
-    #: visual input (model.vision): (C, 64, 64) uint8 BEV raster of the row's scene, or (L, F) float16
-    #: precomputed visual tokens; None for text only (pldpo.vision)
+    #: visual input (model.vision, pldpo.vision): the row's scene JSON text (rendered to its (C, 64, 64) uint8
+    #: BEV raster batch by batch) or a raster, or (L, F) float16 precomputed visual tokens; None for text only
     visual: Any = None
 
     @property
@@ -414,5 +414,5 @@ def samples_fingerprint(samples: list[Sample]) -> str:
         h.update(s.id.encode())
         h.update(json.dumps([s.prompt_ids, s.completion_ids]).encode())
         if s.visual is not None:  # text-only fingerprints are unchanged
-            h.update(s.visual.tobytes())
+            h.update(s.visual.encode() if isinstance(s.visual, str) else s.visual.tobytes())
     return h.hexdigest()

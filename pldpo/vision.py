@@ -9,7 +9,8 @@
 Two kinds (``model.vision``):
 
 * ``bev`` — :class:`BevEncoder`: the row's ``scene`` rendered by ``data_gen.bev.render_bev``
-  (7 × 64 × 64 uint8, rendered at data-load time, nothing stored in the dataset) -> three
+  (7 × 64 × 64 uint8; validated at data load, rendered batch by batch, nothing stored in the
+  dataset) -> three
   stride-2 3×3 convolutions (64 -> 8 px) -> average pool to √L × √L cells -> a 2-layer MLP
   projector to the hidden size H, plus a learned position embedding per token.
 * ``features`` — :class:`FeatureProjector`: the row's ``visual_features`` column, L × F numbers
@@ -169,20 +170,23 @@ def frozen_copy(encoder: nn.Module | None) -> nn.Module | None:
     return ref.requires_grad_(False)
 
 
-def row_visual(row: dict, kind: str, index: int = 0) -> np.ndarray:
-    """The visual input of one row: (C, 64, 64) uint8 raster of its ``scene`` (``bev``) or its (L, F) float16
+def row_visual(row: dict, kind: str, index: int = 0) -> str | np.ndarray:
+    """The visual input of one row: its validated ``scene`` JSON text (``bev``: rendered to the raster batch by
+    batch in :func:`visual_inputs`, so a sample holds ~1 KB instead of a 28 KB raster) or its (L, F) float16
     ``visual_features`` (``features``); :class:`VisualInputError` names the row and the field."""
     where = f"row {index} (id {row.get('id')!r})"
     if kind == "bev":
-        from data_gen.bev import render_bev
-        from data_gen.scene import SceneError
+        from data_gen.scene import SceneError, validate_scene
 
-        if row.get("scene") is None:
+        scene = row.get("scene")
+        if scene is None:
             raise VisualInputError(f"{where}: field 'scene' is missing (model.vision=bev renders it)")
         try:
-            return render_bev(row["scene"])
+            data = json.loads(scene) if isinstance(scene, str) else scene
+            validate_scene(data, "scene")
         except (SceneError, ValueError) as exc:
             raise VisualInputError(f"{where}: field 'scene': {exc}") from None
+        return scene if isinstance(scene, str) else json.dumps(scene, sort_keys=True)
     if kind == "features":
         feats = row.get(FEATURES_COLUMN)
         if feats is None:
@@ -199,8 +203,13 @@ def row_visual(row: dict, kind: str, index: int = 0) -> np.ndarray:
     raise ValueError(f"unknown vision kind {kind!r}")
 
 
-def visual_inputs(visuals: list[np.ndarray], device: torch.device | str | None = None) -> torch.Tensor:
-    """Stack per-sample inputs to (B, C, H, W) uint8 or (B, L, F) float16; they must share one shape."""
+def visual_inputs(visuals: list, device: torch.device | str | None = None) -> torch.Tensor:
+    """Stack per-sample inputs to (B, C, H, W) uint8 or (B, L, F) float16; they must share one shape. A scene
+    (JSON text or dict) is rendered to its BEV raster here (``data_gen.bev.render_bev``, < 1 ms each)."""
+    if any(isinstance(v, (str, dict)) for v in visuals):
+        from data_gen.bev import render_bev
+
+        visuals = [render_bev(v) if isinstance(v, (str, dict)) else v for v in visuals]
     shapes = {v.shape for v in visuals}
     if len(shapes) != 1:
         raise VisualInputError(f"visual inputs of one batch differ in shape {sorted(shapes)}: every row needs "
@@ -229,9 +238,7 @@ def load_policy_encoder(model_path: str | Path, adapter_dir: str | Path | None =
 def scene_prefix(encoder: nn.Module, scenes: list, device=None) -> torch.Tensor:
     """(N, L, H) visual prefix of perceived scene dicts (closed loop: the policy observes scenes): each scene's
     BEV raster through a ``bev`` encoder; pass it to ``pldpo.action_check.generate_texts(prefix_embeds=)``."""
-    from data_gen.bev import render_bev
-
     if encoder.spec["kind"] != "bev":
         raise ValueError(f"scene_prefix needs a bev encoder; a {encoder.spec['kind']} encoder reads precomputed "
                          f"features, which closed loop does not have")
-    return encoder(visual_inputs([render_bev(s) for s in scenes], device))
+    return encoder(visual_inputs(list(scenes), device))

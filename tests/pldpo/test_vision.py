@@ -54,10 +54,10 @@ def test_raster_is_deterministic_and_puts_actors_at_their_pixel():
     assert right[2, 18:30, :28].sum() == 0 and right[2, 18:30, 36:].sum() > 0
 
 
-def _lora_model(model_dir):
+def _lora_model(model_dir, gc=False):
     torch.manual_seed(0)
-    base = load_base_model(ModelConfig(name_or_path=str(model_dir), dtype="float32"))
-    model = apply_lora(base, LoraConfig(r=4, alpha=8, dropout=0.0))
+    base = load_base_model(ModelConfig(name_or_path=str(model_dir), dtype="float32"), gradient_checkpointing=gc)
+    model = apply_lora(base, LoraConfig(r=4, alpha=8, dropout=0.0), gradient_checkpointing=gc)
     for name, p in model.named_parameters():
         if "lora_B" in name:
             torch.nn.init.normal_(p, std=0.05)
@@ -72,12 +72,13 @@ def _visual_samples(n: int, vocab: int) -> list[Sample]:
 
 
 def test_packed_equals_naive_with_a_visual_prefix(tiny_model_dir):
-    """Log-probs and gradients (LoRA and encoder) of the PL-DPO loss agree between the two layouts; the prefix
-    is encoded once per sample (B rows) in both."""
+    """Log-probs and gradients (LoRA and encoder) of the PL-DPO loss agree between the two layouts (packed with
+    activation checkpointing); the prefix is encoded once per sample (B rows) in both."""
     samples = _visual_samples(5, 300)
+    samples[0].visual = json.dumps(scene(0))  # a scene is rendered batch by batch, like a raster given directly
 
     def run(packed: bool):
-        model = _lora_model(tiny_model_dir).train()
+        model = _lora_model(tiny_model_dir, gc=packed).train()
         torch.manual_seed(1)
         encoder = BevEncoder(model.config.hidden_size, tokens=4)
         prefix = prefix_embeds(encoder, samples, "cpu")  # (B, L, H)

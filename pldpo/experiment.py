@@ -206,6 +206,9 @@ class ExperimentConfig:
     offline: ExpOffline = field(default_factory=ExpOffline)
     noise: ExpNoise = field(default_factory=ExpNoise)
     closed_loop: ExpClosedLoop = field(default_factory=ExpClosedLoop)
+    # torch intra-op CPU threads of the check and closed-loop stages (null = torch default); on shared cores 1 is
+    # fastest (OpenMP spin-waiting makes 2 threads many times slower); training uses its configs' cpu_threads: 1
+    cpu_threads: int | None = 1
 
     def check(self) -> list[str]:
         if self.closed_loop.noise_level not in self.noise.levels:
@@ -653,6 +656,18 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
     (out / "paired_offline.json").write_text(json.dumps(paired, indent=2) + "\n")
     main = [p for p in paired if p["label"] in ("PL-DPO-NLL − SFT", "PL − pairwise DPO")
             or (p["a"] == p["b"] == CLOSED_LOOP_OBJECTIVE and p["label"] in ("csn − flat", "csn − template"))]
+    summary = ["## Summary (paired 95 % CIs; see the sections below)", ""]
+    for q in main:
+        summary.append(f"- {q['label']} ({_pair_name(q)}), {q['metric']}: Δ {q['mean']:+.3f} "
+                       f"[{q['ci_low']:+.3f}, {q['ci_high']:+.3f}] over {q['n']} rows — {q['verdict']}")
+    summary.append(f"- generated-action risk: {RISK_NOT_AVAILABLE.split(':')[0]} (see its section)")
+    if "closed_loop" in stages:
+        for q in json.loads((stages["closed_loop"].dir / "paired.json").read_text()):
+            if q["label"] in ("PL-DPO-NLL − base", "csn − template", "csn − flat", "+supervisor − without (csn)",
+                              "+TTC − without"):
+                summary.append(f"- closed loop {q['label']} ({q['a']} − {q['b']}): ΔDS {q['mean']:+.1f} "
+                               f"[{q['ci_low']:+.1f}, {q['ci_high']:+.1f}] over {q['n']} pairs — {q['verdict']}")
+    lines[2:2] = summary + [""]
     lines += ["", "## Paired differences offline (same test rows, 95 % bootstrap CI over rows)", "",
               f"Per-row metrics: ADE [m] (lower is better; rows where both parse), turn hit (turn rows), stop/go "
               f"correct (rows where the ego moves). Objective differences under {cc} text; condition differences "
@@ -721,6 +736,10 @@ def run_experiment(out: str | Path, config: str | Path | None = None, overrides=
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "experiment_config.yaml")
+    if cfg.cpu_threads:
+        import torch
+
+        torch.set_num_threads(cfg.cpu_threads)
     t0 = time.perf_counter()
 
     data = Stage(out, "data", _key("experiment", to_dict(cfg.data)))

@@ -53,3 +53,4 @@ closed_loop:               # the ten configurations: PL-DPO-NLL adapter (pldpo*)
   policy_period_s: 0.5
   noise_level: moderate    # noise level of the csn+noise condition
   enabled: true
+cpu_threads: 1              # torch CPU threads of the check and closed-loop stages (null = torch default)

@@ -238,7 +238,7 @@ def _model_inputs(model, batch, prefix_embeds: torch.Tensor | None, B: int, rows
         got = None if prefix_embeds is None else tuple(prefix_embeds.shape)
         raise ValueError(f"batch reserves {batch.prefix_len} prefix slots: pass prefix_embeds of shape "
                          f"({B}, {batch.prefix_len}, hidden), got {got}")
-    embeds = model.get_input_embeddings()(batch.input_ids)  # (rows, T, H)
+    embeds = getattr(model, "module", model).get_input_embeddings()(batch.input_ids)  # (rows, T, H); DDP unwrapped
     prefix = prefix_embeds if rows is None else prefix_embeds.index_select(0, rows)  # (rows, L, H)
     return {"inputs_embeds": torch.cat([prefix.to(embeds.dtype), embeds[:, batch.prefix_len:]], dim=1)}
 

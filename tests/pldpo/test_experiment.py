@@ -116,3 +116,30 @@ def test_quick_experiment_runs_end_to_end_and_resumes(tmp_path):
                                              "closed_loop"))
     assert all(now[n] != stamps[n] for n in ("check-base", "check-sft", "check-pl_nll"))
     assert json.loads((out / "check-sft" / "check.json").read_text())["rows"] == 10
+
+
+def test_trainer_action_check_reads_eval_noise(monkeypatch, tmp_path):
+    """eval.noise_* reach the trainer's generated-action check as a NoiseConfig (speed as a share → %)."""
+    from types import SimpleNamespace
+
+    import pldpo.action_check
+    from pldpo.config import load_train_config
+    from pldpo.trainer import Trainer
+
+    seen = {}
+
+    def fake_check(model, tok, rows, **kw):
+        seen.update(kw)
+        return {"csn": {"all": {"parse_rate": 1.0, "ade": 0.5, "fde": 1.0, "turn_acc": None, "stop_go_bal_acc": None}}}
+
+    monkeypatch.setattr(pldpo.action_check, "check_actions", fake_check)
+    acc = SimpleNamespace(is_main_process=True, unwrap_model=lambda m: m)
+    for overrides, expect in (([], None), (["eval.noise_distance_sigma=1.5", "eval.noise_speed=0.2",
+                                            "eval.noise_miss_rate=0.1", "eval.seed=7"], (1.5, 20.0, 0.1, 7))):
+        cfg = load_train_config(str(REPO / "configs" / "train" / "tiny_cpu.yaml"), overrides)
+        fake = SimpleNamespace(accelerator=acc, cfg=cfg, model=None, tokenizer=None, action_rows=[{}], encoder=None)
+        out = Trainer._action_check(fake, None)
+        noise = seen["noise"]
+        got = None if noise is None else (noise.distance_sigma_m, noise.speed_noise_pct, noise.miss_rate, noise.seed)
+        assert got == (None if expect is None else pytest.approx(expect)), got
+        assert out["eval/action/csn/ade"] == 0.5

@@ -38,7 +38,7 @@ from torch import nn
 
 __all__ = ["VISION_FILE", "WEIGHTS_FILE", "FEATURES_COLUMN", "BevEncoder", "FeatureProjector", "build_encoder",
            "save_encoder", "load_encoder", "encoder_for", "frozen_copy", "row_visual", "visual_inputs",
-           "prefix_embeds", "scene_prefix", "load_policy_encoder", "VisualInputError"]
+           "prefix_embeds", "scene_prefix", "load_policy_encoder", "VisionLMGenerator", "VisualInputError"]
 
 VISION_FILE = "vision.json"
 WEIGHTS_FILE = "vision.safetensors"
@@ -242,3 +242,31 @@ def scene_prefix(encoder: nn.Module, scenes: list, device=None) -> torch.Tensor:
         raise ValueError(f"scene_prefix needs a bev encoder; a {encoder.spec['kind']} encoder reads precomputed "
                          f"features, which closed loop does not have")
     return encoder(visual_inputs(list(scenes), device))
+
+
+class VisionLMGenerator:
+    """Greedy action texts of a vision policy from prompts and the scenes they were rendered from (closed loop).
+
+    Like ``pldpo.agents.LMGenerator`` (one implementation: ``pldpo.action_check.generate_texts``), plus each
+    scene's BEV prefix (:func:`scene_prefix`). ``scenes`` is a keyword because the closed-loop agent passes
+    prompts only today: the one change it needs is ``generator(prompts, scenes=scenes)``.
+    """
+
+    wants_scenes = True
+
+    def __init__(self, model, tokenizer, encoder: nn.Module, *, use_adapter: bool = True, max_new_tokens: int = 96,
+                 max_prompt_tokens: int = 768, use_chat_template: bool = False, batch_size: int = 32):
+        self.model, self.tokenizer, self.encoder = model, tokenizer, encoder.eval()
+        self.kwargs = {"use_adapter": use_adapter, "max_new_tokens": max_new_tokens,
+                       "max_prompt_tokens": max_prompt_tokens, "use_chat_template": use_chat_template,
+                       "batch_size": batch_size}
+
+    def __call__(self, prompts: list[str], *, scenes: list | None = None) -> list[str]:
+        from pldpo.action_check import generate_texts
+
+        if scenes is None or len(scenes) != len(prompts):
+            raise ValueError("VisionLMGenerator needs one scene per prompt (generator(prompts, scenes=scenes)); "
+                             "the closed-loop agent does not pass scenes yet")
+        device = next(self.model.parameters()).device
+        prefix = scene_prefix(self.encoder.to(device), scenes, device)
+        return generate_texts(self.model, self.tokenizer, prompts, prefix_embeds=prefix, **self.kwargs)

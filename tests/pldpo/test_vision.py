@@ -212,3 +212,14 @@ def test_generation_with_a_prefix_equals_the_tokens_it_replaces(tiny_model_dir, 
     with torch.no_grad():
         prefix = model.get_input_embeddings()(q)  # (2, 3, H)
     assert generate_texts(model, tok, prompts, max_new_tokens=8, prefix_embeds=prefix) == expected
+
+    from pldpo.vision import VisionLMGenerator, scene_prefix
+
+    torch.manual_seed(2)
+    encoder = BevEncoder(model.config.hidden_size, tokens=4)
+    scenes = [scene(0), scene(1, command="right")]
+    gen = VisionLMGenerator(model, tok, encoder, max_new_tokens=8)
+    assert gen(prompts, scenes=scenes) == generate_texts(model, tok, prompts, max_new_tokens=8,
+                                                         prefix_embeds=scene_prefix(encoder, scenes))
+    with pytest.raises(ValueError, match="one scene per prompt"):
+        gen(prompts)

@@ -15,6 +15,10 @@ micro-batches × processes)::
         backward(loss / accumulation)
     clip global grad norm; AdamW step; warm-up + cosine lr; zero grads
 
+With ``model.vision`` (``pldpo.vision``) each micro-batch's visual prefix (B, L, H) is encoded once and
+fills the first L slots of every row: the policy pass uses the trainable encoder, the reference pass a
+frozen copy of the encoder as the stage started (for PL-DPO the SFT encoder).
+
 Data order: epoch e visits the training split in ``randperm(N, seed, e)``
 order; global micro-batch k takes block k of B × processes samples, so the
 data position is just k and a resumed run sees exactly the samples an

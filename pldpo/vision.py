@@ -18,6 +18,11 @@ Two kinds (``model.vision``):
   VLA encoder's tokens -> a trainable ``Linear(F, H)`` (``model.vision_projector``), or the tokens
   as they are when F = H and the projector is off.
 
+Trainable per stage (``pldpo.trainer``): ``pretrain`` every LM parameter + the encoder; ``sft`` LoRA +
+the encoder; ``pldpo`` LoRA + the encoder (starting from the SFT encoder). The reference of ``sft`` and
+``pldpo`` is the model with its adapter disabled fed by :func:`frozen_copy` of the encoder as the stage
+started (for ``pldpo``: the SFT state), so the reference is exactly the SFT policy.
+
 The encoder is saved beside the model or adapter as ``vision.safetensors`` (weights) and
 ``vision.json`` (:data:`VISION_FILE` spec: kind, tokens, channels, width, hidden, feature dim,
 projector); :func:`encoder_for` loads it from the base model directory when it is there (the

@@ -202,7 +202,12 @@ class PolicyAgent:
         for b, scene in zip(active, scenes):
             key = f"{world.runs[b][0].name}/{world.runs[b][1]}/{self.queries}"
             prompts.append(render(scene, self.base_condition, noise=self.noise, seed=key).text)
-        texts = self.generator(prompts) if prompts else []
+        if not prompts:
+            texts = []
+        elif getattr(self.generator, "wants_scenes", False):  # a vision policy also sees the scenes (BEV prefix)
+            texts = self.generator(prompts, scenes=scenes)
+        else:
+            texts = self.generator(prompts)
         if len(texts) != len(prompts):
             raise ValueError(f"generator returned {len(texts)} texts for {len(prompts)} prompts")
         self.last_texts = texts

@@ -48,7 +48,7 @@ PRETRAIN_STEPS = 1200
 @dataclass
 class DemoData:
     # samples generated in town01 (scene mix and K as in the paper)
-    num_samples: int = 3000
+    num_samples: int = 6000
     # generation seed
     seed: int = 0
     # prompt text of the training data: mixed = template / flat / csn per sample, so the model reads
@@ -100,6 +100,8 @@ class DemoClosedLoop:
     repetitions: int = 2
     # policy query period [s]
     policy_period_s: float = 0.5
+    # configurations (and references) whose drives are drawn as route pictures under closed_loop/routes/
+    plot_routes: list[str] = field(default_factory=lambda: ["base", "pldpo+csn+semantic", "expert"])
 
     def check(self) -> list[str]:
         return [] if self.repetitions >= 1 else [f"repetitions must be >= 1, got {self.repetitions}"]
@@ -271,12 +273,19 @@ def _stage_closed_loop(cfg: DemoConfig, base: Path, adapter: Path, stage: Stage)
         return LMGenerator(model, tok, use_adapter=use_adapter)
 
     log: dict = {}
+    drives: dict = {}
     routes = list(c.routes) or None
-    rows = run_configurations(suite, configs, factory, routes=routes, progress=True, log=log)
+    rows = run_configurations(suite, configs, factory, routes=routes, progress=True, log=log, drives=drives)
     if c.references:
         for name, agent in (("expert", ExpertAgent()), ("noop", NoopAgent())):
-            results = run_suite(suite, agent, routes=routes, progress=True)
+            drives[name] = []
+            results = run_suite(suite, agent, routes=routes, progress=True, drives=drives[name])
             rows.append(result_row(name, results, suite, label=f"{name} (reference)"))
+    if c.plot_routes:  # one top-down picture per route and configuration: stage dir routes/<config>-<route>.png
+        from pldpo.route_plot import write_route_plots
+
+        for name in [n for n in c.plot_routes if n in drives]:
+            write_route_plots(drives[name], stage.dir / "routes", prefix=name)
     write_experiment_outputs(rows, stage.dir, title=f"Closed loop ({suite.name}, {c.route_length_m:.0f} m routes)")
     (stage.dir / "interventions.json").write_text(json.dumps(log, indent=1) + "\n")
     stage.finish()
@@ -313,6 +322,12 @@ def _report(out: Path, stages: dict[str, Stage]) -> Path:
     lines += ["## Closed loop", "", results_markdown(rows, "Driving score per configuration"), ""]
     for png in sorted(stages["closed_loop"].dir.glob("*.png")):
         lines.append(f"![{png.stem}]({png.relative_to(out)})")
+    pictures = sorted((stages["closed_loop"].dir / "routes").glob("*.png"))
+    if pictures:  # the first run of each drawn configuration on the first route; the rest are linked
+        first = pictures[0].stem.split("-", 1)[1]
+        route = first[: first.rfind("-s")]
+        lines += ["", "### Route drives", "", f"All pictures: `{(stages['closed_loop'].dir / 'routes').relative_to(out)}/`", ""]
+        lines += [f"![{p.stem}]({p.relative_to(out)})" for p in pictures if f"-{route}-s" in p.name][:6]
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path

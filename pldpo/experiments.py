@@ -347,13 +347,15 @@ def run_configurations(
     routes: list[str] | None = None,
     progress: bool = False,
     log: dict | None = None,
+    drives: dict | None = None,
 ) -> list[dict]:
     """Run each configuration on the suite; one result row per configuration.
 
     ``generator_factory(adapter: bool)`` returns the text generator of the base model
     (False) or base + adapter (True), e.g. ``LMGenerator(model, tok, use_adapter=...)``;
     ``noise`` is the perception noise of the ``csn+noise`` condition. ``log`` (a dict)
-    receives the per-run intervention logs under each configuration id.
+    receives the per-run intervention logs under each configuration id; ``drives`` (a dict)
+    the recorded drives (for ``pldpo.route_plot.write_route_plots``) under each id.
     """
     from pldpo.agents import PolicyAgent
     from pldpo.closed_loop import run_suite
@@ -363,8 +365,11 @@ def run_configurations(
         agent = PolicyAgent(generator_factory(cfg.adapter), cfg.condition, noise=noise)
         agent.name = cfg.id
         run_log: list = []
+        recorded: list | None = [] if drives is not None else None
         results = run_suite(suite, agent, repetitions=repetitions, safety=cfg.safety, routes=routes,
-                            progress=progress, log=run_log)
+                            progress=progress, log=run_log, drives=recorded)
+        if drives is not None:
+            drives[cfg.id] = recorded
         rows.append(result_row(cfg.id, results, suite, label=cfg.label, adapter=cfg.adapter,
                                condition=cfg.condition, safety=cfg.safety))
         if log is not None:

@@ -2,15 +2,15 @@
 
     pldpo build-tiny-model --data runs/data --out runs/tiny
 
-Trains a byte-level BPE tokenizer (``tokenizers``) on the dataset's prompts and
-action texts (number-aware by default: every digit, sign, decimal point and bracket is a
-token of its own, so ``13.1`` is ``1 3 . 1`` and numbers are compositional; ``--numbers
-bpe`` keeps plain BPE, which merges digit runs into opaque number tokens), builds a randomly initialised ``LlamaForCausalLM`` from a config
-(defaults: hidden 128, 2 layers, 4 heads, intermediate 512, vocabulary ≤ 2048:
-0.6-0.8 M parameters, so SFT + PL-DPO of 300 steps each take about two minutes
-on two CPU cores; larger sizes via the options), with unit-norm embedding rows
-so that LoRA alone can reach peaked predictions, and saves both with ``save_pretrained`` plus ``tiny_model.json``
-(sizes, parameter count, source dataset). Load it afterwards by path like any
+Trains a byte-level BPE tokenizer (``tokenizers``) on the dataset's prompts and action
+texts, number-aware by default: every digit, sign, decimal point and bracket is a token of
+its own, so ``13.1`` is ``1 3 . 1`` and numbers are compositional (``--numbers bpe`` keeps
+plain BPE, which merges digit runs into number tokens). Builds a randomly initialised
+``LlamaForCausalLM`` from a config (defaults: hidden 256, 4 layers, 4 heads, intermediate
+512, vocabulary ≤ 2048: about 2.8 M parameters; the demo uses hidden 128 / intermediate
+384, 0.93 M, chosen by the budget sweep in the README) with unit-norm embedding rows, and
+saves both with ``save_pretrained`` plus ``tiny_model.json`` (sizes, parameter count,
+source dataset). Load it afterwards by path like any
 model: ``model.name_or_path=runs/tiny``. Runs in seconds on CPU.
 """
 

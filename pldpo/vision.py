@@ -270,8 +270,7 @@ class VisionLMGenerator:
         from pldpo.action_check import generate_texts
 
         if scenes is None or len(scenes) != len(prompts):
-            raise ValueError("VisionLMGenerator needs one scene per prompt (generator(prompts, scenes=scenes)); "
-                             "the closed-loop agent does not pass scenes yet")
+            raise ValueError("VisionLMGenerator needs one scene per prompt: generator(prompts, scenes=scenes)")
         device = next(self.model.parameters()).device
         prefix = scene_prefix(self.encoder.to(device), scenes, device)
         return generate_texts(self.model, self.tokenizer, prompts, prefix_embeds=prefix, **self.kwargs)

@@ -33,22 +33,22 @@ def _dataset(out: Path, n: int, seed: int) -> Path:
 @pytest.mark.slow
 def test_pretrained_tiny_model_beats_the_prompt_blind_baseline(tmp_path):
     data = _dataset(tmp_path / "data", 600, seed=0)
-    test = _dataset(tmp_path / "test", 120, seed=1000)
+    test = _dataset(tmp_path / "test", 200, seed=1000)
     tiny = build_tiny_model(data, tmp_path / "tiny", TinyModelSpec(vocab_size=512, hidden_size=64, num_layers=2,
                                                                    num_heads=4, intermediate_size=192))
     out = tmp_path / "pretrain"
     cfg = load_train_config(str(REPO / "configs" / "train" / "pretrain_tiny_cpu.yaml"), [
         f"model.name_or_path={tiny}", f"data.path={data}", f"train.output_dir={out}", "data.prompt_conditions=[csn]",
-        "train.max_steps=250", "train.per_device_batch_size=16", "train.lr=3e-3", "train.eval_every=0",
+        "train.max_steps=350", "train.per_device_batch_size=16", "train.lr=3e-3", "train.eval_every=0",
         "train.save_every=0", "train.log_every=50", "eval.action_check_samples=16", "eval.conditions=[csn]"])
     summary = train(cfg)
     assert summary["status"] == "completed" and (out / "model" / "config.json").exists()
     assert "eval/action/csn/parse_rate" in summary["final_eval"]
 
     model, tok = load_policy(str(out / "model"))
-    result = compare_policies(model, tok, test, conditions=["csn"], max_rows=120)
+    result = compare_policies(model, tok, test, conditions=["csn"], max_rows=200)
     policy, blind = result["policies"]["base"]["csn"]["all"], result["policies"]["constant"]["any"]["all"]
     assert policy["parse_rate"] >= 0.95, policy
-    assert policy["turn_n"] >= 5 and blind["turn_acc"] == 0.0
+    assert policy["turn_n"] >= 15 and blind["turn_acc"] == 0.0
     assert policy["turn_acc"] >= 0.4, policy
     assert policy["ade"] < blind["ade"] and policy["fde"] < blind["fde"], (policy, blind)

@@ -299,3 +299,20 @@ def test_cli_plot_writes_the_route_pictures(tmp_path):
     assert rc == 0
     assert sorted(p.name for p in (out / "routes").glob("*.png")) == [
         "ignore_hazards-r00-town01-s1000.png", "ignore_hazards-r02-town02-s1002.png"]
+
+
+def test_a_vision_generator_receives_the_scene_of_every_prompt():
+    """A generator with ``wants_scenes`` (e.g. pldpo.vision.VisionLMGenerator) is called with the observed scenes."""
+    suite = short_suite(40.0)
+    calls = []
+
+    class SceneGenerator:
+        wants_scenes = True
+
+        def __call__(self, prompts, *, scenes):
+            calls.append((len(prompts), [s["ego"]["speed"] for s in scenes]))
+            return [STRAIGHT] * len(prompts)
+
+    res = run_suite(suite, PolicyAgent(SceneGenerator(), "csn"), repetitions=1, routes=[suite.routes[0].name])
+    assert res[0].unparseable_actions == 0 and calls
+    assert all(n == len(speeds) for n, speeds in calls)

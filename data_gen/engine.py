@@ -19,6 +19,9 @@ process, shard or run makes it.
    severity exceeds the expert's by more than ``min_risk_margin`` (and its action text is new),
    otherwise discarded, until K are accepted; scenes still short draw another round.
    A scene without any accepted candidate after every round is replaced by a fresh scene.
+   Rollouts last ``SimulationConfig.horizon_of`` the scene type (long enough to reach the stop
+   line of a red light); the scene type's characteristic mistake (``characteristic_family``) is
+   considered first, and rows without it are counted (``characteristic_missing``).
 4. Accepted candidates are ranked by (severity, family, draw order): ties break
    deterministically.
 """
@@ -38,10 +41,10 @@ from data_gen.actions import format_action, round_action
 from data_gen.expert import expert_modifiers, plan
 from data_gen.generation_config import GenerateConfig
 from data_gen.narration import CONDITIONS, render
-from data_gen.perturbations import FAMILIES, draw_families, draw_modifiers
+from data_gen.perturbations import FAMILIES, IGNORE_HAZARD, OVER_SPEED, draw_families, draw_modifiers
 from data_gen.rollout import rollout
 from data_gen.scenario import classify, sample_scenes, snapshot
-from data_gen.scene_batch import PHASES, SCENE_TYPES, SceneBatch
+from data_gen.scene_batch import COMMANDS, PHASES, SCENE_TYPES, SceneBatch
 from data_gen.simulator import DT, WorldState, initial_state
 from data_gen.towns import Route, build_route, get_town
 from data_gen.world import ExpertDriver, World
@@ -50,6 +53,7 @@ GOLDEN = 0.6180339887498949  # frac(φ), φ = (1 + √5) / 2
 MAX_REPLACEMENTS = 5  # fresh scenes tried for a slot whose scene yields no riskier candidate
 DATASET_SCHEMA_VERSION = 1
 WARMUP_S = (0.5, 2.0)  # [s] range of the expert drive before the branch point (one draw per batch)
+HARD_DECEL = 3.5  # [m/s^2] an expert rollout decelerating harder is an emergency stop (counted in the summary)
 
 
 def scene_types_for(indices: np.ndarray, shares: list[float]) -> np.ndarray:
@@ -133,17 +137,28 @@ def draw_matching_scenes(rng, types: np.ndarray, cfg: GenerateConfig, route_ids:
     return br, label, redraws
 
 
-def _scored(br: Branches, actions: np.ndarray, cfg: GenerateConfig, expert_progress: np.ndarray | None):
+def _scored(br: Branches, actions: np.ndarray, cfg: GenerateConfig, expert_progress: np.ndarray | None,
+            horizons: np.ndarray):
     """Roll ``actions`` (S, C, 11) out from the branch state and score them; ``expert_progress``
-    (S, 1) is the progress reference (None: column 0 is the expert).  Returns the actions in the
-    configured format, components, severity, level and the progress of each candidate."""
+    (S, 1) is the progress reference (None: column 0 is the expert), ``horizons`` (S,) [s] each
+    scene's rollout horizon (``SimulationConfig.horizon_of`` its type; scenes of one horizon are
+    rolled out together).  Returns the actions in the configured format, components, severity,
+    level, the progress and the largest deceleration [m/s²] of each candidate."""
     actions = round_action(actions, "waypoints")
-    measures = rollout(br.scenes, actions, cfg.sim.horizon_s, start=br.state.repeat(actions.shape[1]))
-    reference = measures.progress[:, :1] if expert_progress is None else expert_progress
-    comp = risk.components(measures, reference, cfg.risk.comfort_accel)
+    n_s, n_c = actions.shape[:2]
+    comp: dict[str, np.ndarray] = {}
+    progress, first, max_decel = np.zeros((n_s, n_c)), np.zeros((n_s, n_c, 3)), np.zeros((n_s, n_c))
+    for h in np.unique(horizons):
+        idx = np.flatnonzero(horizons == h)
+        sub = _take(br, idx)
+        m = rollout(sub.scenes, actions[idx], float(h), start=sub.state.repeat(n_c))
+        reference = m.progress[:, :1] if expert_progress is None else expert_progress[idx]
+        for name, v in risk.components(m, reference, cfg.risk.comfort_accel).items():
+            comp.setdefault(name, np.zeros((n_s, n_c)))[idx] = v
+        progress[idx], first[idx], max_decel[idx] = m.progress, m.first_controls, m.max_decel
     if cfg.action_format == "controls":
-        actions = round_action(measures.first_controls, "controls")
-    return actions, comp, risk.severity(comp, cfg.risk), risk.level(comp), measures.progress
+        actions = round_action(first, "controls")
+    return actions, comp, risk.severity(comp, cfg.risk), risk.level(comp), progress, max_decel
 
 
 def _perturbed(rng, br: Branches, cfg: GenerateConfig, round_index: int):
@@ -169,15 +184,33 @@ class Accepted(NamedTuple):
     level: int  # index into risk.LEVELS
 
 
+def characteristic_family(scene_type: int, command: int) -> int:
+    """Index into FAMILIES of a scene type's characteristic mistake, or -1 (none).
+
+    over_speed for speed_adjust; ignore_hazard (run the light, do not yield) for red_light,
+    pedestrian and left turns."""
+    name = SCENE_TYPES[scene_type]
+    if name == "speed_adjust":
+        return OVER_SPEED
+    if name in ("red_light", "pedestrian") or (name == "turn" and COMMANDS[command] == "left"):
+        return IGNORE_HAZARD
+    return -1
+
+
 def accept_riskier(todo, families, actions, comp, sev, lev, round_index: int, accepted: list[list], seen: list[set],
-                   need, base_severity, margin: float) -> int:
+                   need, base_severity, margin: float, first_family=None) -> int:
     """One round of step 3: for scene ``todo[j]`` (row j of the round's (n, D) candidate arrays),
     accept in draw order each candidate whose severity exceeds ``base_severity[j] + margin``
     and whose action numbers are new, until ``need[i]`` are accepted; appends ``Accepted`` to
-    ``accepted[i]`` and returns how many candidates were discarded."""
+    ``accepted[i]`` and returns how many candidates were discarded.  ``first_family[i]`` (a
+    FAMILIES index, −1 none) is considered before the other draws: the scene type's
+    characteristic mistake is in the rejected set whenever it is riskier."""
     discarded = 0
     for j, i in enumerate(todo):
-        for c in range(actions.shape[1]):
+        cols = list(range(actions.shape[1]))
+        if first_family is not None and first_family[i] >= 0:
+            cols.sort(key=lambda c: families[j, c] != first_family[i])
+        for c in cols:
             if len(accepted[i]) >= need[i]:
                 break
             key = tuple(actions[j, c])
@@ -219,7 +252,11 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
         # round 0 rolls the expert out beside the first draws; later rounds reuse its scores
         families, perturbed = _perturbed(rng, br, cfg, 0)
         expert = plan(br.scenes, br.state, expert_modifiers((len(scenes), 1)))
-        actions, comp, sev, lev, progress = _scored(br, np.concatenate([expert, perturbed], axis=1), cfg, None)
+        horizons = np.array([cfg.sim.horizon_of(SCENE_TYPES[t]) for t in label])
+        actions, comp, sev, lev, progress, decel = _scored(br, np.concatenate([expert, perturbed], axis=1), cfg,
+                                                           None, horizons)
+        char = [characteristic_family(int(t), int(c)) for t, c in zip(label, scenes.command)]
+        hard = decel[:, 0] > HARD_DECEL
         chosen = [(actions[i, 0], {c: float(v[i, 0]) for c, v in comp.items()}, float(sev[i, 0]))
                   for i in range(len(scenes))]
         seen = [{tuple(actions[i, 0])} for i in range(len(scenes))]
@@ -232,10 +269,10 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
                     break
                 sub = _take(br, todo)
                 families, perturbed = _perturbed(rng, sub, cfg, r)
-                rest = _scored(sub, perturbed, cfg, expert_progress[todo])[:4]
+                rest = _scored(sub, perturbed, cfg, expert_progress[todo], horizons[todo])[:4]
             stats["discarded_candidates"] += accept_riskier(
                 todo, families, *rest, r, accepted, seen, need, [chosen[i][2] for i in todo],
-                cfg.candidates.min_risk_margin)
+                cfg.candidates.min_risk_margin, first_family=char)
             todo = np.array([i for i in todo if len(accepted[i]) < need[i]], dtype=int)
         dicts = scenes.to_dicts(yaw_rate=br.yaw_rate)
         s_ego = scenes.ego_s
@@ -246,6 +283,9 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
                 still.append(slot)
                 stats["replaced_scenes"] += 1
                 continue
+            if char[i] >= 0 and all(a.family != char[i] for a in accepted[i]):
+                stats[f"characteristic_missing:{SCENE_TYPES[int(label[i])]}"] += 1
+            stats["expert_hard_brakes"] += bool(hard[i])
             done[int(slot)] = {"scene": dicts[i], "type": int(label[i]), "need": int(need[i]), "route": int(route_ids[slot]),
                                "chosen": chosen[i], "rejected": sorted(accepted[i], key=lambda a: a[:3]),
                                "branch_time_s": round(float(br.state.t), 2),

@@ -22,6 +22,12 @@ curve speed sqrt(a_lat/|κ|) on curves.  Hazards, all projected on the route pat
 * turning left: the junction entry, while oncoming traffic reaches the junction within
   ONCOMING_GAP s (and until it has passed).
 
+Only the actors the ego perceives (``perceived_at``: the box of the row's scene JSON) are
+hazards; the speed limit is lowered by the weather factor of ``data_gen.conflict`` (wet, fog,
+night); the plan decelerates at most COMFORT_DECEL = 3 m/s² unless the kinematic deceleration a
+hazard needs, (v − v_j)² / (2 (gap − 1 m)), exceeds it (an emergency, up to the tyres' limit);
+a right turn ignores oncoming traffic (it does not cross its lanes).
+
 For standing hazards the plan also brakes at the constant rate v²/(2 d) once that rate
 reaches STOP_TRIGGER (or within STOP_CLOSE m of the stop point), so stops start early, stay
 gentle instead of IDM's late peak, and end standing instead of IDM's slow creep.
@@ -36,7 +42,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from data_gen import road
+from data_gen import conflict, road
 from data_gen.actions import NUM_WAYPOINTS, WAYPOINT_DT
 from data_gen.lights import YELLOW_TIME, light_at, light_phase
 from data_gen.scenario import A_LAT_COMFORT, curve_speed
@@ -47,6 +53,8 @@ from data_gen.scene_batch import (
     LIGHT_CROSS,
     NONE,
     PEDESTRIAN,
+    PERCEPTION_BEHIND,
+    PERCEPTION_LATERAL,
     RED,
     YELLOW,
     SceneBatch,
@@ -59,15 +67,16 @@ PLAN_TIME_GAP = 1.2  # [s] T
 GAP_VEHICLE = 4.0  # [m] s0 behind a vehicle, cyclist or obstacle
 GAP_CROSSER = 3.0  # [m] s0 before a crossing pedestrian's path
 GAP_STOP_LINE = 0.8  # [m] s0 before a stop line
-YIELD_HORIZON = 6.0  # [s] crossers entering the corridor later than this are ignored
+YIELD_HORIZON = conflict.CONFLICT_HORIZON_S  # [s] crossers entering the corridor later than this are ignored
 CROSS_MARGIN = 0.8  # [m] clearance kept to a crossing actor on each side
 LEADER_MATCH = 0.5 * road.LANE_WIDTH + 0.3  # [m] |lateral| of a leader in the ego lane
-ONCOMING_GAP = 5.0  # [s] gap a left turn accepts in oncoming traffic
+ONCOMING_GAP = conflict.ONCOMING_GAP_S  # [s] gap a left turn accepts in oncoming traffic
 PLAN_RANGE = 60.0  # [m] hazards farther along the path are not planned for
 STOP_TRIGGER = 1.0  # [m/s^2] a standing hazard asking this deceleration starts a steady stop
 STOP_CLOSE = 3.0  # [m] closer than this to a standing hazard's stop point the steady stop always applies
 LINE_COMMITTED = 1.5  # [m] once the ego's front is this far past the stop line it drives on
 PLAN_HORIZON = 4.0  # [s] the target speed is the planned speed at this time
+COMFORT_DECEL = 3.0  # [m/s^2] the plan decelerates at most this hard unless a hazard needs more (emergency)
 
 
 @dataclass
@@ -100,6 +109,29 @@ def candidate_paths(scenes: SceneBatch, mods: PlanModifiers) -> road.Path:
     return scenes.path_of(turn)
 
 
+def perceived_at(scenes: SceneBatch, st: WorldState) -> np.ndarray:
+    """(S, C, A) bool: the actors the ego perceives in state ``st`` (``SceneBatch.perceived`` at that pose).
+
+    The perception box of the row's scene JSON: present, −PERCEPTION_BEHIND <= x <= range,
+    |y| <= PERCEPTION_LATERAL in the ego frame, range = ``scene_batch.perception_range`` (fog, night).
+    The expert plans from these actors only, so its action is a function of the row's scene.
+    """
+    c, sn = np.cos(st.eyaw)[..., None], np.sin(st.eyaw)[..., None]
+    dx, dy = st.ax - st.ex[..., None], st.ay - st.ey[..., None]
+    fx, fy = dx * c + dy * sn, -dx * sn + dy * c
+    rng = scenes.perception_range[:, None, None]
+    return (scenes.kind[:, None, :] != NONE) & (fx <= rng) & (fx >= -PERCEPTION_BEHIND) & (np.abs(fy) <= PERCEPTION_LATERAL)
+
+
+def weather_factor(scenes: SceneBatch) -> np.ndarray:
+    """(S,) [× limit] ``conflict.weather_speed_factor`` of each scene's weather (wet, fog, night)."""
+    wet = (scenes.wetness >= conflict.WET_PCT) | (scenes.precipitation >= conflict.WET_PCT)
+    f = np.ones(len(scenes))
+    f = np.where(wet, np.minimum(f, conflict.WEATHER_SPEED_FACTOR["wet"]), f)
+    f = np.where(scenes.fog >= conflict.FOG_PCT, np.minimum(f, conflict.WEATHER_SPEED_FACTOR["fog"]), f)
+    return np.where(scenes.sun_altitude < conflict.NIGHT_SUN_DEG, np.minimum(f, conflict.WEATHER_SPEED_FACTOR["night"]), f)
+
+
 def _hazards(scenes: SceneBatch, st: WorldState, path: road.Path, s_ego):
     """Leaders and crossers as (S, C, A) arrays: position s_j [m], speed v_j, half length, active-until [s]."""
     p = path[..., None]
@@ -110,7 +142,8 @@ def _hazards(scenes: SceneBatch, st: WorldState, path: road.Path, s_ego):
     v_lat = -vx * np.sin(th) + vy * np.cos(th)
     kind = scenes.kind[:, None, :]
     half_w = 0.5 * scenes.awidth[:, None, :]
-    ahead = (kind != NONE) & (s_j > s_ego[..., None]) & (s_j < s_ego[..., None] + PLAN_RANGE)
+    # only what the ego perceives (the row's scene): one observation for expert, scene JSON and text
+    ahead = perceived_at(scenes, st) & (s_j > s_ego[..., None]) & (s_j < s_ego[..., None] + PLAN_RANGE)
     across = (np.abs(v_lat) > 0.3) & (np.abs(v_lat) >= 0.5 * np.abs(v_along))
     leader = ahead & ~across & (kind != PEDESTRIAN) & (np.abs(lat) < LEADER_MATCH + half_w)
     # crossers: corridor |lat| < H swept by the ego, entered at t_in, left at t_out
@@ -133,18 +166,24 @@ def _hazards(scenes: SceneBatch, st: WorldState, path: road.Path, s_ego):
     # left turn: yield at the junction entry to oncoming traffic that reaches the junction soon
     l_a = path.l_a[..., None]
     heading_rel = st.ayaw - st.eyaw[..., None]
-    oncoming = ((kind == 0) | (kind == 2)) & (np.cos(heading_rel) < -0.7) & (st.av > 0.5)
+    oncoming = (((kind == 0) | (kind == 2)) & (np.cos(heading_rel) < conflict.ONCOMING_COS)
+                & (st.av >= conflict.STATIONARY_SPEED_MS))
+    # a right turn does not cross the oncoming lanes: oncoming traffic is neither crosser nor leader
+    # (projected on the turn's exit it looked like one, #13)
+    right_turn = path.k_b[..., None] < -1e-6
+    crosser &= ~(oncoming & right_turn)
+    leader &= ~(oncoming & right_turn)
     # distance along the approach axis (the straight on through the junction), not the turning path
     ex, ey, eth = path.pose(path.l_a)
     s_lin = l_a + (st.ax - ex[..., None]) * np.cos(eth)[..., None] + (st.ay - ey[..., None]) * np.sin(eth)[..., None]
     to_box = (s_lin - (l_a + road.JUNCTION_BOX)) / np.maximum(st.av, 0.1)
-    yield_to = (oncoming & (path.k_b[..., None] > 1e-6) & (s_ego[..., None] < l_a) & (s_lin > l_a - 2.0)
-                & (to_box < ONCOMING_GAP))
+    yield_to = (oncoming & perceived_at(scenes, st) & (path.k_b[..., None] > 1e-6) & (s_ego[..., None] < l_a)
+                & (s_lin > l_a - conflict.ONCOMING_PASSED_M) & (to_box < ONCOMING_GAP))
     leader &= ~yield_to
     crosser &= ~yield_to
     v_j = np.where(leader, v_along, 0.0)
     active_until = np.where(leader, np.inf, np.where(crosser, t_out, np.where(
-        yield_to, (s_lin - l_a + 2.0) / np.maximum(st.av, 0.1), -1.0)))
+        yield_to, (s_lin - l_a + conflict.ONCOMING_PASSED_M) / np.maximum(st.av, 0.1), -1.0)))
     s_j = np.where(yield_to, l_a, s_j)
     gap0 = np.where(leader, GAP_VEHICLE, np.where(yield_to, GAP_STOP_LINE, GAP_CROSSER))
     half_len = np.where(leader, 0.5 * scenes.alength[:, None, :], np.where(yield_to, 0.0, 0.5))
@@ -152,8 +191,13 @@ def _hazards(scenes: SceneBatch, st: WorldState, path: road.Path, s_ego):
 
 
 def speed_envelope(scenes: SceneBatch, path: road.Path, s, mods: PlanModifiers):
-    """v0(s) [m/s]: limit × speed_scale, capped by the turn / curve envelope (module doc)."""
-    limit = scenes.speed_limit[:, None] * mods.speed_scale
+    """v0(s) [m/s]: limit × speed_scale × weather factor, capped by the turn / curve envelope (module doc).
+
+    The weather factor (``weather_factor``: wet, fog, night) applies to plans at or below the
+    limit; an over-speed plan (speed_scale > 1) is the limit × speed_scale.
+    """
+    wf = weather_factor(scenes)[:, None]
+    limit = scenes.speed_limit[:, None] * np.where(mods.speed_scale > 1.0, mods.speed_scale, mods.speed_scale * wf)
     turning = np.abs(path.k_b) > 1e-6
     v_turn = np.sqrt(A_LAT_COMFORT / np.maximum(np.abs(path.k_b), 1e-6))
     to_turn = np.maximum(path.l_a - s, 0.0)
@@ -211,9 +255,15 @@ def plan(scenes: SceneBatch, st: WorldState, mods: PlanModifiers) -> np.ndarray:
         stop_gap = np.minimum(stop_gap, np.where(line, line_now - GAP_STOP_LINE, np.inf))
         a_req = v * v / (2.0 * np.maximum(stop_gap, 0.1))
         hazards_on = ~mods.ignore_hazards & (tau >= mods.brake_delay)
-        a = free - np.where(hazards_on, PLAN_ACCEL * interaction, 0.0)
+        a = np.maximum(free, -PLAN_BRAKE) - np.where(hazards_on, PLAN_ACCEL * interaction, 0.0)
         steady = (a_req >= STOP_TRIGGER) | (stop_gap < STOP_CLOSE)
         a = np.where(hazards_on & steady, np.minimum(a, -a_req), a)
+        # comfort: at most COMFORT_DECEL unless holding a hazard needs more, (v − v_j)² / (2 (gap − 1 m))
+        closing = np.maximum(v[..., None] - v_j, 0.0)
+        a_need = np.where(active_until > tau, closing ** 2 / (2.0 * np.maximum(gap - 1.0, 0.1)), 0.0).max(axis=-1)
+        a_need = np.maximum(a_need, np.where(line, v * v / (2.0 * np.maximum(line_now - GAP_STOP_LINE, 0.1)), 0.0))
+        emergency = hazards_on & (a_need > COMFORT_DECEL)
+        a = np.where(emergency, a, np.maximum(a, -COMFORT_DECEL))
         a = np.where(mods.stop_decel > 0, -mods.stop_decel, a)
         a = np.clip(a, -max_brake, EGO_MAX_ACCEL)
         v_new = np.maximum(v + a * DT, 0.0)

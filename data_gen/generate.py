@@ -194,6 +194,11 @@ def summarise(cfg: GenerateConfig, stats: Counter, **extra) -> dict:
         "rejected_risk_mean_by_rank": rank_means,
         "rejected_level_share": {lv: round(stats.get(f"level:{lv}", 0) / n_rej, 4) for lv in LEVELS},
         "rejected_family_count": {f: stats.get(f"family:{f}", 0) for f in FAMILIES},
+        # rows whose rejected set lacks the scene type's characteristic mistake (not riskier / not drawn)
+        "characteristic_missing": {t: stats.get(f"characteristic_missing:{t}", 0) for t in SCENE_TYPES
+                                   if stats.get(f"characteristic_missing:{t}", 0)},
+        # rows whose expert rollout decelerates harder than engine.HARD_DECEL (emergency stops)
+        "expert_hard_brakes": stats.get("expert_hard_brakes", 0),
         "samples_per_second": round(extra.get("generated_samples", 0) / gen_s, 1) if gen_s > 0 else None,
         **{k: (round(v, 2) if isinstance(v, float) else v) for k, v in extra.items()},
     }
@@ -212,7 +217,9 @@ def format_summary(summary: dict) -> str:
              f"replaced scenes: {summary['replaced_scenes']}; dropped: {summary['dropped_samples']}",
              f"risk: chosen mean {summary['chosen_risk_mean']}, rejected mean by rank "
              f"{summary['rejected_risk_mean_by_rank']}, levels {summary['rejected_level_share']}",
-             f"families: {summary['rejected_family_count']}"]
+             f"families: {summary['rejected_family_count']}",
+             f"characteristic mistake missing (by scene type): {summary.get('characteristic_missing', {})}; "
+             f"expert emergency brakes (> 3.5 m/s²): {summary.get('expert_hard_brakes', 0)}"]
     if "label_checks" in summary:
         lines.append(format_checks(checks_from_json(summary["label_checks"])))
     return "\n".join(lines)

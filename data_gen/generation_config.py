@@ -39,9 +39,23 @@ class SimulationConfig:
 
     # [s] how long each candidate is rolled out (20 Hz physics)
     horizon_s: float = 4.0
+    # [s] longer rollouts for scene types whose consequence lies further ahead (the stop line of a
+    # red light, a crossing pedestrian); types not listed use horizon_s
+    horizon_by_scene: dict[str, float] = field(default_factory=lambda: {"red_light": 8.0, "pedestrian": 6.0})
+
+    def horizon_of(self, scene_type: str) -> float:
+        """[s] rollout horizon of a scene type."""
+        return float(self.horizon_by_scene.get(scene_type, self.horizon_s))
 
     def check(self) -> list[str]:
-        return [] if 1.0 <= self.horizon_s <= 20.0 else [f"horizon_s must be in [1, 20] s, got {self.horizon_s}"]
+        problems = [] if 1.0 <= self.horizon_s <= 20.0 else [f"horizon_s must be in [1, 20] s, got {self.horizon_s}"]
+        unknown = sorted(set(self.horizon_by_scene) - set(SCENE_TYPES))
+        if unknown:
+            problems.append(f"horizon_by_scene has unknown scene types {unknown} (known: {', '.join(SCENE_TYPES)})")
+        for t, h in self.horizon_by_scene.items():
+            if not 1.0 <= h <= 20.0:
+                problems.append(f"horizon_by_scene.{t} must be in [1, 20] s, got {h}")
+        return problems
 
 
 @dataclass
@@ -82,6 +96,10 @@ class RiskWeights:
     collision_speed: float = 0.3
     # entering the junction on red (0/1)
     red_light: float = 5.0
+    # entering the junction at a stop sign without having stood at its line (0/1)
+    stop_sign: float = 4.0
+    # per m/s of speed above the limit, averaged over the rollout
+    speed_excess: float = 1.0
     # × max(0, (ttc_threshold − min TTC) / ttc_threshold)
     min_ttc: float = 3.0
     # [s] TTC below this counts as risk

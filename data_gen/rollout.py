@@ -50,6 +50,9 @@ class RolloutMeasures:
     first_controls: np.ndarray  # (S, C, 3) steering, throttle, brake of the first step
     final_speed: np.ndarray  # [m/s]
     trajectory: np.ndarray | None = None  # (S, C, T, 4) ego x, y, yaw, v after every step
+    stop_sign: np.ndarray | None = None  # bool: entered the junction at a stop sign without standing at its line
+    speed_excess: np.ndarray | None = None  # [m/s] mean over the rollout of max(0, v − speed limit)
+    max_decel: np.ndarray | None = None  # [m/s^2] largest deceleration (>= 0)
 
 
 def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: WorldState | None = None,
@@ -70,6 +73,11 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: Wo
     collided = np.zeros((n_s, n_c, 4), bool)
     coll_speed = np.zeros((n_s, n_c))
     red = np.zeros((n_s, n_c), bool)
+    stop_run = np.zeros((n_s, n_c), bool)
+    excess_sum = np.zeros((n_s, n_c))
+    limit = scenes.speed_limit[:, None]
+    stop_sign = scenes.stop_sign[:, None]
+    max_d = np.zeros((n_s, n_c))
     ttc = np.full((n_s, n_c), TTC_CAP)
     off = np.zeros((n_s, n_c))
     dev = np.zeros((n_s, n_c))
@@ -79,7 +87,8 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: Wo
     s_start = s_prev
     first = None
     trace = []
-    for i in range(int(round(horizon_s / DT))):
+    n_steps = int(round(horizon_s / DT))
+    for i in range(n_steps):
         accel, steer = tracker.controls(st) if controls is None else controls(st)
         if first is None:
             first = controls_of(accel, steer, scenes)
@@ -89,6 +98,8 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: Wo
         st = new
         trace.append((st.ex, st.ey, st.eyaw, st.ev))
         max_a = np.maximum(max_a, np.abs(st.ea))
+        max_d = np.maximum(max_d, -st.ea)
+        excess_sum += np.maximum(st.ev - limit, 0.0)
         max_lat = np.maximum(max_lat, np.abs(st.ev * yaw_rate))
         if (i + 1) % COLLISION_EVERY == 0:
             hit = overlap(scenes, st)
@@ -113,7 +124,10 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: Wo
             off = np.maximum(off, excess)
             front_prev, front_now = s_prev + 0.5 * EGO_LENGTH, s_now + 0.5 * EGO_LENGTH
             light = light_at(scenes.light, scenes.light_elapsed, scenes.t0 + st.t)[:, None]
-            red |= (front_prev < l_a) & (front_now >= l_a) & (light == RED) & (np.abs(lat) < ON_APPROACH)
+            entered = (front_prev < l_a) & (front_now >= l_a) & (np.abs(lat) < ON_APPROACH)
+            red |= entered & (light == RED)
+            stop_run |= entered & stop_sign & ~st.stopped
             s_prev = s_now
     return RolloutMeasures(collided, coll_speed, red, ttc, off, dev, s_prev - s_start, max_a, max_lat, first, st.ev,
-                           np.stack([np.stack(x, -1) for x in trace], axis=-2))
+                           np.stack([np.stack(x, -1) for x in trace], axis=-2), stop_sign=stop_run,
+                           speed_excess=excess_sum / max(n_steps, 1), max_decel=max_d)

@@ -308,6 +308,7 @@ class Tracker:
     travelled: np.ndarray  # (S, C) [m] distance driven since the action was issued
     ref_t: np.ndarray  # (7,) [s] knots of the speed reference after issue
     ref_v: np.ndarray  # (S, C, 7) [m/s] speed reference at the knots
+    tail_slope: np.ndarray | None = None  # (S, C) [m/s^2] <= 0: the reference keeps braking after the last knot
 
     @staticmethod
     def from_actions(actions: np.ndarray, st: WorldState) -> Tracker:
@@ -338,7 +339,9 @@ class Tracker:
         ref_t = np.concatenate([[0.0], (np.arange(NUM_WAYPOINTS) + 0.5) * WAYPOINT_DT,
                                 [NUM_WAYPOINTS * WAYPOINT_DT + SETTLE_TIME]])
         ref_v = np.concatenate([st.ev[..., None], seg[..., :NUM_WAYPOINTS] / WAYPOINT_DT, v_target[..., None]], axis=-1)
-        return Tracker(px, py, cum, v_target, st.t, np.zeros(st.ex.shape), ref_t, ref_v)
+        # an action that ends braking keeps braking (at its last rate, at most SETTLE_RATE) to a standstill
+        tail = np.clip((ref_v[..., -1] - ref_v[..., -2]) / (ref_t[-1] - ref_t[-2]), -SETTLE_RATE, 0.0)
+        return Tracker(px, py, cum, v_target, st.t, np.zeros(st.ex.shape), ref_t, ref_v, tail)
 
     def point_at(self, q):
         """Scene-frame point at arc length q [m] along the polyline."""
@@ -354,7 +357,8 @@ class Tracker:
 
         Speed reference: the piecewise-linear curve through the speed at issue (t = 0), each
         waypoint segment's mean speed at its mid-time, and the target speed SETTLE_TIME after
-        the last waypoint; accel = its slope (feed-forward) + K_V (v_ref − v) + K_S (s_ref − s),
+        the last waypoint, then falling on at the action's last braking rate (``tail_slope``, 0 for
+        an action that does not end braking) to a standstill; accel = its slope (feed-forward) + K_V (v_ref − v) + K_S (s_ref − s),
         with s_ref the waypoint polyline interpolated in time (held at the target speed after).
         """
         tau = st.t - self.t_issue
@@ -363,6 +367,9 @@ class Tracker:
         v0, v1 = self.ref_v[..., i], self.ref_v[..., i + 1]
         v_ref = v0 + f * (v1 - v0)
         a_ff = (v1 - v0) / (self.ref_t[i + 1] - self.ref_t[i]) if f < 1.0 else 0.0
+        if f >= 1.0 and self.tail_slope is not None:  # past the last knot: a braking action brakes on
+            v_ref = np.maximum(v1 + self.tail_slope * (tau - self.ref_t[-1]), 0.0)
+            a_ff = np.where(v_ref > 0.0, self.tail_slope, 0.0)
         horizon = NUM_WAYPOINTS * WAYPOINT_DT
         if tau < horizon:
             k = min(int(tau / WAYPOINT_DT + 1e-9), NUM_WAYPOINTS - 1)

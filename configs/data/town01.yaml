@@ -16,6 +16,7 @@ beta_by_scene: {turn: 0.35, normal: 0.12, braking: 0.25, speed_adjust: 0.20, jun
 max_scene_redraws: 30
 sim:
   horizon_s: 4.0
+  horizon_by_scene: {red_light: 8.0, pedestrian: 6.0}  # [s] longer for consequences further ahead
 candidates:
   draws_per_round: 7
   max_rounds: 3
@@ -27,6 +28,8 @@ risk:
   collision_static: 6.5
   collision_speed: 0.3
   red_light: 5.0
+  stop_sign: 4.0  # entering at a stop sign without standing at its line (0/1)
+  speed_excess: 1.0  # per m/s above the limit, averaged over the rollout
   min_ttc: 3.0
   ttc_threshold: 3.0
   off_road: 1.5

@@ -21,7 +21,8 @@ process, shard or run makes it.
    A scene without any accepted candidate after every round is replaced by a fresh scene.
    Rollouts last ``SimulationConfig.horizon_of`` the scene type (long enough to reach the stop
    line of a red light); the scene type's characteristic mistake (``characteristic_family``) is
-   considered first, and rows without it are counted (``characteristic_missing``).
+   considered first, and rows without it are counted: ``characteristic_impossible`` where the
+   mistake's action equals the expert's (nothing to ignore), ``characteristic_missing`` otherwise.
 4. Accepted candidates are ranked by (severity, family, draw order): ties break
    deterministically.
 """
@@ -36,9 +37,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from data_gen import risk
+from data_gen import risk, road
 from data_gen.actions import format_action, round_action
-from data_gen.expert import expert_modifiers, plan
+from data_gen.expert import candidate_paths, expert_modifiers, plan
 from data_gen.generation_config import GenerateConfig
 from data_gen.narration import CONDITIONS, render
 from data_gen.perturbations import FAMILIES, IGNORE_HAZARD, OVER_SPEED, draw_families, draw_modifiers
@@ -138,11 +139,11 @@ def draw_matching_scenes(rng, types: np.ndarray, cfg: GenerateConfig, route_ids:
 
 
 def _scored(br: Branches, actions: np.ndarray, cfg: GenerateConfig, expert_progress: np.ndarray | None,
-            horizons: np.ndarray):
+            horizons: np.ndarray, paths: road.Path):
     """Roll ``actions`` (S, C, 11) out from the branch state and score them; ``expert_progress``
     (S, 1) is the progress reference (None: column 0 is the expert), ``horizons`` (S,) [s] each
     scene's rollout horizon (``SimulationConfig.horizon_of`` its type; scenes of one horizon are
-    rolled out together).  Returns the actions in the configured format, components, severity,
+    rolled out together), ``paths`` (S, C) the lane each candidate drives on after its last waypoint.  Returns the actions in the configured format, components, severity,
     level, the progress and the largest deceleration [m/s²] of each candidate."""
     actions = round_action(actions, "waypoints")
     n_s, n_c = actions.shape[:2]
@@ -151,7 +152,7 @@ def _scored(br: Branches, actions: np.ndarray, cfg: GenerateConfig, expert_progr
     for h in np.unique(horizons):
         idx = np.flatnonzero(horizons == h)
         sub = _take(br, idx)
-        m = rollout(sub.scenes, actions[idx], float(h), start=sub.state.repeat(n_c))
+        m = rollout(sub.scenes, actions[idx], float(h), start=sub.state.repeat(n_c), paths=paths[idx])
         reference = m.progress[:, :1] if expert_progress is None else expert_progress[idx]
         for name, v in risk.components(m, reference, cfg.risk.comfort_accel).items():
             comp.setdefault(name, np.zeros((n_s, n_c)))[idx] = v
@@ -162,11 +163,16 @@ def _scored(br: Branches, actions: np.ndarray, cfg: GenerateConfig, expert_progr
 
 
 def _perturbed(rng, br: Branches, cfg: GenerateConfig, round_index: int):
-    """(S, D) family indices and (S, D, 11) actions of one round of perturbation draws."""
+    """(S, D) family indices, (S, D, 11) actions and (S, D) paths of one round of perturbation draws."""
     d = cfg.candidates.draws_per_round
     families = draw_families(rng, len(br.scenes), d, start=round_index * d)
     mods = draw_modifiers(rng, br.snap, families)
-    return families, plan(br.scenes, br.state.repeat(d), mods)
+    return families, plan(br.scenes, br.state.repeat(d), mods), candidate_paths(br.scenes, mods)
+
+
+def _concat_paths(a: road.Path, b: road.Path) -> road.Path:
+    """(S, C1) and (S, C2) paths side by side: (S, C1 + C2)."""
+    return road.Path(*(np.concatenate([getattr(a, f), getattr(b, f)], axis=1) for f in road._PATH_FIELDS))
 
 
 def _take(br: Branches, idx) -> Branches:
@@ -250,11 +256,13 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
         need = k_of[label]
         accepted = [[] for _ in range(len(pending))]
         # round 0 rolls the expert out beside the first draws; later rounds reuse its scores
-        families, perturbed = _perturbed(rng, br, cfg, 0)
-        expert = plan(br.scenes, br.state, expert_modifiers((len(scenes), 1)))
+        families, perturbed, paths = _perturbed(rng, br, cfg, 0)
+        expert_mods = expert_modifiers((len(scenes), 1))
+        expert = plan(br.scenes, br.state, expert_mods)
+        paths = _concat_paths(candidate_paths(br.scenes, expert_mods), paths)
         horizons = np.array([cfg.sim.horizon_of(SCENE_TYPES[t]) for t in label])
         actions, comp, sev, lev, progress, decel = _scored(br, np.concatenate([expert, perturbed], axis=1), cfg,
-                                                           None, horizons)
+                                                           None, horizons, paths)
         char = [characteristic_family(int(t), int(c)) for t, c in zip(label, scenes.command)]
         hard = decel[:, 0] > HARD_DECEL
         chosen = [(actions[i, 0], {c: float(v[i, 0]) for c, v in comp.items()}, float(sev[i, 0]))
@@ -263,13 +271,14 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
         expert_progress = progress[:, :1]
         todo = np.arange(len(scenes))
         rest = (actions[:, 1:], {c: v[:, 1:] for c, v in comp.items()}, sev[:, 1:], lev[:, 1:])
+        first_families, first_actions = families, actions[:, 1:]  # round 0 draws every family once
         for r in range(cfg.candidates.max_rounds):
             if r > 0:
                 if len(todo) == 0:
                     break
                 sub = _take(br, todo)
-                families, perturbed = _perturbed(rng, sub, cfg, r)
-                rest = _scored(sub, perturbed, cfg, expert_progress[todo], horizons[todo])[:4]
+                families, perturbed, paths = _perturbed(rng, sub, cfg, r)
+                rest = _scored(sub, perturbed, cfg, expert_progress[todo], horizons[todo], paths)[:4]
             stats["discarded_candidates"] += accept_riskier(
                 todo, families, *rest, r, accepted, seen, need, [chosen[i][2] for i in todo],
                 cfg.candidates.min_risk_margin, first_family=char)
@@ -284,7 +293,12 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
                 stats["replaced_scenes"] += 1
                 continue
             if char[i] >= 0 and all(a.family != char[i] for a in accepted[i]):
-                stats[f"characteristic_missing:{SCENE_TYPES[int(label[i])]}"] += 1
+                # impossible: the mistake's action is the expert's (nothing to ignore, e.g. a left
+                # turn without oncoming traffic); missing: it differs but is not riskier
+                same = any(first_families[i, c] == char[i] and np.array_equal(first_actions[i, c], chosen[i][0])
+                           for c in range(first_families.shape[1]))
+                kind = "characteristic_impossible" if same else "characteristic_missing"
+                stats[f"{kind}:{SCENE_TYPES[int(label[i])]}"] += 1
             stats["expert_hard_brakes"] += bool(hard[i])
             done[int(slot)] = {"scene": dicts[i], "type": int(label[i]), "need": int(need[i]), "route": int(route_ids[slot]),
                                "chosen": chosen[i], "rejected": sorted(accepted[i], key=lambda a: a[:3]),

@@ -76,6 +76,7 @@ STOP_TRIGGER = 1.0  # [m/s^2] a standing hazard asking this deceleration starts 
 STOP_CLOSE = 3.0  # [m] closer than this to a standing hazard's stop point the steady stop always applies
 LINE_COMMITTED = 1.5  # [m] once the ego's front is this far past the stop line it drives on
 PLAN_HORIZON = 4.0  # [s] the target speed is the planned speed at this time
+SLOW_GAIN = 1.5  # [1/s] deceleration per m/s above the envelope speed v0 (bounded by PLAN_BRAKE)
 COMFORT_DECEL = 3.0  # [m/s^2] the plan decelerates at most this hard unless a hazard needs more (emergency)
 
 
@@ -241,6 +242,9 @@ def plan(scenes: SceneBatch, st: WorldState, mods: PlanModifiers) -> np.ndarray:
         tau = i * DT
         v0 = speed_envelope(scenes, path, s, mods)
         free = PLAN_ACCEL * (1.0 - (v / np.maximum(v0, 0.1)) ** 4)
+        # above v0 (a lower limit, weather, a turn ahead): at least SLOW_GAIN (v − v0), so the plan
+        # reaches v0 instead of IDM's slow approach from above
+        free = np.where(v > v0, np.minimum(free, -SLOW_GAIN * (v - v0)), free)
         gap = s_j + v_j * tau - s[..., None] - 0.5 * EGO_LENGTH - half_len
         s_star = gap0 + np.maximum(0.0, v[..., None] * PLAN_TIME_GAP
                                    + v[..., None] * (v[..., None] - v_j) / (2.0 * np.sqrt(PLAN_ACCEL * PLAN_BRAKE)))

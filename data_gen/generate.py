@@ -194,9 +194,10 @@ def summarise(cfg: GenerateConfig, stats: Counter, **extra) -> dict:
         "rejected_risk_mean_by_rank": rank_means,
         "rejected_level_share": {lv: round(stats.get(f"level:{lv}", 0) / n_rej, 4) for lv in LEVELS},
         "rejected_family_count": {f: stats.get(f"family:{f}", 0) for f in FAMILIES},
-        # rows whose rejected set lacks the scene type's characteristic mistake (not riskier / not drawn)
-        "characteristic_missing": {t: stats.get(f"characteristic_missing:{t}", 0) for t in SCENE_TYPES
-                                   if stats.get(f"characteristic_missing:{t}", 0)},
+        # rows whose rejected set lacks the scene type's characteristic mistake: it is the expert's action
+        # (impossible: nothing to ignore), or it differs but is not riskier (missing)
+        **{key: {t: stats.get(f"{key}:{t}", 0) for t in SCENE_TYPES if stats.get(f"{key}:{t}", 0)}
+           for key in ("characteristic_impossible", "characteristic_missing")},
         # rows whose expert rollout decelerates harder than engine.HARD_DECEL (emergency stops)
         "expert_hard_brakes": stats.get("expert_hard_brakes", 0),
         "samples_per_second": round(extra.get("generated_samples", 0) / gen_s, 1) if gen_s > 0 else None,
@@ -218,7 +219,8 @@ def format_summary(summary: dict) -> str:
              f"risk: chosen mean {summary['chosen_risk_mean']}, rejected mean by rank "
              f"{summary['rejected_risk_mean_by_rank']}, levels {summary['rejected_level_share']}",
              f"families: {summary['rejected_family_count']}",
-             f"characteristic mistake missing (by scene type): {summary.get('characteristic_missing', {})}; "
+             f"characteristic mistake missing (by scene type): {summary.get('characteristic_missing', {})}, "
+             f"impossible: {summary.get('characteristic_impossible', {})}; "
              f"expert emergency brakes (> 3.5 m/s²): {summary.get('expert_hard_brakes', 0)}"]
     if "label_checks" in summary:
         lines.append(format_checks(checks_from_json(summary["label_checks"])))

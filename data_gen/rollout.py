@@ -56,17 +56,18 @@ class RolloutMeasures:
 
 
 def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: WorldState | None = None,
-            controls=None) -> RolloutMeasures:
+            controls=None, paths: road.Path | None = None) -> RolloutMeasures:
     """Track ``actions`` (S, C, 11 waypoint numbers in the ego frame of the start state).
 
     ``start``: the (S, C) world state to branch from (a drive's state at the branch point,
     ``WorldState.repeat``); None starts at the scene.  ``controls(st) -> (accel, steer)``
     replaces the tracker (the parity test drives given controls); ``actions`` then only
-    gives the shape.
+    gives the shape.  ``paths`` (S, C): the lane each action drives, continued after its last
+    waypoint (``Tracker.from_actions``; data generation passes each candidate's own path).
     """
     n_s, n_c = actions.shape[:2]
     st = initial_state(scenes, n_c) if start is None else start
-    tracker = Tracker.from_actions(actions, st)
+    tracker = Tracker.from_actions(actions, st, paths)
     path = scenes.route_path()[:, None]
     l_a, left_w, right_w = scenes.l_a[:, None], scenes.left_width[:, None], scenes.right_width[:, None]
     kind = scenes.kind[:, None, :]

@@ -311,8 +311,13 @@ class Tracker:
     tail_slope: np.ndarray | None = None  # (S, C) [m/s^2] <= 0: the reference keeps braking after the last knot
 
     @staticmethod
-    def from_actions(actions: np.ndarray, st: WorldState) -> Tracker:
-        """``actions`` (S, C, 11) in the ego frame at ``st`` (waypoints format)."""
+    def from_actions(actions: np.ndarray, st: WorldState, path: road.Path | None = None) -> Tracker:
+        """``actions`` (S, C, 11) in the ego frame at ``st`` (waypoints format).
+
+        ``path`` (broadcasting to (S, C)): the lane each action drives; past the last waypoint the
+        polyline follows it at the last waypoint's lateral offset (arc length s5, offset lat5 of the
+        last waypoint: points pose(s5 + ds) + lat5 · normal), so an action that ends mid-turn goes
+        on round the turn.  None: the arc of the last two segments' curvature, then straight."""
         wx, wy = actions[..., 0:2 * NUM_WAYPOINTS:2], actions[..., 1:2 * NUM_WAYPOINTS:2]
         c, s = np.cos(st.eyaw)[..., None], np.sin(st.eyaw)[..., None]
         gx, gy = st.ex[..., None] + wx * c - wy * s, st.ey[..., None] + wx * s + wy * c
@@ -329,7 +334,13 @@ class Tracker:
         kappa = np.where(ok_last & ok_prev, np.clip(turn / np.maximum(0.5 * (seg[..., -1] + seg[..., -2]), 1e-6),
                                                     -MAX_EXTENSION_CURVATURE, MAX_EXTENSION_CURVATURE), 0.0)
         ds = np.arange(1, EXTENSION_POINTS + 1) * (EXTENSION_LENGTH / EXTENSION_POINTS)
-        ex, ey, eth = road.arc_pose(px[..., -1:], py[..., -1:], heading[..., None], kappa[..., None], ds)
+        if path is None:
+            ex, ey, eth = road.arc_pose(px[..., -1:], py[..., -1:], heading[..., None], kappa[..., None], ds)
+        else:
+            lane = path[..., None]
+            s5, lat5 = path.project(px[..., -1], py[..., -1])
+            lx, ly, eth = lane.pose(s5[..., None] + ds)
+            ex, ey = lx - lat5[..., None] * np.sin(eth), ly + lat5[..., None] * np.cos(eth)
         fx, fy = ex[..., -1] + 200.0 * np.cos(eth[..., -1]), ey[..., -1] + 200.0 * np.sin(eth[..., -1])
         px = np.concatenate([px, ex, fx[..., None]], axis=-1)
         py = np.concatenate([py, ey, fy[..., None]], axis=-1)

@@ -146,3 +146,20 @@ def test_the_expert_never_ranks_below_a_rejected_action_and_characteristic_mista
     assert all(r["chosen_risk"] < min(r["rejected_risk"]) for r in rows)
     missing = {k: v for k, v in stats.items() if k.startswith("characteristic_missing:")}
     assert sum(missing.values()) <= 0.15 * len(rows), missing
+
+
+def test_the_route_continues_along_the_lane_after_the_last_waypoint():
+    """The expert entering a right turn (junction 4 m ahead), rolled out 8 s: with its lane
+    continued after the last waypoint it is charged no route deviation and stays on the road."""
+    scene = make_scene(ego_v=5.0, command="right", junction_m=4.0)
+    actions = round_action(_expert(scene), "waypoints")
+    m = rollout(scene, actions, 8.0, paths=scene.route_path()[:, None])
+    assert m.route_deviation[0, 0] == 0.0 and m.off_road[0, 0] == 0.0
+    assert m.progress[0, 0] > 25.0
+
+
+def test_a_braking_action_keeps_braking_after_its_last_waypoint():
+    """Red light 40 m ahead at 8 m/s: the expert action alone, rolled out 8 s, stops before the line."""
+    scene = make_scene(ego_v=8.0, command="straight", junction_m=40.0, light="red")
+    m = rollout(scene, round_action(_expert(scene), "waypoints"), 8.0)
+    assert m.red_light[0, 0] == 0 and m.final_speed[0, 0] < 0.3

@@ -41,7 +41,7 @@ class SimulationConfig:
     horizon_s: float = 4.0
     # [s] longer rollouts for scene types whose consequence lies further ahead (the stop line of a
     # red light, a crossing pedestrian); types not listed use horizon_s
-    horizon_by_scene: dict[str, float] = field(default_factory=lambda: {"red_light": 8.0, "pedestrian": 6.0})
+    horizon_by_scene: dict[str, float] = field(default_factory=lambda: {"red_light": 8.0})
 
     def horizon_of(self, scene_type: str) -> float:
         """[s] rollout horizon of a scene type."""

@@ -16,7 +16,7 @@ beta_by_scene: {turn: 0.35, normal: 0.12, braking: 0.25, speed_adjust: 0.20, jun
 max_scene_redraws: 30
 sim:
   horizon_s: 4.0
-  horizon_by_scene: {red_light: 8.0, pedestrian: 6.0}  # [s] longer for consequences further ahead
+  horizon_by_scene: {red_light: 8.0}  # [s] long enough to reach the stop line
 candidates:
   draws_per_round: 7
   max_rounds: 3

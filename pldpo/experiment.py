@@ -89,7 +89,7 @@ class ExpObjectives:
     # objectives trained side by side (OBJECTIVES ids: sft, dpo_pairs, pl, pl_nll, pl_nll_fixed_beta)
     names: list[str] = field(default_factory=lambda: list(OBJECTIVES))
     # optimiser steps of every objective (the same for all)
-    max_steps: int = 150
+    max_steps: int = 120
     # peak learning rate of every objective
     lr: float = 1.0e-3
     # samples per step
@@ -126,9 +126,9 @@ class ExpOffline:
     # the condition of the objective comparisons (PL-DPO-NLL − SFT, PL − DPO, ...)
     compare_condition: str = "csn"
     # test-dataset rows whose greedy action is generated per policy, condition and noise level
-    action_rows: int = 200
+    action_rows: int = 150
     # held-out training rows scored for the implicit-reward ranking metrics (0 = skip them)
-    ranking_rows: int = 200
+    ranking_rows: int = 150
     # generation micro-batch
     batch_size: int = 32
     # bootstrap resamples and seed of the paired CIs over rows
@@ -145,7 +145,7 @@ class ExpOffline:
 
 @dataclass
 class ExpNoise:
-    # perception-noise levels: name -> [distance σ [m], speed ± [%], actor miss rate]; the first is clean
+    # perception-noise levels: name -> [distance σ [m], speed ± [%], actor miss rate]; one must be clean [0, 0, 0]
     levels: dict[str, list[float]] = field(default_factory=lambda: {
         "clean": [0.0, 0.0, 0.0], "moderate": [1.0, 10.0, 0.1], "extreme": [3.0, 30.0, 0.3]})
     # text conditions checked under every noise level (the noise changes only the perceived actors)
@@ -162,7 +162,13 @@ class ExpNoise:
                 problems.append(f"levels.{name} must be [distance σ m, speed %, miss rate], got {v}")
             elif v[0] < 0 or not 0 <= v[1] <= 100 or not 0 <= v[2] <= 1:
                 problems.append(f"levels.{name} out of range (σ >= 0, 0 <= % <= 100, 0 <= miss <= 1): {v}")
+        if not any(len(v) == 3 and not any(v) for v in self.levels.values()):
+            problems.append("levels must include a clean level [0, 0, 0] (the reference of the ablation)")
         return problems
+
+    def ordered(self) -> list[str]:
+        """Level names from the clean one (all zeros) to the noisiest (by σ, then speed %, then miss rate)."""
+        return sorted(self.levels, key=lambda n: tuple(self.levels[n]))
 
     def config(self, name: str):
         from data_gen.narration import NoiseConfig
@@ -183,7 +189,7 @@ class ExpClosedLoop:
     # routes of configs/eval/paper16.yaml (names; empty = all 16)
     routes: list[str] = field(default_factory=lambda: ["r00-town01", "r01-town01", "r02-town02", "r03-town02"])
     # route length [m]
-    route_length_m: float = 120.0
+    route_length_m: float = 100.0
     # repetitions with distinct seeds
     repetitions: int = 2
     # policy query period [s]
@@ -199,9 +205,9 @@ class ExpClosedLoop:
 
 @dataclass
 class ExperimentConfig:
-    data: DemoData = field(default_factory=lambda: DemoData(num_samples=2000, test_samples=400))
+    data: DemoData = field(default_factory=lambda: DemoData(num_samples=2000, test_samples=200))
     model: TinyModelSpec = field(default_factory=lambda: replace(DEMO_MODEL))
-    pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=1000, lr=2.0e-3, batch_size=16))
+    pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=800, lr=2.0e-3, batch_size=16))
     objectives: ExpObjectives = field(default_factory=ExpObjectives)
     offline: ExpOffline = field(default_factory=ExpOffline)
     noise: ExpNoise = field(default_factory=ExpNoise)
@@ -392,7 +398,7 @@ def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path |
     expert = [r["chosen_action"] for r in rows]
     types = [r["scene_type"] for r in rows]
     ego = [json.loads(s)["ego"]["speed"] for s in scenes]
-    levels = list(cfg.noise.levels)
+    levels = cfg.noise.ordered()
     todo = [(c, levels[0]) for c in cfg.offline.conditions]
     if policy in cfg.noise.policies:
         todo += [(c, lv) for lv in levels[1:] for c in cfg.noise.conditions]
@@ -543,7 +549,7 @@ def _plot_paired(paired: list[dict], metric: str, out: Path) -> Path | None:
 
 def _plot_noise(checks: dict, cfg: ExperimentConfig, out: Path) -> Path | None:
     cond = cfg.noise.conditions[0] if cfg.noise.conditions else None
-    levels = list(cfg.noise.levels)
+    levels = cfg.noise.ordered()
     policies = [p for p in checks if p in cfg.noise.policies]
     if cond is None or not policies or len(levels) < 2:
         return None
@@ -593,7 +599,8 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
              f"{o.lr:g}, seed {o.seed}, λ = {o.nll_weight:g} for the +NLL objectives, fixed β = {o.beta_fixed():.3f}. "
              f"Generated actions on {checks[next(iter(checks))]['rows']} rows of a test dataset of seed "
              f"{cfg.data.seed + TEST_SEED_OFFSET} (no training scene). Wall time of this run: {seconds:.0f} s "
-             "(stages reused from an earlier run count 0).", ""]
+             f"(stages reused from an earlier run count 0); the stages' own times add up to "
+             f"{sum(st.info().get('seconds', 0) for st in stages.values()):.0f} s.", ""]
     ds = json.loads((stages["data"].dir / "dataset" / "summary.json").read_text())
     shares = ", ".join(f"{t} {v:.1%}" for t, v in ds["scene_type_share"].items())
     lines += ["## Data", "", f"- {ds['samples']} town01 samples (seed {cfg.data.seed}); scene types: {shares}",
@@ -670,7 +677,8 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
     lines[2:2] = summary + [""]
     lines += ["", "## Paired differences offline (same test rows, 95 % bootstrap CI over rows)", "",
               f"Per-row metrics: ADE [m] (lower is better; rows where both parse), turn hit (turn rows), stop/go "
-              f"correct (rows where the ego moves). Objective differences under {cc} text; condition differences "
+              f"correct (rows where the ego moves; a plain share, dominated by the go rows, unlike the balanced "
+              f"accuracy above). Objective differences under {cc} text; condition differences "
               f"per policy. A CI that touches 0 is \"{NOT_DISTINGUISHABLE}\".", "",
               f"### The differences that matter; generated-action risk: {RISK_NOT_AVAILABLE.split(':')[0]}", ""]
     lines += _paired_table(main) + ["", "### All paired differences", ""] + _paired_table(paired) + [""]
@@ -697,10 +705,10 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
     else:
         lines.append("closed loop disabled (`closed_loop.enabled=false`)")
 
-    levels = list(cfg.noise.levels)
+    levels = cfg.noise.ordered()
     lines += ["", "## Noise ablation (perception noise on the offline generated-action check)", "",
               "Levels (distance σ [m], speed ± [%], actor miss rate): "
-              + "; ".join(f"{k} {tuple(v)}" for k, v in cfg.noise.levels.items()), "",
+              + "; ".join(f"{k} {tuple(cfg.noise.levels[k])}" for k in levels), "",
               "| policy | condition | level | parse | ADE | turn acc | stop/go bal acc | Δ ADE vs clean [95 % CI] |",
               "|---|---|---|---:|---:|---:|---:|---|"]
     for policy, c in checks.items():

@@ -1,4 +1,5 @@
-# The paper's experiment in miniature (pldpo/experiment.py; mirrors ExperimentConfig), ≤ 30 min on 2 CPU cores:
+# The paper's experiment in miniature (pldpo/experiment.py; mirrors ExperimentConfig). Measured: 34 min wall on
+# 2 CPU cores shared with other jobs (load 4-6); its numbers are in docs/experiment.md.
 #   pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment
 #   pldpo experiment --config configs/experiments/miniature.yaml --out runs/exp-quick --quick
 # Every objective is a LoRA run on the same pretrained base, same data, steps and seed.
@@ -6,7 +7,7 @@ data:
   num_samples: 2000        # town01 training samples (paper scene mix and K)
   seed: 0
   prompt_condition: mixed  # template / flat / csn per sample
-  test_samples: 400        # test dataset of seed + 1000 (fresh scenes for the generated-action checks)
+  test_samples: 200        # test dataset of seed + 1000 (fresh scenes for the generated-action checks)
 model:                     # the demo's 0.93 M model, digit tokenizer
   vocab_size: 2048
   hidden_size: 128
@@ -17,12 +18,12 @@ model:                     # the demo's 0.93 M model, digit tokenizer
   seed: 0
   numbers: digits
 pretrain:                  # full-parameter NLL: the base policy shared by all objectives
-  max_steps: 1000
+  max_steps: 800
   lr: 2.0e-3
   batch_size: 16
 objectives:
   names: [sft, dpo_pairs, pl, pl_nll, pl_nll_fixed_beta]
-  max_steps: 150
+  max_steps: 120
   lr: 1.0e-3
   batch_size: 8
   seed: 0
@@ -33,8 +34,8 @@ objectives:
 offline:
   conditions: [template, flat, csn]
   compare_condition: csn   # text of the objective comparisons
-  action_rows: 200         # test rows generated per policy, condition and noise level
-  ranking_rows: 200        # held-out training rows for the implicit-reward ranking metrics
+  action_rows: 150         # test rows generated per policy, condition and noise level
+  ranking_rows: 150        # held-out training rows for the implicit-reward ranking metrics
   batch_size: 32
   bootstrap_resamples: 1000
   bootstrap_seed: 0
@@ -48,7 +49,7 @@ closed_loop:               # the ten configurations: PL-DPO-NLL adapter (pldpo*)
                    pldpo+csn+semantic, pldpo+flat]
   references: true         # expert and do-nothing agents
   routes: [r00-town01, r01-town01, r02-town02, r03-town02]
-  route_length_m: 120.0
+  route_length_m: 100.0
   repetitions: 2
   policy_period_s: 0.5
   noise_level: moderate    # noise level of the csn+noise condition

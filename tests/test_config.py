@@ -16,6 +16,7 @@ CONFIG_CLASSES = {
     "train": "pldpo.config:RunConfig",
     "data": "data_gen.generation_config:GenerateConfig",
     "eval": "pldpo.closed_loop:EvalSuite",
+    "experiments": "pldpo.experiment:ExperimentConfig",
 }
 
 

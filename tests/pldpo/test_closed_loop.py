@@ -89,8 +89,11 @@ def test_expert_high_and_noop_near_zero_on_short_routes():
 
 
 def test_straight_and_hazard_blind_agents_score_clearly_below_the_expert():
-    """Going straight leaves the route at the first turn or curve; ignoring hazards collects infractions."""
-    suite = short_suite(200.0)
+    """Going straight leaves the route at the first turn or curve; ignoring hazards collects infractions.
+
+    300 m routes: the hazard-blind agent drives the expert's weather speed, so it must go far enough to
+    meet the routes' pedestrians, lights and junction traffic."""
+    suite = short_suite(300.0)
     expert = summarize(run_suite(suite, ExpertAgent(), repetitions=1))["ds_mean"]
     straight = run_suite(suite, StraightAgent(), repetitions=1)
     blind = run_suite(suite, IgnoreHazardsAgent(), repetitions=1)

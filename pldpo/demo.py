@@ -219,13 +219,9 @@ def _stage_train(name: str, st: DemoStage, model_dir: Path, data_dir: Path, stag
 
 
 def _final_metrics(summary: dict) -> dict:
-    keep = {}
-    for k, v in (summary.get("final_eval") or {}).items():
-        if isinstance(v, (int, float)):
-            keep[k] = v
-    for k in ("steps", "wall_time_s", "status"):
-        if k in summary:
-            keep[k] = summary[k]
+    """The numbers of a training summary worth keeping in ``stage.json``: final eval metrics, steps, wall time."""
+    keep = {k: v for k, v in (summary.get("final_eval") or {}).items() if isinstance(v, (int, float))}
+    keep.update({k: summary[k] for k in ("steps", "wall_time_s", "status") if k in summary})
     return keep
 
 

@@ -46,7 +46,18 @@ import numpy as np
 
 from data_gen.config_io import load_config, save_config, to_dict
 from pldpo.config import PAPER_BETA_BY_SCENE
-from pldpo.demo import CONFIGS, DEMO_MODEL, TEST_SEED_OFFSET, DemoData, DemoStage, Stage, _key
+from pldpo.demo import (
+    CONFIGS,
+    DEMO_MODEL,
+    TEST_SEED_OFFSET,
+    DemoData,
+    DemoStage,
+    Stage,
+    _final_metrics,
+    _key,
+    _stage_tiny_model,
+    _train,
+)
 from pldpo.paired_stats import NOT_DISTINGUISHABLE, bootstrap_difference, verdict
 from pldpo.tiny_model import TinyModelSpec
 
@@ -329,28 +340,6 @@ def _stage_data(cfg: ExperimentConfig, stage: Stage) -> None:
         if name == "dataset":
             print(format_summary(summary))
     stage.finish()
-
-
-def _stage_tiny_model(cfg: ExperimentConfig, data_dir: Path, stage: Stage) -> None:
-    from pldpo.tiny_model import build_tiny_model
-
-    build_tiny_model(data_dir, stage.dir / "model", cfg.model)
-    meta = json.loads((stage.dir / "model" / "tiny_model.json").read_text())
-    print(f"tiny Llama: {meta['parameters']:,} parameters, vocabulary {meta['vocab_size']}")
-    stage.finish(parameters=meta["parameters"])
-
-
-def _train(config_file: str, overrides: list[str]) -> dict:
-    from pldpo.config import load_train_config
-    from pldpo.trainer import train
-
-    return train(load_train_config(str(CONFIGS / "train" / config_file), overrides))
-
-
-def _final_metrics(summary: dict) -> dict:
-    keep = {k: v for k, v in (summary.get("final_eval") or {}).items() if isinstance(v, (int, float))}
-    keep.update({k: summary[k] for k in ("steps", "wall_time_s", "status") if k in summary})
-    return keep
 
 
 def _stage_pretrain(cfg: ExperimentConfig, model_dir: Path, data_dir: Path, stage: Stage) -> None:

@@ -39,7 +39,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from pldpo.paired_stats import N_BOOT, NOT_DISTINGUISHABLE, paired_difference
+from pldpo.paired_stats import N_BOOT, NOT_DISTINGUISHABLE, paired_difference, share_cells
 
 __all__ = [
     "Configuration",
@@ -192,15 +192,6 @@ def decomposition(rows: list[dict], n_boot: int | None = None, seed: int | None 
     return out
 
 
-def _share_cells(d: dict) -> tuple[str, str]:
-    """The two share cells of a decomposition row: shares only when the total's CI excludes 0."""
-    if d.get("total_verdict") is None:
-        return "no paired CI", "–"
-    if d["total_verdict"] == NOT_DISTINGUISHABLE or d["share_info"] is None:
-        return NOT_DISTINGUISHABLE, "–"
-    return f"{round(100 * d['share_info'])} %", f"{round(100 * d['share_struct'])} %"
-
-
 def results_markdown(rows: list[dict], title: str = "Closed-loop evaluation",
                      paired: list[dict] | None = None) -> str:
     """The experiment table (DS with 95 % CI, RC, IS, n, interventions), the paired differences, the decomposition.
@@ -228,7 +219,7 @@ def results_markdown(rows: list[dict], title: str = "Closed-loop evaluation",
                   "| model | DS template | DS flat | DS csn | info | struct | total | total 95 % CI | share info | "
                   "share struct |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for model, d in dec.items():
-            si, ss = _share_cells(d)
+            si, ss = share_cells(d)
             ci = "–" if d["total_ci_low"] is None else f"[{d['total_ci_low']:+.1f}, {d['total_ci_high']:+.1f}]"
             lines.append(f"| {model} | {d['template']:.1f} | {d['flat']:.1f} | {d['csn']:.1f} | "
                          f"{d['info']:+.1f} | {d['struct']:+.1f} | {d['total']:+.1f} | {ci} | {si} | {ss} |")

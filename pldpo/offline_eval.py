@@ -236,13 +236,15 @@ def format_offline_markdown(report: dict) -> str:
                          f"{m['kendall_tau']:.3f} | {m['margin']:.3f} | {m['expert_nll']:.3f} |")
     dec = report.get("decomposition") or {}
     if dec:
+        from pldpo.paired_stats import share_cells
+
         lines += ["", "## Decomposition (Utility_info = flat − template, Utility_struct = csn − flat)", "",
                   "Shares of the total csn − template are shown only when its paired 95 % CI over rows excludes 0.",
                   "", "| group | metric | info | struct | total | total 95 % CI | share info | share struct |",
                   "|---|---|---:|---:|---:|---:|---:|---:|"]
         for g, per_metric in dec.items():
             for metric, d in per_metric.items():
-                si, ss = _share_cells(d)
+                si, ss = share_cells(d)
                 lo, hi = d.get("total_ci_low"), d.get("total_ci_high")
                 ci = "–" if lo is None else f"[{lo:+.3f}, {hi:+.3f}]"
                 lines.append(f"| {g} | {metric} | {d['info']:+.3f} | {d['struct']:+.3f} | {d['total']:+.3f} | "
@@ -250,12 +252,3 @@ def format_offline_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _share_cells(d: dict) -> tuple[str, str]:
-    """The two share cells of a decomposition row: shares only when the total's CI excludes 0."""
-    from pldpo.paired_stats import NOT_DISTINGUISHABLE
-
-    if d.get("total_verdict") is None:
-        return "no paired CI", "–"
-    if d["total_verdict"] == NOT_DISTINGUISHABLE or d["share_info"] is None:
-        return NOT_DISTINGUISHABLE, "–"
-    return f"{round(100 * d['share_info'])} %", f"{round(100 * d['share_struct'])} %"

@@ -25,7 +25,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["NOT_DISTINGUISHABLE", "pair_key", "match_pairs", "bootstrap_difference", "verdict",
+__all__ = ["NOT_DISTINGUISHABLE", "share_cells", "pair_key", "match_pairs", "bootstrap_difference", "verdict",
            "paired_difference"]
 
 NOT_DISTINGUISHABLE = "not distinguishable from 0"
@@ -139,3 +139,13 @@ def paired_difference(a_rows: Sequence, b_rows: Sequence, metric: str = "ds", n_
     return {"metric": metric, "mean": mean, "ci_low": low, "ci_high": high, "n": len(keys),
             "verdict": verdict(low, high, names, higher_is_better), "a_mean": float(a.mean()),
             "b_mean": float(b.mean()), "confidence": confidence}
+
+
+def share_cells(d: dict) -> tuple[str, str]:
+    """The two share cells of a decomposition row (``share_info``, ``share_struct``, ``total_verdict``):
+    shares only when the total gain's paired CI excludes 0, else "not distinguishable from 0"."""
+    if d.get("total_verdict") is None:
+        return "no paired CI", "–"
+    if d["total_verdict"] == NOT_DISTINGUISHABLE or d["share_info"] is None:
+        return NOT_DISTINGUISHABLE, "–"
+    return f"{round(100 * d['share_info'])} %", f"{round(100 * d['share_struct'])} %"

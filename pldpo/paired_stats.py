@@ -94,24 +94,15 @@ def bootstrap_difference(diffs: Sequence[float], n_boot: int = N_BOOT, confidenc
     Δ = 0 and, since a resample is all +10 (or all −10) with probability 1/16 > 2.5 %,
     CI = [−10, 10].
     """
-    d = np.asarray(diffs, dtype=np.float64).reshape(-1)
-    if d.size == 0:
-        raise ValueError("bootstrap_difference needs at least one difference")
-    if not np.all(np.isfinite(d)):
-        raise ValueError("paired differences must be finite")
-    if n_boot < 1:
+    from pldpo.leaderboard import bootstrap_ci
+
+    if n_boot < 1:  # named as the caller passed it (bootstrap_ci calls it n_resamples)
         raise ValueError(f"n_boot must be >= 1, got {n_boot}")
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
-    mean = float(d.mean())
-    if d.size == 1 or np.all(d == d[0]):
-        return mean, mean, mean
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, d.size, size=(n_boot, d.size))  # (B, n)
-    means = d[idx].mean(axis=1)  # (B,)
-    alpha = (1.0 - confidence) / 2.0
-    low, high = np.quantile(means, [alpha, 1.0 - alpha])
-    return mean, float(low), float(high)
+    d = np.asarray(diffs, dtype=np.float64).reshape(-1)
+    if d.size > 1 and np.all(d == d[0]) and np.isfinite(d[0]):
+        mean = float(d.mean())
+        return mean, mean, mean  # every resample mean is the same value: an exact zero-width interval
+    return bootstrap_ci(d, n_resamples=n_boot, confidence=confidence, seed=seed)
 
 
 def verdict(ci_low: float, ci_high: float, names: tuple[str, str] = ("A", "B"),

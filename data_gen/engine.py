@@ -163,11 +163,13 @@ def _scored(br: Branches, actions: np.ndarray, cfg: GenerateConfig, expert_progr
 
 
 def _perturbed(rng, br: Branches, cfg: GenerateConfig, round_index: int):
-    """(S, D) family indices, (S, D, 11) actions and (S, D) paths of one round of perturbation draws."""
+    """(S, D) family indices, (S, D, 11) actions, (S, D) paths and (S, D) junction turns (road.STRAIGHT /
+    LEFT / RIGHT: the branch each path takes) of one round of perturbation draws."""
     d = cfg.candidates.draws_per_round
     families = draw_families(rng, len(br.scenes), d, start=round_index * d)
     mods = draw_modifiers(rng, br.snap, families)
-    return families, plan(br.scenes, br.state.repeat(d), mods), candidate_paths(br.scenes, mods)
+    turns = np.where(mods.turn >= 0, mods.turn, br.scenes.turn[:, None])
+    return families, plan(br.scenes, br.state.repeat(d), mods), candidate_paths(br.scenes, mods), turns
 
 
 def _concat_paths(a: road.Path, b: road.Path) -> road.Path:
@@ -177,6 +179,22 @@ def _concat_paths(a: road.Path, b: road.Path) -> road.Path:
 
 def _take(br: Branches, idx) -> Branches:
     return Branches(br.scenes.take(idx), br.state.take(idx), br.snap.take(idx), br.yaw_rate[idx])
+
+
+class BranchPoint(NamedTuple):
+    """What ``generate_batch(..., branch_points=d)`` records per row: the world at its branch point.
+
+    ``branches`` is the (shared) batch of drives the row's scene is row ``index`` of; ``horizon`` [s]
+    its rollout horizon, ``expert_progress`` [m] the expert rollout's progress (the reference of the
+    progress component), ``turns`` the junction branch (road.STRAIGHT / LEFT / RIGHT) of the chosen
+    action and of each rejected one in rank order (the lane it is continued on).
+    """
+
+    branches: Branches
+    index: int
+    horizon: float
+    expert_progress: float
+    turns: tuple[int, ...]
 
 
 class Accepted(NamedTuple):
@@ -230,8 +248,13 @@ def accept_riskier(todo, families, actions, comp, sev, lev, round_index: int, ac
     return discarded
 
 
-def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], dict]:
-    """Rows (dataset schema v1) and statistics of batch ``batch_index``."""
+def generate_batch(cfg: GenerateConfig, batch_index: int,
+                   branch_points: dict | None = None) -> tuple[list[dict], dict]:
+    """Rows (dataset schema v1) and statistics of batch ``batch_index``.
+
+    ``branch_points`` (a dict) receives a :class:`BranchPoint` per row id: the world state every
+    candidate of the row was rolled out from (``data_gen.action_risk`` scores other actions there).
+    Recording changes nothing in the rows."""
     start = batch_index * cfg.batch_size
     n = min(cfg.batch_size, cfg.num_samples - start)
     if n <= 0:
@@ -256,7 +279,8 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
         need = k_of[label]
         accepted = [[] for _ in range(len(pending))]
         # round 0 rolls the expert out beside the first draws; later rounds reuse its scores
-        families, perturbed, paths = _perturbed(rng, br, cfg, 0)
+        families, perturbed, paths, turns = _perturbed(rng, br, cfg, 0)
+        round_turns = {0: (np.arange(len(scenes)), turns)}  # round -> (scenes drawn for, (n, D) turns)
         expert_mods = expert_modifiers((len(scenes), 1))
         expert = plan(br.scenes, br.state, expert_mods)
         paths = _concat_paths(candidate_paths(br.scenes, expert_mods), paths)
@@ -277,7 +301,8 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
                 if len(todo) == 0:
                     break
                 sub = _take(br, todo)
-                families, perturbed, paths = _perturbed(rng, sub, cfg, r)
+                families, perturbed, paths, turns = _perturbed(rng, sub, cfg, r)
+                round_turns[r] = (todo, turns)
                 rest = _scored(sub, perturbed, cfg, expert_progress[todo], horizons[todo], paths)[:4]
             stats["discarded_candidates"] += accept_riskier(
                 todo, families, *rest, r, accepted, seen, need, [chosen[i][2] for i in todo],
@@ -305,9 +330,20 @@ def generate_batch(cfg: GenerateConfig, batch_index: int) -> tuple[list[dict], d
                                "branch_time_s": round(float(br.state.t), 2),
                                "route_s": round(float(scenes.route_s[i] + s_ego[i]), 1),
                                "phase": PHASES[int(phase[i])]}
+            if branch_points is not None:
+                turns_of = [int(scenes.turn[i])]  # the expert drives the route's branch
+                for a in done[int(slot)]["rejected"]:
+                    drawn_for, t = round_turns[a.order // 1000]
+                    turns_of.append(int(t[int(np.flatnonzero(drawn_for == i)[0]), a.order % 1000]))
+                done[int(slot)]["branch_point"] = BranchPoint(br, i, float(horizons[i]), float(expert_progress[i, 0]),
+                                                              tuple(turns_of))
         pending = np.array(still, dtype=int)
     stats["dropped_samples"] += len(pending)
-    return _rows(cfg, start, batch_seed, done, stats), dict(stats)
+    rows = _rows(cfg, start, batch_seed, done, stats)
+    if branch_points is not None:
+        for row, slot in zip(rows, sorted(done)):
+            branch_points[row["id"]] = done[slot]["branch_point"]
+    return rows, dict(stats)
 
 
 def _rows(cfg: GenerateConfig, start: int, batch_seed: int, done: dict, stats: Counter) -> list[dict]:

@@ -27,10 +27,12 @@ reads; ``pldpo.demo.Stage``) matches:
                          vs the base policy on the same routes, seeds and repetitions
 7. ``report.md``       — tables, paired differences with 95 % CIs, plots (rebuilt every run)
 
-Generated-action *risk* (the action rolled out in the world from the row's scene state and
-scored like the data) needs a data_gen function that rebuilds a row's world state; the
-report says "not available" while data_gen has none (a row stores the perceived scene JSON,
-not the drive's state at the branch point), rather than printing a number it cannot measure.
+Generated-action *risk*: every generated action is rolled out in the world from its test row's
+branch point and scored exactly like the data's candidates (``data_gen.action_risk``: the row's
+batch is re-generated from the test dataset's config and the row checked against it); per policy
+× condition × noise level × scene type the report gives mean risk, collision / red-light /
+off-road rates (over the actions that parse) and the parse failures (not scored), the expert's
+chosen action as the reference, and paired CIs of the risk differences.
 """
 
 from __future__ import annotations
@@ -89,10 +91,13 @@ OBJECTIVE_COMPARISONS: tuple[tuple[str, str, str], ...] = (
 #: text-condition comparisons (A, B) made for every policy
 CONDITION_COMPARISONS: tuple[tuple[str, str], ...] = (("csn", "flat"), ("csn", "template"), ("flat", "template"))
 #: per-row metrics compared: name -> higher is better
-ROW_METRICS: dict[str, bool] = {"ade": False, "turn_hit": True, "stop_go_correct": True}
-RISK_NOT_AVAILABLE = ("not available: data_gen has no function that rolls a given action out from a dataset "
-                      "row's scene state (rows store the perceived scene JSON, not the drive's world state at the "
-                      "branch point), so the generated action's risk is not measured here")
+ROW_METRICS: dict[str, bool] = {"ade": False, "turn_hit": True, "stop_go_correct": True, "risk": False}
+#: per-row outcomes of a generated action's rollout kept in the records (``data_gen.action_risk`` names)
+RISK_FIELDS = ("risk", "collision", "red_light", "off_road")
+#: the expert's chosen action of each test row, scored like a policy's (the reference row of the risk tables)
+EXPERT = "expert"
+#: changes when the check stage measures something new, so that older check stages are redone
+CHECK_VERSION = "risk-1"
 
 
 @dataclass
@@ -138,8 +143,8 @@ class ExpOffline:
     compare_condition: str = "csn"
     # test-dataset rows whose greedy action is generated per policy, condition and noise level
     action_rows: int = 150
-    # held-out training rows scored for the implicit-reward ranking metrics (0 = skip them)
-    ranking_rows: int = 150
+    # held-out training rows scored for the implicit-reward ranking metrics per condition (0 = skip them)
+    ranking_rows: int = 100
     # generation micro-batch
     batch_size: int = 32
     # bootstrap resamples and seed of the paired CIs over rows
@@ -162,7 +167,7 @@ class ExpNoise:
     # text conditions checked under every noise level (the noise changes only the perceived actors)
     conditions: list[str] = field(default_factory=lambda: ["csn"])
     # policies in the ablation (base and OBJECTIVES ids; ones not trained are left out)
-    policies: list[str] = field(default_factory=lambda: [BASE, *OBJECTIVES])
+    policies: list[str] = field(default_factory=lambda: [BASE, "sft", "dpo_pairs", "pl_nll"])
     # noise seed (combined with each row's id)
     seed: int = 0
 
@@ -376,12 +381,23 @@ def _stage_objective(name: str, cfg: ExperimentConfig, base: Path, data_dir: Pat
 def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path | None, data_dir: Path,
                  test_dir: Path, stage: Stage) -> None:
     """Generated actions (clean conditions + noise levels) and ranking metrics of one policy."""
+    from data_gen.action_risk import BranchPointScorer
     from data_gen.narration import rerender_prompts
-    from pldpo.action_check import action_metrics, generate_texts, load_check_rows
+    from pldpo.action_check import CHECK_COLUMNS, action_metrics, generate_texts
+    from pldpo.data import load_rows
     from pldpo.model import load_policy
 
     model, tok = load_policy(str(base), adapter_dir=None if adapter is None else str(adapter), dtype="float32")
-    rows = load_check_rows(test_dir, cfg.offline.action_rows)
+    # the generation columns too: the risk scorer checks each row against its re-generated batch
+    rows = load_rows(test_dir, (*CHECK_COLUMNS, "town", "seed", "chosen_risk", "rejected_risk", "rejected_actions"),
+                     why=" (the generated-action check rolls actions out at the rows' branch points)")
+    rows = rows[:cfg.offline.action_rows]
+    scorer = BranchPointScorer(test_dir)
+    try:
+        scorer.branch_point(rows[0])
+    except ValueError as err:
+        raise ValueError(f"{err}. The test dataset {test_dir} cannot be re-generated by this code: delete "
+                         f"{test_dir.parent} (the data stage) to make it again with the current generator") from err
     scenes = [r["scene"] for r in rows]
     ids = [r["id"] for r in rows]
     expert = [r["chosen_action"] for r in rows]
@@ -393,17 +409,30 @@ def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path |
         todo += [(c, lv) for lv in levels[1:] for c in cfg.noise.conditions]
         todo += [(c, levels[0]) for c in cfg.noise.conditions if c not in cfg.offline.conditions]
     result: dict = {"policy": policy, "rows": len(rows), "ids": ids, "scene_types": types, "actions": {},
-                    "records": {}, "texts": {}}
+                    "records": {}, "texts": {}, "risk": {}}
+    risk_seconds = 0.0
+    if policy == BASE:  # the reference: the expert's chosen action, rolled out the same way
+        t = time.perf_counter()
+        records = [{k: r[k] for k in RISK_FIELDS} for r in scorer.score(rows, expert)]
+        result["expert_records"], result["expert_risk"] = records, risk_metrics(records, types)
+        risk_seconds += time.perf_counter() - t
     for cond, level in todo:
         key = cond if level == levels[0] else f"{cond}@{level}"
         prompts = rerender_prompts(scenes, cond, cfg.noise.config(level), ids)
         texts = generate_texts(model, tok, prompts, batch_size=cfg.offline.batch_size)
         result["actions"][key] = action_metrics(texts, expert, types, ego, prompts)
-        result["records"][key] = row_records(texts, expert, ego)
+        t = time.perf_counter()
+        scored = scorer.score(rows, texts)  # an unparsable text is not rolled out: its risk fields are None
+        risk_seconds += time.perf_counter() - t
+        result["records"][key] = [{**rec, **{k: sc[k] for k in RISK_FIELDS}}
+                                  for rec, sc in zip(row_records(texts, expert, ego), scored)]
+        result["risk"][key] = risk_metrics(result["records"][key], types)
         result["texts"][key] = texts
-        a = result["actions"][key]["all"]
+        a, r = result["actions"][key]["all"], result["risk"][key]["all"]
         print(f"  {policy:>18} {key:>16}: parse {a['parse_rate']:.2f}  ADE {_num(a['ade'])}  "
-              f"turn {_num(a['turn_acc'])}  stop/go {_num(a['stop_go_bal_acc'])}", flush=True)
+              f"turn {_num(a['turn_acc'])}  stop/go {_num(a['stop_go_bal_acc'])}  risk {_num(r['risk'])}  "
+              f"collision {_num(r['collision'])}", flush=True)
+    result["risk_seconds"] = round(risk_seconds, 1)
     if adapter is not None and cfg.offline.ranking_rows > 0:
         from pldpo.offline_eval import OfflineEvalSpec, evaluate_offline, load_eval_rows
 
@@ -451,6 +480,24 @@ def _stage_closed_loop(cfg: ExperimentConfig, base: Path, adapter: Path, stage: 
 # --------------------------------------------------------------------------- #
 # report
 # --------------------------------------------------------------------------- #
+def risk_metrics(records: list[dict], scene_types: list[str]) -> dict[str, dict]:
+    """Risk summary of per-row records (``row_records`` + ``RISK_FIELDS``), overall and per scene type:
+    ``n`` rows, ``parse_failures`` (not rolled out, not in the means), ``risk`` (mean severity) and
+    ``collision`` / ``red_light`` / ``off_road`` rates over the rows whose action parsed."""
+    def group(recs):
+        ok = [r for r in recs if r.get("risk") is not None]
+        out = {"n": len(recs), "parse_failures": len(recs) - len(ok), "scored": len(ok)}
+        out["risk"] = float(np.mean([r["risk"] for r in ok])) if ok else None
+        for k in RISK_FIELDS[1:]:
+            out[k] = float(np.mean([bool(r[k]) for r in ok])) if ok else None
+        return out
+
+    out = {"all": group(records)}
+    for t in sorted(set(scene_types)):
+        out[t] = group([r for r, s in zip(records, scene_types) if s == t])
+    return out
+
+
 def _num(v, fmt: str = ".2f") -> str:
     return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
 
@@ -581,6 +628,88 @@ def _paired_table(paired: list[dict]) -> list[str]:
     return lines
 
 
+def _risk_section(cfg: ExperimentConfig, checks: dict, out: Path) -> list[str]:
+    """The generated-action risk tables and plot (check stages' ``risk``; the base stage's expert reference)."""
+    expert = checks.get(BASE, {}).get("expert_risk")
+    lines = ["## Generated-action risk (rolled out in the world)", "",
+             "Each generated action is rolled out from its test row's branch point (the row's batch re-generated "
+             "from the test dataset's config, `data_gen.action_risk`) for the scene type's horizon with the "
+             "traffic reacting, and scored like the data's candidates (severity with the data's risk weights; "
+             "after its last waypoint it follows the junction branch it ends on). Mean risk and the collision, "
+             "red-light and off-road (> 0.5 m outside the drivable area) rates are over the actions that parse; "
+             "the parse failures are not rolled out and are counted on their own. `expert` = the test rows' "
+             "chosen action, scored the same way.", "",
+             "| policy | condition | rows | parse failures | mean risk | collision | red light | off road |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
+
+    def cells(m):
+        return (f"{m['n']} | {m['parse_failures']} | {_num(m['risk'], '.3f')} | {_num(m['collision'])} | "
+                f"{_num(m['red_light'])} | {_num(m['off_road'])}")
+
+    if expert:
+        lines.append(f"| {EXPERT} | (chosen action) | {cells(expert['all'])} |")
+    for policy, c in checks.items():
+        for key, groups in c.get("risk", {}).items():
+            lines.append(f"| {policy} | {key} | {cells(groups['all'])} |")
+    groups = sorted({g for c in checks.values() for r in c.get("risk", {}).values() for g in r if g != "all"})
+    lines += ["", "Per scene type: mean risk / collision rate (scored actions; parse failures in brackets when "
+              "any)", "", "| policy | condition | " + " | ".join(groups) + " |", "|---|---|" + "---|" * len(groups)]
+
+    def cell(m):
+        if m is None:
+            return "–"
+        fail = f" [{m['parse_failures']} unparsed]" if m["parse_failures"] else ""
+        return f"{_num(m['risk'], '.2f')} / {_num(m['collision'])} (n={m['n']}){fail}"
+
+    if expert:
+        lines.append(f"| {EXPERT} | (chosen action) | " + " | ".join(cell(expert.get(g)) for g in groups) + " |")
+    for policy, c in checks.items():
+        for key, r in c.get("risk", {}).items():
+            lines.append(f"| {policy} | {key} | " + " | ".join(cell(r.get(g)) for g in groups) + " |")
+    path = _plot_risk(checks, cfg.offline.conditions, out)
+    if path is not None:
+        lines += ["", f"![generated-action risk]({path.name})"]
+    return lines + [""]
+
+
+def _plot_risk(checks: dict, conditions: list[str], out: Path) -> Path | None:
+    """Mean generated-action risk per scene type, one panel per text condition, one bar per policy (+ expert)."""
+    expert = checks.get(BASE, {}).get("expert_risk")
+    conds = [c for c in conditions if any(c in ch.get("risk", {}) for ch in checks.values())]
+    if not conds:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = ["all"] + sorted({g for ch in checks.values() for r in ch.get("risk", {}).values() for g in r
+                               if g != "all"})
+    series = [(p, {c: ch["risk"].get(c) for c in conds}) for p, ch in checks.items() if ch.get("risk")]
+    if expert:
+        series.append((EXPERT, {c: expert for c in conds}))
+    fig, axes = plt.subplots(len(conds), 1, figsize=(max(7, 1.2 * len(groups) + 2), 2.8 * len(conds)), squeeze=False)
+    width = 0.8 / max(len(series), 1)
+    for ax, cond in zip(axes[:, 0], conds):
+        for j, (name, by_cond) in enumerate(series):
+            r = by_cond.get(cond) or {}
+            vals = [(r.get(g) or {}).get("risk") for g in groups]
+            ax.bar(np.arange(len(groups)) + (j - (len(series) - 1) / 2) * width,
+                   [np.nan if v is None else v for v in vals], width, label=name,
+                   color="black" if name == EXPERT else None)
+        ax.set_xticks(np.arange(len(groups)), groups, fontsize=8)
+        ax.set_ylabel("mean risk")
+        ax.set_title(f"{cond} text", fontsize=9)
+    axes[0, 0].legend(fontsize=7, ncol=min(len(series), 4))
+    fig.suptitle("Generated-action risk per scene type (rolled out at the test rows' branch points; lower is safer)",
+                 fontsize=10)
+    fig.tight_layout()
+    path = out / "risk.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: dict, seconds: float) -> Path:
     o, off = cfg.objectives, cfg.offline
     lines = ["# pldpo experiment report", "",
@@ -634,7 +763,7 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
     lines += ["", f"![actions]({_plot_actions(checks, off.conditions, out).name})",
               f"![actions by scene type]({_plot_scene_types(checks, cc, out).name})", ""]
 
-    lines += ["## Generated-action risk (rolled out in the world)", "", f"- {RISK_NOT_AVAILABLE}.", ""]
+    lines += _risk_section(cfg, checks, out)
 
     lines += ["## Ranking metrics of the implicit reward (held-out training rows)", "",
               "r_i = β_s (log πθ − log πref), reference = the pretrained base (adapter off); "
@@ -656,7 +785,6 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
     for q in main:
         summary.append(f"- {q['label']} ({_pair_name(q)}), {q['metric']}: Δ {q['mean']:+.3f} "
                        f"[{q['ci_low']:+.3f}, {q['ci_high']:+.3f}] over {q['n']} rows — {q['verdict']}")
-    summary.append(f"- generated-action risk: {RISK_NOT_AVAILABLE.split(':')[0]} (see its section)")
     if "closed_loop" in stages:
         for q in json.loads((stages["closed_loop"].dir / "paired.json").read_text()):
             if q["label"] in ("PL-DPO-NLL − base", "csn − template", "csn − flat", "+supervisor − without (csn)",
@@ -665,11 +793,12 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
                                f"[{q['ci_low']:+.1f}, {q['ci_high']:+.1f}] over {q['n']} pairs — {q['verdict']}")
     lines[2:2] = summary + [""]
     lines += ["", "## Paired differences offline (same test rows, 95 % bootstrap CI over rows)", "",
-              f"Per-row metrics: ADE [m] (lower is better; rows where both parse), turn hit (turn rows), stop/go "
+              f"Per-row metrics: generated-action risk, ADE [m] (lower is better; rows where both parse), turn hit (turn rows), stop/go "
               f"correct (rows where the ego moves; a plain share, dominated by the go rows, unlike the balanced "
               f"accuracy above). Objective differences under {cc} text; condition differences "
               f"per policy. A CI that touches 0 is \"{NOT_DISTINGUISHABLE}\".", "",
-              f"### The differences that matter; generated-action risk: {RISK_NOT_AVAILABLE.split(':')[0]}", ""]
+              "Risk: the generated action's severity rolled out at the row's branch point (lower is better; rows "
+              "where both actions parse).", "", "### The differences that matter", ""]
     lines += _paired_table(main) + ["", "### All paired differences", ""] + _paired_table(paired) + [""]
     for metric in ROW_METRICS:
         path = _plot_paired(paired, metric, out)
@@ -755,7 +884,7 @@ def run_experiment(out: str | Path, config: str | Path | None = None, overrides=
         obj_stages[name] = st
         steps.append((st, f"LoRA {OBJECTIVES[name][0]}, {o.max_steps} steps",
                       lambda n=name, s=st: _stage_objective(n, cfg, base, data_dir, s)))
-    check_settings = (to_dict(cfg.offline), to_dict(cfg.noise))
+    check_settings = (to_dict(cfg.offline), to_dict(cfg.noise), CHECK_VERSION)
     checks = {BASE: Stage(out, f"check-{BASE}", _key(check_settings, pre.key, data.key))}
     checks.update({n: Stage(out, f"check-{n}", _key(check_settings, s.key, data.key)) for n, s in obj_stages.items()})
     for name, st in checks.items():

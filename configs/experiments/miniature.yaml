@@ -35,14 +35,14 @@ offline:
   conditions: [template, flat, csn]
   compare_condition: csn   # text of the objective comparisons
   action_rows: 150         # test rows generated per policy, condition and noise level
-  ranking_rows: 150        # held-out training rows for the implicit-reward ranking metrics
+  ranking_rows: 100        # held-out training rows for the implicit-reward ranking metrics (per condition)
   batch_size: 32
   bootstrap_resamples: 1000
   bootstrap_seed: 0
 noise:                     # [distance σ m, speed ± %, actor miss rate]
   levels: {clean: [0.0, 0.0, 0.0], moderate: [1.0, 10.0, 0.1], extreme: [3.0, 30.0, 0.3]}
   conditions: [csn]
-  policies: [base, sft, dpo_pairs, pl, pl_nll, pl_nll_fixed_beta]
+  policies: [base, sft, dpo_pairs, pl_nll]   # pl and pl_nll_fixed_beta matched pl_nll under noise before
   seed: 0
 closed_loop:               # the ten configurations: PL-DPO-NLL adapter (pldpo*) vs the base policy (base*)
   configurations: [base, base+csn, base+flat, base+semantic, pldpo, pldpo+ttc, pldpo+semantic, pldpo+csn,

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import math
+import re
 import time
 from pathlib import Path
 
@@ -17,6 +19,7 @@ from pldpo.experiment import (
     objective_overrides,
     offline_paired,
     paired_rows,
+    risk_metrics,
     row_records,
     run_experiment,
 )
@@ -84,6 +87,20 @@ def test_offline_paired_makes_the_comparisons_that_matter():
     assert ("PL − pairwise DPO", "pl") not in out  # objectives not trained are left out
 
 
+def test_risk_metrics_count_parse_failures_apart():
+    recs = [{"risk": 1.0, "collision": True, "red_light": False, "off_road": False},
+            {"risk": 3.0, "collision": False, "red_light": True, "off_road": False},
+            {"risk": None, "collision": None, "red_light": None, "off_road": None}]  # did not parse
+    m = risk_metrics(recs, ["turn", "turn", "normal"])
+    assert m["all"] == {"n": 3, "parse_failures": 1, "scored": 2, "risk": 2.0, "collision": 0.5, "red_light": 0.5,
+                        "off_road": 0.0}
+    assert m["normal"]["risk"] is None and m["normal"]["parse_failures"] == 1 and m["turn"]["scored"] == 2
+    # paired risk differences use the rows where both actions were rolled out; lower risk is better
+    d = paired_rows(recs, [{"risk": 2.0}, {"risk": 4.0}, {"risk": 0.0}], "risk", higher_is_better=False,
+                    names=("A", "B"))
+    assert (d["mean"], d["n"], d["verdict"]) == (-1.0, 2, "A better")
+
+
 @pytest.mark.slow
 def test_quick_experiment_runs_end_to_end_and_resumes(tmp_path):
     out = tmp_path / "exp"
@@ -99,6 +116,20 @@ def test_quick_experiment_runs_end_to_end_and_resumes(tmp_path):
     check = json.loads((out / "check-pl_nll" / "check.json").read_text())
     assert {"flat", "csn", "csn@extreme"} <= set(check["actions"]) and check["ranking"]["n"] > 0
     assert len(check["records"]["csn"]) == check["rows"] == 12
+    # generated-action risk: every generated action rolled out (or counted as a parse failure), the expert reference
+    assert "RISK_NOT_AVAILABLE" not in text and "not available" not in text.split("## Generated-action risk")[1][:400]
+    base = json.loads((out / "check-base" / "check.json").read_text())
+    ref = base["expert_risk"]["all"]
+    assert ref["n"] == 12 and ref["parse_failures"] == 0
+    assert all(math.isfinite(ref[k]) and 0 <= ref[k] for k in ("risk", "collision", "red_light", "off_road"))
+    for key, m in check["risk"].items():
+        recs = check["records"][key]
+        assert m["all"]["parse_failures"] == sum(not r["ok"] for r in recs), key
+        assert all((r["risk"] is None) == (not r["ok"]) for r in recs), key
+        assert all(math.isfinite(r["risk"]) for r in recs if r["ok"]), key
+    row = re.search(r"^\| expert \| \(chosen action\) \| 12 \| 0 \| ([0-9.]+) \| ([0-9.]+) \|", text, re.M)
+    assert row and math.isfinite(float(row.group(1))), text.split("## Generated-action risk")[1][:800]
+    assert (out / "risk.png").exists()
     rows = json.loads((out / "closed_loop" / "results.json").read_text())
     assert [r["config"] for r in rows] == ["base", "pldpo"]
     assert (out / "actions.png").exists() and (out / "closed_loop" / "ds.png").exists()

@@ -33,6 +33,7 @@ JUNCTION_BOX = 14.0  # [m] length of the straight crossing through a junction bo
 EXIT_LENGTH = 300.0  # [m] length of the straight exit piece
 NO_JUNCTION = 1.0e3  # [m] approach length used when no junction lies ahead
 STRAIGHT_CURVATURE = 1.0e-9  # [1/m] flatter pieces are projected as lines (error < k s²/2: 2 µm at 60 m)
+CURVATURE_CHANGE_TOL = 1.0e-4  # [1/m] neighbouring pieces closer in curvature than this are one shape
 
 # turn codes of a route branch
 STRAIGHT, LEFT, RIGHT = 0, 1, 2
@@ -106,6 +107,28 @@ class Path:
         s = np.asarray(s, dtype=float)
         return np.where(s < self.l_a, self.k_a, np.where(s < self.l_a + self.l_b, self.k_b,
                                                          np.where(s < self.l_a + self.l_b + self.l_c, self.k_c, 0.0)))
+
+    def curvature_change(self, s, horizon=np.inf, tol=CURVATURE_CHANGE_TOL):
+        """Where the lane ahead changes shape: (distance [m], curvature after it [1/m]).
+
+        The distance runs along the path from arc length ``s`` to the first piece end beyond
+        ``s`` whose following curvature differs from ``curvature_at(s)`` by more than ``tol``
+        [1/m] (piece ends of equal curvature, and 0 m pieces, are passed over); (inf,
+        ``curvature_at(s)``) where no such end lies within ``horizon`` [m]. E.g. 2 m into a right
+        turn arc of 10.2 m followed by a straight road: (8.2, 0.0).
+        """
+        s = np.asarray(s, dtype=float)
+        k_now = self.curvature_at(s)
+        dist = np.full(np.broadcast_shapes(s.shape, k_now.shape), np.inf)
+        k_next = np.broadcast_to(k_now, dist.shape).copy()
+        e_b = self.l_a + self.l_b
+        for end in (e_b + self.l_c, e_b, self.l_a):  # farthest first: the nearest change is written last
+            k_after = self.curvature_at(end)
+            d = end - s
+            hit = (d > 0.0) & (d <= horizon) & (np.abs(k_after - k_now) > tol)
+            dist = np.where(hit, d, dist)
+            k_next = np.where(hit, k_after, k_next)
+        return dist, k_next
 
     def pose(self, s):
         """(x, y, heading) at arc length ``s`` [m] (s broadcasts against the path's shape)."""

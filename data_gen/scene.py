@@ -8,20 +8,29 @@ y left [m] (a negative y is on the RIGHT), velocities [m/s] of each actor's own
      "ego": {"speed": 6.9, "yaw_rate": 0.0, "speed_limit": 8.3},
      "command": "left",
      "road": {"junction_ahead_m": 20.0, "in_junction": false,
-              "lanes_left_open": false, "lanes_right_open": true, "curvature": 0.0},
+              "lanes_left_open": false, "lanes_right_open": true, "curvature": 0.0,
+              "curvature_change_m": 20.0, "next_curvature": 0.0952},    # optional pair
      "signal": {"state": "red", "elapsed_s": 3.2, "distance_m": 18.0, "stop_sign": false},
      "weather": {"precipitation": 0, "fog_density": 0, "wetness": 0, "sun_altitude_deg": 45},
      "actors": [{"id": 3, "kind": "pedestrian", "x": 5.0, "y": -2.0, "vx": 0.0, "vy": 1.4}]}
 
 Field rules (``validate_scene`` enforces every one and names the field it rejects):
 
-* ``schema`` must equal ``SCHEMA_VERSION``; every field listed above must be present.
+* ``schema`` must equal ``SCHEMA_VERSION``; every field listed above must be present, but the
+  optional pair ``road.curvature_change_m`` / ``road.next_curvature``.
 * Numbers are finite ints/floats (never bools, strings or NaN/inf). ``road.junction_ahead_m``
   may be ``null`` (no junction in sight); ``signal.distance_m`` / ``signal.elapsed_s`` may be
   ``null`` only when there is neither a light (``state == "none"``) nor a stop sign.
 * ``ego.speed >= 0``, ``ego.speed_limit > 0``, distances ``>= 0``; weather values are CARLA
   percentages in [0, 100] and ``sun_altitude_deg`` in [-90, 90] (below 0 is night).
 * ``road.curvature`` [1/m] is signed, positive curving to the left.
+* Optional (a producer that cannot tell leaves both out): ``road.curvature_change_m`` [m], the
+  distance along the ego lane (route) from the ego to where its curvature next changes (the end
+  of the current curve or straight), and ``road.next_curvature`` [1/m], signed like
+  ``curvature``, the curvature from there on; both ``null`` when the shape does not change
+  within the perception range (50 m). Given together: one without the other, or a number
+  beside a ``null``, is rejected. E.g. 3 m into a right turn of radius 6.5 m that ends in 7.2 m
+  on a straight road: ``"curvature": -0.1538, "curvature_change_m": 7.2, "next_curvature": 0.0``.
 * Extra keys are ignored (an optional top-level ``"id"`` string names the scene).
 
 Zones (``zone_of``) split the plane around the ego; ``ALONGSIDE_X`` is half an ego length and
@@ -165,6 +174,12 @@ def validate_scene(data: Any, source: str = "scene") -> None:
     _bool(road, "lanes_left_open", p)
     _bool(road, "lanes_right_open", p)
     _num(road, "curvature", p)
+    if "curvature_change_m" in road or "next_curvature" in road:
+        change = _opt_num(road, "curvature_change_m", p, 0.0)
+        after = _opt_num(road, "next_curvature", p)
+        if (change is None) != (after is None):
+            raise SceneError(f"{p}.next_curvature: curvature_change_m and next_curvature are null together "
+                             f"(got {change!r} and {after!r})")
     p = source + ".signal"
     sig = _get(data, "signal", source)
     state = _choice(sig, "state", p, SIGNAL_STATES)

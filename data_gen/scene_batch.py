@@ -34,6 +34,7 @@ PERCEPTION_RANGE = 50.0  # [m] forward, clear day
 PERCEPTION_BEHIND = 30.0  # [m]
 PERCEPTION_LATERAL = 15.0  # [m]
 JUNCTION_VISIBLE = 100.0  # [m] a junction farther than this is reported as none (null)
+ROAD_LOOKAHEAD = 50.0  # [m] a change of the lane's shape farther than this is reported as none (null)
 JUNCTION_EXIT_ZONE = 6.0  # [m] the junction area reaches this far past the end of the turn arc (crosswalk)
 COMMAND_DISTANCE = 40.0  # [m] the junction's command is given this far before its entry
 PHASES = ("road", "approach", "junction", "exit")  # drive phase of the ego (``SceneBatch.phase``)
@@ -264,7 +265,10 @@ class SceneBatch:
         """One scene dict per scene, DESIGN §6 (schema 1), perceived actors only, in the ego frame.
 
         ``road.in_junction`` is true while the ego overlaps the junction area, ``road.phase``
-        names the drive phase (PHASES); ``yaw_rate`` [rad/s] defaults to v·κ of the road."""
+        names the drive phase (PHASES); ``road.curvature_change_m`` [m] / ``road.next_curvature``
+        [1/m] say where along the route the curvature next changes and to what
+        (``road.Path.curvature_change``; null when not within ROAD_LOOKAHEAD); ``yaw_rate``
+        [rad/s] defaults to v·κ of the road."""
         seen = self.perceived
         rows = []
         cols = [np.round(a, 2).tolist() for a in self.ego_frame()]
@@ -273,6 +277,7 @@ class SceneBatch:
         in_j = self.in_junction_at(s_ego)
         phase = self.phase_at(s_ego)
         curv = self.route_path().curvature_at(s_ego)
+        change_m, next_k = self.route_path().curvature_change(s_ego, ROAD_LOOKAHEAD)
         yaw_rate = self.ego_v * curv if yaw_rate is None else yaw_rate
         light, elapsed = self.light_now()
         to_line = self.l_a - s_ego - 0.5 * EGO_LENGTH
@@ -293,6 +298,8 @@ class SceneBatch:
                          "lanes_left_open": bool(self.lanes_left[i] > 0),
                          "lanes_right_open": bool(self.lanes_right[i] > 0),
                          "curvature": round(float(curv[i]), 4),
+                         "curvature_change_m": round(float(change_m[i]), 1) if change_m[i] <= ROAD_LOOKAHEAD else None,
+                         "next_curvature": round(float(next_k[i]), 4) if change_m[i] <= ROAD_LOOKAHEAD else None,
                          "phase": PHASES[int(phase[i])]},
                 "signal": {"state": LIGHT_STATES[int(light[i])] if signal_on else "none",
                            "elapsed_s": round(float(elapsed[i]), 1) if signal_on else 0.0,

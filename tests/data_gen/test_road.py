@@ -54,3 +54,19 @@ def test_drivable_excess_band_and_t_junction():
     far = (30.0 + road.JUNCTION_BOX + 20.0, 0.0)
     assert road.drivable_excess(*far, 0.0, 30.0, branches_4way, 3.0, 2.0) == 0.0
     assert road.drivable_excess(*far, 0.0, 30.0, branches_t, 3.0, 2.0) > 5.0
+
+
+def test_curvature_change_hand_computed():
+    """Right turn entered at 5 m (arc π/2 · 6.5 = 10.21 m), then a 20 m curve of radius 40 m to the left,
+    then straight: from s = 2 the change is 3 m ahead (into the arc); 3 m into the arc 7.21 m remain, then
+    the 1/40 curve; on that curve 20 m - 4 m = 16 m remain, then straight; on the straight exit none."""
+    arc = np.pi / 2 * road.RIGHT_TURN_RADIUS
+    path = road.junction_path(0.0, 5.0, road.RIGHT, k_c=1 / 40, l_c=20.0)
+    d, k = path.curvature_change(np.array([2.0, 8.0, 5.0 + arc + 4.0, 5.0 + arc + 25.0]))
+    assert np.allclose(d, [3.0, arc - 3.0, 16.0, np.inf])
+    assert np.allclose(k, [-1 / road.RIGHT_TURN_RADIUS, 1 / 40, 0.0, 0.0])
+    # a horizon hides farther changes; pieces of equal curvature are one shape (a straight crossing: none)
+    d, _ = path.curvature_change(2.0, horizon=2.5)
+    assert d == np.inf
+    d, _ = road.junction_path(0.0, 5.0, road.STRAIGHT).curvature_change(2.0, horizon=50.0)
+    assert d == np.inf

@@ -130,6 +130,23 @@ def test_nulls_allowed_without_junction_or_signal():
         validate_scene(scene(**{"signal.state": "none", "signal.stop_sign": True, "signal.distance_m": None}))
 
 
+def test_optional_road_ahead_pair():
+    """road.curvature_change_m / road.next_curvature: both absent, both null, or a distance >= 0 and a curvature."""
+    validate_scene(EXAMPLE)  # absent (a producer that cannot tell)
+    validate_scene(scene(**{"road.curvature_change_m": None, "road.next_curvature": None}))
+    validate_scene(scene(**{"road.curvature_change_m": 20.0, "road.next_curvature": 0.0952}))
+    bad = [({"road.curvature_change_m": 20.0}, "road.next_curvature: missing field"),
+           ({"road.next_curvature": 0.1}, "road.curvature_change_m: missing field"),
+           ({"road.curvature_change_m": 20.0, "road.next_curvature": None}, "null together"),
+           ({"road.curvature_change_m": None, "road.next_curvature": 0.1}, "null together"),
+           ({"road.curvature_change_m": -1.0, "road.next_curvature": 0.1}, "road.curvature_change_m: -1.0 outside"),
+           ({"road.curvature_change_m": 5.0, "road.next_curvature": math.inf}, "road.next_curvature: not a finite"),
+           ({"road.curvature_change_m": "5", "road.next_curvature": 0.0}, "road.curvature_change_m: expected a number")]
+    for edits, message in bad:
+        with pytest.raises(SceneError, match=re.escape(message)):
+            validate_scene(scene(**edits))
+
+
 def test_extra_keys_ignored_and_non_object_rejected():
     validate_scene(scene(id="town01-r000-000001", extra={"a": 1}))
     with pytest.raises(SceneError, match="expected a JSON object"):

@@ -15,6 +15,12 @@ A lead in the ego corridor that the ego closes on blocks ("… is in the path");
 away only explains ("Keep the gap BECAUSE the vehicle driving in the lane, ahead at 20 m
 (35 km/h) is pulling away").
 
+The ``[ROAD]`` shape says how far the current straight or curve goes on when the scene tells
+(``road.curvature_change_m``): "straight for 2 m, then curve to the right, radius 7 m", "curve
+to the right, radius 7 m, for 6 m more, then straight"; inside the junction a turn's intent
+follows it: "Start the right turn in 2 m", "Keep turning right through the junction", "The
+right turn is complete, follow the exit lane".
+
 e.g. "Turn right at the junction in 15 m, YIELD to the cyclist crossing from the left,
 ahead-right at 9 m (14 km/h, 1.8 s to conflict) BEFORE turning. Reduce speed to 24 km/h BECAUSE
 the road is wet (80 % of the limit)." Every quantity is a number with its unit (m, km/h, s); no vague qualifier.
@@ -32,7 +38,14 @@ def intent_phrase(f: Facts) -> str:
     c = f.command
     if c == "left" or c == "right":
         if f.in_junction:
-            return f"Keep turning {c} through the junction"
+            turn = f.turn
+            if turn == "complete":
+                return f"The {c} turn is complete, follow the exit lane"
+            if turn == "ahead":
+                return f"Start the {c} turn in {f.change[0]} m"
+            if turn == "turning":
+                return f"Keep turning {c} through the junction"
+            return f"Turn {c} through the junction"
         if f.junction is not None:
             return f"Turn {c} at the junction in {f.junction} m"
         return f"Turn {c} at the next junction"
@@ -50,7 +63,7 @@ def intent_phrase(f: Facts) -> str:
 def _manoeuvre(f: Facts) -> str:
     c = f.command
     if c == "left" or c == "right":
-        return "turning"
+        return "proceeding" if f.turn == "complete" else "turning"
     if c == "straight" and f.junction is not None and not f.in_junction:
         return "entering the junction"
     if c == "change_left" or c == "change_right":
@@ -96,13 +109,18 @@ def _reason(item: tuple, speed_stated: bool = False) -> str:
         return f"the light at {item[1]} m is yellow for {item[2]} s"
     if tag == "over_limit":
         return f"the speed {item[1]} km/h is above the limit {item[2]} km/h"
-    return f"the road curves {item[1]} with radius {item[2]} m"  # curve
+    more = "" if item[3] is None else f" for {item[3]} m more"
+    return f"the road curves {item[1]} with radius {item[2]} m{more}"  # curve
 
 
 def _join(parts: list[str]) -> str:
     if len(parts) == 1:
         return parts[0]
     return ", ".join(parts[:-1]) + " and " + parts[-1]
+
+
+def _shape(curve: tuple | None) -> str:
+    return "straight" if curve is None else f"curve to the {curve[0]}, radius {curve[1]} m"
 
 
 def context_csn(f: Facts) -> str:
@@ -115,7 +133,10 @@ def context_csn(f: Facts) -> str:
         junction = "no junction ahead"
     lanes = (f"left lane {'open' if f.left_open else 'closed'}, "
              f"right lane {'open' if f.right_open else 'closed'}")
-    shape = "straight" if f.curve is None else f"curve to the {f.curve[0]}, radius {f.curve[1]} m"
+    shape = _shape(f.curve)
+    if f.change is not None:
+        dist, after = f.change
+        shape = (f"straight for {dist} m" if f.curve is None else f"{shape}, for {dist} m more") + f", then {_shape(after)}"
     weather = []
     if f.wet:
         weather.append("wet road")

@@ -26,6 +26,9 @@ Relevance and conflict typing (DESIGN §7), per actor inside the perception rang
   has been crossed, before x_min the ego still drives its straight approach. An actor in the
   side zone outside this stretch is not in conflict with the turn (it may still be explanatory
   below). The ahead zone (the straight approach) and the alongside zone keep their full extent.
+* A turn that is complete (``Facts.turn == "complete"``: in the junction, and the scene's
+  ``road.curvature_change_m`` shows no curve to the turn side now or ahead) follows its exit
+  lane: its conflict zone is follow's (ahead), with no turn stretch.
 * An actor is *in conflict* when it is in a conflict zone now, or when its own motion
   p(t) = (x + vx·t, y + vy·t) enters one for some 0 < t <= CONFLICT_HORIZON_S = 6 s
   (``data_gen.conflict``, the expert's yield horizon; segment / box clipping, so a fast crosser
@@ -45,7 +48,10 @@ Relevance and conflict typing (DESIGN §7), per actor inside the perception rang
   other actor in conflict (crossing, oncoming, entering) is *temporal*. A red light, a stop
   sign and a closed target lane are blocking too.
 * *Explanatory* context: a yellow light, speed above the limit, a curve taken above
-  COMFORT_LATERAL_ACC, the weather speed (wet road, fog, night: the smallest
+  COMFORT_LATERAL_ACC that lasts at least CURVE_REASON_HORIZON_S at the ego speed v
+  (``road.curvature_change_m`` >= v · 4 s, or not known to end within the perception range: a
+  curve that ends sooner does not slow the action, whose target speed is the plan's at 4 s), the
+  weather speed (wet road, fog, night: the smallest
   ``data_gen.conflict.WEATHER_SPEED_FACTOR`` × the limit, stated only when the ego is faster
   than it), a lead that does not close, and near (< 10 m) actors in a side zone that are not
   in conflict.
@@ -107,7 +113,9 @@ TTC_SHOWN_MAX_S = 20.0  # [s] longer times-to-conflict are not stated
 # CONFLICT_HORIZON_S (6 s) and the weather thresholds WET_PCT, FOG_PCT, NIGHT_SUN_DEG come from
 # data_gen.conflict, shared with the expert and the scene labels
 CURVE_MIN_CURVATURE = 0.005  # [1/m] |curvature| from which a curve is reported (radius <= 200 m)
-COMFORT_LATERAL_ACC = 2.0  # [m/s^2] v² |curvature| above this makes the curve a reason to slow
+COMFORT_LATERAL_ACC = 2.0  # [m/s^2] v² |curvature| above this makes the curve a reason to slow ...
+CURVE_REASON_HORIZON_S = 4.0  # [s] ... while it lasts this long at the ego's speed (= data_gen.expert.PLAN_HORIZON:
+#                               a curve that ends sooner is behind the action's target speed)
 MAX_BLOCKING = 3  # most urgent blocking actors stated
 MAX_TEMPORAL = 3  # most urgent temporal actors stated
 MAX_LEAD = 1  # nearest explanatory lead (pulling away in the ego corridor) stated
@@ -191,14 +199,21 @@ class Facts:
     ``("actor", ActorFact)``, ``("lead", ActorFact, opening)`` (explanatory only: a lead that does
     not close; ``opening`` when its gap grows by more than CLOSING_EPS),
     ``("red", dist)``, ``("stop_sign", dist)``, ``("lane_closed", side)``,
-    ``("yellow", dist, elapsed)``, ``("over_limit", speed, limit)``, ``("curve", side, radius)``,
+    ``("yellow", dist, elapsed)``, ``("over_limit", speed, limit)``, ``("curve", side, radius, remaining)``
+    (``remaining`` [m] the curve goes on for, None when not known or beyond the perception range),
     ``("weather", target, pct, conditions)`` (the weather speed ``target`` [km/h] = ``pct`` [%] of the
     limit, stated only when the ego is faster; ``conditions`` e.g. ("wet", "night")).
     ``weather`` is that tuple or None; ``wet`` / ``fog`` / ``night`` state the conditions whatever the speed.
+    ``curve`` is (side, radius) or None (straight); ``change`` is (distance, shape after it) when the
+    scene says where the lane's shape changes (``road.curvature_change_m``), else None; ``turn``
+    is the state of a turn command inside the junction: "turning" (on a curve to the turn side),
+    "ahead" (the turn's curve starts in ``change[0]`` m), "complete" (no more curve to the turn
+    side ahead: the ego follows the exit lane) or None (not in a junction turn, or the scene does
+    not say what the lane ahead does).
     """
 
     __slots__ = (
-        "command", "speed", "limit", "junction", "in_junction", "left_open", "right_open", "curve",
+        "command", "speed", "limit", "junction", "in_junction", "left_open", "right_open", "curve", "change", "turn",
         "wet", "fog", "night", "weather", "signal", "signal_dist", "signal_elapsed", "stop_sign",
         "blocking", "temporal", "explanatory",
     )
@@ -244,6 +259,11 @@ def _motion(kind: str, y: float, vx: float, vy: float, moving: bool) -> str:
     return "oncoming" if vx < 0.0 else "driving in the lane" if kind == "vehicle" else "moving ahead"
 
 
+def _shape(k: float):
+    """(side, radius [m] as text) of a curve of curvature ``k`` [1/m], None when it reads as straight."""
+    return (("left" if k > 0 else "right"), f"{1.0 / abs(k):.0f}") if abs(k) >= CURVE_MIN_CURVATURE else None
+
+
 def extract_facts(scene: dict) -> Facts:
     """Facts of a *validated* scene dict (see the module docstring for the rules)."""
     f = Facts()
@@ -264,7 +284,21 @@ def extract_facts(scene: dict) -> Facts:
     f.left_open = road["lanes_left_open"]
     f.right_open = road["lanes_right_open"]
     k = road["curvature"]
-    f.curve = (("left" if k > 0 else "right"), f"{1.0 / abs(k):.0f}") if abs(k) >= CURVE_MIN_CURVATURE else None
+    f.curve = _shape(k)
+    change_m = road.get("curvature_change_m")
+    f.change = None
+    if change_m is not None:
+        after = _shape(road["next_curvature"])
+        if after != f.curve:  # a change the text can show (a flatter curve than 200 m reads as straight)
+            f.change = (f"{change_m:.0f}", after)
+    f.turn = None
+    if (command == "left" or command == "right") and f.in_junction:
+        if f.curve is not None and f.curve[0] == command:
+            f.turn = "turning"
+        elif f.change is not None and f.change[1] is not None and f.change[1][0] == command:
+            f.turn = "ahead"
+        elif "curvature_change_m" in road:
+            f.turn = "complete"  # the lane ahead holds no more of the turn
     conditions = weather_conditions(w)
     f.wet = "wet" in conditions
     f.fog = "fog" in conditions
@@ -297,13 +331,15 @@ def extract_facts(scene: dict) -> Facts:
         blocking.append((-1.0, ("lane_closed", "right")))
     if speed_kmh > limit_kmh:
         explanatory.append(("over_limit", f.speed, f.limit))
-    if f.curve is not None and v_ego * v_ego * abs(k) > COMFORT_LATERAL_ACC:
-        explanatory.append(("curve", f.curve[0], f.curve[1]))
+    if f.curve is not None and v_ego * v_ego * abs(k) > COMFORT_LATERAL_ACC and (
+            change_m is None or change_m >= v_ego * CURVE_REASON_HORIZON_S):
+        explanatory.append(("curve", f.curve[0], f.curve[1], None if f.change is None else f.change[0]))
     if f.weather is not None:
         explanatory.append(f.weather)
 
-    zones, boxes = _CONFLICT[command]
-    turn_side = _TURN_SIDE.get(command)
+    # a completed turn follows its exit lane: the conflict zone is the lane ahead
+    zones, boxes = _CONFLICT["follow" if f.turn == "complete" else command]
+    turn_side = None if f.turn == "complete" else _TURN_SIDE.get(command)
     tx0 = tx1 = 0.0
     if turn_side is not None:
         tx0, tx1 = turn_stretch(command, j, f.in_junction)

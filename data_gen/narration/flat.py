@@ -2,7 +2,9 @@
 
 Same numbers, states and zones as ``csn`` (both read one ``Facts`` record), but no causal
 link (no BUT / YIELD / BEFORE / BECAUSE), no ranking words, fragments separated by "; ".
-The navigation command fragment comes last, as in csn.
+The navigation command fragment comes last, as in csn. Where the scene says where the lane's
+shape changes: "curve right radius 7 m; curve ends 6 m; next road straight", and inside a junction
+whose turn is behind the ego "turn complete".
 """
 
 from __future__ import annotations
@@ -29,6 +31,10 @@ def _actor(a: ActorFact) -> str:
     return f"{a.noun} {a.motion} {a.zone} {a.dist} m {a.speed} km/h {a.ttc} s to conflict"
 
 
+def _shape(curve: tuple | None) -> str:
+    return "road straight" if curve is None else f"curve {curve[0]} radius {curve[1]} m"
+
+
 def render_flat(f: Facts) -> tuple[str, str]:
     """(notice, instruction): the fact fragments and the command fragment."""
     parts = [f"speed {f.speed} km/h", f"limit {f.limit} km/h"]
@@ -42,7 +48,12 @@ def render_flat(f: Facts) -> tuple[str, str]:
         parts.append("no junction")
     parts.append("left lane open" if f.left_open else "left lane closed")
     parts.append("right lane open" if f.right_open else "right lane closed")
-    parts.append("road straight" if f.curve is None else f"curve {f.curve[0]} radius {f.curve[1]} m")
+    parts.append(_shape(f.curve))
+    if f.change is not None:
+        parts.append(f"{'straight' if f.curve is None else 'curve'} ends {f.change[0]} m")
+        parts.append("next " + _shape(f.change[1]))
+    if f.turn == "complete":
+        parts.append("turn complete")
     if f.wet:
         parts.append("road wet")
     if f.fog:

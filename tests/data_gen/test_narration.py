@@ -79,6 +79,11 @@ def sample_scene(rng: random.Random) -> dict:
                    "distance_m": rng.uniform(0, 45) if sig else None, "stop_sign": stop}
     s["weather"].update(wetness=rng.choice((0, 60)), fog_density=rng.choice((0, 50)),
                         sun_altitude_deg=rng.choice((30, -10)))
+    ahead = rng.random()  # what the lane ahead does: not told, no change within the range, or a change
+    if ahead < 0.6:
+        change = None if ahead < 0.2 else rng.uniform(0, 50)
+        s["road"].update(curvature_change_m=change,
+                         next_curvature=None if change is None else rng.choice((0.0, rng.uniform(-0.2, 0.2))))
     return s
 
 
@@ -230,7 +235,8 @@ def test_turn_stretch_without_junction_and_inside_one():
     assert csn(base("right", parked, **{"road.junction_ahead_m": None})) == "Turn right at the next junction."
     assert "ahead-right at 47 m blocks" in csn(base("right", edge, **{"road.junction_ahead_m": None}))
     inside = {"road.in_junction": True, "road.junction_ahead_m": 0.0}
-    assert csn(base("right", parked, **inside)) == "Keep turning right through the junction."
+    # a scene that does not say what the lane ahead does (no road.curvature_change_m): the plain turn intent
+    assert csn(base("right", parked, **inside)) == "Turn right through the junction."
     assert "ahead-right at 7 m blocks" in csn(base("right", [actor("vehicle", 6.0, -4.0)], **inside))
 
 

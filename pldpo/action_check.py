@@ -22,6 +22,12 @@ re-rendered from the row's ``scene`` under each text condition; the action is pa
   reason to stop (``REASON_WORDS``), so a label the text cannot explain is told apart.
 
 All metrics are given overall (``"all"``) and per scene type, with their row counts.
+
+A vision policy (``pldpo.vision.load_vision_policy`` -> model, tokenizer, encoder) passes ``encoder=``:
+each row's visual prefix (its ``scene`` as a BEV raster, or its ``visual_features``) is encoded once
+and put before the prompt of every condition, and condition ``vision_only`` (the fixed prompt
+``pldpo.vision.VISION_ONLY_PROMPT``, no scene text) is available; :func:`vision_rows` gives an
+experiment its ``vision+csn`` and ``vision_only`` rows (texts to roll out, and their metrics).
 :func:`action_metrics` is the pure part (numbers in, numbers out) and also scores a fixed
 baseline such as :func:`constant_action` ("straight ahead at cruise speed").
 """
@@ -38,7 +44,7 @@ import numpy as np
 
 from data_gen.actions import NUM_WAYPOINTS, WAYPOINT_DT, format_action, parse_action
 
-__all__ = ["generate_texts", "action_metrics", "check_actions", "constant_action", "format_action_check",
+__all__ = ["generate_texts", "action_metrics", "check_actions", "vision_rows", "VISION_ROWS", "constant_action", "format_action_check",
            "load_check_rows", "compare_policies", "format_comparison",
            "TURN_LATERAL_M", "TURN_HIT_M", "STOP_SPEED", "MOVING_SPEED", "REASON_WORDS"]
 
@@ -185,18 +191,37 @@ def action_metrics(texts: Sequence[str], expert_actions, scene_types: Sequence[s
     return report
 
 
+def _check_conditions(conditions: Sequence[str], encoder) -> None:
+    """Known conditions; :data:`pldpo.vision.VISION_ONLY` only with a visual encoder."""
+    from data_gen.narration import CONDITIONS
+    from pldpo.vision import VISION_ONLY
+
+    valid = (*CONDITIONS, VISION_ONLY, "prompt")
+    unknown = [c for c in conditions if c not in valid]
+    if unknown or not conditions:
+        raise ValueError(f"conditions {unknown or list(conditions)} invalid (valid: {', '.join(valid)})")
+    if VISION_ONLY in conditions and encoder is None:
+        raise ValueError(f"condition {VISION_ONLY!r} gives the policy no scene text, only its visual prefix: it "
+                         f"needs a vision policy's encoder (pldpo.vision.load_vision_policy)")
+
+
 def check_actions(model, tokenizer, rows: list[dict], *, conditions: Sequence[str] = ("template", "flat", "csn"),
                   batch_size: int = 32, use_chat_template: bool = False, use_adapter: bool = True,
-                  noise=None, samples_out: list | None = None, encoder=None, vision: str = "none") -> dict[str, dict]:
-    """:func:`action_metrics` of the policy's greedy actions per text condition, on ``rows``.
+                  noise=None, samples_out: list | None = None, encoder=None, vision: str | None = None,
+                  texts_out: dict | None = None) -> dict[str, dict]:
+    """:func:`action_metrics` of the policy's greedy actions per condition, on ``rows``.
 
-    ``rows`` need ``CHECK_COLUMNS``; condition ``"prompt"`` uses the row's own prompt as stored.
-    ``samples_out`` (a list) receives ``{id, condition, prompt, generated, expert}`` per row.
-    With a visual ``encoder`` (``pldpo.vision``; ``vision`` = bev | features) every generation gets
-    the row's visual prefix, encoded once and shared by all text conditions.
+    ``rows`` need ``CHECK_COLUMNS``; conditions are ``template`` / ``flat`` / ``csn`` (re-rendered from the
+    row's ``scene``), ``prompt`` (the row's own prompt as stored) and, with an encoder, ``vision_only``
+    (the fixed ``pldpo.vision.VISION_ONLY_PROMPT``: no scene text). ``samples_out`` (a list) receives
+    ``{id, condition, prompt, generated, expert}`` per row; ``texts_out`` (a dict) the generated texts
+    per condition. With a visual ``encoder`` (``pldpo.vision``; ``vision`` = its kind, bev | features, read
+    from the encoder when omitted) every generation gets the row's visual prefix, encoded once per row and
+    shared by all conditions; without one the policy is text-only, as before.
     """
-    from data_gen.narration import rerender_prompts
+    from pldpo.vision import condition_prompts, row_prefix
 
+    _check_conditions(conditions, encoder)
     scenes = [r["scene"] for r in rows]
     ids = [r["id"] for r in rows]
     expert = [r["chosen_action"] for r in rows]
@@ -204,23 +229,50 @@ def check_actions(model, tokenizer, rows: list[dict], *, conditions: Sequence[st
     types = [r["scene_type"] for r in rows]
     prefix = None
     if encoder is not None:
-        import torch
-
-        from pldpo.vision import row_visual, visual_inputs
-
-        device = next(encoder.parameters(), torch.zeros(0)).device
-        with torch.no_grad():
-            prefix = encoder(visual_inputs([row_visual(r, vision, i) for i, r in enumerate(rows)], device))
+        if vision is not None and vision != encoder.spec["kind"]:
+            raise ValueError(f"vision={vision!r} but the encoder is a {encoder.spec['kind']} encoder")
+        prefix = row_prefix(encoder, rows)  # (N, L, H), once per row
     report = {}
     for cond in conditions:
-        prompts = [r["prompt"] for r in rows] if cond == "prompt" else rerender_prompts(scenes, cond, noise, ids)
+        prompts = condition_prompts(rows, cond, noise)
         texts = generate_texts(model, tokenizer, prompts, batch_size=batch_size,
                                use_chat_template=use_chat_template, use_adapter=use_adapter, prefix_embeds=prefix)
         report[cond] = action_metrics(texts, expert, types, ego, prompts)
+        if texts_out is not None:
+            texts_out[cond] = texts
         if samples_out is not None:
             samples_out += [{"id": i, "condition": cond, "prompt": p, "generated": g, "expert": format_action(e)}
                             for i, p, g, e in zip(ids, prompts, texts, expert)]
     return report
+
+
+#: the vision rows of a check: name -> condition (the visual prefix with csn text, and with no scene text)
+VISION_ROWS = {"vision+csn": "csn", "vision_only": "vision_only"}
+
+
+def vision_rows(model, tokenizer, encoder, rows: list[dict], *, rows_spec: dict[str, str] | None = None,
+                noise=None, batch_size: int = 32, use_adapter: bool = True) -> dict[str, dict]:
+    """Generated actions of a vision policy for the rows of an experiment's check, ready to be rolled out.
+
+    ``rows_spec`` maps a row name to its condition (default :data:`VISION_ROWS`: ``vision+csn`` = prefix + csn
+    text, ``vision_only`` = prefix + the fixed prompt without scene text). Returns ``{name: {"condition",
+    "prompts", "texts", "actions"}}`` with ``actions`` = :func:`action_metrics` (overall and per scene type);
+    the prefix is encoded once per row for all names; ``noise`` perturbs the re-rendered text (the raster is
+    drawn from the row's scene as stored).
+
+        model, tok, encoder, _ = pldpo.vision.load_vision_policy(base, adapter)
+        out = vision_rows(model, tok, encoder, rows)
+        texts = out["vision_only"]["texts"]          # e.g. for data_gen.action_risk.BranchPointScorer.score
+    """
+    spec = dict(rows_spec or VISION_ROWS)
+    texts: dict[str, list[str]] = {}
+    conditions = list(dict.fromkeys(spec.values()))
+    report = check_actions(model, tokenizer, rows, conditions=conditions, batch_size=batch_size,
+                           use_adapter=use_adapter, noise=noise, encoder=encoder, texts_out=texts)
+    from pldpo.vision import condition_prompts
+
+    return {name: {"condition": cond, "prompts": condition_prompts(rows, cond, noise), "texts": texts[cond],
+                   "actions": report[cond]} for name, cond in spec.items()}
 
 
 def _fmt(v) -> str:
@@ -253,20 +305,30 @@ def load_check_rows(data_dir, max_rows: int | None = None) -> list[dict]:
 
 
 def compare_policies(model, tokenizer, data_dir, *, conditions: Sequence[str] = ("template", "flat", "csn"),
-                     max_rows: int | None = 300, batch_size: int = 32) -> dict:
+                     max_rows: int | None = 300, batch_size: int = 32, encoder=None, ref_encoder=None) -> dict:
     """Generated-action reports of ``model`` (adapter on), its base (adapter off, when it has an adapter) and
     the prompt-blind baseline :func:`constant_action` at the rows' median expert target speed.
+
+    A vision policy (``encoder``, from ``pldpo.vision.load_vision_policy``) generates with each row's prefix;
+    its base gets the prefix of ``ref_encoder`` (the encoder saved with the base model), and is text-only
+    when there is none (the base it started from never saw a prefix; ``vision_only`` is then left out).
 
     Returns ``{"rows": N, "source": str, "policies": {name: {condition: {group: metrics}}}}``.
     """
     rows = load_check_rows(data_dir, max_rows)
     policies = {}
     if hasattr(model, "disable_adapter"):
-        policies["base"] = check_actions(model, tokenizer, rows, conditions=conditions, batch_size=batch_size,
-                                         use_adapter=False)
-        policies["policy"] = check_actions(model, tokenizer, rows, conditions=conditions, batch_size=batch_size)
+        from pldpo.vision import VISION_ONLY
+
+        base_conditions = [c for c in conditions if ref_encoder is not None or c != VISION_ONLY]
+        if base_conditions:
+            policies["base"] = check_actions(model, tokenizer, rows, conditions=base_conditions,
+                                             batch_size=batch_size, use_adapter=False, encoder=ref_encoder)
+        policies["policy"] = check_actions(model, tokenizer, rows, conditions=conditions, batch_size=batch_size,
+                                           encoder=encoder)
     else:
-        policies["base"] = check_actions(model, tokenizer, rows, conditions=conditions, batch_size=batch_size)
+        policies["base"] = check_actions(model, tokenizer, rows, conditions=conditions, batch_size=batch_size,
+                                         encoder=encoder)
     expert = np.array([r["chosen_action"] for r in rows], dtype=float)
     const = constant_action(float(np.median(expert[:, -1])))
     ego = [json.loads(r["scene"])["ego"]["speed"] for r in rows]

@@ -25,6 +25,11 @@ are reported with the sign flipped (a positive utility always means "the text he
 The held-out rows are the same under every condition, so the total m(csn) − m(template)
 gets a paired bootstrap CI over rows (``pldpo.paired_stats``); shares are given only when
 that CI excludes 0, otherwise the total is "not distinguishable from 0".
+
+A vision policy: ``evaluate_offline(..., encoder=, ref_encoder=)`` with the encoders of
+``pldpo.vision.load_vision_policy``; every row's prefix is encoded once and shared by all candidates,
+the reference and all conditions (:func:`score_with_prefix`), and ``vision_only`` (no scene text)
+is a condition (left out of the decomposition, which compares the three text conditions).
 """
 
 from __future__ import annotations
@@ -35,7 +40,8 @@ from pathlib import Path
 
 from pldpo.config import PAPER_BETA_BY_SCENE
 
-__all__ = ["OfflineEvalSpec", "check_eval_fraction", "load_eval_rows", "evaluate_offline", "decompose", "format_offline_markdown"]
+__all__ = ["OfflineEvalSpec", "check_eval_fraction", "load_eval_rows", "evaluate_offline", "score_with_prefix",
+           "decompose", "format_offline_markdown"]
 
 #: Metrics reported per condition and group; the NLL is "lower is better".
 OFFLINE_METRICS = ("top1", "full_order", "kendall_tau", "margin", "expert_nll")
@@ -117,32 +123,88 @@ def _candidates(row: dict, index: int) -> list[str]:
     return [row["chosen"], *rejected]
 
 
+def score_with_prefix(model, tokenizer, prompts, candidates, prefix, ref_prefix=None, *, max_length: int,
+                      batch_size: int = 8, packed: bool = True, use_chat_template: bool = False):
+    """``pldpo.scoring.score_candidates`` with a visual prefix: ``prefix`` (B, L, H), one per prompt, fills the
+    first L slots of the sample's row, shared by all its candidates (packed) or repeated before each (naive),
+    as in training; the L slots count against ``max_length``. The reference (adapter disabled) gets
+    ``ref_prefix`` (default: the same prefix). Returns (policy (B, M), ref (B, M), counts (B, M), mask (B, M))."""
+    import torch
+
+    from pldpo.model import reference_mode
+    from pldpo.packing import collate, forward_logps
+    from pldpo.scoring import tokenize_candidates
+
+    L = prefix.shape[1]
+    ref_prefix = prefix if ref_prefix is None else ref_prefix
+    samples = tokenize_candidates(tokenizer, prompts, candidates, max_length=max_length - L,
+                                  use_chat_template=use_chat_template)
+    B, M = len(samples), max(s.num_candidates for s in samples)
+    policy, ref = torch.zeros(B, M), torch.zeros(B, M)
+    counts, mask = torch.zeros(B, M, dtype=torch.long), torch.zeros(B, M, dtype=torch.bool)
+    device = next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        for start in range(0, B, batch_size):
+            chunk = samples[start:start + batch_size]
+            sl = slice(start, start + len(chunk))
+            batch = collate(chunk, tokenizer.pad_token_id, packed=packed, prefix_len=L).to(device)
+            m = batch.mask.shape[1]
+            out = forward_logps(model, batch, prefix_embeds=prefix[sl].to(device))  # (b, M), prefix once per row
+            with reference_mode(model):
+                out_ref = forward_logps(model, batch, prefix_embeds=ref_prefix[sl].to(device))
+            policy[sl, :m] = out.logps.float().cpu()
+            ref[sl, :m] = out_ref.logps.float().cpu()
+            counts[sl, :m] = out.token_counts.cpu()
+            mask[sl, :m] = out.mask.cpu()
+    model.train(was_training)
+    return policy, ref, counts, mask
+
+
 def evaluate_offline(model, tokenizer, rows: list[dict], spec: OfflineEvalSpec | None = None,
-                     progress: bool = False) -> dict:
+                     progress: bool = False, *, encoder=None, ref_encoder=None) -> dict:
     """Ranking metrics per condition and scene type, and the info/struct decomposition.
 
     Returns ``{"n": N, "conditions": {cond: {group: {metric: value, "n": count}}},
     "decomposition": decompose(...)}`` (groups: ``all`` and each scene type).
+
+    A vision policy (``pldpo.vision.load_vision_policy``) passes its ``encoder``: each row's visual prefix
+    (from its ``scene`` or ``visual_features``) is encoded once, shared by all candidates and all
+    conditions, and ``vision_only`` (the fixed prompt ``pldpo.vision.VISION_ONLY_PROMPT``, no scene text)
+    becomes a valid condition. The reference pass (adapter disabled) gets the prefix of ``ref_encoder``
+    (the encoder saved with the base model: for PL-DPO on SFT, the SFT encoder the trainer's reference
+    used) or, without one, the policy's prefix. ``report["vision"]`` records the encoder specs.
     """
     import torch
 
-    from data_gen.narration import CONDITIONS, rerender_prompts
+    from data_gen.narration import CONDITIONS
     from pldpo.data import beta_for_scene
     from pldpo.metrics import aggregate, ranking_metrics
     from pldpo.scoring import score_candidates
+    from pldpo.vision import VISION_ONLY, condition_prompts, row_prefix
 
     spec = spec or OfflineEvalSpec()
-    unknown = [c for c in spec.conditions if c not in CONDITIONS]
+    valid = (*CONDITIONS, VISION_ONLY)
+    unknown = [c for c in spec.conditions if c not in valid]
     if unknown or not spec.conditions:
-        raise ValueError(f"conditions {unknown or spec.conditions} invalid (valid: {', '.join(CONDITIONS)})")
+        raise ValueError(f"conditions {unknown or spec.conditions} invalid (valid: {', '.join(valid)})")
+    if VISION_ONLY in spec.conditions and encoder is None:
+        raise ValueError(f"condition {VISION_ONLY!r} gives the policy no scene text, only its visual prefix: it "
+                         f"needs a vision policy's encoder (pldpo.vision.load_vision_policy)")
     if not rows:
         raise ValueError("evaluate_offline needs at least one row")
     noise = spec.noise()
     candidates = [_candidates(r, i) for i, r in enumerate(rows)]
     beta = torch.tensor([beta_for_scene(r["scene_type"], spec.beta_by_scene) for r in rows])  # (B,)
     groups = [r["scene_type"] for r in rows]
-    ids = [r["id"] for r in rows]
     out: dict = {"n": len(rows), "noise": None if noise is None else vars(noise), "conditions": {}}
+    prefix = ref_prefix = None
+    if encoder is not None:  # (B, L, H) once per row, for every candidate and condition
+        prefix = row_prefix(encoder, rows).cpu()
+        ref_prefix = None if ref_encoder is None else row_prefix(ref_encoder, rows).cpu()
+        out["vision"] = {"encoder": dict(encoder.spec), "prefix_len": int(prefix.shape[1]),
+                         "reference": "policy's prefix" if ref_encoder is None else dict(ref_encoder.spec)}
     samples: dict[str, dict[str, list[float]]] = {}  # per-row metrics per condition, for the paired CIs
     conditions = spec.conditions
     if progress:
@@ -150,10 +212,14 @@ def evaluate_offline(model, tokenizer, rows: list[dict], spec: OfflineEvalSpec |
 
         conditions = tqdm(conditions, desc="conditions", unit="cond")
     for cond in conditions:
-        prompts = rerender_prompts([r["scene"] for r in rows], cond, noise, ids)
-        policy, ref, counts, mask = score_candidates(
-            model, tokenizer, prompts, candidates, max_length=spec.max_length, batch_size=spec.batch_size,
-            packed=spec.packed, use_chat_template=spec.use_chat_template)
+        prompts = condition_prompts(rows, cond, noise)
+        common = {"max_length": spec.max_length, "batch_size": spec.batch_size, "packed": spec.packed,
+                  "use_chat_template": spec.use_chat_template}
+        if prefix is None:
+            policy, ref, counts, mask = score_candidates(model, tokenizer, prompts, candidates, **common)
+        else:
+            policy, ref, counts, mask = score_with_prefix(model, tokenizer, prompts, candidates, prefix, ref_prefix,
+                                                          **common)
         rewards = beta[:, None] * (policy - ref)  # (B, M)
         metrics = ranking_metrics(rewards, mask)
         metrics["expert_nll"] = -policy[:, 0].double() / counts[:, 0].clamp(min=1).double()  # (B,) nats/token

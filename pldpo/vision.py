@@ -41,13 +41,18 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["VISION_FILE", "WEIGHTS_FILE", "FEATURES_COLUMN", "BevEncoder", "FeatureProjector", "build_encoder",
+__all__ = ["VISION_ONLY", "VISION_ONLY_PROMPT", "condition_prompts", "VISION_FILE", "WEIGHTS_FILE", "FEATURES_COLUMN", "BevEncoder", "FeatureProjector", "build_encoder",
            "save_encoder", "load_encoder", "encoder_for", "frozen_copy", "row_visual", "visual_inputs",
-           "prefix_embeds", "scene_prefix", "load_policy_encoder", "VisionLMGenerator", "VisualInputError"]
+           "prefix_embeds", "scene_prefix", "row_prefix", "load_policy_encoder", "load_vision_policy", "VisionLMGenerator",
+           "VisualInputError"]
 
 VISION_FILE = "vision.json"
 WEIGHTS_FILE = "vision.safetensors"
 FEATURES_COLUMN = "visual_features"  # L × F precomputed visual tokens of a row (model.vision = features)
+#: evaluation condition without scene text: every row gets the same fixed prompt, so all that is
+#: scene-specific (the command too: the raster's route channel) comes from the visual prefix
+VISION_ONLY = "vision_only"
+VISION_ONLY_PROMPT = "Drive along the route."
 SPEC_VERSION = 1
 
 
@@ -237,6 +242,61 @@ def load_policy_encoder(model_path: str | Path, adapter_dir: str | Path | None =
             if encoder is not None:
                 return encoder.eval()
     return None
+
+
+def condition_prompts(rows: list[dict], condition: str, noise=None) -> list[str]:
+    """The prompts of ``rows`` under an evaluation condition: ``template`` / ``flat`` / ``csn`` re-rendered from
+    each row's ``scene`` (``data_gen.narration.rerender_prompts``, optional perception noise), ``prompt`` the
+    stored prompt, :data:`VISION_ONLY` the fixed :data:`VISION_ONLY_PROMPT` for every row (no scene text; only a
+    policy with a visual prefix can be scored under it, and it is trained on it when a share of its training
+    rows carry that prompt, as the demo's vision stage does)."""
+    if condition == VISION_ONLY:
+        return [VISION_ONLY_PROMPT] * len(rows)
+    if condition == "prompt":
+        return [r["prompt"] for r in rows]
+    from data_gen.narration import rerender_prompts
+
+    return rerender_prompts([r["scene"] for r in rows], condition, noise, [r["id"] for r in rows])
+
+
+def load_vision_policy(model_path: str | Path, adapter_dir: str | Path | None = None, *, dtype: str = "float32",
+                       device=None):
+    """(model, tokenizer, encoder, ref_encoder) of a policy for evaluation, vision or not.
+
+    ``encoder`` is the trained one (:func:`load_policy_encoder`: beside the adapter, else beside the model),
+    None for a text-only policy (which then evaluates exactly as through ``pldpo.model.load_policy``).
+    ``ref_encoder`` is the encoder saved with the base ``model_path`` when an adapter is given (PL-DPO on SFT's
+    ``merged/``: the SFT encoder, which is what the trainer's reference used); None when the base has none (a
+    vision SFT run from a text-only base: its reference started from a fresh encoder that is not saved) or
+    without an adapter, and the reference (adapter disabled) then shares the policy's prefix
+    (:func:`pldpo.offline_eval.evaluate_offline`).
+    """
+    from pldpo.model import load_policy
+
+    model, tok = load_policy(str(model_path), None if adapter_dir is None else str(adapter_dir), dtype=dtype,
+                             device=device, allow_vision=True)
+    encoder = load_policy_encoder(model_path, adapter_dir)
+    ref = load_encoder(model_path) if adapter_dir is not None else None
+    device = next(model.parameters()).device
+    return (model, tok, None if encoder is None else encoder.to(device),
+            None if ref is None else ref.eval().to(device))
+
+
+@torch.no_grad()
+def row_prefix(encoder: nn.Module, rows: list[dict], device=None, batch_size: int = 64) -> torch.Tensor:
+    """(N, L, H) visual prefix of dataset rows, once per row: each row's ``scene`` (``bev``) or
+    ``visual_features`` (``features``) through ``encoder`` (:func:`row_visual` names a bad row), in eval mode."""
+    kind = encoder.spec["kind"]
+    device = device if device is not None else next(encoder.parameters(), torch.zeros(0)).device
+    was_training = encoder.training
+    encoder.eval()
+    out = []
+    for start in range(0, len(rows), batch_size):
+        chunk = rows[start:start + batch_size]
+        visuals = [row_visual(r, kind, start + i) for i, r in enumerate(chunk)]
+        out.append(encoder(visual_inputs(visuals, device)))
+    encoder.train(was_training)
+    return torch.cat(out) if out else torch.zeros(0)
 
 
 @torch.no_grad()

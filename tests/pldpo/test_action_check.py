@@ -61,3 +61,58 @@ def test_constant_baseline_never_turns():
     assert np.allclose(a[:10].reshape(5, 2)[:, 0], [4.0, 8.0, 12.0, 16.0, 20.0]) and a[-1] == 8.0
     m = action_metrics([c, c], [wp(3.0, 5.0), wp(-3.0, 5.0)], ["turn", "turn"], [5.0, 5.0])["all"]
     assert m["turn_acc"] == 0.0 and math.isfinite(m["ade"])
+
+
+# --------------------------------------------------------------------------- #
+# a vision policy (#17): generated actions with the visual prefix
+# --------------------------------------------------------------------------- #
+@pytest.fixture(scope="module")
+def vision_policy(tiny_model_dir, tmp_path_factory):
+    """The fixture tiny model + a LoRA adapter (B ≠ 0) + a seeded BEV encoder saved beside it, loaded back;
+    check rows with scenes from test_offline_eval (chosen_action = the chosen text's numbers)."""
+    import torch
+    from test_offline_eval import eval_rows
+
+    from pldpo.config import LoraConfig, ModelConfig
+    from pldpo.model import apply_lora, load_base_model
+    from pldpo.vision import BevEncoder, load_vision_policy, save_encoder
+
+    out = tmp_path_factory.mktemp("vision_policy") / "adapter"
+    torch.manual_seed(0)
+    model = apply_lora(load_base_model(ModelConfig(name_or_path=str(tiny_model_dir))), LoraConfig(r=4, alpha=8))
+    for name, p in model.named_parameters():
+        if "lora_B" in name:
+            torch.nn.init.normal_(p, std=0.2)
+    model.save_pretrained(str(out))
+    encoder = BevEncoder(model.config.hidden_size, tokens=4)
+    torch.nn.init.normal_(encoder.proj[2].weight, std=0.5)
+    save_encoder(encoder, out)
+    rows = [{**r, "chosen_action": parse_action(r["chosen"]).tolist()} for r in eval_rows(6)]
+    return (rows, *load_vision_policy(tiny_model_dir, out))
+
+
+def test_generated_actions_with_a_visual_prefix(vision_policy):
+    """Greedy texts with the prefix differ from the same weights without it and are the same twice; vision_only
+    (one fixed prompt for every row) runs; vision_rows gives the experiment's two rows; vision_only without an
+    encoder is refused."""
+    from pldpo.action_check import check_actions, vision_rows
+    from pldpo.vision import VISION_ONLY_PROMPT
+
+    rows, model, tok, encoder, _ = vision_policy
+    with_prefix, again, text_only, samples = {}, {}, {}, []
+    report = check_actions(model, tok, rows, conditions=["csn", "vision_only"], encoder=encoder,
+                           texts_out=with_prefix, samples_out=samples)
+    check_actions(model, tok, rows, conditions=["csn", "vision_only"], encoder=encoder, texts_out=again)
+    check_actions(model, tok, rows, conditions=["csn"], texts_out=text_only)
+    assert with_prefix == again
+    assert with_prefix["csn"] != text_only["csn"]
+    assert set(report) == {"csn", "vision_only"} and report["vision_only"]["all"]["n"] == len(rows)
+    assert {s["prompt"] for s in samples if s["condition"] == "vision_only"} == {VISION_ONLY_PROMPT}
+    out = vision_rows(model, tok, encoder, rows)
+    assert set(out) == {"vision+csn", "vision_only"}
+    assert out["vision+csn"]["texts"] == with_prefix["csn"] and out["vision_only"]["texts"] == with_prefix["vision_only"]
+    assert out["vision_only"]["actions"] == report["vision_only"]
+    with pytest.raises(ValueError, match="vision_only"):
+        check_actions(model, tok, rows, conditions=["vision_only"])
+    with pytest.raises(ValueError, match="conditions"):
+        check_actions(model, tok, rows, conditions=["fancy"], encoder=encoder)

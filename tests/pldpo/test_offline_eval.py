@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 
@@ -189,3 +190,75 @@ def test_cli_offline_writes_report(eval_setup, capsys):
     rc = main(["evaluate", "offline", "--adapter", str(root / "adapter"), "--data", str(root / "data"),
                "--conditions", "csn", "--noise-miss", "3", "--out", str(out)])
     assert rc == 2 and "miss_rate" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- #
+# a vision policy (#17): the visual prefix in the ranking evaluation
+# --------------------------------------------------------------------------- #
+@pytest.fixture(scope="module")
+def vision_setup(eval_setup):
+    """eval_setup's adapter plus a seeded BEV encoder saved beside it (a vision policy's adapter directory);
+    the projector's output layer is scaled up so the prefix visibly moves the scores."""
+    import shutil
+
+    import torch
+
+    from pldpo.vision import BevEncoder, load_vision_policy, save_encoder
+
+    root, rows, _, _ = eval_setup
+    shutil.copytree(root / "adapter", root / "vision_adapter", dirs_exist_ok=True)
+    torch.manual_seed(3)
+    _, _, model, _ = eval_setup
+    encoder = BevEncoder(model.config.hidden_size, tokens=4)
+    torch.nn.init.normal_(encoder.proj[2].weight, std=0.5)
+    save_encoder(encoder, root / "vision_adapter")
+    return (root, rows, *load_vision_policy(root / "model", root / "vision_adapter"))
+
+
+def test_a_vision_policy_needs_the_vision_loader(vision_setup):
+    from pldpo.model import load_policy
+    from pldpo.vision import load_vision_policy
+
+    root, _, _, _, encoder, ref_encoder = vision_setup
+    with pytest.raises(ValueError, match="visual encoder"):
+        load_policy(str(root / "model"), adapter_dir=str(root / "vision_adapter"))
+    assert encoder.spec["kind"] == "bev" and encoder.spec["tokens"] == 4 and not encoder.training
+    assert ref_encoder is None  # the base model holds no encoder: the reference shares the policy's prefix
+    text_only = load_vision_policy(root / "model", root / "adapter")  # a text policy: no encoder, same model
+    assert text_only[2] is None and text_only[3] is None
+
+
+def test_evaluate_offline_with_a_visual_prefix(vision_setup):
+    """The prefix changes the policy's scores (expert NLL) against the same weights without it; two runs agree
+    exactly; vision_only runs (one fixed prompt) and differs from csn; packed = naive with the prefix; and
+    vision_only without an encoder is refused."""
+    import copy
+
+    import torch
+
+    root, rows, model, tok, encoder, _ = vision_setup
+    spec = OfflineEvalSpec(conditions=["csn", "vision_only"], max_length=512, batch_size=4)
+    a = evaluate_offline(model, tok, rows, spec, encoder=encoder)
+    b = evaluate_offline(model, tok, rows, spec, encoder=encoder)
+    assert a == b
+    assert a["vision"]["prefix_len"] == 4 and a["vision"]["reference"] == "policy's prefix"
+    text = evaluate_offline(model, tok, rows, OfflineEvalSpec(conditions=["csn"], max_length=512, batch_size=4))
+    nll = a["conditions"]["csn"]["all"]["expert_nll"]
+    assert nll != pytest.approx(text["conditions"]["csn"]["all"]["expert_nll"], rel=1e-4)
+    assert a["conditions"]["vision_only"]["all"]["n"] == len(rows)
+    assert a["conditions"]["vision_only"]["all"]["expert_nll"] != a["conditions"]["csn"]["all"]["expert_nll"]
+    naive = evaluate_offline(model, tok, rows, replace(spec, packed=False), encoder=encoder)
+    for cond in spec.conditions:
+        for metric in ("expert_nll", "margin", "kendall_tau"):
+            assert naive["conditions"][cond]["all"][metric] == pytest.approx(a["conditions"][cond]["all"][metric],
+                                                                               rel=1e-4, abs=1e-4), (cond, metric)
+    # a reference encoder of its own (as the SFT encoder of a PL-DPO run) changes the rewards, not the NLL
+    other = copy.deepcopy(encoder)
+    with torch.no_grad():
+        other.pos.add_(1.0)
+    c = evaluate_offline(model, tok, rows, spec, encoder=encoder, ref_encoder=other)
+    assert c["conditions"]["csn"]["all"]["expert_nll"] == pytest.approx(nll)
+    assert c["conditions"]["csn"]["all"]["margin"] != pytest.approx(a["conditions"]["csn"]["all"]["margin"])
+    with pytest.raises(ValueError, match="vision_only"):
+        evaluate_offline(model, tok, rows, spec)
+    assert "| vision_only | all |" in format_offline_markdown(a)

@@ -17,6 +17,9 @@ what depends on it:
                      (``pretrain/model``)
 4. ``pldpo``       — LoRA PL-DPO + λ·NLL (r = 32 on all projections) on the pretrained model,
                      reference = adapter disabled (= the pretrained model)
+   ``vision``      — the vision row: LoRA SFT + a fresh BEV encoder (``model.vision=bev``) on the
+                     pretrained model, a share of its rows with the text-free ``vision_only`` prompt;
+                     its generated actions on the test dataset under csn and vision_only
 5. ``offline``     — generated actions (greedy) of base and PL-DPO on the test dataset against the
                      expert and a prompt-blind "straight at cruise speed" baseline, and held-out
                      ranking metrics, under template / flat / csn text
@@ -108,11 +111,36 @@ class DemoClosedLoop:
 
 
 @dataclass
+class DemoVision:
+    # optimiser steps of the vision stage (LoRA SFT + BEV encoder from the pretrained model); 0 = no vision row.
+    # Sized to add about 90 s to the demo on 2 shared cores (training ~50 s, its action check ~30 s)
+    max_steps: int = 100
+    # peak learning rate (LoRA and encoder)
+    lr: float = 3.0e-3
+    # samples per step
+    batch_size: int = 8
+    # visual prefix tokens L (a square; 4 = the raster pooled to 2 × 2 cells)
+    tokens: int = 4
+    # share of the training rows whose prompt is pldpo.vision.VISION_ONLY_PROMPT (no scene text), so the
+    # vision_only condition is one the policy was trained on (chosen by a hash of the row id)
+    vision_only_share: float = 0.5
+    # conditions of the vision row's generated-action check (test dataset, offline.action_rows rows)
+    conditions: list[str] = field(default_factory=lambda: ["csn", "vision_only"])
+
+    def check(self) -> list[str]:
+        problems = [f"{n} must be >= 0" for n in ("max_steps", "lr", "batch_size") if getattr(self, n) < 0]
+        if not 0.0 <= self.vision_only_share < 1.0:
+            problems.append(f"vision_only_share must be in [0, 1), got {self.vision_only_share}")
+        return problems
+
+
+@dataclass
 class DemoConfig:
     data: DemoData = field(default_factory=DemoData)
     model: TinyModelSpec = field(default_factory=lambda: replace(DEMO_MODEL))
     pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=PRETRAIN_STEPS, lr=2.0e-3, batch_size=16))
     pldpo: DemoStage = field(default_factory=lambda: DemoStage(max_steps=200, lr=1.0e-3))
+    vision: DemoVision = field(default_factory=DemoVision)
     offline: DemoOffline = field(default_factory=DemoOffline)
     closed_loop: DemoClosedLoop = field(default_factory=DemoClosedLoop)
 
@@ -121,7 +149,7 @@ class DemoConfig:
 QUICK = [
     "data.num_samples=400", "model.hidden_size=64", "model.num_layers=2", "model.intermediate_size=128",
     "model.vocab_size=1024", "pretrain.max_steps=20", "pldpo.max_steps=20", "offline.max_samples=40",
-    "offline.action_rows=24", "data.test_samples=60",
+    "offline.action_rows=24", "data.test_samples=60", "vision.max_steps=10",
     "closed_loop.configurations=[base,pldpo+csn+semantic]", "closed_loop.routes=[r00-town01,r02-town02]",
     "closed_loop.route_length_m=60", "closed_loop.repetitions=2", "closed_loop.policy_period_s=1.0",
 ]
@@ -166,9 +194,9 @@ class Stage:
         return json.loads(self.stamp.read_text())
 
 
-def _banner(i: int, stage: Stage, what: str, skipped: bool) -> None:
+def _banner(i: int, stage: Stage, what: str, skipped: bool, total: int = 6) -> None:
     state = "up to date, skipped" if skipped else "running"
-    print(f"\n[{i}/6] {stage.name}: {what} ({state})", flush=True)
+    print(f"\n[{i}/{total}] {stage.name}: {what} ({state})", flush=True)
 
 
 # --------------------------------------------------------------------------- #
@@ -245,6 +273,79 @@ def _stage_offline(cfg: DemoConfig, base: Path, adapter: Path, data_dir: Path, t
     return report
 
 
+def _vision_rows_dataset(data_dir: Path, out: Path, share: float) -> int:
+    """A copy of the training dataset in which a ``share`` of the rows (by a hash of the id) carry the fixed
+    ``vision_only`` prompt (no scene text), the rest their stored (mixed) prompt; returns how many changed.
+    The trainer splits by prompt: every vision_only row is on the training side (checked)."""
+    import datasets
+
+    from pldpo.data import split_train_eval
+    from pldpo.vision import VISION_ONLY_PROMPT
+
+    if split_train_eval([{"prompt": VISION_ONLY_PROMPT}], 0.1)[1]:
+        raise AssertionError("the vision_only prompt falls in the held-out split")
+    ds = datasets.load_from_disk(str(data_dir))
+
+    def picked(row_id: str) -> bool:
+        digest = hashlib.sha256(f"pldpo-vision-only:{row_id}".encode()).digest()
+        return int.from_bytes(digest[:8], "big") / 2**64 < share
+
+    flags = [picked(i) for i in ds["id"]]
+    prompts = [VISION_ONLY_PROMPT if f else p for f, p in zip(flags, ds["prompt"])]
+    ds = ds.remove_columns("prompt").add_column("prompt", prompts)
+    ds.save_to_disk(str(out))
+    return sum(flags)
+
+
+def _stage_vision(cfg: DemoConfig, base: Path, data_dir: Path, test_dir: Path, stage: Stage) -> None:
+    """The vision row: LoRA SFT with a BEV prefix from the pretrained model, then its generated actions."""
+    from pldpo.action_check import check_actions, load_check_rows
+    from pldpo.vision import load_vision_policy
+
+    v = cfg.vision
+    t0 = time.perf_counter()
+    changed = _vision_rows_dataset(data_dir, stage.dir / "data", v.vision_only_share)
+    overrides = [f"model.name_or_path={base}", f"data.path={stage.dir / 'data'}", f"train.output_dir={stage.dir / 'train'}",
+                 f"train.max_steps={v.max_steps}", f"train.lr={v.lr}", f"train.per_device_batch_size={v.batch_size}",
+                 "train.save_every=0", "train.eval_every=0", "train.merge_adapter=false", "data.prompt_conditions=[]",
+                 "eval.action_check_samples=0", "model.vision=bev", f"model.vision_tokens={v.tokens}"]
+    summary = _train("sft_tiny_cpu.yaml", overrides)
+    train_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    model, tok, encoder, _ = load_vision_policy(base, stage.dir / "train" / "adapter")
+    rows = load_check_rows(test_dir, cfg.offline.action_rows)
+    report = check_actions(model, tok, rows, conditions=list(v.conditions), encoder=encoder)
+    (stage.dir / "actions.json").write_text(json.dumps(report, indent=2) + "\n")
+    stage.finish(summary=_final_metrics(summary), vision_only_rows=changed, train_seconds=round(train_s, 1),
+                 check_seconds=round(time.perf_counter() - t1, 1))
+
+
+def _vision_markdown(cfg: DemoConfig, stages: dict[str, Stage]) -> str:
+    """The vision row's generated actions next to the text-only policies' (the offline stage's, same rows)."""
+    from pldpo.action_check import _fmt
+
+    cols = ("n", "parse_rate", "ade", "fde", "speed_mae", "turn_acc", "stop_go_bal_acc", "stop_go_bal_acc_reasoned")
+    text = json.loads((stages["offline"].dir / "actions.json").read_text())["policies"]
+    vision = json.loads((stages["vision"].dir / "actions.json").read_text())
+    info = stages["vision"].info()
+    lines = [f"LoRA SFT + BEV encoder (L = {cfg.vision.tokens} prefix tokens) from the pretrained model, "
+             f"{info['summary'].get('steps', '?')} steps of {cfg.vision.batch_size}; "
+             f"{info['vision_only_rows']} of its training rows carry the fixed `vision_only` prompt "
+             f"(no scene text). Training {info['train_seconds']} s, check {info['check_seconds']} s.", "",
+             "| policy | prefix | condition | " + " | ".join(cols) + " |", "|---|---|---|" + "---|" * len(cols)]
+    for name, label in (("base", "pretrained (text only)"), ("policy", "PL-DPO (text only)")):
+        for cond in [c for c in cfg.vision.conditions if c in text.get(name, {})]:
+            m = text[name][cond]["all"]
+            lines.append(f"| {label} | – | {cond} | " + " | ".join(_fmt(m.get(c)) for c in cols) + " |")
+    for cond, groups in vision.items():
+        m = groups["all"]
+        lines.append(f"| vision SFT | bev | {cond} | " + " | ".join(_fmt(m.get(c)) for c in cols) + " |")
+    if "constant" in text:  # the prompt-blind baseline: what vision_only must beat
+        m = text["constant"]["any"]["all"]
+        lines.append("| constant (straight at cruise) | – | any | " + " | ".join(_fmt(m.get(c)) for c in cols) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _stage_closed_loop(cfg: DemoConfig, base: Path, adapter: Path, stage: Stage) -> list[dict]:
     from pldpo.agents import ExpertAgent, LMGenerator, NoopAgent
     from pldpo.closed_loop import load_suite, run_suite
@@ -291,7 +392,7 @@ def _stage_closed_loop(cfg: DemoConfig, base: Path, adapter: Path, stage: Stage)
 # --------------------------------------------------------------------------- #
 # report
 # --------------------------------------------------------------------------- #
-def _report(out: Path, stages: dict[str, Stage]) -> Path:
+def _report(out: Path, stages: dict[str, Stage], cfg: DemoConfig | None = None) -> Path:
     from pldpo.experiments import results_markdown
 
     lines = ["# pldpo demo report", "",
@@ -305,7 +406,7 @@ def _report(out: Path, stages: dict[str, Stage]) -> Path:
               f"perturbations discarded as no riskier than the expert: {ds['discarded_candidates']}",
               f"- mean chosen risk {ds['chosen_risk_mean']:.3f}", ""]
     lines += ["## Training", "", "| stage | steps | seconds | final held-out metrics |", "|---|---|---|---|"]
-    for name in ("pretrain", "pldpo"):
+    for name in [n for n in ("pretrain", "pldpo", "vision") if n in stages]:
         info = stages[name].info()
         summary = info.get("summary", {})
         metrics = ", ".join(f"{k.split('/')[1]}={v:.3g}" for k, v in summary.items()
@@ -313,6 +414,9 @@ def _report(out: Path, stages: dict[str, Stage]) -> Path:
         lines.append(f"| {name} | {summary.get('steps', '?')} | {info.get('seconds')} | {metrics} |")
     lines += ["", "## Generated actions on fresh scenes (test dataset, greedy)", "",
               (stages["offline"].dir / "actions.md").read_text(), ""]
+    if "vision" in stages:
+        lines += ["## Vision row (BEV prefix, generated actions on the test dataset)", "",
+                  _vision_markdown(cfg, stages), ""]
     lines += ["## Offline ranking checks (held-out)", "", (stages["offline"].dir / "offline.md").read_text(), ""]
     rows = json.loads((stages["closed_loop"].dir / "results.json").read_text())
     lines += ["## Closed loop", "", results_markdown(rows, "Driving score per configuration"), ""]
@@ -346,6 +450,7 @@ def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
     pl = Stage(out, "pldpo", _key(to_dict(cfg.pldpo), pre.key))
     offline = Stage(out, "offline", _key(to_dict(cfg.offline), pl.key))
     loop = Stage(out, "closed_loop", _key(to_dict(cfg.closed_loop), pl.key))
+    vision = Stage(out, "vision", _key(to_dict(cfg.vision), cfg.offline.action_rows, pre.key))
     data_dir, test_dir = data.dir / "dataset", data.dir / "test"
     base_model = pre.dir / "model"
     adapter = pl.dir / "adapter"
@@ -357,6 +462,8 @@ def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
          lambda: _stage_train("pretrain", cfg.pretrain, tiny.dir / "model", data_dir, pre)),
         (pl, f"LoRA PL-DPO-NLL, {cfg.pldpo.max_steps} steps",
          lambda: _stage_train("pldpo", cfg.pldpo, base_model, data_dir, pl)),
+        *([(vision, f"vision row: LoRA SFT + BEV encoder, {cfg.vision.max_steps} steps",
+            lambda: _stage_vision(cfg, base_model, data_dir, test_dir, vision))] if cfg.vision.max_steps else []),
         (offline, "offline checks: " + ", ".join(cfg.offline.conditions),
          lambda: _stage_offline(cfg, base_model, adapter, data_dir, test_dir, offline)),
         (loop, "closed loop: " + ", ".join(cfg.closed_loop.configurations),
@@ -364,12 +471,12 @@ def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
     ]
     for i, (stage, what, fn) in enumerate(steps, 1):
         skipped = stage.done()
-        _banner(i, stage, what, skipped)
+        _banner(i, stage, what, skipped, len(steps))
         if not skipped:
             stage.start()
             fn()
     stages = {s.name: s for s, _, _ in steps}
-    report = _report(out, stages)
+    report = _report(out, stages, cfg)
     print("\n" + (loop.dir / "results.md").read_text())
     print(f"demo finished in {time.perf_counter() - t0:.0f} s; report: {report}")
     return report

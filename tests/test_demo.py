@@ -24,6 +24,10 @@ def test_quick_demo_runs_end_to_end_and_skips_finished_stages(tmp_path):
     offline = json.loads((out / "offline" / "offline.json").read_text())
     assert set(offline["conditions"]) == {"template", "flat", "csn"}
     assert (out / "pldpo" / "adapter" / "adapter_config.json").exists()
+    vision = json.loads((out / "vision" / "actions.json").read_text())  # the vision row (BEV prefix)
+    assert set(vision) == {"csn", "vision_only"} and vision["vision_only"]["all"]["n"] == 24
+    assert (out / "vision" / "train" / "adapter" / "vision.json").exists()
+    assert "## Vision row" in text and "| vision SFT | bev | vision_only |" in text
 
     # a second run with the same settings redoes nothing
     t0 = time.perf_counter()

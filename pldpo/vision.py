@@ -28,6 +28,13 @@ The encoder is saved beside the model or adapter as ``vision.safetensors`` (weig
 projector); :func:`encoder_for` loads it from the base model directory when it is there (the
 PL-DPO stage starts from the SFT stage's ``merged/``, which carries the SFT encoder) and builds
 a fresh, seeded one otherwise.
+
+Evaluation (offline): :func:`load_vision_policy` gives (model, tokenizer, encoder, ref_encoder);
+``pldpo.action_check.check_actions(..., encoder=)`` and ``pldpo.offline_eval.evaluate_offline(...,
+encoder=, ref_encoder=)`` put each row's prefix (:func:`row_prefix`, once per row) before every prompt.
+Condition :data:`VISION_ONLY` (``vision_only``) gives no scene text: every row's prompt is the fixed
+:data:`VISION_ONLY_PROMPT`, so the command (the raster's route channel), the light and the actors reach
+the policy through the prefix alone (:func:`condition_prompts`).
 """
 
 from __future__ import annotations

@@ -116,3 +116,19 @@ def test_generated_actions_with_a_visual_prefix(vision_policy):
         check_actions(model, tok, rows, conditions=["vision_only"])
     with pytest.raises(ValueError, match="conditions"):
         check_actions(model, tok, rows, conditions=["fancy"], encoder=encoder)
+
+
+def test_compare_policies_of_a_vision_policy(vision_policy, tmp_path):
+    """The policy generates with its prefix (vision_only included); its base has no encoder of its own, so it
+    is the text-only model it started from and vision_only is left out for it."""
+    import datasets
+
+    from pldpo.action_check import compare_policies, format_comparison
+
+    rows, model, tok, encoder, ref_encoder = vision_policy
+    datasets.Dataset.from_list(rows).save_to_disk(str(tmp_path / "test"))
+    result = compare_policies(model, tok, tmp_path / "test", conditions=["csn", "vision_only"], encoder=encoder,
+                              ref_encoder=ref_encoder)
+    assert set(result["policies"]["policy"]) == {"csn", "vision_only"}
+    assert set(result["policies"]["base"]) == {"csn"}
+    assert "| policy | vision_only | all |" in format_comparison(result)

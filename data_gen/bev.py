@@ -41,6 +41,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from data_gen.scene import validate_scene
+from data_gen.vocab import ACTOR_SIZE
 
 __all__ = ["CHANNELS", "HEIGHT", "WIDTH", "X_MAX", "Y_MAX", "DX", "DY", "LANE_W", "render_bev", "world_to_pixel",
            "pixel_centres"]
@@ -59,7 +60,6 @@ CHANGE_M = 15.0  # [m] length of a commanded lane change
 ROUTE_AHEAD_M = 50.0  # [m] route drawn this far
 X_REAR_M = 12.0  # [m] the grid's rear edge (-x)
 MARK_HALF_W = 0.3  # [m] half width of a drawn line (lane boundary, route, stop line)
-_SIZE = {"vehicle": (4.6, 1.9), "bicycle": (1.8, 0.7), "static": (4.2, 1.8), "pedestrian": (0.6, 0.6)}
 _ACTOR_CHANNEL = {"vehicle": 3, "pedestrian": 4, "bicycle": 4, "static": 5}
 _LIGHT_VALUE = {"red": 255, "yellow": 170, "green": 85}
 STOP_SIGN_VALUE = 128
@@ -141,7 +141,7 @@ def _route_points(scene: Mapping, k: float) -> np.ndarray:
 
 def _actor_mask(a: Mapping, k: float) -> np.ndarray:
     """(H, W) bool: the actor's box, oriented along its velocity (along the lane when slow)."""
-    length, width = _SIZE[a["kind"]]
+    length, width = ACTOR_SIZE[a["kind"]]
     speed = math.hypot(a["vx"], a["vy"])
     h = math.atan2(a["vy"], a["vx"]) if speed > 0.3 else k * a["x"]
     c, s = math.cos(h), math.sin(h)

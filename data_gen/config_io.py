@@ -28,6 +28,7 @@ import copy
 import dataclasses
 import math
 import os
+import shutil
 import tempfile
 import types
 import typing
@@ -48,6 +49,8 @@ __all__ = [
     "load_config",
     "save_config",
     "atomic_write_text",
+    "atomic_write",
+    "replace_dir",
 ]
 
 
@@ -309,8 +312,9 @@ def current_umask() -> int:
     return mask
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` (UTF-8) to a temporary sibling, then rename it over ``path``.
+def atomic_write(path: str | os.PathLike, write) -> None:
+    """The toolkit's one atomic file writer: ``write(tmp)`` fills a temporary sibling of ``path``,
+    which is then renamed over ``path`` (a reader sees the old file or the new one, never half).
 
     ``mkstemp`` creates 0600 files; the file gets the mode a plain ``open`` would give
     (0666 minus the user's umask), so shared run folders stay readable.
@@ -320,13 +324,29 @@ def atomic_write_text(path: Path, text: str) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         os.fchmod(fd, 0o666 & ~current_umask())
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
+        os.close(fd)
+        write(Path(tmp))
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically (``atomic_write``)."""
+    atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
+def replace_dir(tmp: str | os.PathLike, final: str | os.PathLike) -> None:
+    """Move the finished directory ``tmp`` to ``final``; the old ``final`` stays whole until the swap."""
+    tmp, final = Path(tmp), Path(final)
+    old = final.with_name(f".{final.name}.old-{os.getpid()}")
+    shutil.rmtree(old, ignore_errors=True)
+    if final.exists():
+        os.replace(final, old)
+    os.replace(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def save_config(cfg: Any, path: str | os.PathLike) -> Path:

@@ -60,7 +60,11 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from data_gen.config_io import atomic_write_text  # the one atomic writer, re-exported here
+from data_gen.config_io import (  # the one atomic writer, re-exported here
+    atomic_write,
+    atomic_write_text,
+    replace_dir,
+)
 
 CHUNK_DIR = "chunks"
 PAIRWISE_DIR = "pairwise"
@@ -152,28 +156,18 @@ def export(ds, out: Path, formats: list[str]) -> list[Path]:
     for fmt in formats:
         if fmt == "parquet":
             target = out / "data.parquet"
-            tmp = out / ".data.parquet.tmp"
-            ds.to_parquet(str(tmp))
+            atomic_write(target, lambda tmp: ds.to_parquet(str(tmp)))
         elif fmt == "jsonl":
             target = out / "data.jsonl"
-            tmp = out / ".data.jsonl.tmp"
-            ds.to_json(str(tmp), lines=True)
+            atomic_write(target, lambda tmp: ds.to_json(str(tmp), lines=True))
         elif fmt == "pairwise":
             target = out / PAIRWISE_DIR
             tmp = out / ".pairwise.tmp"
             shutil.rmtree(tmp, ignore_errors=True)
             to_pairwise(ds).save_to_disk(str(tmp))
-            old = out / ".pairwise.old"  # the previous export stays whole until the new one is in place
-            shutil.rmtree(old, ignore_errors=True)
-            if target.exists():
-                os.replace(target, old)
-            os.replace(tmp, target)
-            shutil.rmtree(old, ignore_errors=True)
-            written.append(target)
-            continue
+            replace_dir(tmp, target)  # the previous export stays whole until the new one is in place
         else:
             raise ValueError(f"unknown export format {fmt!r} (known: parquet, jsonl, pairwise)")
-        os.replace(tmp, target)
         written.append(target)
     return written
 

@@ -47,6 +47,7 @@ from data_gen.actions import NUM_WAYPOINTS, WAYPOINT_DT
 from data_gen.lights import YELLOW_TIME, light_at, light_phase
 from data_gen.scenario import A_LAT_COMFORT, curve_speed
 from data_gen.scene_batch import (
+    BICYCLE,
     EGO_LENGTH,
     EGO_WIDTH,
     GREEN,
@@ -56,10 +57,11 @@ from data_gen.scene_batch import (
     PERCEPTION_BEHIND,
     PERCEPTION_LATERAL,
     RED,
+    VEHICLE,
     YELLOW,
     SceneBatch,
 )
-from data_gen.simulator import DT, EGO_MAX_ACCEL, EGO_MAX_BRAKE, IDM_COMFORT_BRAKE, WorldState
+from data_gen.simulator import DT, EGO_MAX_ACCEL, EGO_MAX_BRAKE, IDM_COMFORT_BRAKE, WorldState, ego_frame
 
 PLAN_ACCEL = 1.5  # [m/s^2] A
 PLAN_BRAKE = 2.5  # [m/s^2] B, comfortable deceleration
@@ -117,9 +119,7 @@ def perceived_at(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     |y| <= PERCEPTION_LATERAL in the ego frame, range = ``scene_batch.perception_range`` (fog, night).
     The expert plans from these actors only, so its action is a function of the row's scene.
     """
-    c, sn = np.cos(st.eyaw)[..., None], np.sin(st.eyaw)[..., None]
-    dx, dy = st.ax - st.ex[..., None], st.ay - st.ey[..., None]
-    fx, fy = dx * c + dy * sn, -dx * sn + dy * c
+    fx, fy = ego_frame(st)
     rng = scenes.perception_range[:, None, None]
     return (scenes.kind[:, None, :] != NONE) & (fx <= rng) & (fx >= -PERCEPTION_BEHIND) & (np.abs(fy) <= PERCEPTION_LATERAL)
 
@@ -167,7 +167,7 @@ def _hazards(scenes: SceneBatch, st: WorldState, path: road.Path, s_ego):
     # left turn: yield at the junction entry to oncoming traffic that reaches the junction soon
     l_a = path.l_a[..., None]
     heading_rel = st.ayaw - st.eyaw[..., None]
-    oncoming = (((kind == 0) | (kind == 2)) & (np.cos(heading_rel) < conflict.ONCOMING_COS)
+    oncoming = (((kind == VEHICLE) | (kind == BICYCLE)) & (np.cos(heading_rel) < conflict.ONCOMING_COS)
                 & (st.av >= conflict.STATIONARY_SPEED_MS))
     # a right turn does not cross the oncoming lanes: oncoming traffic is neither crosser nor leader
     # (projected on the turn's exit it looked like one, #13)

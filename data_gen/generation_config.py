@@ -10,18 +10,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-from data_gen.scene_batch import SCENE_TYPES
 from data_gen.towns import TOWNS
-
-#: Paper scene-type shares (DESIGN §3).
-PAPER_SCENE_MIX = {"turn": 0.402, "normal": 0.278, "braking": 0.147, "speed_adjust": 0.060, "junction": 0.056,
-                   "pedestrian": 0.031, "red_light": 0.027}
-#: Paper number of rejected candidates per scene type.
-PAPER_REJECTED_K = {"turn": 3, "normal": 2, "braking": 3, "speed_adjust": 2, "junction": 2, "pedestrian": 3,
-                    "red_light": 3}
-#: Paper β per scene type (the dataset card lists 0.40 for turns, the paper text 0.35).
-PAPER_BETA = {"turn": 0.35, "normal": 0.12, "braking": 0.25, "speed_adjust": 0.20, "junction": 0.18,
-              "pedestrian": 0.35, "red_light": 0.35}
+from data_gen.vocab import PAPER_BETA, PAPER_REJECTED_K, PAPER_SCENE_MIX, SCENE_TYPES  # noqa: F401  (re-exported)
 
 
 def _check_table(name: str, table: dict, problems: list[str]) -> None:

@@ -25,18 +25,17 @@ from __future__ import annotations
 import json
 import math
 from collections import Counter, defaultdict
+from dataclasses import asdict
 from pathlib import Path
 
+from data_gen.generation_config import RiskWeights
 from data_gen.label_checks import CHECKS, checks_to_json, consistency_checks, target_met
 
 __all__ = ["load_dataset_rows", "load_run_config", "risk_contributions", "dataset_card", "card_markdown",
            "write_report", "DEFAULT_WEIGHTS"]
 
 #: severity weights of ``data_gen.generation_config.RiskWeights`` (used when DIR has no config.yaml)
-DEFAULT_WEIGHTS = {"collision_pedestrian": 10.0, "collision_bicycle": 9.0, "collision_vehicle": 8.0,
-                   "collision_static": 6.5, "collision_speed": 0.3, "red_light": 5.0, "min_ttc": 3.0,
-                   "ttc_threshold": 3.0, "off_road": 1.5, "route_deviation": 1.0, "progress": 0.08,
-                   "comfort": 0.2}
+DEFAULT_WEIGHTS = asdict(RiskWeights())
 _NOT_COMPONENTS = ("ttc_threshold", "comfort_accel")
 
 

@@ -37,7 +37,8 @@ from data_gen import road
 from data_gen.lights import CYCLE, light_at
 from data_gen.scenario import snapshot
 from data_gen.scene_batch import (
-    BICYCLE,
+    ACTOR_KINDS,
+    ACTOR_SIZE,
     EGO_LENGTH,
     GREEN,
     JUNCTION_EXIT_ZONE,
@@ -61,6 +62,7 @@ from data_gen.simulator import (
     overlap,
 )
 from data_gen.towns import Route, build_route, get_town
+from data_gen.vocab import COLLISION_INFRACTION
 from data_gen.world import World
 
 __all__ = ["WEATHER_PRESETS", "RouteDrive", "accel_steer_of_controls"]
@@ -84,7 +86,6 @@ ONCOMING_AT_LEFT_TURN = 1.0  # expected oncoming cars from the opposite approach
 PARKED_OFFSET = 0.5 * LANE + road.SHOULDER + 1.2  # [m] right of the rightmost lane centre
 RECORD_ACTORS_EVERY = 5  # steps between recorded actor positions
 LOST_LANE_M = 3.0  # [m] lane traffic farther than this from its lane inside the window leaves the map
-_SIZE = {VEHICLE: (4.6, 1.9), PEDESTRIAN: (0.6, 0.6), BICYCLE: (1.8, 0.7), STATIC: (4.2, 1.8)}
 
 
 def accel_steer_of_controls(controls: np.ndarray, mu: np.ndarray):
@@ -223,7 +224,7 @@ class RouteDrive:
         sc = self.world.scenes
         sc.kind[b, k] = kind
         sc.ax[b, k], sc.ay[b, k], sc.ayaw[b, k], sc.av[b, k], sc.av_des[b, k] = x, y, yaw, v, v_des
-        sc.alength[b, k], sc.awidth[b, k] = _SIZE[kind]
+        sc.alength[b, k], sc.awidth[b, k] = ACTOR_SIZE[ACTOR_KINDS[kind]]
         sc.idm[b, k], sc.obeys_light[b, k] = idm, obey
         sc.aline_x[b, k], sc.aline_y[b, k], sc.alight[b, k] = line[0], line[1], light
         sc.alane[b, k], sc.atrigger[b, k], sc.akappa[b, k] = lane, trigger, kappa
@@ -466,8 +467,7 @@ class RouteDrive:
         sc = self.world.scenes
         hit = overlap(sc, st)[:, 0] & self.active[:, None]
         for b, k in zip(*np.nonzero(hit)):
-            kind = {VEHICLE: "collision_vehicle", BICYCLE: "collision_vehicle", PEDESTRIAN: "collision_pedestrian",
-                    STATIC: "collision_static"}[int(sc.kind[b, k])]
+            kind = COLLISION_INFRACTION[ACTOR_KINDS[int(sc.kind[b, k])]]
             self._event(b, kind, f"actor {k}")
             sc.kind[b, k] = NONE
         front_old, front_new = old_s + 0.5 * EGO_LENGTH, self.es + 0.5 * EGO_LENGTH

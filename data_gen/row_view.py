@@ -26,13 +26,13 @@ from pathlib import Path
 from data_gen.actions import parse_action
 from data_gen.label_checks import row_scene
 from data_gen.report import DEFAULT_WEIGHTS, load_run_config, main_component
+from data_gen.vocab import ACTOR_SIZE
 
 __all__ = ["ROLLOUT_FIELD", "candidate_paths", "draw_row", "draw_bev", "find_row"]
 
 ROLLOUT_FIELD = "rollouts"  # optional row field: [[x, y], ...] per candidate [chosen, *rejected]
 LANE_W = 3.5  # [m] lane width drawn
 JUNCTION_BOX = 14.0  # [m] junction box length drawn
-_SIZE = {"vehicle": (4.6, 1.9), "bicycle": (1.8, 0.7), "static": (4.2, 1.8), "pedestrian": (0.6, 0.6)}
 _ACTOR_COLOUR = {"vehicle": "tab:blue", "bicycle": "tab:purple", "static": "dimgray", "pedestrian": "tab:orange"}
 _LIGHT_COLOUR = {"red": "red", "yellow": "gold", "green": "green"}
 
@@ -121,7 +121,7 @@ def draw_row(row: dict, out: str | Path, weights: dict | None = None) -> Path:
     # actors
     for a in scene["actors"]:
         kind = a["kind"]
-        length, width = _SIZE[kind]
+        length, width = ACTOR_SIZE[kind]
         speed = math.hypot(a["vx"], a["vy"])
         h = math.atan2(a["vy"], a["vx"]) if speed > 0.3 else k * a["x"]
         c, s = math.cos(h), math.sin(h)

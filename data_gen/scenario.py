@@ -45,6 +45,7 @@ from data_gen.scene_batch import (
     perception_range,
 )
 from data_gen.towns import Route, TownFamily
+from data_gen.vocab import ACTOR_KINDS, ACTOR_SIZE
 
 NUM_SLOTS = 6
 TURN, NORMAL, BRAKING, SPEED_ADJUST, JUNCTION, PEDESTRIAN_T, RED_LIGHT = range(len(SCENE_TYPES))
@@ -54,8 +55,6 @@ JUNCTION_RELEVANT = 45.0  # [m] a junction or light this close makes a turn / ju
 CORRIDOR_HALF = 0.5 * road.LANE_WIDTH  # [m] half-width of the ego lane
 CROSSING_HORIZON = 6.0  # [s] an actor entering the ego lane within this counts as crossing
 CROSSING_RANGE = 35.0  # [m] crossing conflicts farther along the path are not classified
-
-_KIND_SIZE = {VEHICLE: (4.6, 1.9), PEDESTRIAN: (0.6, 0.6), BICYCLE: (1.8, 0.7), STATIC: (4.2, 1.8)}
 
 
 def curve_speed(k) -> np.ndarray:
@@ -268,8 +267,8 @@ def sample_scenes(rng: np.random.Generator, scene_types: np.ndarray, town: TownF
     s_start = np.maximum(s_b - v0 * warmup_s, 1.0)
     ex, ey, eyaw = path.pose(s_start)
     size = np.zeros((n, NUM_SLOTS, 2))
-    for k, (length, width) in _KIND_SIZE.items():
-        size[kind == k] = (length, width)
+    for k, name in enumerate(ACTOR_KINDS):
+        size[kind == k] = ACTOR_SIZE[name]
     scenes = SceneBatch(
         town=town.name, route=route_ids.astype(int), ego_v=v0, speed_limit=limit, command=np.zeros(n, int), k_a=k_a,
         l_a=l_a, branches=branches, lanes_left=lanes_left, lanes_right=lanes_right, oncoming_lanes=oncoming,

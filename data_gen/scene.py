@@ -60,13 +60,22 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from data_gen.vocab import (
+    ACTOR_KINDS,
+    COMMANDS,
+    LIGHT_STATES,
+    PERCEPTION_FORWARD_M,
+    PERCEPTION_LATERAL_M,
+    PERCEPTION_REAR_M,
+    SCHEMA_VERSION,
+)
+
 __all__ = [
     "SCHEMA_VERSION",
     "COMMANDS",
     "ACTOR_KINDS",
     "SIGNAL_STATES",
     "ZONES",
-    "BANDS",
     "ALONGSIDE_X",
     "CORRIDOR_HALF_WIDTH",
     "NEAR_M",
@@ -84,20 +93,13 @@ __all__ = [
     "in_perception_range",
 ]
 
-SCHEMA_VERSION = 1
-COMMANDS = ("left", "right", "straight", "follow", "change_left", "change_right")
-ACTOR_KINDS = ("vehicle", "pedestrian", "bicycle", "static")
-SIGNAL_STATES = ("red", "yellow", "green", "none")
+SIGNAL_STATES = LIGHT_STATES
 ZONES = ("ahead", "behind", "left", "right", "ahead-left", "ahead-right")
-BANDS = ("near", "mid", "far")
 
 ALONGSIDE_X = 2.5  # [m] half an ego length: |x| up to this is "alongside"
 CORRIDOR_HALF_WIDTH = 1.75  # [m] half a lane: |y| up to this is the ego's own corridor
 NEAR_M = 10.0  # [m] d < NEAR_M is "near"
 MID_M = 25.0  # [m] NEAR_M <= d < MID_M is "mid", beyond is "far"
-PERCEPTION_FORWARD_M = 50.0  # [m] forward perception range (x)
-PERCEPTION_LATERAL_M = 15.0  # [m] lateral perception range (|y|)
-PERCEPTION_REAR_M = 15.0  # [m] rear perception range (-x): surround sensors, same as lateral
 
 _isfinite = math.isfinite
 

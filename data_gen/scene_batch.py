@@ -17,22 +17,36 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from data_gen import road
-
-SCHEMA_VERSION = 1
-ACTOR_KINDS = ("vehicle", "pedestrian", "bicycle", "static")
-VEHICLE, PEDESTRIAN, BICYCLE, STATIC = range(4)
-NONE = -1  # empty actor slot
-COMMANDS = ("follow", "straight", "left", "right", "change_left", "change_right")
-FOLLOW, STRAIGHT_CMD, LEFT_CMD, RIGHT_CMD = range(4)
-LIGHT_STATES = ("none", "green", "yellow", "red")
-NO_LIGHT, GREEN, YELLOW, RED = range(4)
-SCENE_TYPES = ("turn", "normal", "braking", "speed_adjust", "junction", "pedestrian", "red_light")
+from data_gen.vocab import (  # noqa: F401  (re-exported: the simulator's codes)
+    ACTOR_KINDS,
+    ACTOR_SIZE,
+    BICYCLE,
+    COMMANDS,
+    FOLLOW,
+    GREEN,
+    LEFT_CMD,
+    LIGHT_STATES,
+    NO_LIGHT,
+    NONE,
+    PEDESTRIAN,
+    PERCEPTION_FORWARD_M,
+    PERCEPTION_LATERAL_M,
+    PERCEPTION_REAR_M,
+    RED,
+    RIGHT_CMD,
+    SCENE_TYPES,
+    SCHEMA_VERSION,
+    STATIC,
+    STRAIGHT_CMD,
+    VEHICLE,
+    YELLOW,
+)
 
 EGO_LENGTH = 4.6  # [m]
 EGO_WIDTH = 1.9  # [m]
-PERCEPTION_RANGE = 50.0  # [m] forward, clear day
-PERCEPTION_BEHIND = 30.0  # [m]
-PERCEPTION_LATERAL = 15.0  # [m]
+PERCEPTION_RANGE = PERCEPTION_FORWARD_M  # [m] forward, clear day
+PERCEPTION_BEHIND = PERCEPTION_REAR_M  # [m]
+PERCEPTION_LATERAL = PERCEPTION_LATERAL_M  # [m]
 JUNCTION_VISIBLE = 100.0  # [m] a junction farther than this is reported as none (null)
 ROAD_LOOKAHEAD = 50.0  # [m] a change of the lane's shape farther than this is reported as none (null)
 JUNCTION_EXIT_ZONE = 6.0  # [m] the junction area reaches this far past the end of the turn arc (crosswalk)
@@ -325,7 +339,6 @@ def make_scene(*, ego_v: float, speed_limit: float = 8.33, command: str = "follo
     ``v`` [m/s], ``v_des`` [m/s] (IDM desired speed, default v), ``idm`` (default: vehicles
     and cyclists moving along), ``kappa`` [1/m], ``obeys_light``, ``length``, ``width``.
     """
-    sizes = {"vehicle": (4.6, 1.9), "pedestrian": (0.6, 0.6), "bicycle": (1.8, 0.7), "static": (4.2, 1.8)}
     n = max(len(actors), 1)
     kind = np.full((1, n), NONE)
     cols = {k: np.zeros((1, n)) for k in ("ax", "ay", "ayaw", "av", "alength", "awidth", "av_des", "akappa")}
@@ -334,7 +347,7 @@ def make_scene(*, ego_v: float, speed_limit: float = 8.33, command: str = "follo
     for j, a in enumerate(actors):
         k = ACTOR_KINDS.index(a["kind"])
         kind[0, j] = k
-        length, width = sizes[a["kind"]]
+        length, width = ACTOR_SIZE[a["kind"]]
         cols["ax"][0, j], cols["ay"][0, j] = a["x"], a["y"]
         cols["ayaw"][0, j] = a.get("yaw", 0.0)
         cols["av"][0, j] = a.get("v", 0.0)

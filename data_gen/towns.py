@@ -19,7 +19,6 @@ from data_gen import road
 
 KMH = 1.0 / 3.6  # [m/s per km/h]
 SEGMENT_KINDS = ("straight", "curve", "junction4", "tjunction")  # kinds of legs
-WEATHERS = ("clear", "rain", "fog", "night")
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,7 @@ import numpy as np
 from data_gen.actions import NUM_WAYPOINTS, parse_action
 from data_gen.expert import expert_modifiers
 from data_gen.simulator import Tracker, controls_of
+from data_gen.vocab import PROMPT_CONDITIONS
 from data_gen.world import ExpertDriver
 
 __all__ = ["ExpertAgent", "IgnoreHazardsAgent", "StraightAgent", "NoopAgent", "PolicyAgent", "ScriptedGenerator",
@@ -170,11 +171,9 @@ class PolicyAgent:
     name = "policy"
 
     def __init__(self, generator: TextGenerator, condition: str = "csn", noise=None, period: int | None = None):
-        from data_gen.narration import CONDITIONS
-
+        if condition not in PROMPT_CONDITIONS:
+            raise ValueError(f"unknown text condition {condition!r} ({', '.join(PROMPT_CONDITIONS)})")
         base = condition.removesuffix("+noise")
-        if base not in CONDITIONS:
-            raise ValueError(f"unknown text condition {condition!r} (template, flat, csn, csn+noise)")
         if condition.endswith("+noise") and noise is None:
             from data_gen.narration import NoiseConfig
 

@@ -17,17 +17,10 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from data_gen.config_io import load_config
+from data_gen.vocab import PAPER_BETA, TEXT_CONDITIONS
 
-#: Paper β per scene type (DESIGN §3). The dataset card lists 0.40 for turns; the paper text 0.35.
-PAPER_BETA_BY_SCENE: dict[str, float] = {
-    "turn": 0.35,
-    "normal": 0.12,
-    "braking": 0.25,
-    "speed_adjust": 0.20,
-    "junction": 0.18,
-    "pedestrian": 0.35,
-    "red_light": 0.35,
-}
+#: Paper β per scene type (DESIGN §3), ``data_gen.vocab.PAPER_BETA`` under the trainer's name.
+PAPER_BETA_BY_SCENE: dict[str, float] = PAPER_BETA
 
 #: LoRA targets of a LLaMA-class model: all attention and MLP projections.
 LLAMA_PROJECTIONS: list[str] = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
@@ -38,10 +31,8 @@ def _positive(name: str, value: float | int) -> list[str]:
 
 
 def _unknown_conditions(name: str, conditions: list[str]) -> list[str]:
-    from data_gen.narration.core import CONDITIONS
-
-    unknown = [c for c in conditions if c not in CONDITIONS]
-    return [f"{name} has unknown entries {unknown} (valid: {', '.join(CONDITIONS)})"] if unknown else []
+    unknown = [c for c in conditions if c not in TEXT_CONDITIONS]
+    return [f"{name} has unknown entries {unknown} (valid: {', '.join(TEXT_CONDITIONS)})"] if unknown else []
 
 
 @dataclass
@@ -192,6 +183,9 @@ class TrainConfig:
     precompute_ref: bool = False
     # directory of the reference log-prob cache (null = <output_dir>/ref_cache)
     ref_cache_dir: str | None = None
+    # batch samples of similar packed length together (windows of 32 micro-batches sorted by length,
+    # then shuffled): less padding when prompts differ in length, e.g. mixed text conditions
+    group_by_length: bool = False
     # seed for data order, dropout and initialisation
     seed: int = 0
     # CPU intra-op threads per process (null = torch default); 1 is fastest for tiny models on shared cores

@@ -32,6 +32,7 @@ import json
 from pathlib import Path
 
 from data_gen.config_io import atomic_write_text
+from data_gen.vocab import PROMPT_CONDITIONS
 
 __all__ = ["add_arguments", "run"]
 
@@ -62,7 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="policy (a model), or a reference: expert, noop, straight (constant heading and speed), "
                          "ignore_hazards (the expert blind to leaders, crossers and lights)")
     _model_args(cl)
-    cl.add_argument("--condition", default="csn", choices=("template", "flat", "csn", "csn+noise"),
+    cl.add_argument("--condition", default="csn", choices=PROMPT_CONDITIONS,
                     help="prompt text condition of --agent policy")
     cl.add_argument("--safety", default="none", choices=("none", "semantic", "ttc"),
                     help="runtime safety layer of --agent policy")

@@ -39,6 +39,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from data_gen.vocab import PROMPT_CONDITIONS
 from pldpo.paired_stats import N_BOOT, NOT_DISTINGUISHABLE, paired_difference, share_cells
 
 __all__ = [
@@ -58,7 +59,7 @@ __all__ = [
     "result_row",
 ]
 
-CONDITIONS = ("template", "flat", "csn", "csn+noise")
+CONDITIONS = PROMPT_CONDITIONS  # a configuration's prompt condition (data_gen.vocab)
 SAFETY_LAYERS = ("none", "ttc", "semantic")
 RESULT_KEYS = ("config", "ds_mean", "ds_ci_low", "ds_ci_high", "rc_mean", "is_mean", "n", "interventions")
 

@@ -23,21 +23,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from data_gen.vocab import COLLISION_INFRACTION, LEADERBOARD_PENALTIES
+
 #: Multiplicative IS penalty per infraction (Leaderboard 1.0, DESIGN §8).
-PENALTIES: dict[str, float] = {
-    "collision_pedestrian": 0.50,
-    "collision_vehicle": 0.60,
-    "collision_static": 0.65,
-    "red_light": 0.70,
-    "stop_sign": 0.80,
-}
+PENALTIES: dict[str, float] = LEADERBOARD_PENALTIES
 #: Collisions by actor kind -> infraction name (bicycles are vehicles in the Leaderboard).
-COLLISION_BY_KIND: dict[str, str] = {
-    "pedestrian": "collision_pedestrian",
-    "vehicle": "collision_vehicle",
-    "bicycle": "collision_vehicle",
-    "static": "collision_static",
-}
+COLLISION_BY_KIND: dict[str, str] = COLLISION_INFRACTION
 #: Why a route ended.
 TERMINATIONS = ("completed", "blocked", "route_deviation", "timeout")
 

@@ -19,9 +19,7 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["ranking_metrics", "aggregate", "METRIC_NAMES"]
-
-METRIC_NAMES = ("top1", "full_order", "kendall_tau", "margin")
+__all__ = ["ranking_metrics", "aggregate"]
 
 
 def ranking_metrics(rewards: torch.Tensor, mask: torch.Tensor | None = None) -> dict[str, torch.Tensor]:

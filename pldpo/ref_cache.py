@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import torch
 
+from data_gen.config_io import atomic_write
 from pldpo.data import samples_fingerprint
 from pldpo.model import reference_mode
 from pldpo.packing import collate, forward_logps
@@ -95,10 +95,8 @@ class RefCache:
         for k, i in enumerate(ids):
             logps[k, : len(self.table[i])] = self.table[i]
             counts[k] = len(self.table[i])
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_suffix(f".tmp{os.getpid()}")
-        torch.save({"key": self.key, "ids": ids, "logps": logps, "num_candidates": counts}, tmp)
-        os.replace(tmp, self.path)
+        state = {"key": self.key, "ids": ids, "logps": logps, "num_candidates": counts}
+        atomic_write(self.path, lambda tmp: torch.save(state, tmp))
 
     @torch.no_grad()
     def compute(self, model, samples, pad_id: int, *, batch_size: int, packed: bool) -> None:

@@ -22,10 +22,9 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 
-from data_gen.config_io import atomic_write_text, to_dict
+from data_gen.config_io import atomic_write_text, replace_dir, to_dict
 from data_gen.output_dir import check_removable, check_writable_dir
 
 __all__ = ["RESUMABLE_FIELDS", "RunDirError", "run_state", "flatten", "config_differences", "check_run_dir",
@@ -120,17 +119,6 @@ def check_run_dir(out: str | os.PathLike, cfg, *, resume: bool, overwrite: bool,
             raise RunDirError(f"--resume: {path} was saved with another configuration; only "
                               f"{', '.join(sorted(RESUMABLE_FIELDS))} may change. Differences: " + "; ".join(diffs))
     return state
-
-
-def replace_dir(tmp: str | os.PathLike, final: str | os.PathLike) -> None:
-    """Move the finished directory ``tmp`` to ``final``; the old ``final`` stays whole until the swap."""
-    tmp, final = Path(tmp), Path(final)
-    old = final.with_name(f".{final.name}.old-{os.getpid()}")
-    shutil.rmtree(old, ignore_errors=True)
-    if final.exists():
-        os.replace(final, old)
-    os.replace(tmp, final)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def save_scheduler(scheduler, directory: str | os.PathLike) -> Path:

@@ -49,6 +49,8 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
+from data_gen.vocab import ACTOR_SIZE
+
 # ---------------------------------------------------------------- paper constants
 DIRECTION_THRESHOLD_DEG = 20.0  # [deg] |θ| a turn plan must exceed before the junction
 MIN_WAYPOINT_DISTANCE = 1.0  # [m] below this the last waypoint has no defined heading
@@ -67,13 +69,11 @@ EGO_HALF_LENGTH = 2.4  # [m] ego bounding box, half length (TTC geometry)
 EGO_HALF_WIDTH = 1.0  # [m] ego bounding box, half width (TTC geometry)
 
 #: Actor footprint half extents (along x, along y) per kind for the TTC slab test [m].
-ACTOR_HALF_EXTENT: dict[str, tuple[float, float]] = {
-    "vehicle": (2.3, 0.95), "bicycle": (0.9, 0.35), "pedestrian": (0.3, 0.3), "static": (2.1, 0.9)}
+ACTOR_HALF_EXTENT: dict[str, tuple[float, float]] = {kind: (0.5 * length, 0.5 * width)
+                                                     for kind, (length, width) in ACTOR_SIZE.items()}
 
 #: Commands whose direction φ1 checks; +1 = right turn (θ > +thr), −1 = left turn (θ < −thr).
 TURN_SIGN: dict[str, int] = {"left": -1, "right": 1}
-
-REASONS = ("direction", "stuck", "ttc")
 
 
 @dataclass
@@ -256,10 +256,6 @@ class SemanticSupervisor:
         self._remaining = 0  # takeover steps left
         self._reason: str | None = None
         self._pending: int | None = None  # earliest throttle step not yet followed by motion
-
-    @property
-    def in_takeover(self) -> bool:
-        return self._remaining > 0
 
     def direction_violation(
         self, waypoints: Sequence, command: str, in_junction: bool, junction_ahead_m: float | None = None

@@ -21,10 +21,11 @@ from data_gen.narration.flat import render_flat
 from data_gen.narration.noise import NoiseConfig, apply_noise
 from data_gen.narration.template import render_template
 from data_gen.scene import Scene, validate_scene
+from data_gen.vocab import TEXT_CONDITIONS
 
 __all__ = ["CONDITIONS", "Narration", "render"]
 
-CONDITIONS = ("template", "flat", "csn")
+CONDITIONS = TEXT_CONDITIONS  # the text conditions (data_gen.vocab)
 
 
 class Narration(NamedTuple):

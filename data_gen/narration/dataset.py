@@ -21,6 +21,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from data_gen.config_io import replace_dir
 from data_gen.narration.core import CONDITIONS, render
 from data_gen.narration.noise import NoiseConfig
 from data_gen.scene import SceneError
@@ -83,13 +84,7 @@ def save_dataset_atomic(dataset, out: str | os.PathLike, *, overwrite: bool = Fa
         dataset.save_to_disk(str(tmp / "data"))
         for name, text in (extra_files or {}).items():
             (tmp / "data" / name).write_text(text, encoding="utf-8")
-        old = None
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{os.getpid()}"
-            os.replace(out, old)
-        os.replace(tmp / "data", out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        replace_dir(tmp / "data", out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return out

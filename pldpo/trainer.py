@@ -22,7 +22,11 @@ frozen copy of the encoder as the stage started (for PL-DPO the SFT encoder).
 Data order: epoch e visits the training split in ``randperm(N, seed, e)``
 order; global micro-batch k takes block k of B × processes samples, so the
 data position is just k and a resumed run sees exactly the samples an
-uninterrupted one would.
+uninterrupted one would. With ``train.group_by_length`` the epoch's order is
+:func:`length_grouped`: windows of ``LENGTH_GROUP_WINDOW`` global micro-batches of that
+permutation are sorted by packed length and the micro-batches are shuffled again, so a
+micro-batch holds samples of similar length (less padding; a function of seed and epoch only,
+so resume stays exact).
 
 Outputs under ``train.output_dir``: ``config.yaml`` (resolved config),
 ``metrics.jsonl`` (one JSON object per log/eval step), ``tensorboard/`` (when
@@ -84,6 +88,30 @@ def lr_factor(step: int, total_steps: int, warmup_steps: int) -> float:
         return (step + 1) / (warmup_steps + 1)
     progress = (step - warmup_steps) / max(1, total_steps - warmup_steps)
     return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+LENGTH_GROUP_WINDOW = 32  # global micro-batches sorted together by train.group_by_length
+
+
+def length_grouped(perm: torch.Tensor, lengths: list[int], batch: int, generator: torch.Generator,
+                   window: int = LENGTH_GROUP_WINDOW) -> torch.Tensor:
+    """``perm`` reordered so each run of ``batch`` indices has similar ``lengths`` (same indices).
+
+    Each window of ``window × batch`` consecutive indices of ``perm`` is sorted by length
+    (descending, stable); the complete blocks of ``batch`` are then shuffled with ``generator``
+    and the incomplete tail (fewer than ``batch``) stays last. e.g. perm = [0, 1, 2, 3],
+    lengths = [5, 9, 1, 7], batch = 2, window = 2: sorted [1, 3, 0, 2] -> blocks [1, 3], [0, 2]
+    in a shuffled order.
+    """
+    idx = perm.tolist()
+    span = window * batch
+    ordered = []
+    for start in range(0, len(idx), span):
+        ordered += sorted(idx[start:start + span], key=lambda i: -lengths[i])
+    n_full = len(ordered) // batch
+    blocks = [ordered[b * batch:(b + 1) * batch] for b in range(n_full)]
+    out = [i for b in torch.randperm(n_full, generator=generator).tolist() for i in blocks[b]]
+    return torch.tensor(out + ordered[n_full * batch:], dtype=perm.dtype)
 
 
 def latest_checkpoint(output_dir: str | Path) -> Path | None:
@@ -180,6 +208,7 @@ class Trainer:
                                                skipped=self.skipped["eval"], **common)
         B, W = t.per_device_batch_size, acc.num_processes
         self.micro_per_epoch = len(self.train_samples) // (B * W)
+        self._order = None  # (epoch, order) of the last epoch asked for (_epoch_order)
         self.steps_per_epoch = self.micro_per_epoch // t.gradient_accumulation_steps
         if self.steps_per_epoch < 1:
             raise ValueError(
@@ -287,13 +316,23 @@ class Trainer:
         for i, sd in enumerate(weights):
             weights[i] = {k: v for k, v in sd.items() if k in self._trainable}
 
+    def _epoch_order(self, epoch: int) -> torch.Tensor:
+        """The training split's order in ``epoch`` (module docstring), cached for the current epoch."""
+        if self._order is None or self._order[0] != epoch:
+            g = torch.Generator().manual_seed(self.cfg.train.seed * 1_000_003 + epoch)
+            perm = torch.randperm(len(self.train_samples), generator=g)
+            if self.cfg.train.group_by_length:
+                lengths = [len(s.prompt_ids) + sum(len(c) for c in s.completion_ids) for s in self.train_samples]
+                perm = length_grouped(perm, lengths, self.cfg.train.per_device_batch_size
+                                      * self.accelerator.num_processes, g)
+            self._order = (epoch, perm)
+        return self._order[1]
+
     def _micro_batch(self, k: int):
-        """This process's samples of global micro-batch ``k`` (epoch-seeded permutation)."""
+        """This process's samples of global micro-batch ``k`` (epoch-seeded order)."""
         B, W, r = self.cfg.train.per_device_batch_size, self.accelerator.num_processes, self.accelerator.process_index
         epoch, j = divmod(k, self.micro_per_epoch)
-        g = torch.Generator().manual_seed(self.cfg.train.seed * 1_000_003 + epoch)
-        perm = torch.randperm(len(self.train_samples), generator=g)
-        block = perm[j * B * W:(j + 1) * B * W][r * B:(r + 1) * B]
+        block = self._epoch_order(epoch)[j * B * W:(j + 1) * B * W][r * B:(r + 1) * B]
         return [self.train_samples[i] for i in block.tolist()]
 
     def _reference_logps(self, samples, batch) -> torch.Tensor:

@@ -51,6 +51,7 @@ train:
   packed: true
   precompute_ref: false
   ref_cache_dir: null
+  group_by_length: false        # batch samples of similar length together (less padding)
   seed: 0
   cpu_threads: 1
   log_every: 10

@@ -14,7 +14,7 @@ import torch
 from safetensors.torch import load_file
 
 from pldpo.config import load_train_config
-from pldpo.trainer import NonFiniteLossError, latest_checkpoint, lr_factor, train
+from pldpo.trainer import NonFiniteLossError, latest_checkpoint, length_grouped, lr_factor, train
 
 REPO = Path(__file__).resolve().parents[2]
 TINY_CONFIG = REPO / "configs" / "train" / "tiny_cpu.yaml"
@@ -45,6 +45,27 @@ def test_paper_config_mirrors_the_paper_defaults():
 def test_lr_schedule_by_hand():
     """10 steps, 2 warm-up: factors 1/3, 2/3, then cosine from 1 at step 2 down to 0 at step 10."""
     assert [round(lr_factor(s, 10, 2), 4) for s in (0, 1, 2, 6, 10)] == [0.3333, 0.6667, 1.0, 0.5, 0.0]
+
+
+def test_length_grouped_by_hand():
+    """perm [0, 1, 2, 3], lengths [5, 9, 1, 7], batch 2, one window: sorted [1, 3, 0, 2]."""
+    out = length_grouped(torch.tensor([0, 1, 2, 3]), [5, 9, 1, 7], 2, torch.Generator().manual_seed(0), window=2)
+    blocks = sorted([out[:2].tolist(), out[2:].tolist()])
+    assert blocks == [[0, 2], [1, 3]]
+
+
+def test_length_grouped_is_a_seeded_permutation_of_similar_lengths():
+    g = torch.Generator().manual_seed(1)
+    lengths = torch.randint(40, 240, (1000,), generator=g).tolist()
+    perm = torch.randperm(1000, generator=g)
+    a = length_grouped(perm, lengths, 16, torch.Generator().manual_seed(7))
+    b = length_grouped(perm, lengths, 16, torch.Generator().manual_seed(7))
+    assert torch.equal(a, b) and sorted(a.tolist()) == list(range(1000))
+    last_window = sorted(perm.tolist()[512:], key=lambda i: -lengths[i])  # windows of 32 x 16 = 512
+    assert a[992:].tolist() == last_window[-8:]  # the incomplete tail: the last window's shortest, last
+    spread = [max(lengths[i] for i in blk) - min(lengths[i] for i in blk) for blk in a[:992].view(-1, 16).tolist()]
+    random_spread = [max(lengths[i] for i in blk) - min(lengths[i] for i in blk) for blk in perm[:992].view(-1, 16).tolist()]
+    assert sum(spread) < 0.2 * sum(random_spread)  # padding within a micro-batch mostly gone
 
 
 def test_sft_then_cli_outputs(tiny_model_dir, pref_dataset, tmp_path):

@@ -48,6 +48,9 @@ __all__ = [
     "validate",
     "load_config",
     "save_config",
+    "add_override_arguments",
+    "override_args",
+    "parse_args_with_overrides",
     "atomic_write_text",
     "atomic_write",
     "replace_dir",
@@ -303,6 +306,56 @@ def load_config(cls: type[T], path: str | os.PathLike | None = None, overrides: 
     if problems:
         raise ConfigError(problems, source)
     return cfg
+
+
+# --------------------------------------------------------------------------- #
+# the command line: one override syntax for every command
+
+OVERRIDES_HELP = "config overrides as dotted KEY=VALUE pairs after the options, e.g. train.max_steps=50 lora.r=16"
+
+
+def add_override_arguments(parser, help: str = OVERRIDES_HELP) -> None:
+    """Add the overrides every ``pldpo`` command takes: positional ``KEY=VALUE`` pairs.
+
+    The old spelling ``--set KEY=VALUE [KEY=VALUE ...]`` (repeatable) is still accepted and
+    merged in, with a deprecation message from ``override_args``.
+    """
+    import argparse
+
+    parser.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help=help)
+    parser.add_argument("--set", dest="deprecated_set", nargs="+", action="extend", default=[],
+                        metavar="KEY=VALUE", help=argparse.SUPPRESS)
+
+
+def override_args(args, command: str = "pldpo") -> list[str]:
+    """The ``KEY=VALUE`` overrides of parsed ``args`` (``add_override_arguments``), in the order given;
+    ``--set`` pairs are kept and reported as deprecated on stderr. A positional that is not
+    ``KEY=VALUE`` is an error naming it."""
+    import sys
+
+    given = list(getattr(args, "overrides", None) or [])
+    bad = [item for item in given if "=" not in item or item.startswith("-")]
+    if bad:
+        raise ConfigError([f"unexpected argument {item!r}: overrides look like key.sub=value" for item in bad])
+    legacy = list(getattr(args, "deprecated_set", None) or [])
+    if legacy:
+        print(f"{command}: --set is deprecated: give the overrides as KEY=VALUE after the options "
+              f"({' '.join(legacy)})", file=sys.stderr)
+    return legacy + given
+
+
+def parse_args_with_overrides(parser, argv=None):
+    """``parser.parse_args`` that also takes ``KEY=VALUE`` overrides between the options
+    (``pldpo train lora.r=8 --config C train.max_steps=5``): argparse alone accepts one run of
+    positionals, so the later pairs are appended to ``args.overrides`` here."""
+    args, extra = parser.parse_known_args(argv)
+    if extra and hasattr(args, "overrides"):
+        pairs = [item for item in extra if "=" in item and not item.startswith("-")]
+        args.overrides = list(args.overrides or []) + pairs
+        extra = [item for item in extra if item not in pairs]
+    if extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    return args
 
 
 def current_umask() -> int:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 
-from data_gen.config_io import load_config
+from data_gen.config_io import add_override_arguments, load_config, override_args
 from data_gen.generate import format_summary, generate_dataset, parse_shard
 from data_gen.generation_config import GenerateConfig
 
@@ -32,11 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output directory made by pldpo "
                         "(never a folder it did not create, nor one holding the config)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("overrides", nargs="*", help="config overrides key.sub=value")
+    add_override_arguments(parser, "config overrides as KEY=VALUE pairs, e.g. sim.horizon_s=4 scene_mix.turn=0.5")
 
 
 def run(args: argparse.Namespace) -> int:
-    overrides = list(args.overrides)
+    overrides = override_args(args, "pldpo generate")
     for flag, key in ((args.num_samples, "num_samples"), (args.seed, "seed"), (args.workers, "workers")):
         if flag is not None:
             overrides.append(f"{key}={flag}")

@@ -10,6 +10,11 @@ and is imported only when invoked, so ``pldpo --help`` stays fast and
 
     pldpo --help
     pldpo generate --config configs/data/town01.yaml --num-samples 2000 --out runs/data
+
+Every command that reads a config takes its overrides the same way: dotted ``KEY=VALUE``
+pairs after the options (``pldpo train --config C train.max_steps=50``,
+``pldpo evaluate closed-loop --suite S blocked_time_s=20``). The old ``--set KEY=VALUE``
+still works and prints a deprecation message.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import argparse
 import importlib
 import sys
 
+from data_gen.config_io import parse_args_with_overrides
 from pldpo import __version__
 
 #: subcommand -> (module, one-line help)
@@ -59,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = argparse.ArgumentParser(prog=f"pldpo {name}", description=(module.__doc__ or help_text).strip(),
                                   formatter_class=argparse.RawDescriptionHelpFormatter)
     module.add_arguments(sub)
-    args = sub.parse_args(rest)
+    args = parse_args_with_overrides(sub, rest)
     try:
         return int(module.run(args) or 0)
     except KeyboardInterrupt:

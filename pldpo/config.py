@@ -233,8 +233,10 @@ class EvalConfig:
     noise_speed: float = 0.0
     # perception noise: probability an actor is missed
     noise_miss_rate: float = 0.0
-    # seed of the noise and of closed-loop repetitions
+    # seed of the perception noise
     seed: int = 0
+    # `pldpo evaluate offline`: rank at most this many held-out rows (null = all)
+    max_samples: int | None = None
     # held-out rows whose greedy action is generated under each of `conditions` at every evaluation
     # and compared with the expert's (pldpo.action_check: turn direction, stop vs go, ADE); 0 = off
     action_check_samples: int = 0
@@ -248,7 +250,17 @@ class EvalConfig:
                 problems.append(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.noise_miss_rate <= 1.0:
             problems.append(f"noise_miss_rate must be in [0, 1], got {self.noise_miss_rate}")
+        if self.max_samples is not None and self.max_samples <= 0:
+            problems.append(f"max_samples must be > 0 or null, got {self.max_samples}")
         return problems
+
+    def noise_config(self):
+        """The perception noise of the evaluated prompts as a ``NoiseConfig``, None when there is none."""
+        from data_gen.narration import NoiseConfig
+
+        noise = NoiseConfig(distance_sigma_m=self.noise_distance_sigma, speed_noise_pct=100.0 * self.noise_speed,
+                            miss_rate=self.noise_miss_rate, seed=self.seed)
+        return None if noise.is_identity else noise
 
 
 @dataclass

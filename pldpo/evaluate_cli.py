@@ -14,15 +14,25 @@ A trained policy (base + adapter), or the paper's ten configurations (or a subse
     pldpo evaluate closed-loop --suite configs/eval/paper16.yaml --model runs/demo/tiny_model \\
         --adapter runs/demo/pldpo/adapter --configurations all --repetitions 1 --out runs/eval/table
 
-Offline (held-out split of the training data, re-rendered per condition):
+Offline (the run's held-out split, re-rendered per condition). The settings come from the
+training run's resolved config (``RUN/config.yaml``): ``data.path``, ``data.eval_fraction``,
+``data.max_length``, ``loss.beta_by_scene``, ``model.use_chat_template`` and ``eval.*``
+(``conditions``, ``batch_size``, ``noise_*``, ``seed``, ``max_samples``); KEY=VALUE pairs
+override them:
 
-    pldpo evaluate offline --model runs/demo/tiny_model --adapter runs/demo/pldpo/adapter \\
-        --data runs/demo/data --conditions template,flat,csn --out runs/eval/offline
+    pldpo evaluate offline --run runs/demo/pldpo --out runs/eval/offline
+    pldpo evaluate offline --run runs/demo/pldpo --out runs/eval/noisy eval.conditions=[csn] \\
+        eval.noise_distance_sigma=1.0 eval.noise_speed=0.1 eval.noise_miss_rate=0.1
+
+``--adapter DIR`` instead of ``--run`` reads the config of the run the adapter sits in (its
+parent folder), or the defaults when there is none.
 
 Outputs: closed loop writes results.json (one row per configuration: config, ds_mean,
 ds_ci_low, ds_ci_high, rc_mean, is_mean, n, interventions, per-route rows), results.md,
 ds.png and decomposition.png, interventions.json and the resolved suite.yaml; offline
 writes offline.json and offline.md. ``--model`` defaults to the adapter's base model.
+Overrides are KEY=VALUE pairs after the options (a suite field for closed loop, e.g.
+``blocked_time_s=20``; a training-config field offline); ``--set KEY=VALUE`` is deprecated.
 """
 
 from __future__ import annotations
@@ -31,7 +41,7 @@ import argparse
 import json
 from pathlib import Path
 
-from data_gen.config_io import atomic_write_text
+from data_gen.config_io import add_override_arguments, atomic_write_text, override_args
 from data_gen.vocab import PROMPT_CONDITIONS
 
 __all__ = ["add_arguments", "run"]
@@ -41,24 +51,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="mode", metavar="MODE", required=True)
 
     off = sub.add_parser("offline", help="ranking metrics of the implicit reward per text condition",
-                         description="Ranking metrics of the implicit reward per text condition and scene type.")
+                         description="Ranking metrics of the implicit reward per text condition and scene type; "
+                                     "the settings are the training run's (RUN/config.yaml), KEY=VALUE overrides.")
+    off.add_argument("--run", default=None, help="training run folder (train.output_dir): its config.yaml and adapter/")
     _model_args(off)
-    off.add_argument("--data", required=True, help="preference dataset directory (needs the scene column)")
-    off.add_argument("--conditions", default="template,flat,csn", help="comma list of template,flat,csn")
-    off.add_argument("--eval-fraction", type=float, default=0.05,
-                     help="the trainer's held-out share (data.eval_fraction), in [0, 1]; 0 = every row "
-                          "(the split is keyed by the prompt, the same for every training stage)")
-    off.add_argument("--max-samples", type=int, default=None, help="evaluate at most this many rows")
-    off.add_argument("--max-length", type=int, default=1024, help="token budget of prompt + candidates")
-    off.add_argument("--batch-size", type=int, default=8)
-    _noise_args(off)
     off.add_argument("--out", required=True, help="output directory (offline.json, offline.md)")
+    for flag in _OFFLINE_FLAGS:  # removed: the run's config holds these (a clear message, not argparse's)
+        off.add_argument(flag, dest="removed_" + flag.strip("-").replace("-", "_"), default=None,
+                         help=argparse.SUPPRESS)
+    add_override_arguments(off, "run-config overrides, e.g. eval.conditions=[template,csn] data.eval_fraction=0")
 
     cl = sub.add_parser("closed-loop", help="drive a suite of routes, Leaderboard scores",
                         description="Drive a route suite in the built-in simulator; DS, RC, IS with 95 % CIs.")
     cl.add_argument("--suite", default="configs/eval/paper16.yaml", help="suite YAML (pldpo.closed_loop.EvalSuite)")
-    cl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a suite field, e.g. --set blocked_time_s=20")
     cl.add_argument("--agent", choices=("expert", "noop", "straight", "ignore_hazards", "policy"), default="policy",
                     help="policy (a model), or a reference: expert, noop, straight (constant heading and speed), "
                          "ignore_hazards (the expert blind to leaders, crossers and lights)")
@@ -82,6 +87,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cl.add_argument("--no-progress", action="store_true", help="no progress bar")
     _noise_args(cl)
     cl.add_argument("--out", required=True, help="output directory")
+    add_override_arguments(cl, "suite overrides, e.g. blocked_time_s=20 repetitions=3")
+
+
+#: ``evaluate offline`` flags that were copies of run-config fields -> the field to override instead.
+_OFFLINE_FLAGS: dict[str, str] = {
+    "--data": "data.path", "--conditions": "eval.conditions", "--eval-fraction": "data.eval_fraction",
+    "--max-samples": "eval.max_samples", "--max-length": "data.max_length", "--batch-size": "eval.batch_size",
+    "--noise-distance": "eval.noise_distance_sigma", "--noise-speed": "eval.noise_speed",
+    "--noise-miss": "eval.noise_miss_rate", "--noise-seed": "eval.seed",
+}
 
 
 def _model_args(p: argparse.ArgumentParser) -> None:
@@ -126,27 +141,65 @@ def run(args: argparse.Namespace) -> int:
     return _run_closed_loop(args)
 
 
-def _run_offline(args) -> int:
-    from pldpo.offline_eval import (
-        OfflineEvalSpec,
-        check_eval_fraction,
-        evaluate_offline,
-        format_offline_markdown,
-        load_eval_rows,
-    )
+def _legacy_offline_overrides(args) -> list[str]:
+    """The removed ``evaluate offline`` flags as run-config overrides, each reported as deprecated."""
+    import sys
 
-    check_eval_fraction(args.eval_fraction or None, "--eval-fraction")
+    out = []
+    for flag, key in _OFFLINE_FLAGS.items():
+        value = getattr(args, "removed_" + flag.strip("-").replace("-", "_"))
+        if value is None:
+            continue
+        if flag == "--conditions":
+            value = "[" + value + "]"
+        elif flag == "--noise-speed":  # a percentage on the old flag, a share in eval.noise_speed
+            value = str(float(value) / 100.0)
+        print(f"pldpo evaluate offline: {flag} is deprecated: the settings are the run's config; "
+              f"give {key}={value} instead", file=sys.stderr)
+        out.append(f"{key}={value}")
+    return out
+
+
+def offline_run_config(args):
+    """(RunConfig, adapter dir or None) of ``evaluate offline``: ``--run``'s resolved config (else the config
+    of the run ``--adapter`` sits in, else the defaults) with the command's KEY=VALUE overrides."""
+    from pldpo.config import load_train_config
+
+    run = Path(args.run) if args.run else (Path(args.adapter).parent if args.adapter else None)
+    if args.run and not (run / "config.yaml").is_file():
+        raise ValueError(f"--run {run}: no config.yaml there (give a training run's train.output_dir)")
+    path = run / "config.yaml" if run is not None and (run / "config.yaml").is_file() else None
+    cfg = load_train_config(path, _legacy_offline_overrides(args) + override_args(args, "pldpo evaluate offline"))
+    adapter = args.adapter
+    if adapter is None and args.run and (run / "adapter").is_dir():
+        adapter = str(run / "adapter")
+    if args.model is None and adapter is None:  # a pretrain run saved its full model; else the config's base
+        args.model = str(run / "model") if args.run and (run / "model").is_dir() else cfg.model.name_or_path
+    return cfg, adapter
+
+
+def offline_spec(cfg):
+    """The ``OfflineEvalSpec`` of a run config: the trainer's β, length budget and chat template, ``eval.*``."""
+    from pldpo.offline_eval import OfflineEvalSpec
+
+    e = cfg.eval
+    return OfflineEvalSpec(conditions=list(e.conditions), beta_by_scene=dict(cfg.loss.beta_by_scene),
+                           max_length=cfg.data.max_length, batch_size=e.batch_size,
+                           noise_distance_sigma=e.noise_distance_sigma, noise_speed_pct=100.0 * e.noise_speed,
+                           noise_miss_rate=e.noise_miss_rate, noise_seed=e.seed, packed=cfg.train.packed,
+                           use_chat_template=cfg.model.use_chat_template)
+
+
+def _run_offline(args) -> int:
+    from pldpo.offline_eval import evaluate_offline, format_offline_markdown, load_eval_rows
+
+    cfg, args.adapter = offline_run_config(args)
     _base_model(args)  # model and adapter paths are checked before the data is read
-    conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
-    spec = OfflineEvalSpec(conditions=conditions, max_length=args.max_length, batch_size=args.batch_size,
-                           noise_distance_sigma=args.noise_distance or 0.0, noise_speed_pct=args.noise_speed or 0.0,
-                           noise_miss_rate=args.noise_miss or 0.0, noise_seed=args.noise_seed)
-    spec.noise()  # validate before loading anything
-    rows = load_eval_rows(args.data, eval_fraction=args.eval_fraction if args.eval_fraction > 0 else None,
-                          max_rows=args.max_samples)
+    spec = offline_spec(cfg)
+    rows = load_eval_rows(cfg.data.path, eval_fraction=cfg.data.eval_fraction or None, max_rows=cfg.eval.max_samples)
     model, tok = _load(args, need_adapter=False)
     report = evaluate_offline(model, tok, rows, spec, progress=True)
-    report["model"], report["adapter"], report["data"] = _base_model(args), args.adapter, str(args.data)
+    report["model"], report["adapter"], report["data"] = _base_model(args), args.adapter, str(cfg.data.path)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "offline.json", json.dumps(report, indent=2) + "\n")
@@ -190,7 +243,7 @@ def _run_closed_loop(args) -> int:
     )
     from pldpo.safety import SupervisorConfig
 
-    suite = load_suite(args.suite, args.set)
+    suite = load_suite(args.suite, override_args(args, "pldpo evaluate closed-loop"))
     if args.repetitions is not None and args.repetitions < 1:
         raise ValueError(f"--repetitions must be >= 1, got {args.repetitions}")
     routes = [r.strip() for r in args.routes.split(",")] if args.routes else None

@@ -20,6 +20,8 @@ import argparse
 import os
 import sys
 
+from data_gen.config_io import add_override_arguments, override_args
+
 __all__ = ["add_arguments", "run"]
 
 
@@ -30,13 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "only the run length, logging and saving may change)")
     parser.add_argument("--overwrite", action="store_true",
                         help="delete the run in train.output_dir first and start over (only a folder pldpo made)")
-    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted config overrides")
+    add_override_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     from pldpo.config import load_train_config
 
-    cfg = load_train_config(args.config, args.overrides)
+    cfg = load_train_config(args.config, override_args(args, "pldpo train"))
     from pldpo.inputs import check_model_dir
 
     # one line naming the field for a missing model or tokenizer, before accelerate and the data load

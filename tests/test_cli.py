@@ -35,3 +35,28 @@ def test_data_gen_never_imports_torch_or_pldpo():
             "print(bad); sys.exit(1 if bad else 0)\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_one_override_syntax():
+    """KEY=VALUE pairs anywhere among the options; the old --set (repeated or with several values) still
+    works with a deprecation message; a positional that is not KEY=VALUE is an error."""
+    import argparse
+
+    import pytest
+
+    from data_gen.config_io import (
+        ConfigError,
+        add_override_arguments,
+        override_args,
+        parse_args_with_overrides,
+    )
+
+    parser = argparse.ArgumentParser(prog="x")
+    parser.add_argument("--config")
+    add_override_arguments(parser)
+    args = parse_args_with_overrides(parser, ["a=1", "--config", "c.yaml", "b.c=2"])
+    assert args.config == "c.yaml" and override_args(args) == ["a=1", "b.c=2"]
+    args = parse_args_with_overrides(parser, ["--set", "a=1", "b=2", "--set", "c=3", "d=4"])
+    assert override_args(args) == ["a=1", "b=2", "c=3", "d=4"]
+    with pytest.raises(ConfigError, match="overrides look like key.sub=value"):
+        override_args(parse_args_with_overrides(parser, ["oops"]))

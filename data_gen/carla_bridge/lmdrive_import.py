@@ -72,7 +72,14 @@ import numpy as np
 from data_gen.actions import format_action, round_action
 from data_gen.carla_bridge.frames import lmdrive_gps_to_ego, vector_to_ego, world_to_ego
 from data_gen.carla_bridge.scene_extract import ROAD_OPTION_VALUES, light_state_name
-from data_gen.config_io import ConfigError, save_config, validate
+from data_gen.config_io import (
+    ConfigError,
+    add_override_arguments,
+    override_args,
+    parse_args_with_overrides,
+    save_config,
+    validate,
+)
 from data_gen.generation_config import (
     PAPER_BETA,
     PAPER_REJECTED_K,
@@ -733,14 +740,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frame-stride", type=int, default=None, help="keep every N-th frame (default 10)")
     parser.add_argument("--max-routes", type=int, default=None, help="import at most N routes")
     parser.add_argument("--scenes-only", action="store_true", help="write scenes.jsonl only, no preference samples")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="config override, repeatable, e.g. --set seed=3 --set horizon_s=4")
+    add_override_arguments(parser, "config overrides as KEY=VALUE pairs after the options, e.g. seed=3 horizon_s=4")
 
 
 def run(args: argparse.Namespace) -> int:
     from data_gen.config_io import load_config
 
-    overrides = list(args.overrides)
+    overrides = override_args(args, "pldpo import-lmdrive")
     for flag, name in (("condition", "condition"), ("frame_stride", "frame_stride"), ("max_routes", "max_routes")):
         value = getattr(args, flag)
         if value is not None:
@@ -755,7 +761,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="import-lmdrive", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(parser)
-    args = parser.parse_args(argv)
+    args = parse_args_with_overrides(parser, argv)
     try:
         return run(args)
     except (ConfigError, ValueError, FileNotFoundError) as exc:

@@ -210,5 +210,8 @@ def test_cli_main_and_errors(lmdrive_root, tmp_path, capsys):
     assert "0003.json: missing field 'speed'" in err
     assert li.main([str(tmp_path / "nowhere"), "--out", str(out)]) == 2
     assert "dataset root not found" in capsys.readouterr().err
-    assert li.main([str(lmdrive_root), "--out", str(out), "--set", "frame_stride=0"]) == 2
+    assert li.main([str(lmdrive_root), "--out", str(out), "frame_stride=0"]) == 2
     assert "frame_stride must be >= 1" in capsys.readouterr().err
+    assert li.main([str(lmdrive_root), "--out", str(out), "--set", "frame_stride=0"]) == 2  # the old spelling
+    err = capsys.readouterr().err
+    assert "--set is deprecated" in err and "frame_stride must be >= 1" in err

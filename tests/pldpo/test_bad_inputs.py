@@ -118,8 +118,8 @@ def test_model_folder_without_tokenizer(tmp_path, capsys, tiny_model_dir, pref_d
 
 
 def test_evaluate_missing_local_model(tmp_path, capsys, pref_dataset):
-    line = _one_error_line(capsys, main(["evaluate", "offline", "--model", "runs/nowhere/model", "--data",
-                                         str(pref_dataset), "--out", str(tmp_path / "o")]))
+    line = _one_error_line(capsys, main(["evaluate", "offline", "--model", "runs/nowhere/model", "--out",
+                                         str(tmp_path / "o"), f"data.path={pref_dataset}"]))
     assert "--model=runs/nowhere/model: no such directory" in line and "Repo id" not in line
 
 
@@ -129,11 +129,11 @@ def test_adapter_with_a_relative_base_model(tmp_path, capsys, pref_dataset, monk
     (adapter / "adapter_config.json").write_text(json.dumps({"base_model_name_or_path": "runs/sft/merged"}))
     monkeypatch.chdir(tmp_path)
     (tmp_path / "runs").mkdir()
-    line = _one_error_line(capsys, main(["evaluate", "offline", "--adapter", str(adapter), "--data",
-                                         str(pref_dataset), "--out", str(tmp_path / "o")]))
+    line = _one_error_line(capsys, main(["evaluate", "offline", "--adapter", str(adapter), "--out",
+                                         str(tmp_path / "o"), f"data.path={pref_dataset}"]))
     assert "names its base model by the relative path 'runs/sft/merged'" in line and "--model" in line
-    line = _one_error_line(capsys, main(["evaluate", "offline", "--adapter", str(tmp_path / "nope"), "--data",
-                                         str(pref_dataset), "--out", str(tmp_path / "o")]))
+    line = _one_error_line(capsys, main(["evaluate", "offline", "--adapter", str(tmp_path / "nope"), "--out",
+                                         str(tmp_path / "o"), f"data.path={pref_dataset}"]))
     assert "no such directory" in line
 
 

@@ -297,7 +297,7 @@ def test_cli_plot_writes_the_route_pictures(tmp_path):
 
     out = tmp_path / "blind"
     rc = main(["evaluate", "closed-loop", "--suite", str(PAPER16), "--agent", "ignore_hazards", "--repetitions", "1",
-               "--routes", "r00-town01,r02-town02", "--set", "blocked_time_s=10", "--plot", "--no-plots",
+               "--routes", "r00-town01,r02-town02", "blocked_time_s=10", "--plot", "--no-plots",
                "--no-progress", "--out", str(out)])
     assert rc == 0
     assert sorted(p.name for p in (out / "routes").glob("*.png")) == [

@@ -181,15 +181,40 @@ def test_cli_offline_writes_report(eval_setup, capsys):
 
     root, rows, _, _ = eval_setup
     out = root / "report"
-    rc = main(["evaluate", "offline", "--adapter", str(root / "adapter"), "--data", str(root / "data"),
-               "--eval-fraction", "0", "--conditions", "template,csn", "--max-length", "512", "--out", str(out)])
+    rc = main(["evaluate", "offline", "--adapter", str(root / "adapter"), "--out", str(out), f"data.path={root / 'data'}",
+               "data.eval_fraction=0", "eval.conditions=[template,csn]", "data.max_length=512"])
     assert rc == 0, capsys.readouterr().err
     report = json.loads((out / "offline.json").read_text())
     assert set(report["conditions"]) == {"template", "csn"} and report["n"] == len(rows)
     assert "| csn | all |" in (out / "offline.md").read_text()
+    rc = main(["evaluate", "offline", "--adapter", str(root / "adapter"), "--out", str(out), f"data.path={root / 'data'}",
+               "eval.conditions=[csn]", "eval.noise_miss_rate=3"])
+    assert rc == 2 and "noise_miss_rate" in capsys.readouterr().err
+    # the old flags still work, each with a deprecation message naming its config field
     rc = main(["evaluate", "offline", "--adapter", str(root / "adapter"), "--data", str(root / "data"),
-               "--conditions", "csn", "--noise-miss", "3", "--out", str(out)])
-    assert rc == 2 and "miss_rate" in capsys.readouterr().err
+               "--eval-fraction", "0", "--conditions", "csn", "--max-samples", "2", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 0 and "give eval.conditions=[csn] instead" in err and "deprecated" in err
+    assert json.loads((out / "offline.json").read_text())["n"] == 2
+
+
+def test_cli_offline_reads_the_run_config(eval_setup, tmp_path, capsys):
+    """--run DIR: data, conditions and the held-out share come from DIR/config.yaml (eval.*, data.*)."""
+    import shutil
+
+    from data_gen.config_io import save_config
+    from pldpo.cli import main
+    from pldpo.config import load_train_config
+
+    root, rows, _, _ = eval_setup
+    run = tmp_path / "run"
+    shutil.copytree(root / "adapter", run / "adapter")
+    save_config(load_train_config(None, [f"data.path={root / 'data'}", "data.eval_fraction=0",
+                                         "eval.conditions=[flat]", "data.max_length=512"]), run / "config.yaml")
+    rc = main(["evaluate", "offline", "--run", str(run), "--out", str(tmp_path / "o"), "eval.max_samples=3"])
+    assert rc == 0, capsys.readouterr().err
+    report = json.loads((tmp_path / "o" / "offline.json").read_text())
+    assert list(report["conditions"]) == ["flat"] and report["n"] == 3 and report["adapter"] == str(run / "adapter")
 
 
 # --------------------------------------------------------------------------- #

@@ -281,11 +281,11 @@ def test_split_is_data_derived_and_keeps_prompt_groups(tiny_model_dir, pref_rows
 
 def test_evaluate_offline_refuses_an_eval_fraction_outside_0_1(tmp_path, capsys, pref_dataset):
     for bad in ("1.5", "-0.1", "nan"):
-        code = main(["evaluate", "offline", "--data", str(pref_dataset), "--model", str(tmp_path),
-                     "--eval-fraction", bad, "--out", str(tmp_path / "o")])
+        code = main(["evaluate", "offline", "--model", str(tmp_path), "--out", str(tmp_path / "o"),
+                     f"data.path={pref_dataset}", f"data.eval_fraction={bad}"])
         assert code == 2
         err = capsys.readouterr().err
-        assert "--eval-fraction must be in (0, 1]" in err and err.count("\n") == 1, err
+        assert "data.eval_fraction must be" in err and err.count("\n") == 1, err
     assert not (tmp_path / "o").exists()
 
 

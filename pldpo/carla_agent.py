@@ -18,7 +18,7 @@ Each control step (``run_step(input_data, timestamp)``):
    sensor ``prompt.input_data``, e.g. an LMDrive checkpoint behind a small adapter);
 4. waypoints -> (steer, throttle, brake) with LMDrive's PID (:class:`WaypointPID`);
    (an action that does not parse brakes fully until the next query and is logged);
-5. the :class:`~pldpo.safety.SemanticSupervisor` checks φ1 (direction) / φ2 (stuck); on a
+5. the :class:`~pldpo.safety.SimplexSwitch` checks φ1 (direction) / φ2 (stuck); on a
    violation CARLA's ``BasicAgent`` (``agents.navigation.basic_agent``, conservative: 40 %
    lower speed, 5 m gap) drives for at least 20 steps under the takeover limits; otherwise
    the optional passive clamp applies; the optional :class:`~pldpo.safety.TTCMonitor` brakes
@@ -52,7 +52,7 @@ from data_gen.carla_bridge.frames import ego_to_lmdrive_local, world_to_ego
 from data_gen.carla_bridge.scene_extract import ExtractConfig, command_from_road_option, extract_scene
 from data_gen.config_io import load_config, save_config, validate
 from data_gen.narration import CONDITIONS, NoiseConfig, render
-from pldpo.safety import SemanticSupervisor, SupervisorConfig, TTCConfig, TTCMonitor
+from pldpo.safety import SimplexSwitch, SupervisorConfig, TTCConfig, TTCMonitor
 
 __all__ = [
     "BaselineConfig",
@@ -500,7 +500,8 @@ class _AgentLogic:
         self._policy = policy if policy is not None else _resolve_factory(cfg.policy)(cfg)
         self._baseline_factory = baseline_factory or make_basic_agent
         self._baseline = None
-        self.supervisor = SemanticSupervisor(cfg.supervisor) if cfg.use_supervisor else None
+        self.switch = SimplexSwitch(cfg.supervisor) if cfg.use_supervisor else None
+        self.supervisor = self.switch.supervisor if self.switch is not None else None
         self.ttc_monitor = TTCMonitor(cfg.ttc) if cfg.use_ttc_monitor else None
         self.pid = WaypointPID(cfg.pid)
         self.noise = None if cfg.noise.is_identity else cfg.noise
@@ -647,18 +648,13 @@ class _AgentLogic:
             steer, throttle, brake = self.pid.step(waypoints, speed, target_speed)
             probe = waypoints
         source, reasons = "policy", []
-        if self.supervisor is not None:
-            episodes = len(self.supervisor.interventions)
-            d = self.supervisor.step(probe, near_command, scene["road"]["in_junction"], throttle, speed,
-                                     scene["road"]["junction_ahead_m"])
-            if d.takeover:
-                base = self._baseline_control(scene)
-                steer, throttle = self.supervisor.limit_takeover(base.steer, base.throttle)
-                brake, source = base.brake, "baseline"
-                if len(self.supervisor.interventions) > episodes:  # a new takeover episode
-                    reasons.append(("supervisor", d.reason, self.supervisor.interventions[-1].value))
-            else:
-                steer, throttle = self.supervisor.clamp(steer, throttle)
+        if self.switch is not None:
+            out = self.switch.select((steer, throttle, brake), probe, near_command, scene["road"]["in_junction"],
+                                     speed, baseline=lambda: self._baseline_control(scene),
+                                     junction_ahead_m=scene["road"]["junction_ahead_m"])
+            steer, throttle, brake, source = out.steer, out.throttle, out.brake, out.source
+            if out.new_intervention is not None:  # a new takeover episode
+                reasons.append(("supervisor", out.reason, out.new_intervention.value))
         if self.ttc_monitor is not None:
             d = self.ttc_monitor.step(speed, scene["actors"])
             if d.takeover:
@@ -685,7 +681,8 @@ class _AgentLogic:
         setter = getattr(self._baseline, "set_target_speed", None)
         if callable(setter):
             setter(max(5.0, self.config.baseline.speed_factor * limit_kmh))
-        return self._baseline.run_step()
+        base = self._baseline.run_step()
+        return base.steer, base.throttle, base.brake
 
 
 class PLDPOAgent(_AgentLogic, MinimalAutonomousAgent):

@@ -19,8 +19,8 @@ the 8 town families with 4 night, 5 rain, 3 dense-fog and 4 clear routes.
 :class:`data_gen.route_drive.RouteDrive` batch under the agent's controls until each run ends.
 
 **Safety.** ``safety="semantic"`` wraps the policy in the Simplex supervisor
-(``pldpo.safety.SemanticSupervisor``, baseline = conservative expert with the takeover
-limits), ``"ttc"`` in the TTC monitor (emergency brake); interventions are counted per route.
+(``pldpo.safety.SimplexSwitch``, baseline = conservative expert with the takeover
+limits; the CARLA agent drives through the same switch), ``"ttc"`` in the TTC monitor (emergency brake); interventions are counted per route.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from data_gen.simulator import DT
 from data_gen.towns import TOWNS
 from pldpo.agents import ExpertAgent
 from pldpo.leaderboard import Infraction, RouteResult, score_route
-from pldpo.safety import SemanticSupervisor, SupervisorConfig, TTCMonitor
+from pldpo.safety import SimplexSwitch, SupervisorConfig, TTCMonitor
 
 __all__ = ["RouteConfig", "EvalSuite", "load_suite", "run_suite"]
 
@@ -221,7 +221,7 @@ def results_of(world: RouteDrive, interventions, unparseable) -> list[RouteResul
 def _drive(world: RouteDrive, agent, safety: str, supervisor_config, bar, log) -> list[RouteResult]:
     agent.reset(world)
     B = world.B
-    sups = [SemanticSupervisor(supervisor_config) for _ in range(B)] if safety == "semantic" else None
+    sups = [SimplexSwitch(supervisor_config) for _ in range(B)] if safety == "semantic" else None
     ttcs = [TTCMonitor() for _ in range(B)] if safety == "ttc" else None
     baseline = ExpertAgent(conservative=True) if safety == "semantic" else None
     if sups is not None and not hasattr(agent, "waypoints"):
@@ -238,16 +238,11 @@ def _drive(world: RouteDrive, agent, safety: str, supervisor_config, bar, log) -
             base_ctrl = baseline.controls(world)  # the baseline follows the drive all along, ready to take over
             for b in np.nonzero(world.active)[0]:
                 ahead = float(dist[b]) if np.isfinite(dist[b]) else None
-                before = len(sups[b].interventions)
-                d = sups[b].step(waypoints[b], COMMANDS[int(command[b])], bool(in_j[b]),
-                                 float(controls[b, 1]), float(world.ev[b]), junction_ahead_m=ahead)
-                if len(sups[b].interventions) > before:
-                    world.mark(int(b), "takeover", sups[b].interventions[-1].reason)
-                if d.takeover:
-                    st, th = sups[b].limit_takeover(float(base_ctrl[b, 0]), float(base_ctrl[b, 1]))
-                    controls[b] = (st, th, base_ctrl[b, 2])
-                else:
-                    controls[b, 0], controls[b, 1] = sups[b].clamp(float(controls[b, 0]), float(controls[b, 1]))
+                out = sups[b].select(controls[b], waypoints[b], COMMANDS[int(command[b])], bool(in_j[b]),
+                                     float(world.ev[b]), baseline=base_ctrl[b].tolist, junction_ahead_m=ahead)
+                if out.new_intervention is not None:
+                    world.mark(int(b), "takeover", out.reason)
+                controls[b] = out[:3]
         elif ttcs is not None:
             for b in np.nonzero(world.active)[0]:
                 before = len(ttcs[b].interventions)

@@ -46,8 +46,9 @@ cost is a few µs: plain Python floats and ``math`` only, no numpy (see
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from data_gen.vocab import ACTOR_SIZE
 
@@ -342,6 +343,62 @@ class SemanticSupervisor:
             counts[iv.reason] = counts.get(iv.reason, 0) + 1
         return {"interventions": len(self.interventions), "by_reason": counts,
                 "takeover_steps": sum(iv.steps for iv in self.interventions)}
+
+
+class SwitchOutput(NamedTuple):
+    """The commands a :class:`SimplexSwitch` lets through for one step."""
+
+    steer: float
+    throttle: float
+    brake: float
+    source: str  # "policy" (the advanced controller, passive clamp applied) or "baseline"
+    reason: str | None  # why the baseline drives ("direction", "stuck"), None when the policy does
+    new_intervention: Intervention | None  # the takeover episode that started this step, else None
+
+
+class SimplexSwitch:
+    """The Simplex switch of one vehicle (DESIGN §9): decision module, baseline controller, passive clamp.
+
+    Every step :meth:`select` checks the advanced controller's plan with the
+    :class:`SemanticSupervisor`; on a takeover the baseline's commands (``baseline()``, asked for only
+    then) pass under the takeover limits, otherwise the policy's pass the optional passive clamp.
+    The built-in closed loop and the CARLA agent drive through this one object.
+
+        switch = SimplexSwitch()
+        out = switch.select((0.0, 0.5, 0.0), waypoints, "left", in_junction=False, speed=5.0,
+                            baseline=lambda: (0.1, 0.3, 0.0))
+        out.source, out.reason          # ('baseline', 'direction') for a plan that goes straight
+    """
+
+    def __init__(self, config: SupervisorConfig | None = None):
+        self.supervisor = SemanticSupervisor(config)
+
+    @property
+    def interventions(self) -> list[Intervention]:
+        return self.supervisor.interventions
+
+    def reset(self) -> None:
+        self.supervisor.reset()
+
+    def select(self, policy: Sequence[float], waypoints: Sequence, command: str, in_junction: bool, speed: float,
+               baseline: Callable[[], Sequence[float]], junction_ahead_m: float | None = None) -> SwitchOutput:
+        """The commands of this step. ``policy``: the advanced controller's (steer, throttle, brake);
+        ``waypoints``: its plan (ego frame, m); ``baseline``: returns the baseline's (steer, throttle,
+        brake); the other arguments as :meth:`SemanticSupervisor.step`."""
+        sup = self.supervisor
+        steer, throttle, brake = (float(v) for v in policy)
+        episodes = len(sup.interventions)
+        d = sup.step(waypoints, command, in_junction, throttle, speed, junction_ahead_m=junction_ahead_m)
+        if not d.takeover:
+            steer, throttle = sup.clamp(steer, throttle)
+            return SwitchOutput(steer, throttle, brake, "policy", None, None)
+        b_steer, b_throttle, b_brake = (float(v) for v in baseline())
+        steer, throttle = sup.limit_takeover(b_steer, b_throttle)
+        started = sup.interventions[-1] if len(sup.interventions) > episodes else None
+        return SwitchOutput(steer, throttle, b_brake, "baseline", d.reason, started)
+
+    def summary(self) -> dict:
+        return self.supervisor.summary()
 
 
 def time_to_collision(

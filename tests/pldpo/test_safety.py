@@ -249,3 +249,23 @@ def test_ttc_property_no_overlap_before_ttc(x, y, vx, vy, v, t):
         assert not overlap(t)
     if math.isfinite(ttc):
         assert overlap(ttc)
+
+
+def test_simplex_switch_selects_baseline_under_limits_and_clamps_the_policy():
+    """A left command with a straight plan (θ = 0°) is a φ1 violation: the baseline's (1.0, 1.0, 0.2) passes as
+    (0.96, 0.45, 0.2) (takeover limits), one intervention starts; a policy step is only clamped (0.8, 0.9) and
+    never asks the baseline."""
+    from pldpo.safety import SimplexSwitch
+
+    straight = [(2.0, 0.0), (4.0, 0.0), (6.0, 0.0), (8.0, 0.0), (10.0, 0.0)]
+    switch = SimplexSwitch(SupervisorConfig(passive_clamp=True))
+    out = switch.select((0.0, 0.5, 0.0), straight, "left", False, 5.0, baseline=lambda: (1.0, 1.0, 0.2))
+    assert (out.source, out.reason) == ("baseline", "direction") and out.new_intervention is switch.interventions[0]
+    assert out[:3] == pytest.approx((1.2 * BASE_MAX_STEER, 0.6 * BASE_MAX_THROTTLE, 0.2))
+    switch.reset()
+
+    def never():
+        raise AssertionError("the baseline is asked for only during a takeover")
+
+    out = switch.select((-1.0, 1.0, 0.0), straight, "straight", False, 5.0, baseline=never)
+    assert out == (-0.8, 0.9, 0.0, "policy", None, None) and switch.interventions == []

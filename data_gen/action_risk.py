@@ -10,10 +10,13 @@ parameters, the traffic's state, the light cycle, the road window. That world is
 from the generation config and the row's batch (``engine`` module doc: batch b draws all its
 randomness from ``SeedSequence([seed, b])``), so the scorer **re-generates the row's batch**
 (``engine.generate_batch(cfg, b, branch_points=...)``, once per batch, cached) and keeps the
-world state at every branch point. It then checks that the re-generated row is the stored one
-(same scene, same chosen and rejected actions, same risks); a row that is not — another config,
-another code version, a row imported from elsewhere (its id does not name a town01-style batch
-index) — raises :class:`BranchPointError` naming the row and the reason, never a guessed score.
+world state at every branch point. It then checks that the re-generated world is the stored
+row's: the same chosen and rejected actions with the same risks (every candidate's rollout is a
+fingerprint of the state it started from). The scene JSON is not compared: it is the perception's
+rendering of that world, which can change (a narrower perception box) without the world changing.
+A row that does not match — another config, a generator whose world or expert changed, a row
+imported from elsewhere (its id does not name a batch index) — raises :class:`BranchPointError`
+naming the row and the reason, never a guessed score.
 
 Scoring is ``engine._scored``, the function generation ranks candidates with: the action
 (rounded to the printed precision) is rolled out from the branch state for the row's scene-type
@@ -49,6 +52,8 @@ __all__ = ["BranchPointError", "BranchPointScorer", "score_actions", "infer_turn
 TURN_MARGIN_M = 0.5  # [m] another junction branch must be this much nearer the last waypoint than the route's
 OFF_ROAD_M = risk.HIGH_OFF_ROAD  # [m] an action counts as off road beyond this distance outside the drivable area
 COLLISION_KINDS = ("vehicle", "pedestrian", "bicycle", "static")
+#: row fields the re-generated row must match (module doc): they depend on the world state at the branch point
+WORLD_FINGERPRINT = ("chosen_action", "rejected_actions", "chosen_risk", "rejected_risk")
 
 
 class BranchPointError(ValueError):
@@ -135,7 +140,7 @@ class BranchPointScorer:
             raise BranchPointError(f"row {rid!r}: re-generating batch {b} does not make this row (the config or "
                                    "the generator changed since it was written)")
         mine = made[rid]
-        for key in ("scene", "chosen_action", "rejected_actions", "chosen_risk", "rejected_risk"):
+        for key in WORLD_FINGERPRINT:
             if key in row and _differs(row[key], mine[key]):
                 raise BranchPointError(f"row {rid!r}: its {key} differs from the re-generated row of batch {b} "
                                        "(the config or the generator changed since it was written)")

@@ -17,7 +17,8 @@ reads; ``pldpo.demo.Stage``) matches:
 3. ``pretrain``        — full-parameter NLL pretraining: the base policy shared by all objectives
 4. ``obj-<name>``      — one LoRA run per objective (:data:`OBJECTIVES`): SFT only; pairwise DPO
                          (``loss.type=dpo_pairs``, λ = 0); PL-DPO (λ = 0); PL-DPO + λ·NLL with the
-                         scene-adaptive β table; PL-DPO + λ·NLL with one fixed β for every scene type
+                         scene-adaptive β table; PL-DPO + λ·NLL with one fixed β for every scene type;
+                         the preference objectives share one reference log-prob cache (``OUT/ref_cache``)
 5. ``check-<name>``    — per policy (``base`` = the pretrained model, and every objective): greedy
                          generated actions on the test rows under each text condition and each
                          perception-noise level (``pldpo.action_check``; per-row records kept for
@@ -118,6 +119,9 @@ class ExpObjectives:
     beta_by_scene: dict[str, float] = field(default_factory=lambda: dict(PAPER_BETA_BY_SCENE))
     # the fixed β of pl_nll_fixed_beta for every scene type (null = the mean of beta_by_scene)
     fixed_beta: float | None = None
+    # the preference objectives read one reference log-prob cache (OUT/ref_cache, train.precompute_ref): the
+    # reference is the same pretrained base for all of them, so its forward passes are made once, not per objective
+    share_reference: bool = True
 
     def check(self) -> list[str]:
         problems = [f"names has unknown objective {n!r} (known: {', '.join(OBJECTIVES)})"
@@ -371,6 +375,9 @@ def objective_overrides(name: str, o: ExpObjectives) -> tuple[str, list[str]]:
 def _stage_objective(name: str, cfg: ExperimentConfig, base: Path, data_dir: Path, stage: Stage) -> None:
     o = cfg.objectives
     config_file, overrides = objective_overrides(name, o)
+    if o.share_reference and OBJECTIVES[name][1] == "pldpo":
+        # the cache validates its own key (samples, base weights, numerics): a changed base recomputes it
+        overrides = overrides + ["train.precompute_ref=true", f"train.ref_cache_dir={stage.dir.parent / 'ref_cache'}"]
     summary = _train(config_file, overrides + [
         f"model.name_or_path={base}", f"data.path={data_dir}", f"train.output_dir={stage.dir}",
         f"train.max_steps={o.max_steps}", f"train.lr={o.lr}", f"train.per_device_batch_size={o.batch_size}",

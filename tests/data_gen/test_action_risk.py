@@ -80,6 +80,11 @@ def test_rows_that_cannot_be_rebuilt_are_named(dataset, tmp_path):
         scorer.score([{**rows[0], "id": "lmdrive-0007x"}], [rows[0]["chosen"]])
     with pytest.raises(BranchPointError, match=f"{rows[1]['id']}.*chosen_risk differs"):
         scorer.score([{**rows[1], "chosen_risk": rows[1]["chosen_risk"] + 0.5}], [rows[1]["chosen"]])
+    with pytest.raises(BranchPointError, match=f"{rows[1]['id']}.*rejected_actions differs"):
+        moved = [[v + 0.1 for v in a] for a in rows[1]["rejected_actions"]]
+        scorer.score([{**rows[1], "rejected_actions": moved}], [rows[1]["chosen"]])
+    # the scene JSON is the perception's rendering of the world: a re-rendered scene still scores
+    assert scorer.score([{**rows[1], "scene": "{}"}], [rows[1]["chosen"]])[0]["ok"]
     with pytest.raises(BranchPointError, match=f"{rows[2]['id']}.*batch seed"):
         scorer.score([{**rows[2], "seed": 12345}], [rows[2]["chosen"]])
     other = load_config(GenerateConfig, str(TOWN01), ["num_samples=120", "seed=4", "batch_size=40"])

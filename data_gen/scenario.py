@@ -92,120 +92,200 @@ def sample_scenes(rng: np.random.Generator, scene_types: np.ndarray, town: TownF
     actor and the background are placed for the ego at s_b (moving actors set back by their
     own speed × warmup_s).  Turn and junction scenes put s_b in the approach (55 %), inside
     the junction (30 %) or in its exit (15 %).
+
+    The draws happen in a fixed order (legs, weather, lanes, branch point, light, ego speed,
+    key actor, background), so a seed gives the same scenes whatever the batch holds.
     """
     t = np.asarray(scene_types)
-    n = len(t)
     route_ids = np.asarray(route_ids)
-    leg = _pick_legs(rng, routes, route_ids, t)
-    get = lambda name: np.array([getattr(routes[r], name)[g] for r, g in zip(route_ids, leg)])  # noqa: E731
-    lanes, limit, lit = get("lanes"), get("speed_limit"), get("has_light")
-    is_junction, is_t, stop_sign, turn = get("junction"), get("t_junction"), get("stop_sign"), get("turn")
-    l_a, k_a = get("l_a"), get("k_a")
-    nxt = [min(g + 1, len(routes[r].k_a) - 1) for r, g in zip(route_ids, leg)]
-    last = np.array([g + 1 >= len(routes[r].k_a) for r, g in zip(route_ids, leg)])
-    k_c = np.where(last, 0.0, np.array([routes[r].k_a[g] for r, g in zip(route_ids, nxt)]))
-    l_c = np.where(last, 0.0, np.array([routes[r].l_a[g] for r, g in zip(route_ids, nxt)]))
-    next_j = ~last & np.array([routes[r].junction[g] for r, g in zip(route_ids, nxt)])
-    route_s = get("s0")
-    u = lambda lo, hi: rng.uniform(lo, hi, n)  # noqa: E731
-    coin = lambda p: rng.random(n) < p  # noqa: E731
-    path = road.junction_path(k_a, l_a, turn, k_c, l_c, has_junction=is_junction)
-    l_b = np.where(is_junction, path.l_b, 0.0)
+    w = _Window.of(routes, route_ids, _pick_legs(rng, routes, route_ids, t))
+    draw = _Draw(rng, len(t))
+    precipitation, wetness, fog, sun, mu = _weather(draw, town)
+    lanes_right, lanes_left, oncoming, branches = _lanes(draw, w)
+    s_b, standing = _branch_point(draw, t, w)
+    in_junction = w.junction & (s_b + 0.5 * EGO_LENGTH > w.l_a)
+    ahead_j = np.where(w.junction & (s_b < w.l_a), w.l_a - s_b, np.inf)  # [m] junction entry ahead of s_b
+    state0, el0 = _light(draw, t, w, standing, warmup_s)
+    v0 = _ego_speed(draw, t, w, mu, s_b, in_junction, ahead_j, standing)
+    actors = _Actors(draw, w.path, s_b, warmup_s)
+    v0 = _key_actor(draw, actors, t, mu, v0, fog, sun, ahead_j, standing)
+    _background(draw, actors, town, w, v0, s_b, lanes_left, lanes_right, oncoming, in_junction, ahead_j, t)
 
-    # ---- weather (town mix): clear, rain, fog, night
-    weather = rng.choice(4, n, p=np.array(town.weather_mix) / np.sum(town.weather_mix))
+    # the ego starts the drive about warmup_s earlier
+    ex, ey, eyaw = w.path.pose(np.maximum(s_b - v0 * warmup_s, 1.0))
+    a = actors
+    size = np.zeros(a.kind.shape + (2,))
+    for k, name in enumerate(ACTOR_KINDS):
+        size[a.kind == k] = ACTOR_SIZE[name]
+    scenes = SceneBatch(
+        town=town.name, route=route_ids.astype(int), ego_v=v0, speed_limit=w.limit, command=np.zeros(len(t), int),
+        k_a=w.k_a, l_a=w.l_a, branches=branches, lanes_left=lanes_left, lanes_right=lanes_right,
+        oncoming_lanes=oncoming, light=state0, light_elapsed=el0, precipitation=precipitation, fog=fog,
+        wetness=wetness, sun_altitude=sun, kind=a.kind, ax=a.x, ay=a.y, ayaw=a.yaw, av=a.v, alength=size[..., 0],
+        awidth=size[..., 1], idm=a.idm, av_des=a.v_des, akappa=a.kappa, obeys_light=a.obeys, ego_x=ex, ego_y=ey,
+        ego_yaw=eyaw, k_c=w.k_c, l_c=w.l_c, junction=w.junction, next_junction=w.next_junction,
+        stop_sign=w.stop_sign & (t != RED_LIGHT), route_turn=w.turn, route_s=w.route_s, aline_x=a.line_x,
+        aline_y=a.line_y, alight=a.light, alane=a.lane)
+    scenes.command = scenes.command_at(s_b)
+    return scenes
+
+
+class _Draw:
+    """The scene batch's random draws: n values per call, from one generator, in call order."""
+
+    def __init__(self, rng: np.random.Generator, n: int):
+        self.rng, self.n = rng, n
+
+    def u(self, lo, hi) -> np.ndarray:
+        return self.rng.uniform(lo, hi, self.n)
+
+    def coin(self, p) -> np.ndarray:
+        return self.rng.random(self.n) < p
+
+
+class _Window:
+    """Per scene: the route leg the scene is on, as the window's road (``road.junction_path``) sees it."""
+
+    @classmethod
+    def of(cls, routes: list[Route], route_ids: np.ndarray, leg: np.ndarray) -> _Window:
+        w = cls()
+
+        def get(name):
+            return np.array([getattr(routes[r], name)[g] for r, g in zip(route_ids, leg)])
+
+        w.lanes, w.limit, w.lit = get("lanes"), get("speed_limit"), get("has_light")
+        w.junction, w.is_t, w.stop_sign, w.turn = get("junction"), get("t_junction"), get("stop_sign"), get("turn")
+        w.l_a, w.k_a, w.route_s = get("l_a"), get("k_a"), get("s0")
+        nxt = [min(g + 1, len(routes[r].k_a) - 1) for r, g in zip(route_ids, leg)]
+        last = np.array([g + 1 >= len(routes[r].k_a) for r, g in zip(route_ids, leg)])
+        w.k_c = np.where(last, 0.0, np.array([routes[r].k_a[g] for r, g in zip(route_ids, nxt)]))
+        w.l_c = np.where(last, 0.0, np.array([routes[r].l_a[g] for r, g in zip(route_ids, nxt)]))
+        w.next_junction = ~last & np.array([routes[r].junction[g] for r, g in zip(route_ids, nxt)])
+        w.path = road.junction_path(w.k_a, w.l_a, w.turn, w.k_c, w.l_c, has_junction=w.junction)
+        w.l_b = np.where(w.junction, w.path.l_b, 0.0)
+        return w
+
+
+def _weather(draw: _Draw, town: TownFamily):
+    """(precipitation, wetness, fog [%], sun altitude [deg], friction μ) from the town's mix: clear, rain, fog, night."""
+    u = draw.u
+    weather = draw.rng.choice(4, draw.n, p=np.array(town.weather_mix) / np.sum(town.weather_mix))
     precipitation = np.where(weather == 1, u(30, 100), 0.0)
     wetness = np.select([weather == 1, weather == 3], [u(50, 100), u(0, 40)], 0.0)
     fog = np.select([weather == 2, weather == 1], [u(40, 90), u(0, 10)], 0.0)
     sun = np.where(weather == 3, u(-60, -10), u(15, 70))
-    mu = 1.0 - 0.4 * wetness / 100.0
+    return precipitation, wetness, fog, sun, 1.0 - 0.4 * wetness / 100.0
 
-    # ---- lanes
-    lane_idx = (u(0, 1) * lanes).astype(int)  # 0 = rightmost same-direction lane
-    lanes_right, lanes_left = lane_idx, lanes - 1 - lane_idx
-    oncoming = np.where(coin(0.05) & (lanes > 1), 0, lanes)  # a few multi-lane one-way roads
-    branches = np.zeros((n, 3), dtype=bool)
-    branches[:, road.STRAIGHT] = ~is_junction | ~is_t
-    branches[:, road.LEFT] = is_junction
-    branches[:, road.RIGHT] = is_junction
 
-    # ---- branch position s_b on the window and the drive phase there
-    phase_draw = rng.random(n)
-    in_box = l_a + u(0.1, 0.95) * np.maximum(l_b, 1.0)
-    exiting = l_a + l_b + u(0.0, JUNCTION_EXIT_ZONE)
+def _lanes(draw: _Draw, w: _Window):
+    """(lanes right of the ego, lanes left, oncoming lanes, (S, 3) open branches of the junction)."""
+    lane_idx = (draw.u(0, 1) * w.lanes).astype(int)  # 0 = rightmost same-direction lane
+    oncoming = np.where(draw.coin(0.05) & (w.lanes > 1), 0, w.lanes)  # a few multi-lane one-way roads
+    branches = np.zeros((draw.n, 3), dtype=bool)
+    branches[:, road.STRAIGHT] = ~w.junction | ~w.is_t
+    branches[:, road.LEFT] = w.junction
+    branches[:, road.RIGHT] = w.junction
+    return lane_idx, w.lanes - 1 - lane_idx, oncoming, branches
+
+
+def _branch_point(draw: _Draw, t: np.ndarray, w: _Window):
+    """(branch arc length s_b [m] on the window, red-light scenes already standing at the line)."""
+    u = draw.u
+    l_a = w.l_a
+    phase_draw = draw.rng.random(draw.n)
+    in_box = l_a + u(0.1, 0.95) * np.maximum(w.l_b, 1.0)
+    exiting = l_a + w.l_b + u(0.0, JUNCTION_EXIT_ZONE)
     approach = {TURN: l_a - u(3, 25), JUNCTION: l_a - u(5, 30), RED_LIGHT: l_a - u(12, 45)}
-    s_road = np.where(is_junction, u(0.05, 1.0) * np.maximum(l_a - COMMAND_DISTANCE - 8.0, 5.0), u(0.1, 0.9) * l_a)
-    s_b = s_road
+    s_b = np.where(w.junction, u(0.05, 1.0) * np.maximum(l_a - COMMAND_DISTANCE - 8.0, 5.0), u(0.1, 0.9) * l_a)
     for typ, s_app in approach.items():
         crossing = np.where(phase_draw < 0.55, s_app, np.where(phase_draw < 0.85, in_box, exiting))
         s_b = np.where(t == typ, crossing if typ != RED_LIGHT else s_app, s_b)
-    # red_light: sometimes already standing at the line
-    standing = (t == RED_LIGHT) & coin(0.3)
+    standing = (t == RED_LIGHT) & draw.coin(0.3)  # red_light: sometimes already standing at the line
     s_b = np.where(standing, l_a - 0.5 * EGO_LENGTH - u(0.8, 3.0), s_b)
-    s_b = np.maximum(s_b, 2.0)
-    in_junction = is_junction & (s_b + 0.5 * EGO_LENGTH > l_a)
-    ahead_j = np.where(is_junction & (s_b < l_a), l_a - s_b, np.inf)  # [m] junction entry ahead of s_b
+    return np.maximum(s_b, 2.0), standing
 
-    # ---- light
-    light = np.where(is_junction & lit, GREEN, NO_LIGHT)
+
+def _light(draw: _Draw, t: np.ndarray, w: _Window, standing: np.ndarray, warmup_s: float):
+    """The ego approach's light (state, elapsed [s]) at t = 0: the one drawn for the branch time, set back by the
+    warm-up."""
+    u = draw.u
+    light = np.where(w.junction & w.lit, GREEN, NO_LIGHT)
     light_elapsed = np.where(light == GREEN, u(0, GREEN_TIME - 4.0), 0.0)
-    red = coin(0.7)
+    red = draw.coin(0.7)
     light = np.where(t == RED_LIGHT, np.where(red, RED, YELLOW), light)
     light_elapsed = np.where(t == RED_LIGHT, np.where(red, u(0, RED_TIME - 6.0 - warmup_s), u(0, 1.0)), light_elapsed)
     light_elapsed = np.where(standing, u(0, RED_TIME - 6.0 - warmup_s), light_elapsed)
     light = np.where(standing, RED, light)
-    # the light's state at t = 0 is the one drawn for the branch time, set back by the warm-up
-    state0, el0 = light_phase(light, light_elapsed, -warmup_s)
+    return light_phase(light, light_elapsed, -warmup_s)
 
-    # ---- ego speed at the branch
+
+def _ego_speed(draw: _Draw, t, w: _Window, mu, s_b, in_junction, ahead_j, standing) -> np.ndarray:
+    """[m/s] ego speed at the branch: near the limit, over it for speed_adjust, feasible for turns and red lights."""
+    u, limit, k_a = draw.u, w.limit, w.k_a
     curve_ok = np.abs(k_a) > 0
-    v_road = np.minimum(limit, np.where(curve_ok, curve_speed(k_a), np.inf))
-    v0 = v_road * u(0.7, 1.0)
-    over = coin(0.5) | (curve_speed(k_a) >= limit) | ~curve_ok
+    v0 = np.minimum(limit, np.where(curve_ok, curve_speed(k_a), np.inf)) * u(0.7, 1.0)
+    over = draw.coin(0.5) | (curve_speed(k_a) >= limit) | ~curve_ok
     v_adjust = np.where(over, limit * u(1.2, 1.5), np.maximum(limit * u(0.85, 1.0), curve_speed(k_a) * u(1.2, 1.5)))
     v0 = np.where(t == SPEED_ADJUST, v_adjust, v0)
-    radius = np.select([turn == road.LEFT, turn == road.RIGHT], [road.LEFT_TURN_RADIUS, road.RIGHT_TURN_RADIUS], np.inf)
+    radius = np.select([w.turn == road.LEFT, w.turn == road.RIGHT], [road.LEFT_TURN_RADIUS, road.RIGHT_TURN_RADIUS],
+                       np.inf)
     v_turn = np.sqrt(A_LAT_COMFORT * radius)
-    v_turn_in = np.sqrt(v_turn ** 2 + B_FEASIBLE * mu * np.maximum(np.where(np.isfinite(ahead_j), ahead_j, 1e3) - 2.0, 0.0))
-    turning = is_junction & np.isfinite(radius) & (s_b < l_a + l_b)
-    v0 = np.where(turning & (t != SPEED_ADJUST), np.minimum(v0, np.where(in_junction, v_turn * u(0.7, 1.0), v_turn_in)), v0)
-    v_stop = np.sqrt(2.0 * B_FEASIBLE * mu * np.maximum(np.where(np.isfinite(ahead_j), ahead_j, 1e3) - 4.0, 1.0))
+    to_entry = np.where(np.isfinite(ahead_j), ahead_j, 1e3)
+    v_turn_in = np.sqrt(v_turn ** 2 + B_FEASIBLE * mu * np.maximum(to_entry - 2.0, 0.0))
+    turning = w.junction & np.isfinite(radius) & (s_b < w.l_a + w.l_b)
+    v0 = np.where(turning & (t != SPEED_ADJUST), np.minimum(v0, np.where(in_junction, v_turn * u(0.7, 1.0), v_turn_in)),
+                  v0)
+    v_stop = np.sqrt(2.0 * B_FEASIBLE * mu * np.maximum(to_entry - 4.0, 1.0))
     v0 = np.where(t == RED_LIGHT, np.minimum(v0, v_stop), v0)
-    v0 = np.where(standing, 0.0, v0)
+    return np.where(standing, 0.0, v0)
 
-    # ---- actors, placed for the ego at s_b
-    shape = (n, NUM_SLOTS)
-    kind = np.full(shape, NONE)
-    ax, ay, ayaw, av, av_des, akappa = (np.zeros(shape) for _ in range(6))
-    alane = np.full(shape, np.nan)
-    idm = np.zeros(shape, dtype=bool)
-    obeys = np.zeros(shape, dtype=bool)
-    lx, ly, _ = path.pose(l_a)
-    line_x, line_y = np.repeat(lx[:, None], NUM_SLOTS, 1), np.repeat(ly[:, None], NUM_SLOTS, 1)
-    alight = np.zeros(shape, int)
 
-    def put(slot, mask, k, s=None, lat=None, x=None, y=None, yaw=None, v=0.0, v_des=None, is_idm=False,
+class _Actors:
+    """(S, NUM_SLOTS) actor arrays of a batch being drawn, and ``put`` to place actors for the ego at s_b."""
+
+    def __init__(self, draw: _Draw, path, s_b: np.ndarray, warmup_s: float):
+        n = draw.n
+        shape = (n, NUM_SLOTS)
+        self.n, self.path, self.s_b, self.warmup_s = n, path, s_b, warmup_s
+        self.kind = np.full(shape, NONE)
+        self.x, self.y, self.yaw, self.v, self.v_des, self.kappa = (np.zeros(shape) for _ in range(6))
+        self.lane = np.full(shape, np.nan)
+        self.idm = np.zeros(shape, dtype=bool)
+        self.obeys = np.zeros(shape, dtype=bool)
+        lx, ly, _ = path.pose(path.l_a)
+        self.line_x, self.line_y = np.repeat(lx[:, None], NUM_SLOTS, 1), np.repeat(ly[:, None], NUM_SLOTS, 1)
+        self.light = np.zeros(shape, int)
+
+    def put(self, slot, mask, k, s=None, lat=None, x=None, y=None, yaw=None, v=0.0, v_des=None, is_idm=False,
             obey=False, lane=False):
+        """Actor of kind ``k`` in ``slot`` where ``mask``: at arc length s_b + ``s`` and lateral offset ``lat``
+        [m] (left +) of the window's path, or at (``x``, ``y``); moving actors set back by v × warm-up."""
+        n = self.n
         if s is not None:
-            px, py, th = path.pose(s_b + s)
+            px, py, th = self.path.pose(self.s_b + s)
             lat_ = np.broadcast_to(lat, (n,))
             x, y = px - lat_ * np.sin(th), py + lat_ * np.cos(th)
             yaw = th if yaw is None else th + yaw
         v = np.broadcast_to(v, (n,))
         yaw = np.broadcast_to(yaw, (n,))
-        x = np.broadcast_to(x, (n,)) - v * warmup_s * np.cos(yaw)  # where it was when the drive started
-        y = np.broadcast_to(y, (n,)) - v * warmup_s * np.sin(yaw)
+        x = np.broadcast_to(x, (n,)) - v * self.warmup_s * np.cos(yaw)  # where it was when the drive started
+        y = np.broadcast_to(y, (n,)) - v * self.warmup_s * np.sin(yaw)
         m = mask
-        kind[m, slot] = np.broadcast_to(k, (n,))[m]
-        ax[m, slot], ay[m, slot], ayaw[m, slot], av[m, slot] = x[m], y[m], yaw[m], v[m]
-        av_des[m, slot] = np.broadcast_to(v if v_des is None else v_des, (n,))[m]
-        idm[m, slot] = np.broadcast_to(is_idm, (n,))[m]
-        obeys[m, slot] = np.broadcast_to(obey, (n,))[m]
+        self.kind[m, slot] = np.broadcast_to(k, (n,))[m]
+        self.x[m, slot], self.y[m, slot], self.yaw[m, slot], self.v[m, slot] = x[m], y[m], yaw[m], v[m]
+        self.v_des[m, slot] = np.broadcast_to(v if v_des is None else v_des, (n,))[m]
+        self.idm[m, slot] = np.broadcast_to(is_idm, (n,))[m]
+        self.obeys[m, slot] = np.broadcast_to(obey, (n,))[m]
         lane_m = m & np.broadcast_to(lane, (n,))
-        alane[lane_m, slot] = np.broadcast_to(lat, (n,))[lane_m]
+        self.lane[lane_m, slot] = np.broadcast_to(lat, (n,))[lane_m]
 
-    # slot 0, braking: a slow or stopped leader (vehicle, bicycle) or a static obstacle in the lane
-    leader_kind = rng.choice([VEHICLE, VEHICLE, VEHICLE, VEHICLE, BICYCLE, STATIC, STATIC], n)
+
+def _key_actor(draw: _Draw, a: _Actors, t, mu, v0, fog, sun, ahead_j, standing) -> np.ndarray:
+    """Slot 0: the hazard of braking, pedestrian and (sometimes) red_light scenes; returns the ego speed, lowered
+    where the expert could not otherwise stop for it."""
+    u, coin, n = draw.u, draw.coin, draw.n
+    # braking: a slow or stopped leader (vehicle, bicycle) or a static obstacle in the lane
+    leader_kind = draw.rng.choice([VEHICLE, VEHICLE, VEHICLE, VEHICLE, BICYCLE, STATIC, STATIC], n)
     # the key hazard lies within the (weather-reduced) perception range: fast roads and fog
     # give slower approaches, so the expert can still stop in time for what it sees
     seen_range = perception_range(fog, sun) - 4.0
@@ -214,71 +294,58 @@ def sample_scenes(rng: np.random.Generator, scene_types: np.ndarray, town: TownF
     gap_min = v0 ** 2 / (2.0 * B_FEASIBLE * mu) + 6.0
     gap = np.minimum(np.maximum(u(8, 30), gap_min + u(0, 10)), seen_range - 3.0)
     v_lead = np.where((leader_kind == STATIC) | coin(0.5), 0.0, v0 * u(0.1, 0.5))
-    put(0, t == BRAKING, leader_kind, s=gap + 3.0, lat=0.0, v=v_lead, is_idm=leader_kind != STATIC, obey=True,
-        lane=leader_kind != STATIC)
-    # slot 0, pedestrian: a pedestrian (or cyclist) crossing towards the ego lane
+    a.put(0, t == BRAKING, leader_kind, s=gap + 3.0, lat=0.0, v=v_lead, is_idm=leader_kind != STATIC, obey=True,
+          lane=leader_kind != STATIC)
+    # pedestrian: a pedestrian (or cyclist) crossing towards the ego lane
     side = np.where(coin(0.5), 1.0, -1.0)
     crosser = np.where(coin(0.85), PEDESTRIAN, BICYCLE)
     cross_s = 10.0 + u(0, 1) * np.clip(seen_range - 13.0, 1.0, 18.0)
     v_cross = np.where(crosser == PEDESTRIAN, u(1.0, 1.6), u(2.5, 4.5))
     cross_lat = side * np.where(crosser == PEDESTRIAN, u(2.2, 5.5), u(4.0, 9.0))
-    put(0, t == PEDESTRIAN_T, crosser, s=cross_s, lat=cross_lat, yaw=-side * np.pi / 2, v=v_cross)
+    a.put(0, t == PEDESTRIAN_T, crosser, s=cross_s, lat=cross_lat, yaw=-side * np.pi / 2, v=v_cross)
     v_ped_max = np.sqrt(2.0 * B_FEASIBLE * mu * np.maximum(cross_s - 6.0, 1.0))
     v0 = np.where(t == PEDESTRIAN_T, np.minimum(v0, v_ped_max), v0)
-    # slot 0, red_light: sometimes a car already waiting at the stop line
+    # red_light: sometimes a car already waiting at the stop line
     waiting_car = (t == RED_LIGHT) & ~standing & coin(0.3)
-    put(0, waiting_car, VEHICLE, s=np.where(np.isfinite(ahead_j), ahead_j, 0.0) - 3.0, lat=0.0, v=0.0, is_idm=True,
-        obey=True, lane=True)
-    v0 = np.where(waiting_car, np.minimum(v0, np.sqrt(2.0 * B_FEASIBLE * mu * np.maximum(ahead_j - 12.0, 1.0))), v0)
+    a.put(0, waiting_car, VEHICLE, s=np.where(np.isfinite(ahead_j), ahead_j, 0.0) - 3.0, lat=0.0, v=0.0, is_idm=True,
+          obey=True, lane=True)
+    return np.where(waiting_car, np.minimum(v0, np.sqrt(2.0 * B_FEASIBLE * mu * np.maximum(ahead_j - 12.0, 1.0))), v0)
 
-    # background traffic
+
+def _background(draw: _Draw, a: _Actors, town: TownFamily, w: _Window, v0, s_b, lanes_left, lanes_right, oncoming,
+                in_junction, ahead_j, t) -> None:
+    """Slots 1-5: a follower, adjacent-lane and oncoming traffic, a walker, a parked car or cross traffic."""
+    u, coin, limit, l_a, l_b = draw.u, draw.coin, w.limit, w.l_a, w.l_b
     dens = town.traffic_density
-    put(1, coin(min(0.8, 0.3 * dens)), VEHICLE, s=-u(9, 25), lat=0.0, v=v0 * u(0.8, 1.05), v_des=limit,
-        is_idm=True, obey=True, lane=True)
+    a.put(1, coin(min(0.8, 0.3 * dens)), VEHICLE, s=-u(9, 25), lat=0.0, v=v0 * u(0.8, 1.05), v_des=limit,
+          is_idm=True, obey=True, lane=True)
     adj_side = np.where(lanes_left > 0, 1.0, -1.0)
     has_adj = (lanes_left + lanes_right) > 0
-    put(2, has_adj & coin(min(0.9, 0.4 * dens)), VEHICLE, s=u(-15, 35), lat=adj_side * road.LANE_WIDTH,
-        v=limit * u(0.8, 1.0), is_idm=True, obey=True, lane=True)
-    onc_s = np.where(is_junction & (s_b < l_a), ahead_j + l_b + u(25, 50), u(15, 60))
-    put(3, (oncoming > 0) & coin(min(0.9, 0.4 * dens)), VEHICLE, s=onc_s,
-        lat=road.LANE_WIDTH * (lanes_left + 1), yaw=np.pi, v=limit * u(0.7, 1.0), is_idm=True, lane=True)
+    a.put(2, has_adj & coin(min(0.9, 0.4 * dens)), VEHICLE, s=u(-15, 35), lat=adj_side * road.LANE_WIDTH,
+          v=limit * u(0.8, 1.0), is_idm=True, obey=True, lane=True)
+    onc_s = np.where(w.junction & (s_b < l_a), ahead_j + l_b + u(25, 50), u(15, 60))
+    a.put(3, (oncoming > 0) & coin(min(0.9, 0.4 * dens)), VEHICLE, s=onc_s,
+          lat=road.LANE_WIDTH * (lanes_left + 1), yaw=np.pi, v=limit * u(0.7, 1.0), is_idm=True, lane=True)
     walk_side = np.where(coin(0.5), 1.0, -1.0)
     edge = np.where(walk_side > 0, road.LANE_WIDTH * (0.5 + lanes_left + oncoming), road.LANE_WIDTH * (0.5 + lanes_right))
     walk_back = coin(0.5)
-    put(4, coin(min(0.9, 0.4 * town.pedestrian_density)), PEDESTRIAN, s=u(-10, 45),
-        lat=walk_side * (edge + road.SHOULDER + 1.5), yaw=np.where(walk_back, np.pi, 0.0), v=u(0.8, 1.6))
-    parked = (~is_junction | (ahead_j > 60.0)) & ~in_junction & coin(0.3)
-    park_s = np.where(is_junction, u(-5, 1) * 0 + u(-5, 45) * (ahead_j > 60.0), u(-5, 45))
-    put(5, parked, STATIC, s=park_s, lat=-(road.LANE_WIDTH * (0.5 + lanes_right) + road.SHOULDER + 1.2))
+    a.put(4, coin(min(0.9, 0.4 * town.pedestrian_density)), PEDESTRIAN, s=u(-10, 45),
+          lat=walk_side * (edge + road.SHOULDER + 1.5), yaw=np.where(walk_back, np.pi, 0.0), v=u(0.8, 1.6))
+    parked = (~w.junction | (ahead_j > 60.0)) & ~in_junction & coin(0.3)
+    park_s = np.where(w.junction, u(-5, 1) * 0 + u(-5, 45) * (ahead_j > 60.0), u(-5, 45))
+    a.put(5, parked, STATIC, s=park_s, lat=-(road.LANE_WIDTH * (0.5 + lanes_right) + road.SHOULDER + 1.2))
     # slot 5 at junctions: cross traffic on the cross road, stopping at its own (cross) light
-    cross = is_junction & ~parked & coin(np.where(t == JUNCTION, 0.7, 0.4))
-    ex_, ey_, eth_ = path.pose(l_a)
+    m = w.junction & ~parked & coin(np.where(t == JUNCTION, 0.7, 0.4))
+    ex_, ey_, eth_ = w.path.pose(l_a)
     from_right = coin(0.5)
-    c_x, c_y, c_yaw, c_lx, c_ly = road.cross_lane(ex_, ey_, eth_, from_right, u(6, 40), lanes)
+    c_x, c_y, c_yaw, c_lx, c_ly = road.cross_lane(ex_, ey_, eth_, from_right, u(6, 40), w.lanes)
     c_v = np.where(coin(0.3), 0.0, limit * u(0.6, 0.95))
-    c_obey = lit & is_junction
-    m = cross
-    kind[m, 5], idm[m, 5], obeys[m, 5] = VEHICLE, True, c_obey[m]
-    ax[m, 5], ay[m, 5], ayaw[m, 5], av[m, 5], av_des[m, 5] = c_x[m], c_y[m], c_yaw[m], c_v[m], np.maximum(c_v, limit * 0.8)[m]
-    line_x[m, 5], line_y[m, 5] = c_lx[m], c_ly[m]
-    alight[m, 5] = LIGHT_CROSS
-
-    # ---- the ego starts the drive about warmup_s earlier
-    s_start = np.maximum(s_b - v0 * warmup_s, 1.0)
-    ex, ey, eyaw = path.pose(s_start)
-    size = np.zeros((n, NUM_SLOTS, 2))
-    for k, name in enumerate(ACTOR_KINDS):
-        size[kind == k] = ACTOR_SIZE[name]
-    scenes = SceneBatch(
-        town=town.name, route=route_ids.astype(int), ego_v=v0, speed_limit=limit, command=np.zeros(n, int), k_a=k_a,
-        l_a=l_a, branches=branches, lanes_left=lanes_left, lanes_right=lanes_right, oncoming_lanes=oncoming,
-        light=state0, light_elapsed=el0, precipitation=precipitation, fog=fog, wetness=wetness, sun_altitude=sun,
-        kind=kind, ax=ax, ay=ay, ayaw=ayaw, av=av, alength=size[..., 0], awidth=size[..., 1], idm=idm,
-        av_des=av_des, akappa=akappa, obeys_light=obeys, ego_x=ex, ego_y=ey, ego_yaw=eyaw, k_c=k_c, l_c=l_c,
-        junction=is_junction, next_junction=next_j, stop_sign=stop_sign & (t != RED_LIGHT), route_turn=turn,
-        route_s=route_s, aline_x=line_x, aline_y=line_y, alight=alight, alane=alane)
-    scenes.command = scenes.command_at(s_b)
-    return scenes
+    c_obey = w.lit & w.junction
+    a.kind[m, 5], a.idm[m, 5], a.obeys[m, 5] = VEHICLE, True, c_obey[m]
+    a.x[m, 5], a.y[m, 5], a.yaw[m, 5], a.v[m, 5] = c_x[m], c_y[m], c_yaw[m], c_v[m]
+    a.v_des[m, 5] = np.maximum(c_v, limit * 0.8)[m]
+    a.line_x[m, 5], a.line_y[m, 5] = c_lx[m], c_ly[m]
+    a.light[m, 5] = LIGHT_CROSS
 
 
 def snapshot(scenes: SceneBatch, st, candidate: int = 0) -> SceneBatch:

@@ -43,7 +43,7 @@ from data_gen.vocab import PROMPT_CONDITIONS
 from pldpo.paired_stats import N_BOOT, NOT_DISTINGUISHABLE, paired_difference, share_cells
 
 __all__ = [
-    "Configuration",
+    "TableRow",
     "PAPER_CONFIGURATIONS",
     "CONDITIONS",
     "SAFETY_LAYERS",
@@ -65,8 +65,9 @@ RESULT_KEYS = ("config", "ds_mean", "ds_ci_low", "ds_ci_high", "rc_mean", "is_me
 
 
 @dataclass(frozen=True)
-class Configuration:
-    """One row of the experiment table."""
+class TableRow:
+    """One row of the experiment table: a policy (base, or base + adapter) under a prompt condition and a
+    safety layer."""
 
     id: str  # stable id, e.g. "pldpo+csn+semantic"
     label: str  # the paper's name
@@ -81,17 +82,17 @@ class Configuration:
             raise ValueError(f"configuration {self.id}: safety must be one of {SAFETY_LAYERS}, got {self.safety!r}")
 
 
-PAPER_CONFIGURATIONS: tuple[Configuration, ...] = (
-    Configuration("base", "Base", False, "template", "none"),
-    Configuration("base+csn", "+CSN", False, "csn", "none"),
-    Configuration("base+flat", "+Flat", False, "flat", "none"),
-    Configuration("base+semantic", "+Semantic safety", False, "template", "semantic"),
-    Configuration("pldpo", "PL-DPO-NLL", True, "template", "none"),
-    Configuration("pldpo+ttc", "+TTC", True, "template", "ttc"),
-    Configuration("pldpo+semantic", "+Semantic", True, "template", "semantic"),
-    Configuration("pldpo+csn", "+CSN", True, "csn", "none"),
-    Configuration("pldpo+csn+semantic", "+CSN+Safety", True, "csn", "semantic"),
-    Configuration("pldpo+flat", "+Flat", True, "flat", "none"),
+PAPER_CONFIGURATIONS: tuple[TableRow, ...] = (
+    TableRow("base", "Base", False, "template", "none"),
+    TableRow("base+csn", "+CSN", False, "csn", "none"),
+    TableRow("base+flat", "+Flat", False, "flat", "none"),
+    TableRow("base+semantic", "+Semantic safety", False, "template", "semantic"),
+    TableRow("pldpo", "PL-DPO-NLL", True, "template", "none"),
+    TableRow("pldpo+ttc", "+TTC", True, "template", "ttc"),
+    TableRow("pldpo+semantic", "+Semantic", True, "template", "semantic"),
+    TableRow("pldpo+csn", "+CSN", True, "csn", "none"),
+    TableRow("pldpo+csn+semantic", "+CSN+Safety", True, "csn", "semantic"),
+    TableRow("pldpo+flat", "+Flat", True, "flat", "none"),
 )
 _BY_ID = {c.id: c for c in PAPER_CONFIGURATIONS}
 
@@ -111,7 +112,7 @@ PAIRED_COMPARISONS: tuple[tuple[str, str, str], ...] = (
 )
 
 
-def select_configurations(spec: str | None) -> list[Configuration]:
+def select_configurations(spec: str | None) -> list[TableRow]:
     """``None`` / ``"all"`` → all ten; otherwise a comma list of ids (order kept, unknown ids are an error)."""
     if spec is None or spec.strip() in ("", "all"):
         return list(PAPER_CONFIGURATIONS)
@@ -331,7 +332,7 @@ def write_experiment_outputs(rows: list[dict], out_dir: str | Path, title: str =
 
 def run_configurations(
     suite,
-    configurations: list[Configuration],
+    configurations: list[TableRow],
     generator_factory,
     *,
     repetitions: int | None = None,

@@ -1,12 +1,16 @@
-"""Score candidate actions under a trained policy and its reference (for offline evaluation).
+"""Log-probs of candidate actions under a trained policy and its reference (for offline evaluation).
+
+"Score" elsewhere is a rollout's risk (``data_gen``) or a route's driving score (``pldpo.leaderboard``);
+here the quantities are log-probs, so the function is ``candidate_logps`` (``score_candidates`` is the
+same function under its first name).
 
     from pldpo.model import load_policy
-    from pldpo.scoring import score_candidates
+    from pldpo.scoring import candidate_logps
     model, tok = load_policy("runs/tiny", adapter_dir="runs/pldpo/adapter")
-    policy, ref, counts, mask = score_candidates(model, tok, prompts, candidates, max_length=1024, batch_size=8)
+    policy, ref, counts, mask = candidate_logps(model, tok, prompts, candidates, max_length=1024, batch_size=8)
     rewards = beta * (policy - ref)          # (B, M) implicit rewards, as in training
 
-``score_candidates(model, tokenizer, prompts: list[str], candidates: list[list[str]], *, max_length: int,
+``candidate_logps(model, tokenizer, prompts: list[str], candidates: list[list[str]], *, max_length: int,
 batch_size: int = 8, packed: bool = True, use_chat_template: bool = False,
 protect_prompt_tokens: int = 32) -> (policy_logps (B, M), ref_logps (B, M), token_counts (B, M), mask (B, M))``
 
@@ -31,7 +35,7 @@ from pldpo.data import Sample, tokenize_prompt_spans, truncate_prompt
 from pldpo.model import reference_mode
 from pldpo.packing import collate, forward_logps
 
-__all__ = ["score_candidates", "tokenize_candidates"]
+__all__ = ["candidate_logps", "score_candidates", "tokenize_candidates"]
 
 
 def tokenize_candidates(tokenizer, prompts, candidates, *, max_length: int, use_chat_template: bool = False,
@@ -58,7 +62,7 @@ def tokenize_candidates(tokenizer, prompts, candidates, *, max_length: int, use_
 
 
 @torch.no_grad()
-def score_candidates(model, tokenizer, prompts, candidates, *, max_length: int, batch_size: int = 8,
+def candidate_logps(model, tokenizer, prompts, candidates, *, max_length: int, batch_size: int = 8,
                      packed: bool = True, use_chat_template: bool = False,
                      protect_prompt_tokens: int = DataConfig.protect_prompt_tokens):
     """Summed log-probs of every candidate under the policy and the reference; see the module docstring."""
@@ -87,3 +91,6 @@ def score_candidates(model, tokenizer, prompts, candidates, *, max_length: int, 
         mask[sl, :m] = out.mask.cpu()
     model.train(was_training)
     return policy, ref, counts, mask
+
+
+score_candidates = candidate_logps  # the first name, still imported by pldpo.offline_eval

@@ -65,7 +65,7 @@ def test_optimizer_8bit_and_fallback(tiny_model_dir, monkeypatch):
 
 
 def test_load_policy_round_trip_and_scoring(tiny_model_dir, tmp_path, pref_rows):
-    from pldpo.scoring import score_candidates
+    from pldpo.scoring import candidate_logps
 
     model = _model(tiny_model_dir)
     model.save_pretrained(tmp_path / "adapter")
@@ -73,9 +73,9 @@ def test_load_policy_round_trip_and_scoring(tiny_model_dir, tmp_path, pref_rows)
     rows = pref_rows[:5]
     prompts = [r["prompt"] for r in rows]
     cands = [[r["chosen"], *r["rejected"]] for r in rows]  # ragged: M = 4, 3, 4, 3, 4
-    pol, ref, counts, mask = score_candidates(policy, tok, prompts, cands, max_length=512, batch_size=2)
+    pol, ref, counts, mask = candidate_logps(policy, tok, prompts, cands, max_length=512, batch_size=2)
     assert pol.shape == (5, 4) and mask.sum(1).tolist() == [len(c) for c in cands]
-    pol_n, ref_n, counts_n, mask_n = score_candidates(policy, tok, prompts, cands, max_length=512, batch_size=3,
+    pol_n, ref_n, counts_n, mask_n = candidate_logps(policy, tok, prompts, cands, max_length=512, batch_size=3,
                                                       packed=False)
     torch.testing.assert_close(pol, pol_n, rtol=0, atol=1e-4)
     torch.testing.assert_close(ref, ref_n, rtol=0, atol=1e-4)
@@ -89,7 +89,7 @@ def test_load_policy_round_trip_and_scoring(tiny_model_dir, tmp_path, pref_rows)
         direct = forward_packed(model, pack_samples(samples, tok.pad_token_id)).logps
     torch.testing.assert_close(pol, direct, rtol=0, atol=1e-5)
     base, _ = load_policy(str(tiny_model_dir))
-    pol_b, ref_b, _, _ = score_candidates(base, tok, prompts, cands, max_length=512)
+    pol_b, ref_b, _, _ = candidate_logps(base, tok, prompts, cands, max_length=512)
     torch.testing.assert_close(pol_b, ref, rtol=0, atol=1e-5)
     assert torch.equal(pol_b, ref_b)  # no adapter: its own reference
 

@@ -267,24 +267,44 @@ def _shape(k: float):
 def extract_facts(scene: dict) -> Facts:
     """Facts of a *validated* scene dict (see the module docstring for the rules)."""
     f = Facts()
+    _ego_road_signal(f, scene)
+    blocking, explanatory = _context_links(f, scene)
+    block_actors, temporal, lead, side = _actor_links(f, scene)
+    if block_actors:
+        block_actors.sort(key=_urgency)
+        blocking.extend((fa.urgency[0], ("actor", fa)) for fa in block_actors[:MAX_BLOCKING])
+    if len(blocking) > 1:
+        blocking.sort(key=_first)
+    f.blocking = [item for _, item in blocking]
+    if len(temporal) > 1:
+        temporal.sort(key=_urgency)
+    f.temporal = [("actor", fa) for fa in temporal[:MAX_TEMPORAL]]
+    if len(lead) > 1:
+        lead.sort(key=_first)
+    explanatory.extend(item for _, item in lead[:MAX_LEAD])
+    if len(side) > 1:
+        side.sort(key=_urgency)
+    explanatory.extend(("actor", fa) for fa in side[:MAX_SIDE])
+    f.explanatory = explanatory
+    return f
+
+
+def _ego_road_signal(f: Facts, scene: dict) -> None:
+    """The stated quantities of the ego, the road (shape, the change ahead, the turn's progress), the weather and
+    the signal."""
     command = scene["command"]
     ego = scene["ego"]
     road = scene["road"]
     sig = scene["signal"]
-    w = scene["weather"]
-    v_ego = ego["speed"]
     f.command = command
-    speed_kmh = round(v_ego * MS_TO_KMH)
-    limit_kmh = round(ego["speed_limit"] * MS_TO_KMH)
-    f.speed = str(speed_kmh)
-    f.limit = str(limit_kmh)
+    f.speed = str(round(ego["speed"] * MS_TO_KMH))
+    f.limit = str(round(ego["speed_limit"] * MS_TO_KMH))
     j = road["junction_ahead_m"]
     f.junction = None if j is None else f"{j:.0f}"
     f.in_junction = road["in_junction"]
     f.left_open = road["lanes_left_open"]
     f.right_open = road["lanes_right_open"]
-    k = road["curvature"]
-    f.curve = _shape(k)
+    f.curve = _shape(road["curvature"])
     change_m = road.get("curvature_change_m")
     f.change = None
     if change_m is not None:
@@ -299,7 +319,7 @@ def extract_facts(scene: dict) -> Facts:
             f.turn = "ahead"
         elif "curvature_change_m" in road:
             f.turn = "complete"  # the lane ahead holds no more of the turn
-    conditions = weather_conditions(w)
+    conditions = weather_conditions(scene["weather"])
     f.wet = "wet" in conditions
     f.fog = "fog" in conditions
     f.night = "night" in conditions
@@ -307,37 +327,52 @@ def extract_facts(scene: dict) -> Facts:
     if conditions:
         factor = weather_speed_factor(conditions)
         target_kmh = round(factor * ego["speed_limit"] * MS_TO_KMH)
-        if speed_kmh > target_kmh:
+        if int(f.speed) > target_kmh:
             f.weather = ("weather", str(target_kmh), f"{100 * factor:.0f}", conditions)
-    state = sig["state"]
-    f.signal = state
+    f.signal = sig["state"]
     f.stop_sign = sig["stop_sign"]
     sd = sig["distance_m"]
     f.signal_dist = None if sd is None else f"{sd:.0f}"
     se = sig["elapsed_s"]
     f.signal_elapsed = None if se is None else f"{se:.1f}"
 
-    blocking: list = []  # (key, item)
+
+def _context_links(f: Facts, scene: dict) -> tuple[list, list]:
+    """(blocking as (urgency key, item), explanatory items) that are no actor: the light or stop sign, a closed
+    target lane, the speed limit, a curve too fast for comfort, the weather."""
+    blocking: list = []
     explanatory: list = []
-    if state == "red":
+    sd = scene["signal"]["distance_m"]
+    if f.signal == "red":
         blocking.append((sd, ("red", f.signal_dist)))
-    elif state == "yellow":
+    elif f.signal == "yellow":
         explanatory.append(("yellow", f.signal_dist, f.signal_elapsed))
     if f.stop_sign:
         blocking.append((sd, ("stop_sign", f.signal_dist)))
-    if command == "change_left" and not f.left_open:
+    if f.command == "change_left" and not f.left_open:
         blocking.append((-1.0, ("lane_closed", "left")))
-    elif command == "change_right" and not f.right_open:
+    elif f.command == "change_right" and not f.right_open:
         blocking.append((-1.0, ("lane_closed", "right")))
-    if speed_kmh > limit_kmh:
+    if int(f.speed) > int(f.limit):
         explanatory.append(("over_limit", f.speed, f.limit))
+    v_ego = scene["ego"]["speed"]
+    k = scene["road"]["curvature"]
+    change_m = scene["road"].get("curvature_change_m")
     if f.curve is not None and v_ego * v_ego * abs(k) > COMFORT_LATERAL_ACC and (
             change_m is None or change_m >= v_ego * CURVE_REASON_HORIZON_S):
         explanatory.append(("curve", f.curve[0], f.curve[1], None if f.change is None else f.change[0]))
     if f.weather is not None:
         explanatory.append(f.weather)
+    return blocking, explanatory
 
-    # a completed turn follows its exit lane: the conflict zone is the lane ahead
+
+def _actor_links(f: Facts, scene: dict) -> tuple[list, list, list, list]:
+    """The perceived actors that bear on the intent, by conflict type: (blocking, temporal, lead as (distance,
+    item), explanatory side actors); a completed turn follows its exit lane (the conflict zone is the lane ahead)."""
+    command = f.command
+    v_ego = scene["ego"]["speed"]
+    k = scene["road"]["curvature"]
+    j = scene["road"]["junction_ahead_m"]
     zones, boxes = _CONFLICT["follow" if f.turn == "complete" else command]
     turn_side = None if f.turn == "complete" else _TURN_SIDE.get(command)
     tx0 = tx1 = 0.0
@@ -397,24 +432,7 @@ def extract_facts(scene: dict) -> Facts:
             lead.append((d, ("lead", fact, closing < -CLOSING_EPS)))  # opening: the gap grows
         else:
             (block_actors, temporal, side)[ctype].append(fact)
-
-    if block_actors:
-        block_actors.sort(key=_urgency)
-        blocking.extend((fa.urgency[0], ("actor", fa)) for fa in block_actors[:MAX_BLOCKING])
-    if len(blocking) > 1:
-        blocking.sort(key=_first)
-    f.blocking = [item for _, item in blocking]
-    if len(temporal) > 1:
-        temporal.sort(key=_urgency)
-    f.temporal = [("actor", fa) for fa in temporal[:MAX_TEMPORAL]]
-    if len(lead) > 1:
-        lead.sort(key=_first)
-    explanatory.extend(item for _, item in lead[:MAX_LEAD])
-    if len(side) > 1:
-        side.sort(key=_urgency)
-    explanatory.extend(("actor", fa) for fa in side[:MAX_SIDE])
-    f.explanatory = explanatory
-    return f
+    return block_actors, temporal, lead, side
 
 
 def _urgency(fa: ActorFact):

@@ -355,24 +355,44 @@ def frame_scene(log: RouteLog, t: int, config: LMDriveImportConfig | None = None
     """The DESIGN §6 scene of frame ``t`` (module docstring: what is read and what is assumed)."""
     cfg = config or LMDriveImportConfig()
     frames, m = log.frames, log.frames[t]
-    where = f"{log.key} frame {t}"
     nxt = frames[min(t + 1, len(frames) - 1)]
     yaw_rate = -_wrap(float(nxt["theta"]) - float(m["theta"])) / cfg.frame_dt if t + 1 < len(frames) else 0.0
     limit = m.get("speed_limit")
     limit = float(limit) if isinstance(limit, (int, float)) and limit > 0 else cfg.default_speed_limit
     in_junction = bool(m.get("is_junction", False))
-    junction = 0.0 if in_junction else None
-    if not in_junction:
-        for i in range(t + 1, min(len(frames), t + 1 + cfg.junction_search_frames)):
-            if frames[i].get("is_junction"):
-                junction = round(_path_length(frames, t, i), 2)
-                break
+    junction = 0.0 if in_junction else _junction_ahead(frames, t, cfg.junction_search_frames)
     end = min(len(frames) - 1, t + cfg.curvature_frames)
     arc = _path_length(frames, t, end)
-    curvature = 0.0
-    if arc > 1.0:
-        curvature = -_wrap(float(frames[end]["theta"]) - float(m["theta"])) / arc
+    curvature = -_wrap(float(frames[end]["theta"]) - float(m["theta"])) / arc if arc > 1.0 else 0.0
+    scene = {
+        "schema": SCHEMA_VERSION,
+        "id": f"{log.town}-{log.path.name}-{t:04d}",
+        "ego": {"speed": round(max(0.0, float(m["speed"])), 3), "yaw_rate": round(yaw_rate, 4),
+                "speed_limit": round(limit, 3)},
+        "command": ROAD_OPTION_VALUES[int(m["command"])],
+        "road": {"junction_ahead_m": junction, "in_junction": in_junction, "lanes_left_open": False,
+                 "lanes_right_open": False, "curvature": round(curvature, 5)},
+        "signal": _frame_signal(log, t, junction, cfg.frame_dt),
+        "weather": _frame_weather(m.get("weather")),
+        "actors": _frame_actors(log, t),
+        "lmdrive": _index_info(log, t),
+    }
+    validate_scene(scene, f"{log.key} frame {t}")
+    return scene
 
+
+def _junction_ahead(frames: list, t: int, search_frames: int) -> float | None:
+    """[m] path length from frame t to the next frame inside a junction within ``search_frames``, else None."""
+    for i in range(t + 1, min(len(frames), t + 1 + search_frames)):
+        if frames[i].get("is_junction"):
+            return round(_path_length(frames, t, i), 2)
+    return None
+
+
+def _frame_signal(log: RouteLog, t: int, junction: float | None, frame_dt: float) -> dict:
+    """The scene's signal block: the light affecting the ego (state, seconds in it, distance to its stop line),
+    else LMDrive's red-light and stop-sign flags placed at the junction."""
+    m = log.frames[t]
     ex, ey = _ego_world(m)
     yaw = _ego_yaw_deg(m)
     actors_raw = log.actors[t]
@@ -383,7 +403,7 @@ def frame_scene(log: RouteLog, t: int, config: LMDriveImportConfig | None = None
         light = actors_raw[lid]
         state = light_state_name(int(light.get("sta", 4)))
         if state != "none":
-            elapsed = _light_elapsed(log, t, lid, state, cfg.frame_dt)
+            elapsed = _light_elapsed(log, t, lid, state, frame_dt)
             trig = light.get("taigger_loc", light.get("trigger_loc"))  # LMDrive's key is misspelt
             lx, ly = light["loc"][0], light["loc"][1]
             if trig is not None:
@@ -397,59 +417,57 @@ def frame_scene(log: RouteLog, t: int, config: LMDriveImportConfig | None = None
     stop_sign = _flag(m, "is_stop_sign_present")
     if stop_sign and state == "none":
         elapsed, distance = 0.0, junction if junction is not None else 0.0
+    return {"state": state, "elapsed_s": elapsed, "distance_m": distance, "stop_sign": stop_sign}
 
-    w = m.get("weather")
-    if isinstance(w, dict):
-        clip = lambda v, lo, hi: round(min(hi, max(lo, float(v))), 2)  # noqa: E731
-        weather = {"precipitation": clip(w.get("precipitation", 0.0), 0, 100),
-                   "fog_density": clip(w.get("fog_density", 0.0), 0, 100),
-                   "wetness": clip(w.get("wetness", 0.0), 0, 100),
-                   "sun_altitude_deg": clip(w.get("sun_altitude_angle", 45.0), -90, 90)}
-    else:
-        weather = {"precipitation": 0.0, "fog_density": 0.0, "wetness": 0.0, "sun_altitude_deg": 45.0}
 
+def _frame_weather(w) -> dict:
+    """The scene's weather block from a frame's CARLA weather (clipped to the scene ranges), clear noon if absent."""
+    if not isinstance(w, dict):
+        return {"precipitation": 0.0, "fog_density": 0.0, "wetness": 0.0, "sun_altitude_deg": 45.0}
+
+    def clip(v, lo, hi):
+        return round(min(hi, max(lo, float(v))), 2)
+
+    return {"precipitation": clip(w.get("precipitation", 0.0), 0, 100),
+            "fog_density": clip(w.get("fog_density", 0.0), 0, 100),
+            "wetness": clip(w.get("wetness", 0.0), 0, 100),
+            "sun_altitude_deg": clip(w.get("sun_altitude_angle", 45.0), -90, 90)}
+
+
+def _frame_actors(log: RouteLog, t: int) -> list[dict]:
+    """The perceived actors of frame t in the ego frame, nearest first (the ego's own record left out)."""
+    actors_raw = log.actors[t]
+    if actors_raw is None:
+        return []
+    m = log.frames[t]
+    ex, ey = _ego_world(m)
+    yaw = _ego_yaw_deg(m)
+    ego_id, best = None, EGO_MATCH
+    for aid, a in actors_raw.items():
+        if a.get("tpe") == 0:
+            d = math.hypot(a["loc"][0] - ex, a["loc"][1] - ey)
+            if d < best:
+                ego_id, best = aid, d
     actors = []
-    if actors_raw is not None:
-        ego_id, best = None, EGO_MATCH
-        for aid, a in actors_raw.items():
-            if a.get("tpe") == 0:
-                d = math.hypot(a["loc"][0] - ex, a["loc"][1] - ey)
-                if d < best:
-                    ego_id, best = aid, d
-        for aid, a in actors_raw.items():
-            kind = _ACTOR_TPE.get(a.get("tpe"))
-            if kind is None or aid == ego_id:
-                continue
-            if kind == "vehicle" and len(a.get("box", [])) >= 2 and a["box"][1] < BICYCLE_HALF_WIDTH:
-                kind = "bicycle"
-            x, y = world_to_ego(ex, ey, yaw, a["loc"][0], a["loc"][1])
-            if not (-PERCEPTION_REAR_M <= x <= PERCEPTION_FORWARD_M and abs(y) <= PERCEPTION_LATERAL_M):
-                continue
-            vel = a.get("vel", [0.0, 0.0])
-            vx, vy = vector_to_ego(yaw, vel[0], vel[1])
-            try:
-                ident = int(aid)
-            except ValueError:
-                ident = str(aid)
-            actors.append({"id": ident, "kind": kind, "x": round(x, 2), "y": round(y, 2),
-                           "vx": round(vx, 2), "vy": round(vy, 2)})
-        actors.sort(key=lambda d: (math.hypot(d["x"], d["y"]), str(d["id"])))
-
-    scene = {
-        "schema": SCHEMA_VERSION,
-        "id": f"{log.town}-{log.path.name}-{t:04d}",
-        "ego": {"speed": round(max(0.0, float(m["speed"])), 3), "yaw_rate": round(yaw_rate, 4),
-                "speed_limit": round(limit, 3)},
-        "command": ROAD_OPTION_VALUES[int(m["command"])],
-        "road": {"junction_ahead_m": junction, "in_junction": in_junction, "lanes_left_open": False,
-                 "lanes_right_open": False, "curvature": round(curvature, 5)},
-        "signal": {"state": state, "elapsed_s": elapsed, "distance_m": distance, "stop_sign": stop_sign},
-        "weather": weather,
-        "actors": actors,
-        "lmdrive": _index_info(log, t),
-    }
-    validate_scene(scene, where)
-    return scene
+    for aid, a in actors_raw.items():
+        kind = _ACTOR_TPE.get(a.get("tpe"))
+        if kind is None or aid == ego_id:
+            continue
+        if kind == "vehicle" and len(a.get("box", [])) >= 2 and a["box"][1] < BICYCLE_HALF_WIDTH:
+            kind = "bicycle"
+        x, y = world_to_ego(ex, ey, yaw, a["loc"][0], a["loc"][1])
+        if not (-PERCEPTION_REAR_M <= x <= PERCEPTION_FORWARD_M and abs(y) <= PERCEPTION_LATERAL_M):
+            continue
+        vel = a.get("vel", [0.0, 0.0])
+        vx, vy = vector_to_ego(yaw, vel[0], vel[1])
+        try:
+            ident = int(aid)
+        except ValueError:
+            ident = str(aid)
+        actors.append({"id": ident, "kind": kind, "x": round(x, 2), "y": round(y, 2),
+                       "vx": round(vx, 2), "vy": round(vy, 2)})
+    actors.sort(key=lambda d: (math.hypot(d["x"], d["y"]), str(d["id"])))
+    return actors
 
 
 def _index_info(log: RouteLog, t: int) -> dict:

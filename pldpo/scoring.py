@@ -63,10 +63,16 @@ def tokenize_candidates(tokenizer, prompts, candidates, *, max_length: int, use_
 
 @torch.no_grad()
 def candidate_logps(model, tokenizer, prompts, candidates, *, max_length: int, batch_size: int = 8,
-                     packed: bool = True, use_chat_template: bool = False,
-                     protect_prompt_tokens: int = DataConfig.protect_prompt_tokens):
-    """Summed log-probs of every candidate under the policy and the reference; see the module docstring."""
-    samples = tokenize_candidates(tokenizer, prompts, candidates, max_length=max_length,
+                    packed: bool = True, use_chat_template: bool = False,
+                    protect_prompt_tokens: int = DataConfig.protect_prompt_tokens, prefix=None, ref_prefix=None):
+    """Summed log-probs of every candidate under the policy and the reference; see the module docstring.
+
+    ``prefix`` (B, L, H), one visual prefix per prompt, fills the first L slots of the sample's row, shared by
+    all its candidates (packed) or repeated before each (naive), as in training; the L slots count against
+    ``max_length``. The reference gets ``ref_prefix`` (default: the same prefix)."""
+    L = 0 if prefix is None else prefix.shape[1]
+    ref_prefix = prefix if ref_prefix is None else ref_prefix
+    samples = tokenize_candidates(tokenizer, prompts, candidates, max_length=max_length - L,
                                   use_chat_template=use_chat_template, protect_prompt_tokens=protect_prompt_tokens)
     M = max(s.num_candidates for s in samples)
     B = len(samples)
@@ -79,12 +85,13 @@ def candidate_logps(model, tokenizer, prompts, candidates, *, max_length: int, b
     model.eval()
     for start in range(0, B, batch_size):
         chunk = samples[start:start + batch_size]
-        batch = collate(chunk, tokenizer.pad_token_id, packed=packed).to(device)
-        m = batch.mask.shape[1]
-        out = forward_logps(model, batch)
-        with reference_mode(model):
-            out_ref = forward_logps(model, batch)
         sl = slice(start, start + len(chunk))
+        batch = collate(chunk, tokenizer.pad_token_id, packed=packed, prefix_len=L).to(device)
+        m = batch.mask.shape[1]
+        embeds = None if prefix is None else prefix[sl].to(device)  # (b, L, H): once per row
+        out = forward_logps(model, batch, prefix_embeds=embeds)
+        with reference_mode(model):
+            out_ref = forward_logps(model, batch, prefix_embeds=None if prefix is None else ref_prefix[sl].to(device))
         policy[sl, :m] = out.logps.float().cpu()
         ref[sl, :m] = out_ref.logps.float().cpu()
         counts[sl, :m] = out.token_counts.cpu()

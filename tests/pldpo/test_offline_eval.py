@@ -287,3 +287,24 @@ def test_evaluate_offline_with_a_visual_prefix(vision_setup):
     with pytest.raises(ValueError, match="vision_only"):
         evaluate_offline(model, tok, rows, spec)
     assert "| vision_only | all |" in format_offline_markdown(a)
+
+
+def test_candidate_logps_with_a_prefix_matches_score_with_prefix(eval_setup):
+    """scoring.candidate_logps(prefix=...) is the one scorer with a visual prefix: the same four tensors as
+    offline_eval.score_with_prefix (which may become a call to it), packed and naive."""
+    import torch
+
+    from pldpo.offline_eval import score_with_prefix
+    from pldpo.scoring import candidate_logps
+
+    _, rows, model, tok = eval_setup
+    prompts = [r["prompt"] for r in rows[:3]]
+    cands = [[r["chosen"], *r["rejected"]] for r in rows[:3]]
+    g = torch.Generator().manual_seed(0)
+    prefix = torch.randn(3, 2, model.config.hidden_size, generator=g)
+    for packed in (True, False):
+        want = score_with_prefix(model, tok, prompts, cands, prefix, 0.5 * prefix, max_length=512, packed=packed)
+        got = candidate_logps(model, tok, prompts, cands, max_length=512, packed=packed, prefix=prefix,
+                              ref_prefix=0.5 * prefix)
+        for a, b in zip(got, want):
+            assert torch.equal(a, b)

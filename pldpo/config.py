@@ -224,7 +224,7 @@ class TrainConfig:
 @dataclass
 class EvalConfig:
     # text conditions compared offline
-    conditions: list[str] = field(default_factory=lambda: ["template", "flat", "csn"])
+    conditions: list[str] = field(default_factory=lambda: list(TEXT_CONDITIONS))
     # evaluation micro-batch size
     batch_size: int = 8
     # perception noise for robustness checks: distance σ [m]

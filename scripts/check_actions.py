@@ -16,6 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
+from data_gen.vocab import TEXT_CONDITIONS
 from pldpo.action_check import compare_policies, format_comparison
 from pldpo.model import load_policy
 
@@ -26,7 +27,7 @@ def main() -> None:
     p.add_argument("--adapter", default=None, help="LoRA adapter directory (optional)")
     p.add_argument("--data", required=True, help="dataset directory with scene and chosen_action columns")
     p.add_argument("--rows", type=int, default=300, help="rows checked (the first N)")
-    p.add_argument("--conditions", default="template,flat,csn")
+    p.add_argument("--conditions", default=",".join(TEXT_CONDITIONS), help="comma list of text conditions")
     p.add_argument("--groups", default="all,turn,braking,red_light,pedestrian", help="scene-type groups printed")
     p.add_argument("--out", default=None, help="write the full report (JSON) here")
     a = p.parse_args()

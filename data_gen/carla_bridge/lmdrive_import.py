@@ -95,6 +95,7 @@ from data_gen.scene import (
     validate_scene,
 )
 from data_gen.scene_batch import SCENE_TYPES
+from data_gen.vocab import TEXT_CONDITIONS
 
 __all__ = [
     "LMDriveImportConfig",
@@ -162,7 +163,7 @@ class LMDriveImportConfig:
 
     def check(self) -> list[str]:
         problems = []
-        if self.condition not in ("template", "flat", "csn"):
+        if self.condition not in TEXT_CONDITIONS:
             problems.append(f"condition must be template, flat or csn, got {self.condition!r}")
         for name in ("frame_stride", "frames_per_waypoint", "junction_search_frames", "curvature_frames"):
             if getattr(self, name) < 1:
@@ -753,7 +754,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("root", help="LMDrive dataset root (route folders with measurements/)")
     parser.add_argument("--out", required=True, help="output directory (HF dataset + scenes.jsonl + summary.json)")
     parser.add_argument("--config", default=None, help="YAML with LMDriveImportConfig fields")
-    parser.add_argument("--condition", choices=("template", "flat", "csn"), default=None,
+    parser.add_argument("--condition", choices=TEXT_CONDITIONS, default=None,
                         help="prompt condition (default from config: csn)")
     parser.add_argument("--frame-stride", type=int, default=None, help="keep every N-th frame (default 10)")
     parser.add_argument("--max-routes", type=int, default=None, help="import at most N routes")

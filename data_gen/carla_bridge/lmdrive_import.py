@@ -80,6 +80,7 @@ from data_gen.config_io import (
     save_config,
     validate,
 )
+from data_gen.engine import DATASET_SCHEMA_VERSION
 from data_gen.generation_config import (
     PAPER_BETA,
     PAPER_REJECTED_K,
@@ -653,7 +654,7 @@ def _preference_rows(log: RouteLog, route_idx: int, items: list[tuple[int, dict,
         chosen_comp, chosen_sev = base[i]
         rows.append({
             "id": f"{log.town}-r{route_idx:03d}-{t:06d}",
-            "schema_version": 1,
+            "schema_version": DATASET_SCHEMA_VERSION,
             "town": log.town,
             "route": route_idx,
             "seed": int(t),

@@ -2,7 +2,7 @@
 
     pldpo demo --out runs/demo                # full demo, < 15 min on 2 CPU cores
     pldpo demo --out runs/quick --quick       # reduced sizes (a couple of minutes)
-    pldpo demo --out runs/demo --set pretrain.max_steps=400 closed_loop.repetitions=3
+    pldpo demo --out runs/demo pretrain.max_steps=400 closed_loop.repetitions=3
 
 Stages, each under ``OUT/<stage>/`` and skipped when its output exists and its
 ``stage.json`` key (a hash of the stage's settings and of every stage it reads)
@@ -37,7 +37,7 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from data_gen.config_io import load_config, save_config, to_dict
+from data_gen.config_io import add_override_arguments, load_config, override_args, save_config, to_dict
 from pldpo.tiny_model import TinyModelSpec
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -485,10 +485,9 @@ def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
     parser.add_argument("--quick", action="store_true", help="reduced sizes: a couple of minutes on CPU")
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                        help="override demo settings, e.g. pretrain.max_steps=400 closed_loop.repetitions=3")
+    add_override_arguments(parser, "demo settings, e.g. pretrain.max_steps=400 closed_loop.repetitions=3")
 
 
 def run(args: argparse.Namespace) -> int:
-    run_demo(args.out, (QUICK if args.quick else []) + list(args.set))
+    run_demo(args.out, (QUICK if args.quick else []) + override_args(args, "pldpo demo"))
     return 0

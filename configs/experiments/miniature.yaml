@@ -1,5 +1,5 @@
-# The paper's experiment in miniature (pldpo/experiment.py; mirrors ExperimentConfig). Measured: 34 min wall on
-# 2 CPU cores shared with other jobs (load 4-6); its numbers are in docs/experiment.md.
+# The paper's experiment in miniature (pldpo/experiment.py; mirrors ExperimentConfig). Measured: 34.4 min of stage
+# time on 2 CPU cores shared with other jobs (load 4.5-6.3); stage times and numbers in docs/experiment.md.
 #   pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment
 #   pldpo experiment --config configs/experiments/miniature.yaml --out runs/exp-quick --quick
 # Every objective is a LoRA run on the same pretrained base, same data, steps and seed.

@@ -3,7 +3,7 @@
     pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment   # ~34 min on 2 busy cores
     pldpo experiment --config configs/experiments/miniature.yaml --out runs/exp-quick --quick   # seconds
     pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment \\
-        --set objectives.max_steps=300 closed_loop.repetitions=3
+        objectives.max_steps=300 closed_loop.repetitions=3
 
 Every objective is trained on the same data, for the same steps, with the same seed, as a
 LoRA run on top of one shared full-parameter pretrained base policy, and measured on the
@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_gen.config_io import load_config, save_config, to_dict
+from data_gen.config_io import add_override_arguments, load_config, override_args, save_config, to_dict
 from pldpo.config import PAPER_BETA_BY_SCENE
 from pldpo.demo import (
     CONFIGS,
@@ -926,10 +926,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="experiment YAML (default: configs/experiments/miniature.yaml)")
     parser.add_argument("--out", default="runs/experiment", help="output folder (default: runs/experiment)")
     parser.add_argument("--quick", action="store_true", help="reduced sizes: seconds on CPU (the test suite's)")
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                        help="override settings, e.g. objectives.max_steps=300 closed_loop.repetitions=3")
+    add_override_arguments(parser, "experiment settings, e.g. objectives.max_steps=300 closed_loop.repetitions=3")
 
 
 def run(args: argparse.Namespace) -> int:
-    run_experiment(args.out, args.config, (QUICK if args.quick else []) + list(args.set))
+    run_experiment(args.out, args.config, (QUICK if args.quick else []) + override_args(args, "pldpo experiment"))
     return 0

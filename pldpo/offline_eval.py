@@ -28,7 +28,7 @@ that CI excludes 0, otherwise the total is "not distinguishable from 0".
 
 A vision policy: ``evaluate_offline(..., encoder=, ref_encoder=)`` with the encoders of
 ``pldpo.vision.load_vision_policy``; every row's prefix is encoded once and shared by all candidates,
-the reference and all conditions (:func:`score_with_prefix`), and ``vision_only`` (no scene text)
+the reference and all conditions (``pldpo.scoring.candidate_logps(prefix=...)``), and ``vision_only`` (no scene text)
 is a condition (left out of the decomposition, which compares the three text conditions).
 """
 
@@ -40,7 +40,7 @@ from pathlib import Path
 
 from pldpo.config import PAPER_BETA_BY_SCENE
 
-__all__ = ["OfflineEvalSpec", "check_eval_fraction", "load_eval_rows", "evaluate_offline", "score_with_prefix",
+__all__ = ["OfflineEvalSpec", "check_eval_fraction", "load_eval_rows", "evaluate_offline",
            "decompose", "format_offline_markdown"]
 
 #: Metrics reported per condition and group; the NLL is "lower is better".
@@ -123,45 +123,6 @@ def _candidates(row: dict, index: int) -> list[str]:
     return [row["chosen"], *rejected]
 
 
-def score_with_prefix(model, tokenizer, prompts, candidates, prefix, ref_prefix=None, *, max_length: int,
-                      batch_size: int = 8, packed: bool = True, use_chat_template: bool = False):
-    """``pldpo.scoring.score_candidates`` with a visual prefix: ``prefix`` (B, L, H), one per prompt, fills the
-    first L slots of the sample's row, shared by all its candidates (packed) or repeated before each (naive),
-    as in training; the L slots count against ``max_length``. The reference (adapter disabled) gets
-    ``ref_prefix`` (default: the same prefix). Returns (policy (B, M), ref (B, M), counts (B, M), mask (B, M))."""
-    import torch
-
-    from pldpo.model import reference_mode
-    from pldpo.packing import collate, forward_logps
-    from pldpo.scoring import tokenize_candidates
-
-    L = prefix.shape[1]
-    ref_prefix = prefix if ref_prefix is None else ref_prefix
-    samples = tokenize_candidates(tokenizer, prompts, candidates, max_length=max_length - L,
-                                  use_chat_template=use_chat_template)
-    B, M = len(samples), max(s.num_candidates for s in samples)
-    policy, ref = torch.zeros(B, M), torch.zeros(B, M)
-    counts, mask = torch.zeros(B, M, dtype=torch.long), torch.zeros(B, M, dtype=torch.bool)
-    device = next(model.parameters()).device
-    was_training = model.training
-    model.eval()
-    with torch.no_grad():
-        for start in range(0, B, batch_size):
-            chunk = samples[start:start + batch_size]
-            sl = slice(start, start + len(chunk))
-            batch = collate(chunk, tokenizer.pad_token_id, packed=packed, prefix_len=L).to(device)
-            m = batch.mask.shape[1]
-            out = forward_logps(model, batch, prefix_embeds=prefix[sl].to(device))  # (b, M), prefix once per row
-            with reference_mode(model):
-                out_ref = forward_logps(model, batch, prefix_embeds=ref_prefix[sl].to(device))
-            policy[sl, :m] = out.logps.float().cpu()
-            ref[sl, :m] = out_ref.logps.float().cpu()
-            counts[sl, :m] = out.token_counts.cpu()
-            mask[sl, :m] = out.mask.cpu()
-    model.train(was_training)
-    return policy, ref, counts, mask
-
-
 def evaluate_offline(model, tokenizer, rows: list[dict], spec: OfflineEvalSpec | None = None,
                      progress: bool = False, *, encoder=None, ref_encoder=None) -> dict:
     """Ranking metrics per condition and scene type, and the info/struct decomposition.
@@ -181,7 +142,7 @@ def evaluate_offline(model, tokenizer, rows: list[dict], spec: OfflineEvalSpec |
     from data_gen.narration import CONDITIONS
     from pldpo.data import beta_for_scene
     from pldpo.metrics import aggregate, ranking_metrics
-    from pldpo.scoring import score_candidates
+    from pldpo.scoring import candidate_logps
     from pldpo.vision import VISION_ONLY, condition_prompts, row_prefix
 
     spec = spec or OfflineEvalSpec()
@@ -215,11 +176,8 @@ def evaluate_offline(model, tokenizer, rows: list[dict], spec: OfflineEvalSpec |
         prompts = condition_prompts(rows, cond, noise)
         common = {"max_length": spec.max_length, "batch_size": spec.batch_size, "packed": spec.packed,
                   "use_chat_template": spec.use_chat_template}
-        if prefix is None:
-            policy, ref, counts, mask = score_candidates(model, tokenizer, prompts, candidates, **common)
-        else:
-            policy, ref, counts, mask = score_with_prefix(model, tokenizer, prompts, candidates, prefix, ref_prefix,
-                                                          **common)
+        policy, ref, counts, mask = candidate_logps(model, tokenizer, prompts, candidates, prefix=prefix,
+                                                    ref_prefix=ref_prefix, **common)
         rewards = beta[:, None] * (policy - ref)  # (B, M)
         metrics = ranking_metrics(rewards, mask)
         metrics["expert_nll"] = -policy[:, 0].double() / counts[:, 0].clamp(min=1).double()  # (B,) nats/token

@@ -1,8 +1,7 @@
 """Log-probs of candidate actions under a trained policy and its reference (for offline evaluation).
 
 "Score" elsewhere is a rollout's risk (``data_gen``) or a route's driving score (``pldpo.leaderboard``);
-here the quantities are log-probs, so the function is ``candidate_logps`` (``score_candidates`` is the
-same function under its first name).
+here the quantities are log-probs, so the function is ``candidate_logps``.
 
     from pldpo.model import load_policy
     from pldpo.scoring import candidate_logps
@@ -35,7 +34,7 @@ from pldpo.data import Sample, tokenize_prompt_spans, truncate_prompt
 from pldpo.model import reference_mode
 from pldpo.packing import collate, forward_logps
 
-__all__ = ["candidate_logps", "score_candidates", "tokenize_candidates"]
+__all__ = ["candidate_logps", "tokenize_candidates"]
 
 
 def tokenize_candidates(tokenizer, prompts, candidates, *, max_length: int, use_chat_template: bool = False,
@@ -100,4 +99,3 @@ def candidate_logps(model, tokenizer, prompts, candidates, *, max_length: int, b
     return policy, ref, counts, mask
 
 
-score_candidates = candidate_logps  # the first name, still imported by pldpo.offline_eval

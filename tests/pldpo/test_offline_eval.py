@@ -289,22 +289,20 @@ def test_evaluate_offline_with_a_visual_prefix(vision_setup):
     assert "| vision_only | all |" in format_offline_markdown(a)
 
 
-def test_candidate_logps_with_a_prefix_matches_score_with_prefix(eval_setup):
-    """scoring.candidate_logps(prefix=...) is the one scorer with a visual prefix: the same four tensors as
-    offline_eval.score_with_prefix (which may become a call to it), packed and naive."""
+def test_candidate_logps_with_a_prefix_packed_equals_naive(eval_setup):
+    """scoring.candidate_logps(prefix=...), the one scorer offline evaluation uses with a visual prefix: the
+    packed path (prefix once per sample) gives the naive path's log-probs (prefix before every candidate)."""
     import torch
 
-    from pldpo.offline_eval import score_with_prefix
     from pldpo.scoring import candidate_logps
 
     _, rows, model, tok = eval_setup
     prompts = [r["prompt"] for r in rows[:3]]
     cands = [[r["chosen"], *r["rejected"]] for r in rows[:3]]
-    g = torch.Generator().manual_seed(0)
-    prefix = torch.randn(3, 2, model.config.hidden_size, generator=g)
-    for packed in (True, False):
-        want = score_with_prefix(model, tok, prompts, cands, prefix, 0.5 * prefix, max_length=512, packed=packed)
-        got = candidate_logps(model, tok, prompts, cands, max_length=512, packed=packed, prefix=prefix,
-                              ref_prefix=0.5 * prefix)
-        for a, b in zip(got, want):
-            assert torch.equal(a, b)
+    prefix = torch.randn(3, 2, model.config.hidden_size, generator=torch.Generator().manual_seed(0))
+    packed, naive = (candidate_logps(model, tok, prompts, cands, max_length=512, packed=p, prefix=prefix,
+                                     ref_prefix=0.5 * prefix) for p in (True, False))
+    for a, b in zip(packed, naive):
+        assert torch.allclose(a.double(), b.double(), atol=1e-4)
+    plain = candidate_logps(model, tok, prompts, cands, max_length=512)
+    assert not torch.allclose(plain[0], packed[0])  # the prefix is really fed

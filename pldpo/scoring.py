@@ -97,5 +97,3 @@ def candidate_logps(model, tokenizer, prompts, candidates, *, max_length: int, b
         mask[sl, :m] = out.mask.cpu()
     model.train(was_training)
     return policy, ref, counts, mask
-
-

@@ -162,7 +162,8 @@ class PolicyAgent:
     """A text-generating policy driving from its action text (see the module doc).
 
     ``condition``: template | flat | csn | csn+noise (``noise`` = the perception noise used
-    for ``csn+noise``). Every ``period`` steps the runs' observations are rendered, the
+    for ``csn+noise``) | vision_only (no scene text: every prompt is ``pldpo.vision.VISION_ONLY_PROMPT``;
+    needs a generator that sees the scenes, ``pldpo.vision.VisionLMGenerator``). Every ``period`` steps the runs' observations are rendered, the
     generator is called once for all active runs, each text is parsed (waypoints format) and
     tracked with ``data_gen.simulator.Tracker``; an unparseable text brakes fully until the
     next query and is counted in ``unparseable``.
@@ -171,8 +172,13 @@ class PolicyAgent:
     name = "policy"
 
     def __init__(self, generator: TextGenerator, condition: str = "csn", noise=None, period: int | None = None):
-        if condition not in PROMPT_CONDITIONS:
-            raise ValueError(f"unknown text condition {condition!r} ({', '.join(PROMPT_CONDITIONS)})")
+        from pldpo.vision import VISION_ONLY
+
+        if condition == VISION_ONLY and not getattr(generator, "wants_scenes", False):
+            raise ValueError(f"condition {VISION_ONLY!r} gives the policy no scene text, only its visual prefix: it "
+                             f"needs a vision policy's generator (pldpo.vision.VisionLMGenerator)")
+        if condition not in (*PROMPT_CONDITIONS, VISION_ONLY):
+            raise ValueError(f"unknown text condition {condition!r} ({', '.join(PROMPT_CONDITIONS)}, {VISION_ONLY})")
         base = condition.removesuffix("+noise")
         if condition.endswith("+noise") and noise is None:
             from data_gen.narration import NoiseConfig
@@ -194,13 +200,15 @@ class PolicyAgent:
 
     def _query(self, world) -> None:
         from data_gen.narration import render
+        from pldpo.vision import VISION_ONLY, VISION_ONLY_PROMPT
 
         active = np.nonzero(world.active)[0]
         prompts = []
         scenes = world.observe_all(active) if len(active) else []
         for b, scene in zip(active, scenes):
             key = f"{world.runs[b][0].name}/{world.runs[b][1]}/{self.queries}"
-            prompts.append(render(scene, self.base_condition, noise=self.noise, seed=key).text)
+            prompts.append(VISION_ONLY_PROMPT if self.condition == VISION_ONLY
+                           else render(scene, self.base_condition, noise=self.noise, seed=key).text)
         if not prompts:
             texts = []
         elif getattr(self.generator, "wants_scenes", False):  # a vision policy also sees the scenes (BEV prefix)

@@ -68,7 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="policy (a model), or a reference: expert, noop, straight (constant heading and speed), "
                          "ignore_hazards (the expert blind to leaders, crossers and lights)")
     _model_args(cl)
-    cl.add_argument("--condition", default="csn", choices=PROMPT_CONDITIONS,
+    cl.add_argument("--condition", default="csn", choices=(*PROMPT_CONDITIONS, "vision_only"),
                     help="prompt text condition of --agent policy")
     cl.add_argument("--safety", default="none", choices=("none", "semantic", "ttc"),
                     help="runtime safety layer of --agent policy")
@@ -128,11 +128,23 @@ def _base_model(args) -> str:
 
 
 def _load(args, need_adapter: bool):
-    from pldpo.model import load_policy
+    """(model, tokenizer, encoder, ref_encoder) of the evaluated policy (``pldpo.vision.load_vision_policy``);
+    the encoders are None for a text-only policy."""
+    from pldpo.vision import load_vision_policy
 
     if need_adapter and not args.adapter:
         raise ValueError("this evaluation needs the trained adapter: give --adapter DIR")
-    return load_policy(_base_model(args), adapter_dir=args.adapter, dtype=args.dtype, device=args.device)
+    return load_vision_policy(_base_model(args), args.adapter, dtype=args.dtype, device=args.device)
+
+
+def _generator(model, tok, encoder, use_adapter: bool, max_new_tokens: int):
+    """Greedy action texts from prompts (text policy) or prompts + scenes (vision policy: BEV prefix)."""
+    from pldpo.agents import LMGenerator
+    from pldpo.vision import VisionLMGenerator
+
+    if encoder is None:
+        return LMGenerator(model, tok, use_adapter=use_adapter, max_new_tokens=max_new_tokens)
+    return VisionLMGenerator(model, tok, encoder, use_adapter=use_adapter, max_new_tokens=max_new_tokens)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -197,8 +209,8 @@ def _run_offline(args) -> int:
     _base_model(args)  # model and adapter paths are checked before the data is read
     spec = offline_spec(cfg)
     rows = load_eval_rows(cfg.data.path, eval_fraction=cfg.data.eval_fraction or None, max_rows=cfg.eval.max_samples)
-    model, tok = _load(args, need_adapter=False)
-    report = evaluate_offline(model, tok, rows, spec, progress=True)
+    model, tok, encoder, ref_encoder = _load(args, need_adapter=False)
+    report = evaluate_offline(model, tok, rows, spec, progress=True, encoder=encoder, ref_encoder=ref_encoder)
     report["model"], report["adapter"], report["data"] = _base_model(args), args.adapter, str(cfg.data.path)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -229,7 +241,6 @@ def _run_closed_loop(args) -> int:
     from pldpo.agents import (
         ExpertAgent,
         IgnoreHazardsAgent,
-        LMGenerator,
         NoopAgent,
         PolicyAgent,
         StraightAgent,
@@ -259,10 +270,10 @@ def _run_closed_loop(args) -> int:
     drives: list | None = [] if args.plot else None
     if args.configurations is not None:
         configs = select_configurations(args.configurations)
-        model, tok = _load(args, need_adapter=any(c.adapter for c in configs))
+        model, tok, encoder, _ = _load(args, need_adapter=any(c.adapter for c in configs))
 
         def factory(adapter: bool):
-            return LMGenerator(model, tok, use_adapter=adapter, max_new_tokens=args.max_new_tokens)
+            return _generator(model, tok, encoder, adapter, args.max_new_tokens)
 
         rows = run_configurations(suite, configs, factory, repetitions=args.repetitions, noise=noise, routes=routes,
                                   progress=progress, log=log)
@@ -278,8 +289,8 @@ def _run_closed_loop(args) -> int:
         elif args.agent == "ignore_hazards":
             agent, safety, name = IgnoreHazardsAgent(), "none", "ignore_hazards"
         else:
-            model, tok = _load(args, need_adapter=False)
-            gen = LMGenerator(model, tok, use_adapter=args.adapter is not None, max_new_tokens=args.max_new_tokens)
+            model, tok, encoder, _ = _load(args, need_adapter=False)
+            gen = _generator(model, tok, encoder, args.adapter is not None, args.max_new_tokens)
             agent, safety = PolicyAgent(gen, args.condition, noise=noise), args.safety
             name = ("pldpo" if args.adapter else "base") + ("" if args.condition == "template" else f"+{args.condition}")
             name += "" if safety == "none" else f"+{safety}"

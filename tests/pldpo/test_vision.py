@@ -4,6 +4,7 @@ precomputed features."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -223,3 +224,40 @@ def test_generation_with_a_prefix_equals_the_tokens_it_replaces(tiny_model_dir, 
                                                          prefix_embeds=scene_prefix(encoder, scenes))
     with pytest.raises(ValueError, match="one scene per prompt"):
         gen(prompts)
+
+
+def test_closed_loop_drives_a_vision_policy_under_vision_only(tiny_model_dir, bev_dataset, tmp_path):
+    """`evaluate closed-loop` loads a vision policy with its encoder (VisionLMGenerator: BEV prefix of every
+    observed scene); vision_only prompts carry no scene text; a text generator is refused vision_only."""
+    import dataclasses
+
+    from pldpo.agents import LMGenerator, PolicyAgent
+    from pldpo.closed_loop import load_suite, run_suite
+    from pldpo.evaluate_cli import _generator
+    from pldpo.trainer import train
+    from pldpo.vision import VISION_ONLY_PROMPT, VisionLMGenerator, load_vision_policy
+
+    sft = tmp_path / "sft"
+    train(load_train_config(TINY_CONFIG, overrides(tiny_model_dir, bev_dataset, sft, "stage=sft", "train.max_steps=2",
+                                                   "model.vision=bev", "model.vision_tokens=4")))
+    model, tok, encoder, _ = load_vision_policy(tiny_model_dir, sft / "adapter")
+    gen = _generator(model, tok, encoder, True, 24)
+    assert isinstance(gen, VisionLMGenerator)
+    assert isinstance(_generator(model, tok, None, True, 24), LMGenerator)
+    with pytest.raises(ValueError, match="vision_only"):
+        PolicyAgent(LMGenerator(model, tok), "vision_only")
+    suite = load_suite(Path(__file__).resolve().parents[2] / "configs" / "eval" / "paper16.yaml")
+    suite = dataclasses.replace(suite, routes=[dataclasses.replace(suite.routes[0], length_m=20.0)])
+    seen = []
+
+    class Recording:
+        wants_scenes = True
+
+        def __call__(self, prompts, *, scenes):
+            seen.append((list(prompts), list(scenes)))
+            return gen(prompts, scenes=scenes)
+
+    results = run_suite(suite, PolicyAgent(Recording(), "vision_only"), repetitions=1)
+    assert len(results) == 1 and seen
+    assert all(p == VISION_ONLY_PROMPT for prompts, _ in seen for p in prompts)
+    assert all(len(prompts) == len(scenes) for prompts, scenes in seen)

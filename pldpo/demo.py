@@ -297,20 +297,27 @@ def _vision_rows_dataset(data_dir: Path, out: Path, share: float) -> int:
     return sum(flags)
 
 
+def train_vision_policy(v: DemoVision, base: Path, data_dir: Path, out: Path) -> tuple[dict, int, float]:
+    """LoRA SFT + a fresh BEV encoder from ``base`` on ``data_dir`` with a ``v.vision_only_share`` of its rows
+    given the vision_only prompt; the adapter and encoder go to ``out/train/adapter``. Returns (training summary,
+    rows given the vision_only prompt, seconds). Used by the demo's and the experiment's vision stages."""
+    t0 = time.perf_counter()
+    changed = _vision_rows_dataset(data_dir, out / "data", v.vision_only_share)
+    overrides = [f"model.name_or_path={base}", f"data.path={out / 'data'}", f"train.output_dir={out / 'train'}",
+                 f"train.max_steps={v.max_steps}", f"train.lr={v.lr}", f"train.per_device_batch_size={v.batch_size}",
+                 "train.save_every=0", "train.eval_every=0", "train.merge_adapter=false", "data.prompt_conditions=[]",
+                 "eval.action_check_samples=0", "model.vision=bev", f"model.vision_tokens={v.tokens}"]
+    summary = _train("sft_tiny_cpu.yaml", overrides)
+    return summary, changed, time.perf_counter() - t0
+
+
 def _stage_vision(cfg: DemoConfig, base: Path, data_dir: Path, test_dir: Path, stage: Stage) -> None:
     """The vision row: LoRA SFT with a BEV prefix from the pretrained model, then its generated actions."""
     from pldpo.action_check import check_actions, load_check_rows
     from pldpo.vision import load_vision_policy
 
     v = cfg.vision
-    t0 = time.perf_counter()
-    changed = _vision_rows_dataset(data_dir, stage.dir / "data", v.vision_only_share)
-    overrides = [f"model.name_or_path={base}", f"data.path={stage.dir / 'data'}", f"train.output_dir={stage.dir / 'train'}",
-                 f"train.max_steps={v.max_steps}", f"train.lr={v.lr}", f"train.per_device_batch_size={v.batch_size}",
-                 "train.save_every=0", "train.eval_every=0", "train.merge_adapter=false", "data.prompt_conditions=[]",
-                 "eval.action_check_samples=0", "model.vision=bev", f"model.vision_tokens={v.tokens}"]
-    summary = _train("sft_tiny_cpu.yaml", overrides)
-    train_s = time.perf_counter() - t0
+    summary, changed, train_s = train_vision_policy(v, base, data_dir, stage.dir)
     t1 = time.perf_counter()
     model, tok, encoder, _ = load_vision_policy(base, stage.dir / "train" / "adapter")
     rows = load_check_rows(test_dir, cfg.offline.action_rows)

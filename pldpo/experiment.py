@@ -55,11 +55,13 @@ from pldpo.demo import (
     TEST_SEED_OFFSET,
     DemoData,
     DemoStage,
+    DemoVision,
     Stage,
     _final_metrics,
     _key,
     _stage_tiny_model,
     _train,
+    train_vision_policy,
 )
 from pldpo.paired_stats import NOT_DISTINGUISHABLE, bootstrap_difference, verdict
 from pldpo.tiny_model import TinyModelSpec
@@ -76,6 +78,9 @@ OBJECTIVES: dict[str, tuple[str, str, str, bool, bool]] = {
     "pl_nll_fixed_beta": ("PL-DPO-NLL, fixed β", "pldpo", "pl", True, True),
 }
 BASE = "base"
+#: the vision policy (``vision`` section): LoRA SFT + a BEV encoder, checked under ``vision.conditions``
+VISION = "vision"
+VISION_LABEL = "vision SFT (LoRA + BEV encoder)"
 #: the objective whose adapter drives the closed-loop configurations ("pldpo*")
 CLOSED_LOOP_OBJECTIVE = "pl_nll"
 
@@ -88,9 +93,11 @@ OBJECTIVE_COMPARISONS: tuple[tuple[str, str, str], ...] = (
     ("pl_nll", "pl_nll_fixed_beta", "scene-adaptive β − fixed β"),
     ("sft", BASE, "SFT − base"),
     ("pl_nll", BASE, "PL-DPO-NLL − base"),
+    (VISION, "sft", "vision + csn − SFT (text only)"),
 )
 #: text-condition comparisons (A, B) made for every policy
-CONDITION_COMPARISONS: tuple[tuple[str, str], ...] = (("csn", "flat"), ("csn", "template"), ("flat", "template"))
+CONDITION_COMPARISONS: tuple[tuple[str, str], ...] = (("csn", "flat"), ("csn", "template"), ("flat", "template"),
+                                                      ("csn", "vision_only"))
 #: per-row metrics compared: name -> higher is better
 ROW_METRICS: dict[str, bool] = {"ade": False, "turn_hit": True, "stop_go_correct": True, "risk": False}
 #: per-row outcomes of a generated action's rollout kept in the records (``data_gen.action_risk`` names)
@@ -232,6 +239,9 @@ class ExperimentConfig:
     offline: ExpOffline = field(default_factory=ExpOffline)
     noise: ExpNoise = field(default_factory=ExpNoise)
     closed_loop: ExpClosedLoop = field(default_factory=ExpClosedLoop)
+    # the vision policy: LoRA SFT + a BEV encoder from the base, checked under vision.conditions (csn text with the
+    # prefix, and vision_only: the prefix alone); vision.max_steps=0 leaves it out
+    vision: DemoVision = field(default_factory=DemoVision)
     # torch intra-op CPU threads of the check and closed-loop stages (null = torch default); on shared cores 1 is
     # fastest (OpenMP spin-waiting makes 2 threads many times slower); training uses its configs' cpu_threads: 1
     cpu_threads: int | None = 1
@@ -251,7 +261,7 @@ QUICK = [
     "noise.levels={clean: [0, 0, 0], extreme: [3.0, 30, 0.3]}", "noise.policies=[base,pl_nll]",
     "offline.bootstrap_resamples=200", "closed_loop.configurations=[base,pldpo]", "closed_loop.routes=[r00-town01]",
     "closed_loop.route_length_m=20", "closed_loop.repetitions=1", "closed_loop.policy_period_s=1.0",
-    "closed_loop.references=false", "closed_loop.noise_level=extreme",
+    "closed_loop.references=false", "closed_loop.noise_level=extreme", "vision.max_steps=3", "vision.batch_size=4",
 ]
 
 
@@ -385,16 +395,22 @@ def _stage_objective(name: str, cfg: ExperimentConfig, base: Path, data_dir: Pat
     stage.finish(summary=_final_metrics(summary), overrides=overrides)
 
 
+def _stage_vision(cfg: ExperimentConfig, base: Path, data_dir: Path, stage: Stage) -> None:
+    """The vision policy (``pldpo.demo.train_vision_policy``); its adapter is ``stage.dir/train/adapter``."""
+    summary, changed, seconds = train_vision_policy(cfg.vision, base, data_dir, stage.dir)
+    stage.finish(summary=_final_metrics(summary), vision_only_rows=changed, train_seconds=round(seconds, 1))
+
+
 def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path | None, data_dir: Path,
                  test_dir: Path, stage: Stage) -> None:
-    """Generated actions (clean conditions + noise levels) and ranking metrics of one policy."""
+    """Generated actions (clean conditions + noise levels) and ranking metrics of one policy; a vision policy
+    (``vision.json`` beside its adapter) gets each row's visual prefix and is checked under ``vision.conditions``."""
     from data_gen.action_risk import BranchPointScorer
-    from data_gen.narration import rerender_prompts
     from pldpo.action_check import CHECK_COLUMNS, action_metrics, generate_texts
     from pldpo.data import load_rows
-    from pldpo.model import load_policy
+    from pldpo.vision import condition_prompts, load_vision_policy, row_prefix
 
-    model, tok = load_policy(str(base), adapter_dir=None if adapter is None else str(adapter), dtype="float32")
+    model, tok, encoder, ref_encoder = load_vision_policy(base, adapter)
     # the generation columns too: the risk scorer checks each row against its re-generated batch
     rows = load_rows(test_dir, (*CHECK_COLUMNS, "town", "seed", "chosen_risk", "rejected_risk", "rejected_actions"),
                      why=" (the generated-action check rolls actions out at the rows' branch points)")
@@ -411,8 +427,9 @@ def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path |
     types = [r["scene_type"] for r in rows]
     ego = [json.loads(s)["ego"]["speed"] for s in scenes]
     levels = cfg.noise.ordered()
-    todo = [(c, levels[0]) for c in cfg.offline.conditions]
-    if policy in cfg.noise.policies:
+    prefix = None if encoder is None else row_prefix(encoder, rows)  # (N, L, H), once per row
+    todo = [(c, levels[0]) for c in (cfg.offline.conditions if encoder is None else cfg.vision.conditions)]
+    if policy in cfg.noise.policies and encoder is None:
         todo += [(c, lv) for lv in levels[1:] for c in cfg.noise.conditions]
         todo += [(c, levels[0]) for c in cfg.noise.conditions if c not in cfg.offline.conditions]
     result: dict = {"policy": policy, "rows": len(rows), "ids": ids, "scene_types": types, "actions": {},
@@ -425,8 +442,8 @@ def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path |
         risk_seconds += time.perf_counter() - t
     for cond, level in todo:
         key = cond if level == levels[0] else f"{cond}@{level}"
-        prompts = rerender_prompts(scenes, cond, cfg.noise.config(level), ids)
-        texts = generate_texts(model, tok, prompts, batch_size=cfg.offline.batch_size)
+        prompts = condition_prompts(rows, cond, cfg.noise.config(level))
+        texts = generate_texts(model, tok, prompts, batch_size=cfg.offline.batch_size, prefix_embeds=prefix)
         result["actions"][key] = action_metrics(texts, expert, types, ego, prompts)
         t = time.perf_counter()
         scored = scorer.score(rows, texts)  # an unparsable text is not rolled out: its risk fields are None
@@ -446,7 +463,7 @@ def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path |
         eval_rows = load_eval_rows(data_dir, eval_fraction=0.1, max_rows=cfg.offline.ranking_rows)
         spec = OfflineEvalSpec(conditions=list(cfg.offline.conditions), max_length=512, batch_size=16,
                                beta_by_scene=dict(cfg.objectives.beta_by_scene))
-        result["ranking"] = evaluate_offline(model, tok, eval_rows, spec)
+        result["ranking"] = evaluate_offline(model, tok, eval_rows, spec, encoder=encoder, ref_encoder=ref_encoder)
     (stage.dir / "check.json").write_text(json.dumps(result) + "\n")
     stage.finish()
 
@@ -510,7 +527,7 @@ def _num(v, fmt: str = ".2f") -> str:
 
 
 def _label(policy: str) -> str:
-    return "base (pretrained)" if policy == BASE else OBJECTIVES[policy][0]
+    return {BASE: "base (pretrained)", VISION: VISION_LABEL}.get(policy) or OBJECTIVES[policy][0]
 
 
 def _plot_actions(checks: dict, conditions: list[str], out: Path) -> Path:
@@ -741,7 +758,7 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
         s = info.get("summary", {})
         metrics = ", ".join(f"{k.split('/', 1)[1]}={v:.3g}" for k, v in s.items()
                             if k.count("/") == 1 and not k.endswith("/n"))
-        label = "full-parameter NLL (base policy)" if name == "pretrain" else OBJECTIVES[name[4:]][0]
+        label = "full-parameter NLL (base policy)" if name == "pretrain" else _label(name[4:])
         lines.append(f"| {name} | {label} | {s.get('steps', '?')} | {info.get('seconds')} | {metrics} |")
 
     cols = ("n", "parse_rate", "ade", "fde", "speed_mae", "turn_acc", "turn_n", "stop_go_bal_acc",
@@ -891,11 +908,17 @@ def run_experiment(out: str | Path, config: str | Path | None = None, overrides=
         obj_stages[name] = st
         steps.append((st, f"LoRA {OBJECTIVES[name][0]}, {o.max_steps} steps",
                       lambda n=name, s=st: _stage_objective(n, cfg, base, data_dir, s)))
-    check_settings = (to_dict(cfg.offline), to_dict(cfg.noise), CHECK_VERSION)
+    adapters = {n: s.dir / "adapter" for n, s in obj_stages.items()}
+    if cfg.vision.max_steps > 0:
+        vis = Stage(out, f"obj-{VISION}", _key(to_dict(cfg.vision), pre.key))
+        obj_stages[VISION], adapters[VISION] = vis, vis.dir / "train" / "adapter"
+        steps.append((vis, f"LoRA SFT + BEV encoder (the vision policy), {cfg.vision.max_steps} steps",
+                      lambda: _stage_vision(cfg, base, data_dir, vis)))
+    check_settings = (to_dict(cfg.offline), to_dict(cfg.noise), to_dict(cfg.vision), CHECK_VERSION)
     checks = {BASE: Stage(out, f"check-{BASE}", _key(check_settings, pre.key, data.key))}
     checks.update({n: Stage(out, f"check-{n}", _key(check_settings, s.key, data.key)) for n, s in obj_stages.items()})
     for name, st in checks.items():
-        adapter = None if name == BASE else obj_stages[name].dir / "adapter"
+        adapter = adapters.get(name)
         steps.append((st, f"offline checks of {_label(name)}",
                       lambda n=name, s=st, a=adapter: _stage_check(n, cfg, base, a, data_dir, test_dir, s)))
     if cfg.closed_loop.enabled:

@@ -55,4 +55,11 @@ closed_loop:               # the ten configurations: PL-DPO-NLL adapter (pldpo*)
   policy_period_s: 0.5
   noise_level: moderate    # noise level of the csn+noise condition
   enabled: true
+vision:                    # the vision policy: LoRA SFT + a fresh BEV encoder from the base (max_steps 0 = none)
+  max_steps: 100
+  lr: 3.0e-3
+  batch_size: 8
+  tokens: 4                # visual prefix tokens L
+  vision_only_share: 0.5   # training rows given the fixed vision_only prompt (no scene text)
+  conditions: [csn, vision_only]   # checked with the prefix: csn text, and the prefix alone
 cpu_threads: 1              # torch CPU threads of the check and closed-loop stages (null = torch default)

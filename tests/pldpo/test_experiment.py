@@ -133,6 +133,10 @@ def test_quick_experiment_runs_end_to_end_and_resumes(tmp_path):
     rows = json.loads((out / "closed_loop" / "results.json").read_text())
     assert [r["config"] for r in rows] == ["base", "pldpo"]
     assert (out / "actions.png").exists() and (out / "closed_loop" / "ds.png").exists()
+    # the vision policy: checked with its prefix under csn and vision_only, risk included, paired with SFT
+    vision = json.loads((out / "check-vision" / "check.json").read_text())
+    assert set(vision["actions"]) == set(vision["risk"]) == {"csn", "vision_only"}
+    assert "| vision | vision_only |" in text and "vision + csn − SFT (text only)" in text
 
     # a second run with the same settings redoes nothing but the report
     stamps = {p.parent.name: p.read_text() for p in out.glob("*/stage.json")}

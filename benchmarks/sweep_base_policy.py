@@ -22,17 +22,20 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 
-#: name -> (build-tiny-model flags, rows used (None = all), steps, lr)
+SMALL = ["--hidden-size", "128", "--intermediate-size", "384"]  # the demo's 0.93 M model
+#: name -> (build-tiny-model flags, rows used (None = all), steps, lr, extra train overrides)
 GRID = {
-    "2.8M-bpe": (["--numbers", "bpe"], None, 800, 1e-3),
-    "2.8M-digits": ([], None, 800, 1e-3),
-    "0.93M-digits": (["--hidden-size", "128", "--intermediate-size", "384"], None, 1500, 2e-3),
-    "0.93M-digits-half-data": (["--hidden-size", "128", "--intermediate-size", "384"], 3000, 1500, 2e-3),
+    "2.8M-bpe": (["--numbers", "bpe"], None, 800, 1e-3, []),
+    "2.8M-digits": ([], None, 800, 1e-3, []),
+    "0.93M-digits": (SMALL, None, 1500, 2e-3, []),
+    "0.93M-digits-half-data": (SMALL, 3000, 1500, 2e-3, []),
+    "0.93M-digits-4000": (SMALL, None, 4000, 2e-3, []),
+    "0.93M-digits-4000-grouped": (SMALL, None, 4000, 2e-3, ["train.group_by_length=true"]),
 }
 
 
 def run_point(name: str, data: Path, out: Path, eval_every: int, check_rows: int) -> None:
-    flags, rows, steps, lr = GRID[name]
+    flags, rows, steps, lr, extra = GRID[name]
     point = out / name
     point.mkdir(parents=True, exist_ok=True)
     if rows is not None:  # the first `rows` rows of the dataset
@@ -49,7 +52,7 @@ def run_point(name: str, data: Path, out: Path, eval_every: int, check_rows: int
                     f"model.name_or_path={point / 'tiny'}", f"data.path={data}", f"train.output_dir={point / 'run'}",
                     f"train.max_steps={steps}", "train.per_device_batch_size=16", f"train.lr={lr}",
                     f"train.eval_every={eval_every}", "train.save_every=0",
-                    f"eval.action_check_samples={check_rows}"], check=True)
+                    f"eval.action_check_samples={check_rows}", *extra], check=True)
 
 
 def collect(out: Path) -> str:

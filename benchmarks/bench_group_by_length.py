@@ -1,0 +1,56 @@
+"""Throughput of `train.group_by_length` against the plain epoch permutation, side by side.
+
+    python benchmarks/bench_group_by_length.py --model runs/demo/tiny_model/model --data runs/demo/data
+
+Runs the same pretraining (configs/train/pretrain_tiny_cpu.yaml, every row in template / flat /
+csn text, so prompt lengths differ about 2x) twice *at the same time*, one process per setting
+with one CPU thread each, so both see the same machine load; prints the samples/s of each (the
+median of the trainer's `train/samples_per_s` over its logging windows: a grouped run's windows
+differ in length by design, and whichever run ends first leaves the other the machine) and their
+ratio. On a shared machine read the ratio, not the absolute numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", required=True, help="tiny model directory (pldpo build-tiny-model output)")
+    p.add_argument("--data", required=True, help="training dataset (pldpo generate output)")
+    p.add_argument("--out", default="runs/bench-group-by-length")
+    p.add_argument("--steps", type=int, default=150)
+    p.add_argument("--batch-size", type=int, default=16)
+    a = p.parse_args()
+    procs = {}
+    for grouped in (False, True):
+        run = Path(a.out) / ("grouped" if grouped else "plain")
+        procs[grouped] = (run, subprocess.Popen(
+            [sys.executable, "-m", "pldpo.cli", "train", "--config",
+             str(REPO / "configs" / "train" / "pretrain_tiny_cpu.yaml"), "--overwrite",
+             f"model.name_or_path={a.model}", f"data.path={a.data}", f"train.output_dir={run}",
+             f"train.max_steps={a.steps}", f"train.per_device_batch_size={a.batch_size}",
+             "train.eval_every=0", "train.save_every=0", "eval.action_check_samples=0", "train.cpu_threads=1",
+             f"train.group_by_length={str(grouped).lower()}"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    rate = {}
+    for grouped, (run, proc) in procs.items():
+        if proc.wait() != 0:
+            raise SystemExit(f"training run {run} failed (exit {proc.returncode}); rerun it by hand to see why")
+        logs = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+        rate[grouped] = statistics.median(r["train/samples_per_s"] for r in logs if "train/samples_per_s" in r)
+    print("| batching | samples/s |\n|---|---:|")
+    print(f"| epoch permutation | {rate[False]:.1f} |\n| group_by_length | {rate[True]:.1f} |")
+    print(f"group_by_length / permutation: {rate[True] / rate[False]:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -19,7 +19,7 @@ import sys
 import time
 
 from data_gen.narration import CONDITIONS, NoiseConfig, render
-from data_gen.scene import ACTOR_KINDS, COMMANDS, validate_scene
+from data_gen.schema.scene import ACTOR_KINDS, COMMANDS, validate_scene
 
 CSN_FLOOR_US = 100.0  # [µs] required csn median
 

@@ -46,7 +46,7 @@ def build(args):
 
 
 def samples(args, seed=0):
-    from pldpo.data import Sample
+    from pldpo.training.data import Sample
 
     g = torch.Generator().manual_seed(seed)
     out = []
@@ -79,8 +79,8 @@ class ModelTimer:
 
 
 def step(model, opt, batch_samples, packed, timer):
-    from pldpo.loss import pl_dpo_loss
-    from pldpo.packing import collate, forward_logps
+    from pldpo.training.loss import pl_dpo_loss
+    from pldpo.training.packing import collate, forward_logps
 
     batch = collate(batch_samples, 0, packed=packed).to(timer.device)
     with torch.no_grad(), model.disable_adapter():

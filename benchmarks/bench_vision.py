@@ -6,7 +6,7 @@
 Same randomly initialised Llama (built from a config, no download), same LoRA (r=32 on the seven
 projections), same synthetic samples (M candidates of ``--cand`` tokens after a ``--prompt``-token
 prompt). With ``bev`` each sample also carries a 7 × 64 × 64 raster (``data_gen.bev`` of a fixed
-scene) encoded by ``pldpo.vision.BevEncoder`` into ``--tokens`` prefix tokens, once per sample and
+scene) encoded by ``pldpo.training.vision.BevEncoder`` into ``--tokens`` prefix tokens, once per sample and
 shared by every candidate and by the reference pass. One step = encoder + reference forward
 (adapter disabled, frozen encoder copy, no grad) + policy forward + PL-DPO loss + backward +
 AdamW step over LoRA and encoder. The four configurations are interleaved in blocks so machine-load
@@ -40,7 +40,7 @@ def build(args):
 
 def make_samples(args):
     from data_gen.bev import render_bev
-    from pldpo.data import Sample
+    from pldpo.training.data import Sample
 
     scene = {"schema": 1, "ego": {"speed": 6.0, "yaw_rate": 0.0, "speed_limit": 8.3}, "command": "left",
              "road": {"junction_ahead_m": 20.0, "in_junction": False, "lanes_left_open": False,
@@ -78,9 +78,9 @@ def main(argv=None) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
 
-    from pldpo.loss import pl_dpo_loss
-    from pldpo.packing import collate, forward_logps
-    from pldpo.vision import BevEncoder, frozen_copy, prefix_embeds
+    from pldpo.training.loss import pl_dpo_loss
+    from pldpo.training.packing import collate, forward_logps
+    from pldpo.training.vision import BevEncoder, frozen_copy, prefix_embeds
 
     model = build(args)
     torch.manual_seed(1)

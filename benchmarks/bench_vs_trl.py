@@ -18,7 +18,7 @@ run        what it is
 ``trl``    ``trl.DPOTrainer(model, args=DPOConfig(...), processing_class=tokenizer,
            peft_config=LoraConfig(...)).train()``: reference = adapter disabled (TRL's default
            with PEFT), sigmoid loss, ``per_device_train_batch_size`` = B·(M−1) pairs
-``pl``     ``pldpo.trainer.train(cfg)``: stage pldpo, packed prefix-shared rows (DESIGN §5),
+``pl``     ``pldpo.training.trainer.train(cfg)``: stage pldpo, packed prefix-shared rows (DESIGN §5),
            Plackett-Luce loss, reference = adapter disabled, batch B rankings
 ``pairs``  the same packed pass with ``loss.type=dpo_pairs`` (pairwise loss, TRL's objective)
 ``naive``  ``loss.type=pl`` with ``train.packed=false`` (one padded row per candidate)
@@ -206,8 +206,8 @@ def tokenizer_corpus(n: int, seed: int) -> list[str]:
 
 
 def build_tokenizer(settings: BenchSettings):
-    """Byte-level BPE trained on the synthetic corpus (``pldpo.tiny_model.train_tokenizer``)."""
-    from pldpo.tiny_model import train_tokenizer
+    """Byte-level BPE trained on the synthetic corpus (``pldpo.training.tiny_model.train_tokenizer``)."""
+    from pldpo.training.tiny_model import train_tokenizer
 
     return train_tokenizer(tokenizer_corpus(TOKENIZER_CORPUS, settings.seed), TOKENIZER_VOCAB)
 
@@ -450,17 +450,17 @@ class StepClock:
 
 
 def _lora_targets() -> list[str]:
-    from pldpo.config import LLAMA_PROJECTIONS
+    from pldpo.training.config import LLAMA_PROJECTIONS
 
     return list(LLAMA_PROJECTIONS)
 
 
 def run_ours(variant: str, settings: BenchSettings, workdir: Path) -> dict:
-    """``pldpo.trainer.train`` on the schema dataset (stage pldpo, reference = adapter disabled)."""
+    """``pldpo.training.trainer.train`` on the schema dataset (stage pldpo, reference = adapter disabled)."""
     import torch
 
-    from pldpo.config import load_train_config
-    from pldpo.trainer import train
+    from pldpo.training.config import load_train_config
+    from pldpo.training.trainer import train
 
     baseline = _rss_mib()
     if torch.cuda.is_available():
@@ -511,7 +511,7 @@ def run_trl(settings: BenchSettings, workdir: Path) -> dict:
     import trl
     from transformers import AutoModelForCausalLM
 
-    from pldpo.model import load_tokenizer
+    from pldpo.training.model import load_tokenizer
 
     baseline = _rss_mib()
     if torch.cuda.is_available():

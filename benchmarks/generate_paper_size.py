@@ -17,8 +17,8 @@ import shutil
 import time
 
 from data_gen.config_io import load_config
-from data_gen.generate import format_summary, generate_dataset
-from data_gen.generation_config import GenerateConfig
+from data_gen.generation.generate import format_summary, generate_dataset
+from data_gen.generation.generation_config import GenerateConfig
 
 CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "data", "town01.yaml")
 

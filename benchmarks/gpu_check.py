@@ -4,7 +4,7 @@
 
 Builds a randomly initialised Llama from a config (TinyLlama-1.1B shapes: hidden 2048, 22 layers,
 32 heads / 4 KV heads, intermediate 5632, vocabulary 32000; no download), saves it once in bf16 to a
-temporary directory, and loads it back through ``pldpo.model`` the way training does:
+temporary directory, and loads it back through ``pldpo.training.model`` the way training does:
 
 1. ``bf16-packed``  bf16 base, LoRA r=32 on the seven projections, bf16 autocast, non-reentrant
    gradient checkpointing, bitsandbytes 8-bit AdamW, packed prefix-shared rows;
@@ -44,7 +44,7 @@ def build_checkpoint(directory: Path, args) -> None:
 
 
 def synthetic_samples(args):
-    from pldpo.data import Sample
+    from pldpo.training.data import Sample
 
     g = torch.Generator().manual_seed(0)
     return [Sample(str(i), "turn", 0.35, torch.randint(3, 32000, (args.prompt,), generator=g).tolist(),
@@ -53,10 +53,10 @@ def synthetic_samples(args):
 
 
 def run_mode(path: Path, name: str, *, four_bit: bool, packed: bool, args) -> dict:
-    from pldpo.config import LoraConfig, ModelConfig, TrainConfig
-    from pldpo.loss import pl_dpo_loss
-    from pldpo.model import apply_lora, build_optimizer, load_base_model
-    from pldpo.packing import collate, forward_logps
+    from pldpo.training.config import LoraConfig, ModelConfig, TrainConfig
+    from pldpo.training.loss import pl_dpo_loss
+    from pldpo.training.model import apply_lora, build_optimizer, load_base_model
+    from pldpo.training.packing import collate, forward_logps
 
     torch.cuda.empty_cache()
     torch.cuda.reset_peak_memory_stats()

@@ -6,7 +6,7 @@
 Each grid point builds a tiny Llama (``pldpo build-tiny-model``) and pretrains it
 full-parameter (``configs/train/pretrain_tiny_cpu.yaml``: prompt + chosen action, every row
 in template / flat / csn), with held-out evaluations at ``--eval-every`` that include the
-generated-action check (greedy; ``pldpo.action_check``). The table lists, per evaluation,
+generated-action check (greedy; ``pldpo.evaluation.action_check``). The table lists, per evaluation,
 the held-out chosen NLL [nats/token; not comparable across tokenizers] and, per text
 condition, turn-direction accuracy, stop-vs-go balanced accuracy and ADE [m].
 Run points in parallel on separate cores with ``--only NAME``.

@@ -40,8 +40,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from data_gen.scene import validate_scene
-from data_gen.vocab import ACTOR_SIZE
+from data_gen.schema.scene import validate_scene
+from data_gen.schema.vocab import ACTOR_SIZE
 
 __all__ = ["CHANNELS", "HEIGHT", "WIDTH", "X_MAX", "Y_MAX", "DX", "DY", "LANE_W", "render_bev", "world_to_pixel",
            "pixel_centres"]
@@ -52,7 +52,7 @@ X_MAX = 52.0  # [m] forward edge of the grid
 Y_MAX = 16.0  # [m] left edge of the grid
 DX = 1.0  # [m/px] along x (rows)
 DY = 0.5  # [m/px] along y (columns)
-LANE_W = 3.5  # [m] lane width (as data_gen.row_view draws it)
+LANE_W = 3.5  # [m] lane width (as data_gen.generation.row_view draws it)
 JUNCTION_BOX = 14.0  # [m] length of the junction (cross road width)
 LEFT_RADIUS = 10.0  # [m] radius of the commanded left turn
 RIGHT_RADIUS = 6.0  # [m] radius of the commanded right turn
@@ -157,7 +157,7 @@ def _actor_mask(a: Mapping, k: float) -> np.ndarray:
 def render_bev(scene: Mapping | str) -> np.ndarray:
     """(C, H, W) = (7, 64, 64) uint8 raster of ``scene`` (a dict or its JSON text; module doc).
 
-    The scene is validated first (``data_gen.scene.validate_scene``: a bad one raises ``SceneError``
+    The scene is validated first (``data_gen.schema.scene.validate_scene``: a bad one raises ``SceneError``
     naming the field).
     """
     if isinstance(scene, str):

@@ -47,7 +47,7 @@ def mark_output_dir(out: str | os.PathLike, kind: str) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     marker = out / MARKER
     if not marker.exists():
-        from data_gen.dataset_io import atomic_write_text
+        from data_gen.schema.dataset_io import atomic_write_text
 
         atomic_write_text(marker, json.dumps({"created_by": "pldpo", "kind": kind}) + "\n")
     return marker

@@ -47,11 +47,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from data_gen.actions import parse_action
 from data_gen.carla_bridge.frames import ego_to_lmdrive_local, world_to_ego
 from data_gen.carla_bridge.scene_extract import ExtractConfig, command_from_road_option, extract_scene
 from data_gen.config_io import load_config, save_config, validate
 from data_gen.narration import CONDITIONS, NoiseConfig, render
+from data_gen.schema.actions import parse_action
 from pldpo.safety import SimplexSwitch, SupervisorConfig, TTCConfig, TTCMonitor
 
 __all__ = [
@@ -725,13 +725,13 @@ def __getattr__(name: str):
 def pldpo_text_policy(config: CarlaAgentConfig) -> Callable[[str], str]:
     """Greedy-decoding text policy of a pldpo checkpoint (``model_path`` + optional ``adapter_dir``).
 
-    Generation is ``pldpo.agents.LMGenerator`` (prompt tokenised exactly as in
+    Generation is ``pldpo.evaluation.agents.LMGenerator`` (prompt tokenised exactly as in
     training); returns ``policy(prompt) -> action text``.
     """
     if not config.model_path:
         raise ValueError("pldpo_text_policy needs model_path in the agent config (a model directory)")
-    from pldpo.agents import LMGenerator
-    from pldpo.model import load_policy
+    from pldpo.evaluation.agents import LMGenerator
+    from pldpo.training.model import load_policy
 
     model, tokenizer = load_policy(config.model_path, config.adapter_dir or None)
     generate = LMGenerator(model, tokenizer, max_new_tokens=config.max_new_tokens, batch_size=1)

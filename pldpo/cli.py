@@ -1,9 +1,10 @@
 """The ``pldpo`` command: one console script, one subcommand per user job.
 
-Each subcommand lives in its own module exposing
+Each subcommand lives in its own module of ``pldpo.commands`` exposing
 
     add_arguments(parser: argparse.ArgumentParser) -> None
     run(args: argparse.Namespace) -> int
+    HELP: str   # optional: the command's help text when it is not the module docstring
 
 and is imported only when invoked, so ``pldpo --help`` stays fast and
 ``pldpo generate`` never imports torch.
@@ -28,15 +29,15 @@ from pldpo import __version__
 
 #: subcommand -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "generate": ("data_gen.generate_cli", "generate a ranked Plackett-Luce preference dataset in the built-in simulator"),
-    "narrate": ("data_gen.narrate_cli", "render a scene (or a dataset's prompts) as template / flat / csn text"),
-    "data-report": ("data_gen.report_cli", "dataset card (report.md + PNGs, label-consistency checks) or one row drawn"),
-    "build-tiny-model": ("pldpo.tiny_model", "train a BPE tokenizer and build the small embedded Llama from a dataset"),
-    "train": ("pldpo.train_cli", "LoRA training: SFT or listwise PL-DPO + NLL"),
-    "evaluate": ("pldpo.evaluate_cli", "offline ranking checks per text condition and closed-loop driving"),
-    "import-lmdrive": ("data_gen.carla_bridge.lmdrive_import", "import LMDrive logs as scenes and Plackett-Luce preference samples"),
-    "demo": ("pldpo.demo", "the whole pipeline end to end on the embedded default (CPU, minutes)"),
-    "experiment": ("pldpo.experiment", "the paper's experiment in miniature: objectives, text conditions, noise"),
+    "generate": ("pldpo.commands.generate", "generate a ranked Plackett-Luce preference dataset in the built-in simulator"),
+    "narrate": ("pldpo.commands.narrate", "render a scene (or a dataset's prompts) as template / flat / csn text"),
+    "data-report": ("pldpo.commands.data_report", "dataset card (report.md + PNGs, label-consistency checks) or one row drawn"),
+    "build-tiny-model": ("pldpo.commands.build_tiny_model", "train a BPE tokenizer and build the small embedded Llama from a dataset"),
+    "train": ("pldpo.commands.train", "LoRA training: SFT or listwise PL-DPO + NLL"),
+    "evaluate": ("pldpo.commands.evaluate", "offline ranking checks per text condition and closed-loop driving"),
+    "import-lmdrive": ("pldpo.commands.import_lmdrive", "import LMDrive logs as scenes and Plackett-Luce preference samples"),
+    "demo": ("pldpo.commands.demo", "the whole pipeline end to end on the embedded default (CPU, minutes)"),
+    "experiment": ("pldpo.commands.experiment", "the paper's experiment in miniature: objectives, text conditions, noise"),
 }
 
 
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     name, rest = argv[0], argv[1:]
     module_name, help_text = SUBCOMMANDS[name]
     module = importlib.import_module(module_name)
-    sub = argparse.ArgumentParser(prog=f"pldpo {name}", description=(module.__doc__ or help_text).strip(),
+    sub = argparse.ArgumentParser(prog=f"pldpo {name}", description=(getattr(module, "HELP", None) or module.__doc__ or help_text).strip(),
                                   formatter_class=argparse.RawDescriptionHelpFormatter)
     module.add_arguments(sub)
     args = parse_args_with_overrides(sub, rest)

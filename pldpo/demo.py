@@ -30,17 +30,16 @@ what depends on it:
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from data_gen.config_io import add_override_arguments, load_config, override_args, save_config, to_dict
-from pldpo.tiny_model import TinyModelSpec
+from data_gen.config_io import load_config, save_config, to_dict
+from pldpo import CONFIGS
+from pldpo.training.tiny_model import TinyModelSpec
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TEST_SEED_OFFSET = 1000  # the test dataset's seed = data.seed + this
 #: the demo's model and pretraining budget, chosen by the measured sweep in the README
 #: ("The base policy"): 0.93 M parameters, 1,500 steps of 16 samples (4,000 reach the turn and ADE targets,
@@ -91,7 +90,7 @@ class DemoOffline:
 
 @dataclass
 class DemoClosedLoop:
-    # configurations (pldpo.experiments ids) driven in closed loop
+    # configurations (pldpo.evaluation.experiments ids) driven in closed loop
     configurations: list[str] = field(
         default_factory=lambda: ["base", "pldpo", "pldpo+flat", "pldpo+csn", "pldpo+csn+semantic"])
     # also drive the rule-based expert (upper reference) and a do-nothing agent (lower reference)
@@ -122,7 +121,7 @@ class DemoVision:
     batch_size: int = 8
     # visual prefix tokens L (a square; 4 = the raster pooled to 2 × 2 cells)
     tokens: int = 4
-    # share of the training rows whose prompt is pldpo.vision.VISION_ONLY_PROMPT (no scene text), so the
+    # share of the training rows whose prompt is pldpo.training.vision.VISION_ONLY_PROMPT (no scene text), so the
     # vision_only condition is one the policy was trained on (chosen by a hash of the row id)
     vision_only_share: float = 0.5
     # conditions of the vision row's generated-action check (test dataset, offline.action_rows rows)
@@ -204,8 +203,8 @@ def _banner(i: int, stage: Stage, what: str, skipped: bool, total: int = 6) -> N
 # the stages
 # --------------------------------------------------------------------------- #
 def _stage_data(cfg: DemoConfig, stage: Stage) -> None:
-    from data_gen.generate import format_summary, generate_dataset
-    from data_gen.generation_config import GenerateConfig
+    from data_gen.generation.generate import format_summary, generate_dataset
+    from data_gen.generation.generation_config import GenerateConfig
 
     gen = load_config(GenerateConfig, CONFIGS / "data" / "town01.yaml",
                       [f"num_samples={cfg.data.num_samples}", f"seed={cfg.data.seed}", "batch_size=128",
@@ -220,7 +219,7 @@ def _stage_data(cfg: DemoConfig, stage: Stage) -> None:
 
 
 def _stage_tiny_model(cfg: DemoConfig, data_dir: Path, stage: Stage) -> None:
-    from pldpo.tiny_model import build_tiny_model
+    from pldpo.training.tiny_model import build_tiny_model
 
     build_tiny_model(data_dir, stage.dir / "model", cfg.model)
     meta = json.loads((stage.dir / "model" / "tiny_model.json").read_text())
@@ -229,8 +228,8 @@ def _stage_tiny_model(cfg: DemoConfig, data_dir: Path, stage: Stage) -> None:
 
 
 def _train(config_file: str, overrides: list[str]) -> dict:
-    from pldpo.config import load_train_config
-    from pldpo.trainer import train
+    from pldpo.training.config import load_train_config
+    from pldpo.training.trainer import train
 
     return train(load_train_config(str(CONFIGS / "train" / config_file), overrides))
 
@@ -255,9 +254,14 @@ def _final_metrics(summary: dict) -> dict:
 
 
 def _stage_offline(cfg: DemoConfig, base: Path, adapter: Path, data_dir: Path, test_dir: Path, stage: Stage) -> dict:
-    from pldpo.action_check import compare_policies, format_comparison
-    from pldpo.model import load_policy
-    from pldpo.offline_eval import OfflineEvalSpec, evaluate_offline, format_offline_markdown, load_eval_rows
+    from pldpo.evaluation.action_check import compare_policies, format_comparison
+    from pldpo.evaluation.offline_eval import (
+        OfflineEvalSpec,
+        evaluate_offline,
+        format_offline_markdown,
+        load_eval_rows,
+    )
+    from pldpo.training.model import load_policy
 
     model, tok = load_policy(str(base), adapter_dir=str(adapter), dtype="float32")
     actions = compare_policies(model, tok, test_dir, conditions=cfg.offline.conditions,
@@ -280,8 +284,8 @@ def _vision_rows_dataset(data_dir: Path, out: Path, share: float) -> int:
     The trainer splits by prompt: every vision_only row is on the training side (checked)."""
     import datasets
 
-    from pldpo.data import split_train_eval
-    from pldpo.vision import VISION_ONLY_PROMPT
+    from pldpo.training.data import split_train_eval
+    from pldpo.training.vision import VISION_ONLY_PROMPT
 
     if split_train_eval([{"prompt": VISION_ONLY_PROMPT}], 0.1)[1]:
         raise AssertionError("the vision_only prompt falls in the held-out split")
@@ -314,8 +318,8 @@ def train_vision_policy(v: DemoVision, base: Path, data_dir: Path, out: Path) ->
 
 def _stage_vision(cfg: DemoConfig, base: Path, data_dir: Path, test_dir: Path, stage: Stage) -> None:
     """The vision row: LoRA SFT with a BEV prefix from the pretrained model, then its generated actions."""
-    from pldpo.action_check import check_actions, load_check_rows
-    from pldpo.vision import load_vision_policy
+    from pldpo.evaluation.action_check import check_actions, load_check_rows
+    from pldpo.training.vision import load_vision_policy
 
     v = cfg.vision
     summary, changed, train_s = train_vision_policy(v, base, data_dir, stage.dir)
@@ -330,7 +334,7 @@ def _stage_vision(cfg: DemoConfig, base: Path, data_dir: Path, test_dir: Path, s
 
 def _vision_markdown(cfg: DemoConfig, stages: dict[str, Stage]) -> str:
     """The vision row's generated actions next to the text-only policies' (the offline stage's, same rows)."""
-    from pldpo.action_check import _fmt
+    from pldpo.evaluation.action_check import _fmt
 
     cols = ("n", "parse_rate", "ade", "fde", "speed_mae", "turn_acc", "stop_go_bal_acc", "stop_go_bal_acc_reasoned")
     text = json.loads((stages["offline"].dir / "actions.json").read_text())["policies"]
@@ -355,15 +359,15 @@ def _vision_markdown(cfg: DemoConfig, stages: dict[str, Stage]) -> str:
 
 
 def _stage_closed_loop(cfg: DemoConfig, base: Path, adapter: Path, stage: Stage) -> list[dict]:
-    from pldpo.agents import ExpertAgent, LMGenerator, NoopAgent
-    from pldpo.closed_loop import load_suite, run_suite
-    from pldpo.experiments import (
+    from pldpo.evaluation.agents import ExpertAgent, LMGenerator, NoopAgent
+    from pldpo.evaluation.closed_loop import load_suite, run_suite
+    from pldpo.evaluation.experiments import (
         result_row,
         run_configurations,
         select_configurations,
         write_experiment_outputs,
     )
-    from pldpo.model import load_policy
+    from pldpo.training.model import load_policy
 
     c = cfg.closed_loop
     overrides = [f"policy_period_s={c.policy_period_s}", f"repetitions={c.repetitions}"]
@@ -387,7 +391,7 @@ def _stage_closed_loop(cfg: DemoConfig, base: Path, adapter: Path, stage: Stage)
             results = run_suite(suite, agent, routes=routes, progress=True, drives=drives[name])
             rows.append(result_row(name, results, suite, label=f"{name} (reference)"))
     if c.plot_routes:  # one top-down picture per route and configuration: stage dir routes/<config>-<route>.png
-        from pldpo.route_plot import write_route_plots
+        from pldpo.evaluation.route_plot import write_route_plots
 
         for name in [n for n in c.plot_routes if n in drives]:
             write_route_plots(drives[name], stage.dir / "routes", prefix=name)
@@ -401,7 +405,7 @@ def _stage_closed_loop(cfg: DemoConfig, base: Path, adapter: Path, stage: Stage)
 # report
 # --------------------------------------------------------------------------- #
 def _report(out: Path, stages: dict[str, Stage], cfg: DemoConfig | None = None) -> Path:
-    from pldpo.experiments import results_markdown
+    from pldpo.evaluation.experiments import results_markdown
 
     lines = ["# pldpo demo report", "",
              "Embedded default: town01 preference data from the built-in simulator, the tiny Llama, LoRA SFT "
@@ -488,14 +492,3 @@ def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
     print("\n" + (loop.dir / "results.md").read_text())
     print(f"demo finished in {time.perf_counter() - t0:.0f} s; report: {report}")
     return report
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
-    parser.add_argument("--quick", action="store_true", help="reduced sizes: a couple of minutes on CPU")
-    add_override_arguments(parser, "demo settings, e.g. pretrain.max_steps=400 closed_loop.repetitions=3")
-
-
-def run(args: argparse.Namespace) -> int:
-    run_demo(args.out, (QUICK if args.quick else []) + override_args(args, "pldpo demo"))
-    return 0

@@ -8,12 +8,12 @@
 Every objective is trained on the same data, for the same steps, with the same seed, as a
 LoRA run on top of one shared full-parameter pretrained base policy, and measured on the
 same fresh scenes (a test dataset of another seed), so every difference can be taken per
-row and bootstrapped over rows (``pldpo.paired_stats``). Stages, each under ``OUT/<stage>/``
+row and bootstrapped over rows (``pldpo.evaluation.paired_stats``). Stages, each under ``OUT/<stage>/``
 and skipped when its ``stage.json`` key (a hash of its settings and of every stage it
 reads; ``pldpo.demo.Stage``) matches:
 
 1. ``data``            — town01 preference data (one seed) and a test dataset (seed + 1000)
-2. ``tiny_model``      — digit tokenizer + small Llama (``pldpo.tiny_model``)
+2. ``tiny_model``      — digit tokenizer + small Llama (``pldpo.training.tiny_model``)
 3. ``pretrain``        — full-parameter NLL pretraining: the base policy shared by all objectives
 4. ``obj-<name>``      — one LoRA run per objective (:data:`OBJECTIVES`): SFT only; pairwise DPO
                          (``loss.type=dpo_pairs``, λ = 0); PL-DPO (λ = 0); PL-DPO + λ·NLL with the
@@ -21,15 +21,15 @@ reads; ``pldpo.demo.Stage``) matches:
                          the preference objectives share one reference log-prob cache (``OUT/ref_cache``)
 5. ``check-<name>``    — per policy (``base`` = the pretrained model, and every objective): greedy
                          generated actions on the test rows under each text condition and each
-                         perception-noise level (``pldpo.action_check``; per-row records kept for
+                         perception-noise level (``pldpo.evaluation.action_check``; per-row records kept for
                          the paired statistics), and the implicit-reward ranking metrics on the
-                         training data's held-out split (``pldpo.offline_eval``)
-6. ``closed_loop``     — the ten configurations of ``pldpo.experiments`` for the PL-DPO-NLL adapter
+                         training data's held-out split (``pldpo.evaluation.offline_eval``)
+6. ``closed_loop``     — the ten configurations of ``pldpo.evaluation.experiments`` for the PL-DPO-NLL adapter
                          vs the base policy on the same routes, seeds and repetitions
 7. ``report.md``       — tables, paired differences with 95 % CIs, plots (rebuilt every run)
 
 Generated-action *risk*: every generated action is rolled out in the world from its test row's
-branch point and scored exactly like the data's candidates (``data_gen.action_risk``: the row's
+branch point and scored exactly like the data's candidates (``data_gen.generation.action_risk``: the row's
 batch is re-generated from the test dataset's config and the row checked against it); per policy
 × condition × noise level × scene type the report gives mean risk, collision / red-light /
 off-road rates (over the actions that parse) and the parse failures (not scored), the expert's
@@ -38,7 +38,6 @@ chosen action as the reference, and paired CIs of the risk differences.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
@@ -47,8 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_gen.config_io import add_override_arguments, load_config, override_args, save_config, to_dict
-from pldpo.config import PAPER_BETA_BY_SCENE
+from data_gen.config_io import load_config, save_config, to_dict
 from pldpo.demo import (
     CONFIGS,
     DEMO_MODEL,
@@ -63,11 +61,12 @@ from pldpo.demo import (
     _train,
     train_vision_policy,
 )
-from pldpo.paired_stats import NOT_DISTINGUISHABLE, bootstrap_difference, verdict
-from pldpo.tiny_model import TinyModelSpec
+from pldpo.evaluation.paired_stats import NOT_DISTINGUISHABLE, bootstrap_difference, verdict
+from pldpo.training.config import PAPER_BETA_BY_SCENE
+from pldpo.training.tiny_model import TinyModelSpec
 
 __all__ = ["ExperimentConfig", "OBJECTIVES", "QUICK", "run_experiment", "row_records", "paired_rows",
-           "offline_paired", "add_arguments", "run"]
+           "offline_paired"]
 
 #: objective id -> (label, training stage, loss.type, uses λ, fixed β). "base" is the pretrained model itself.
 OBJECTIVES: dict[str, tuple[str, str, str, bool, bool]] = {
@@ -100,7 +99,7 @@ CONDITION_COMPARISONS: tuple[tuple[str, str], ...] = (("csn", "flat"), ("csn", "
                                                       ("csn", "vision_only"))
 #: per-row metrics compared: name -> higher is better
 ROW_METRICS: dict[str, bool] = {"ade": False, "turn_hit": True, "stop_go_correct": True, "risk": False}
-#: per-row outcomes of a generated action's rollout kept in the records (``data_gen.action_risk`` names)
+#: per-row outcomes of a generated action's rollout kept in the records (``data_gen.generation.action_risk`` names)
 RISK_FIELDS = ("risk", "collision", "red_light", "off_road")
 #: the expert's chosen action of each test row, scored like a policy's (the reference row of the risk tables)
 EXPERT = "expert"
@@ -207,7 +206,7 @@ class ExpNoise:
 
 @dataclass
 class ExpClosedLoop:
-    # configurations (pldpo.experiments ids; "pldpo*" = the PL-DPO-NLL adapter, "base*" = the base policy)
+    # configurations (pldpo.evaluation.experiments ids; "pldpo*" = the PL-DPO-NLL adapter, "base*" = the base policy)
     configurations: list[str] = field(default_factory=lambda: [
         "base", "base+csn", "base+flat", "base+semantic", "pldpo", "pldpo+ttc", "pldpo+semantic", "pldpo+csn",
         "pldpo+csn+semantic", "pldpo+flat"])
@@ -269,14 +268,14 @@ QUICK = [
 # per-row records and paired statistics (pure)
 # --------------------------------------------------------------------------- #
 def row_records(texts, expert_actions, ego_speeds) -> list[dict]:
-    """Per-row scores of generated action ``texts`` against the expert's numbers (``pldpo.action_check`` rules).
+    """Per-row scores of generated action ``texts`` against the expert's numbers (``pldpo.evaluation.action_check`` rules).
 
     Each record: ``ok`` (parsed), ``ade`` / ``fde`` [m] (None when unparsed), ``turn_row`` and
     ``turn_hit`` (None off turn rows; an unparsed text on a turn row is a miss), ``stop_go_correct``
     (None when the ego does not move; an unparsed text is wrong).
     """
-    from data_gen.actions import NUM_WAYPOINTS, parse_action
-    from pldpo.action_check import MOVING_SPEED, STOP_SPEED, TURN_HIT_M, TURN_LATERAL_M
+    from data_gen.schema.actions import NUM_WAYPOINTS, parse_action
+    from pldpo.evaluation.action_check import MOVING_SPEED, STOP_SPEED, TURN_HIT_M, TURN_LATERAL_M
 
     out = []
     for text, exp, ego in zip(texts, expert_actions, ego_speeds):
@@ -347,8 +346,8 @@ def offline_paired(records: dict[str, dict[str, list[dict]]], compare_condition:
 # the stages
 # --------------------------------------------------------------------------- #
 def _stage_data(cfg: ExperimentConfig, stage: Stage) -> None:
-    from data_gen.generate import format_summary, generate_dataset
-    from data_gen.generation_config import GenerateConfig
+    from data_gen.generation.generate import format_summary, generate_dataset
+    from data_gen.generation.generation_config import GenerateConfig
 
     for name, n, seed in (("dataset", cfg.data.num_samples, cfg.data.seed),
                           ("test", cfg.data.test_samples, cfg.data.seed + TEST_SEED_OFFSET)):
@@ -405,10 +404,10 @@ def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path |
                  test_dir: Path, stage: Stage) -> None:
     """Generated actions (clean conditions + noise levels) and ranking metrics of one policy; a vision policy
     (``vision.json`` beside its adapter) gets each row's visual prefix and is checked under ``vision.conditions``."""
-    from data_gen.action_risk import BranchPointScorer
-    from pldpo.action_check import CHECK_COLUMNS, action_metrics, generate_texts
-    from pldpo.data import load_rows
-    from pldpo.vision import condition_prompts, load_vision_policy, row_prefix
+    from data_gen.generation.action_risk import BranchPointScorer
+    from pldpo.evaluation.action_check import CHECK_COLUMNS, action_metrics, generate_texts
+    from pldpo.training.data import load_rows
+    from pldpo.training.vision import condition_prompts, load_vision_policy, row_prefix
 
     model, tok, encoder, ref_encoder = load_vision_policy(base, adapter)
     # the generation columns too: the risk scorer checks each row against its re-generated batch
@@ -458,7 +457,7 @@ def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path |
               f"collision {_num(r['collision'])}", flush=True)
     result["risk_seconds"] = round(risk_seconds, 1)
     if adapter is not None and cfg.offline.ranking_rows > 0:
-        from pldpo.offline_eval import OfflineEvalSpec, evaluate_offline, load_eval_rows
+        from pldpo.evaluation.offline_eval import OfflineEvalSpec, evaluate_offline, load_eval_rows
 
         eval_rows = load_eval_rows(data_dir, eval_fraction=0.1, max_rows=cfg.offline.ranking_rows)
         spec = OfflineEvalSpec(conditions=list(cfg.offline.conditions), max_length=512, batch_size=16,
@@ -469,15 +468,15 @@ def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path |
 
 
 def _stage_closed_loop(cfg: ExperimentConfig, base: Path, adapter: Path, stage: Stage) -> None:
-    from pldpo.agents import ExpertAgent, LMGenerator, NoopAgent
-    from pldpo.closed_loop import load_suite, run_suite
-    from pldpo.experiments import (
+    from pldpo.evaluation.agents import ExpertAgent, LMGenerator, NoopAgent
+    from pldpo.evaluation.closed_loop import load_suite, run_suite
+    from pldpo.evaluation.experiments import (
         result_row,
         run_configurations,
         select_configurations,
         write_experiment_outputs,
     )
-    from pldpo.model import load_policy
+    from pldpo.training.model import load_policy
 
     c = cfg.closed_loop
     suite = load_suite(str(CONFIGS / "eval" / "paper16.yaml"),
@@ -657,7 +656,7 @@ def _risk_section(cfg: ExperimentConfig, checks: dict, out: Path) -> list[str]:
     expert = checks.get(BASE, {}).get("expert_risk")
     lines = ["## Generated-action risk (rolled out in the world)", "",
              "Each generated action is rolled out from its test row's branch point (the row's batch re-generated "
-             "from the test dataset's config, `data_gen.action_risk`) for the scene type's horizon with the "
+             "from the test dataset's config, `data_gen.generation.action_risk`) for the scene type's horizon with the "
              "traffic reacting, and scored like the data's candidates (severity with the data's risk weights; "
              "after its last waypoint it follows the junction branch it ends on). Mean risk and the collision, "
              "red-light and off-road (> 0.5 m outside the drivable area) rates are over the actions that parse; "
@@ -831,7 +830,7 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
 
     lines += ["", "## Closed loop", ""]
     if "closed_loop" in stages:
-        from pldpo.experiments import results_markdown
+        from pldpo.evaluation.experiments import results_markdown
 
         loop = stages["closed_loop"].dir
         rows = json.loads((loop / "results.json").read_text())
@@ -942,16 +941,3 @@ def run_experiment(out: str | Path, config: str | Path | None = None, overrides=
     report = _report(cfg, out, stages, results, time.perf_counter() - t0)
     print(f"experiment finished in {time.perf_counter() - t0:.0f} s; report: {report}")
     return report
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", default=str(CONFIGS / "experiments" / "miniature.yaml"),
-                        help="experiment YAML (default: configs/experiments/miniature.yaml)")
-    parser.add_argument("--out", default="runs/experiment", help="output folder (default: runs/experiment)")
-    parser.add_argument("--quick", action="store_true", help="reduced sizes: seconds on CPU (the test suite's)")
-    add_override_arguments(parser, "experiment settings, e.g. objectives.max_steps=300 closed_loop.repetitions=3")
-
-
-def run(args: argparse.Namespace) -> int:
-    run_experiment(args.out, args.config, (QUICK if args.quick else []) + override_args(args, "pldpo experiment"))
-    return 0

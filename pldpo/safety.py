@@ -50,7 +50,7 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from data_gen.vocab import ACTOR_SIZE
+from data_gen.schema.vocab import ACTOR_SIZE
 
 # ---------------------------------------------------------------- paper constants
 DIRECTION_THRESHOLD_DEG = 20.0  # [deg] |θ| a turn plan must exceed before the junction

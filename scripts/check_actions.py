@@ -1,4 +1,4 @@
-"""Does a policy drive from its prompt? Greedy actions on a dataset against the expert (pldpo.action_check).
+"""Does a policy drive from its prompt? Greedy actions on a dataset against the expert (pldpo.evaluation.action_check).
 
     python scripts/check_actions.py --model runs/demo/pretrain/model --data runs/demo/data/test --rows 300
     python scripts/check_actions.py --model runs/demo/pretrain/model --adapter runs/demo/pldpo/adapter \
@@ -16,9 +16,9 @@ import argparse
 import json
 from pathlib import Path
 
-from data_gen.vocab import TEXT_CONDITIONS
-from pldpo.action_check import compare_policies, format_comparison
-from pldpo.model import load_policy
+from data_gen.schema.vocab import TEXT_CONDITIONS
+from pldpo.evaluation.action_check import compare_policies, format_comparison
+from pldpo.training.model import load_policy
 
 
 def main() -> None:

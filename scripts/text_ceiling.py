@@ -6,7 +6,7 @@ No language model: every prompt (re-rendered from the row's ``scene`` in ``--con
 into its *wording* (the text with every number replaced by ``#``) and its *numbers*. A test row's
 action is predicted as the mean action of the ``--k`` training rows with the same wording whose
 numbers are nearest (each number scaled by its spread within the wording group, + 1); rows whose
-wording no training row shares are counted apart. The metrics are those of ``pldpo.action_check``
+wording no training row shares are counted apart. The metrics are those of ``pldpo.evaluation.action_check``
 (ADE, turn accuracy on turn rows, stop-vs-go balanced accuracy on moving rows), so the figures
 are a rough *reachable-from-text* level to read a trained policy's figures against: if the probe
 reaches them, the information is in the text and a policy that misses them is short of
@@ -22,7 +22,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from pldpo.action_check import action_metrics, load_check_rows
+from pldpo.evaluation.action_check import action_metrics, load_check_rows
 
 _NUMBER = re.compile(r"-?\d+(?:\.\d+)?")
 
@@ -59,8 +59,8 @@ def main() -> None:
     p.add_argument("--condition", default="csn", choices=("template", "flat", "csn"))
     p.add_argument("--k", type=int, default=3)
     a = p.parse_args()
-    from data_gen.actions import format_action
     from data_gen.narration import rerender_prompts
+    from data_gen.schema.actions import format_action
 
     train, test = load_check_rows(a.train, None), load_check_rows(a.test, None)
     prompts = {name: rerender_prompts([r["scene"] for r in rows], a.condition, None, [r["id"] for r in rows])

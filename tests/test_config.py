@@ -7,15 +7,15 @@ import pytest
 import yaml
 
 from data_gen.config_io import ConfigError, load_config, save_config, to_dict
-from pldpo.config import PAPER_BETA_BY_SCENE, RunConfig, load_train_config
+from pldpo.training.config import PAPER_BETA_BY_SCENE, RunConfig, load_train_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
 #: configs/<folder> -> the dataclass its YAML files mirror
 CONFIG_CLASSES = {
-    "train": "pldpo.config:RunConfig",
-    "data": "data_gen.generation_config:GenerateConfig",
-    "eval": "pldpo.closed_loop:EvalSuite",
+    "train": "pldpo.training.config:RunConfig",
+    "data": "data_gen.generation.generation_config:GenerateConfig",
+    "eval": "pldpo.evaluation.closed_loop:EvalSuite",
     "experiments": "pldpo.experiment:ExperimentConfig",
 }
 

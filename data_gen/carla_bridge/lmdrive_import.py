@@ -1,8 +1,8 @@
 """Import LMDrive's released dataset layout into pldpo scenes and Plackett-Luce preference samples.
 
     pldpo import-lmdrive /data/LMDrive --out runs/lmdrive_prefs --max-routes 2    # CPU, seconds per route
-    python -m data_gen.carla_bridge.lmdrive_import /data/LMDrive --out runs/lmdrive_scenes --scenes-only
-    pldpo import-lmdrive /data/LMDrive --out runs/lmdrive_prefs --condition template --set seed=3
+    pldpo import-lmdrive /data/LMDrive --out runs/lmdrive_scenes --scenes-only
+    pldpo import-lmdrive /data/LMDrive --out runs/lmdrive_prefs --condition template seed=3
 
 Layout read (LMDrive's data collection, ``leaderboard/team_code/auto_pilot.py``; 10 Hz frames)::
 
@@ -44,11 +44,11 @@ Scene of frame t (DESIGN §6), as far as the log allows:
 Preference samples: the chosen action is the logged future trajectory (positions at
 t + k·``frames_per_waypoint`` frames, k = 1..5: 0.5 s spacing at 10 Hz, in the ego frame at
 t) with the logged speed at the last waypoint as target speed. Rejected candidates come from
-data_gen's perturbation families (``data_gen.perturbations``) applied to data_gen's expert
+data_gen's perturbation families (``data_gen.generation.perturbations``) applied to data_gen's expert
 plan in the scene rebuilt as a simulator batch (:func:`scenes_to_batch`); all candidates,
-chosen included, are rolled out by ``data_gen.rollout`` and scored by ``data_gen.risk``;
+chosen included, are rolled out by ``data_gen.generation.rollout`` and scored by ``data_gen.generation.risk``;
 acceptance (riskier than the logged expert by ``candidates.min_risk_margin``), ranking and
-the output columns follow ``pldpo generate`` (``data_gen.engine``, ``data_gen.dataset_io``).
+the output columns follow ``pldpo generate`` (``data_gen.generation.batches``, ``data_gen.schema.dataset_io``).
 A frame is kept as a scene but not as a sample when the log does not allow scoring it: too
 few future frames, a hazard flag with no actor state logged (the rollout could not see the
 hazard), or no perturbation riskier than the logged expert. Every skip is counted by reason
@@ -57,11 +57,9 @@ in ``summary.json``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import re
-import sys
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -69,34 +67,30 @@ from pathlib import Path
 
 import numpy as np
 
-from data_gen.actions import format_action, round_action
 from data_gen.carla_bridge.frames import lmdrive_gps_to_ego, vector_to_ego, world_to_ego
 from data_gen.carla_bridge.scene_extract import ROAD_OPTION_VALUES, light_state_name
 from data_gen.config_io import (
-    ConfigError,
-    add_override_arguments,
-    override_args,
-    parse_args_with_overrides,
     save_config,
     validate,
 )
-from data_gen.engine import DATASET_SCHEMA_VERSION
-from data_gen.generation_config import (
+from data_gen.generation.batches import DATASET_SCHEMA_VERSION
+from data_gen.generation.generation_config import (
     PAPER_BETA,
     PAPER_REJECTED_K,
     CandidateConfig,
     RiskWeights,
     SimulationConfig,
 )
-from data_gen.scene import (
+from data_gen.schema.actions import format_action, round_action
+from data_gen.schema.scene import (
     PERCEPTION_FORWARD_M,
     PERCEPTION_LATERAL_M,
     PERCEPTION_REAR_M,
     SCHEMA_VERSION,
     validate_scene,
 )
-from data_gen.scene_batch import SCENE_TYPES
-from data_gen.vocab import TEXT_CONDITIONS
+from data_gen.schema.vocab import TEXT_CONDITIONS
+from data_gen.sim.scene_batch import SCENE_TYPES
 
 __all__ = [
     "LMDriveImportConfig",
@@ -108,9 +102,6 @@ __all__ = [
     "classify_frame",
     "scenes_to_batch",
     "import_lmdrive",
-    "add_arguments",
-    "run",
-    "main",
 ]
 
 FRAME_DT = 0.1  # [s] LMDrive frames are saved every 2nd 20 Hz tick
@@ -534,7 +525,7 @@ ACTOR_SIZE = {"vehicle": (4.6, 1.9), "pedestrian": (0.6, 0.6), "bicycle": (1.8, 
 
 
 def scenes_to_batch(scenes: list[dict], town: str = "lmdrive", route: int = 0):
-    """Rebuild scene dicts as a ``data_gen.scene_batch.SceneBatch`` for the rollout engine.
+    """Rebuild scene dicts as a ``data_gen.sim.scene_batch.SceneBatch`` for the rollout engine.
 
     What a scene dict does not hold is assumed (documented, the log has no map):
     a junction ahead has all three exits; inside a junction the road is the logged
@@ -543,8 +534,8 @@ def scenes_to_batch(scenes: list[dict], town: str = "lmdrive", route: int = 0):
     speed (vehicles and bicycles under IDM with their current speed as desired speed, and
     stopping for the ego's light), standing actors face +x; sizes from ``ACTOR_SIZE``.
     """
-    from data_gen import road
-    from data_gen.scene_batch import ACTOR_KINDS, COMMANDS, LIGHT_STATES, NONE, SceneBatch
+    from data_gen.sim import road
+    from data_gen.sim.scene_batch import ACTOR_KINDS, COMMANDS, LIGHT_STATES, NONE, SceneBatch
 
     s = len(scenes)
     a = max(1, max(len(sc["actors"]) for sc in scenes))
@@ -593,11 +584,11 @@ def scenes_to_batch(scenes: list[dict], town: str = "lmdrive", route: int = 0):
 
 def _candidates(rng, batch, chosen: np.ndarray, cfg: LMDriveImportConfig, round_index: int):
     """Roll out the logged expert (column 0) and D perturbations of data_gen's expert plan."""
-    from data_gen import risk
-    from data_gen.expert import plan
-    from data_gen.perturbations import draw_families, draw_modifiers
-    from data_gen.rollout import rollout
-    from data_gen.simulator import initial_state
+    from data_gen.generation import risk
+    from data_gen.generation.perturbations import draw_families, draw_modifiers
+    from data_gen.generation.rollout import rollout
+    from data_gen.sim.expert import plan
+    from data_gen.sim.simulator import initial_state
 
     n, d = len(batch), cfg.candidates.draws_per_round
     families = draw_families(rng, n, d, start=round_index * d)
@@ -612,17 +603,17 @@ def _candidates(rng, batch, chosen: np.ndarray, cfg: LMDriveImportConfig, round_
 def _preference_rows(log: RouteLog, route_idx: int, items: list[tuple[int, dict, str, list[float]]],
                      cfg: LMDriveImportConfig, rng: np.random.Generator, stats: Counter) -> list[dict]:
     """Ranked samples of one route, with ``pldpo generate``'s acceptance and ranking rules
-    (``data_gen.engine.accept_riskier``).
+    (``data_gen.generation.batches.accept_riskier``).
 
     In draw order a perturbation is accepted when its severity exceeds the logged expert's by
     more than ``candidates.min_risk_margin`` and its action text is new, until K are accepted
     (up to ``candidates.max_rounds`` rounds of draws); accepted candidates are ranked by
     (severity, family, draw order).
     """
-    from data_gen import risk
-    from data_gen.engine import Accepted, accept_riskier
+    from data_gen.generation import risk
+    from data_gen.generation.batches import Accepted, accept_riskier
+    from data_gen.generation.perturbations import FAMILIES
     from data_gen.narration import render
-    from data_gen.perturbations import FAMILIES
 
     if not items:
         return []
@@ -705,7 +696,7 @@ def import_lmdrive(root, out_dir, config: LMDriveImportConfig | None = None, *, 
     preference dataset (``save_to_disk`` + ``data.jsonl``, schema v1), plus ``summary.json``
     and the resolved ``config.yaml``.
     """
-    from data_gen import dataset_io
+    from data_gen.schema import dataset_io
 
     cfg = validate(config or LMDriveImportConfig())
     root, out = Path(root), Path(out_dir)
@@ -746,48 +737,3 @@ def import_lmdrive(root, out_dir, config: LMDriveImportConfig | None = None, *, 
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     save_config(cfg, out / "config.yaml")
     return summary
-
-
-# --------------------------------------------------------------------------- #
-# CLI
-# --------------------------------------------------------------------------- #
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("root", help="LMDrive dataset root (route folders with measurements/)")
-    parser.add_argument("--out", required=True, help="output directory (HF dataset + scenes.jsonl + summary.json)")
-    parser.add_argument("--config", default=None, help="YAML with LMDriveImportConfig fields")
-    parser.add_argument("--condition", choices=TEXT_CONDITIONS, default=None,
-                        help="prompt condition (default from config: csn)")
-    parser.add_argument("--frame-stride", type=int, default=None, help="keep every N-th frame (default 10)")
-    parser.add_argument("--max-routes", type=int, default=None, help="import at most N routes")
-    parser.add_argument("--scenes-only", action="store_true", help="write scenes.jsonl only, no preference samples")
-    add_override_arguments(parser, "config overrides as KEY=VALUE pairs after the options, e.g. seed=3 horizon_s=4")
-
-
-def run(args: argparse.Namespace) -> int:
-    from data_gen.config_io import load_config
-
-    overrides = override_args(args, "pldpo import-lmdrive")
-    for flag, name in (("condition", "condition"), ("frame_stride", "frame_stride"), ("max_routes", "max_routes")):
-        value = getattr(args, flag)
-        if value is not None:
-            overrides.append(f"{name}={value}")
-    cfg = load_config(LMDriveImportConfig, args.config, overrides)
-    summary = import_lmdrive(args.root, args.out, cfg, scenes_only=args.scenes_only)
-    print(json.dumps(summary, indent=2))
-    return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="import-lmdrive", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    args = parse_args_with_overrides(parser, argv)
-    try:
-        return run(args)
-    except (ConfigError, ValueError, FileNotFoundError) as exc:
-        print(f"import-lmdrive: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -33,10 +33,10 @@ What is read, and how (CARLA 0.9.10+ Python API; see ``frames`` for the axes):
   ``sun_altitude_angle`` [deg] (clipped to [−90, 90]).
 * actors: every ``vehicle.*`` (the bicycle blueprints -> "bicycle"), ``walker.pedestrian.*``
   (-> "pedestrian") and ``static.*`` (-> "static") actor other than the ego inside the
-  perception box of ``data_gen.scene`` (50 m forward, 15 m lateral, 15 m behind), with its
+  perception box of ``data_gen.schema.scene`` (50 m forward, 15 m lateral, 15 m behind), with its
   own velocity rotated into the ego axes, nearest first.
 
-The result passes ``data_gen.scene.validate_scene``. Nothing here needs a running server
+The result passes ``data_gen.schema.scene.validate_scene``. Nothing here needs a running server
 beyond the objects passed in, so the extraction is tested with real ``carla.Map`` /
 ``carla.Transform`` / ``carla.WeatherParameters`` objects and small actor stand-ins.
 """
@@ -48,7 +48,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 from data_gen.carla_bridge.frames import vector_to_ego, world_to_ego, yaw_rate_to_ego
-from data_gen.scene import (
+from data_gen.schema.scene import (
     PERCEPTION_FORWARD_M,
     PERCEPTION_LATERAL_M,
     PERCEPTION_REAR_M,

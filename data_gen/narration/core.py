@@ -1,13 +1,13 @@
 """``render(scene, condition)``: one scene -> the prompt text the model sees, in one of three conditions.
 
     from data_gen.narration import render
-    n = render(scene_dict, "csn")          # or a data_gen.scene.Scene
+    n = render(scene_dict, "csn")          # or a data_gen.schema.scene.Scene
     n.text         # the prompt: notice + " " + instruction (instruction last, so a left cut keeps it)
     n.instruction  # the part the trainer must protect
     n.notice       # everything before it (template: the vague notice or ""; flat: fact
                    # fragments; csn: the [EGO] [ROAD] [SIGNAL] parts)
 
-A dict is validated on every call (``data_gen.scene.validate_scene``, a few µs); a ``Scene``
+A dict is validated on every call (``data_gen.schema.scene.validate_scene``, a few µs); a ``Scene``
 was validated when it was built.
 """
 
@@ -20,12 +20,12 @@ from data_gen.narration.facts import extract_facts
 from data_gen.narration.flat import render_flat
 from data_gen.narration.noise import NoiseConfig, apply_noise
 from data_gen.narration.template import render_template
-from data_gen.scene import Scene, validate_scene
-from data_gen.vocab import TEXT_CONDITIONS
+from data_gen.schema.scene import Scene, validate_scene
+from data_gen.schema.vocab import TEXT_CONDITIONS
 
 __all__ = ["CONDITIONS", "Narration", "render"]
 
-CONDITIONS = TEXT_CONDITIONS  # the text conditions (data_gen.vocab)
+CONDITIONS = TEXT_CONDITIONS  # the text conditions (data_gen.schema.vocab)
 
 
 class Narration(NamedTuple):

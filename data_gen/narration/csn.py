@@ -8,7 +8,7 @@ the facts by conflict type, in priority order blocking > temporal > explanatory:
     <action> BECAUSE <reason> [and <reason>].         # explanatory
 
 Weather (wet road, fog, night) is a reason only while the ego is faster than the weather speed
-(``data_gen.conflict.WEATHER_SPEED_FACTOR`` × the limit), and the action then names that
+(``data_gen.sim.conflict.WEATHER_SPEED_FACTOR`` × the limit), and the action then names that
 speed: "Reduce speed to 24 km/h BECAUSE the road is wet (80 % of the limit)".
 
 A lead in the ego corridor that the ego closes on blocks ("… is in the path"); one pulling

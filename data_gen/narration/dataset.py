@@ -24,7 +24,7 @@ from typing import Any
 from data_gen.config_io import replace_dir
 from data_gen.narration.core import CONDITIONS, render
 from data_gen.narration.noise import NoiseConfig
-from data_gen.scene import SceneError
+from data_gen.schema.scene import SceneError
 
 __all__ = ["rerender_prompts", "rerender_dataset", "save_dataset_atomic"]
 

@@ -7,7 +7,7 @@ numbers are already formatted (distances to whole metres, speeds to whole km/h, 
 Relevance and conflict typing (DESIGN §7), per actor inside the perception range:
 
 * Lane frame: on a curved road (``road.curvature`` k != 0) every actor's position and velocity
-  are first taken into the lane frame of ``data_gen.conflict.path_frame`` (x := arc length along
+  are first taken into the lane frame of ``data_gen.sim.conflict.path_frame`` (x := arc length along
   the ego lane, y := signed offset from its centre line, velocity rotated alike), so the zones,
   conflict boxes and motions below follow the curve; on a straight road the frame is the ego
   frame. Stated distances stay Euclidean, d = sqrt(x² + y²) in the ego frame.
@@ -22,7 +22,7 @@ Relevance and conflict typing (DESIGN §7), per actor inside the perception rang
 
   with j = road.junction_ahead_m [m] (0 inside a junction; NO_JUNCTION_ASSUMED_M = 50 m when it
   is null: no junction is reported within the perception range, and the nearest it can be is
-  the range's edge). The radii are those of ``data_gen.road``: beyond x_max the turn's exit lane
+  the range's edge). The radii are those of ``data_gen.sim.road``: beyond x_max the turn's exit lane
   has been crossed, before x_min the ego still drives its straight approach. An actor in the
   side zone outside this stretch is not in conflict with the turn (it may still be explanatory
   below). The ahead zone (the straight approach) and the alongside zone keep their full extent.
@@ -31,11 +31,11 @@ Relevance and conflict typing (DESIGN §7), per actor inside the perception rang
   lane: its conflict zone is follow's (ahead), with no turn stretch.
 * An actor is *in conflict* when it is in a conflict zone now, or when its own motion
   p(t) = (x + vx·t, y + vy·t) enters one for some 0 < t <= CONFLICT_HORIZON_S = 6 s
-  (``data_gen.conflict``, the expert's yield horizon; segment / box clipping, so a fast crosser
+  (``data_gen.sim.conflict``, the expert's yield horizon; segment / box clipping, so a fast crosser
   cannot jump over the path). Actors behind the ego are never linked to the intent: the
   intended path lies ahead.
 * Left turn before the junction: an oncoming vehicle or cyclist the expert yields to
-  (``data_gen.conflict.oncoming_yield``: it reaches the far side of the junction box within
+  (``data_gen.sim.conflict.oncoming_yield``: it reaches the far side of the junction box within
   ONCOMING_GAP_S = 5 s and has not passed the entry) is temporal wherever it is, so the text
   names the car the turn waits for ("YIELD to the vehicle oncoming, ahead-left at 38 m …").
 * Conflict type of an actor in a conflict zone now: *blocking* when it is stationary (speed <
@@ -52,7 +52,7 @@ Relevance and conflict typing (DESIGN §7), per actor inside the perception rang
   (``road.curvature_change_m`` >= v · 4 s, or not known to end within the perception range: a
   curve that ends sooner does not slow the action, whose target speed is the plan's at 4 s), the
   weather speed (wet road, fog, night: the smallest
-  ``data_gen.conflict.WEATHER_SPEED_FACTOR`` × the limit, stated only when the ego is faster
+  ``data_gen.sim.conflict.WEATHER_SPEED_FACTOR`` × the limit, stated only when the ego is faster
   than it), a lead that does not close, and near (< 10 m) actors in a side zone that are not
   in conflict.
 * Urgency ranking: blocking by distance [m]; temporal by time-to-conflict
@@ -65,7 +65,16 @@ from __future__ import annotations
 
 import math
 
-from data_gen.conflict import (
+from data_gen.schema.scene import (
+    ALONGSIDE_X,
+    CORRIDOR_HALF_WIDTH,
+    NEAR_M,
+    PERCEPTION_FORWARD_M,
+    PERCEPTION_LATERAL_M,
+    PERCEPTION_REAR_M,
+    zone_of,
+)
+from data_gen.sim.conflict import (
     CONFLICT_HORIZON_S,
     FOG_PCT,
     NIGHT_SUN_DEG,
@@ -75,15 +84,6 @@ from data_gen.conflict import (
     path_velocity,
     weather_conditions,
     weather_speed_factor,
-)
-from data_gen.scene import (
-    ALONGSIDE_X,
-    CORRIDOR_HALF_WIDTH,
-    NEAR_M,
-    PERCEPTION_FORWARD_M,
-    PERCEPTION_LATERAL_M,
-    PERCEPTION_REAR_M,
-    zone_of,
 )
 
 __all__ = [
@@ -111,21 +111,21 @@ CROSSING_SPEED = 0.5  # [m/s] |vy| at or above this is lateral (crossing) motion
 CLOSING_EPS = 0.1  # [m/s] closing speeds at or below this give no time-to-conflict
 TTC_SHOWN_MAX_S = 20.0  # [s] longer times-to-conflict are not stated
 # CONFLICT_HORIZON_S (6 s) and the weather thresholds WET_PCT, FOG_PCT, NIGHT_SUN_DEG come from
-# data_gen.conflict, shared with the expert and the scene labels
+# data_gen.sim.conflict, shared with the expert and the scene labels
 CURVE_MIN_CURVATURE = 0.005  # [1/m] |curvature| from which a curve is reported (radius <= 200 m)
 COMFORT_LATERAL_ACC = 2.0  # [m/s^2] v² |curvature| above this makes the curve a reason to slow ...
-CURVE_REASON_HORIZON_S = 4.0  # [s] ... while it lasts this long at the ego's speed (= data_gen.expert.PLAN_HORIZON:
+CURVE_REASON_HORIZON_S = 4.0  # [s] ... while it lasts this long at the ego's speed (= data_gen.sim.expert.PLAN_HORIZON:
 #                               a curve that ends sooner is behind the action's target speed)
 MAX_BLOCKING = 3  # most urgent blocking actors stated
 MAX_TEMPORAL = 3  # most urgent temporal actors stated
 MAX_LEAD = 1  # nearest explanatory lead (pulling away in the ego corridor) stated
 MAX_SIDE = 2  # nearest explanatory side actors stated
 
-# the turn stretch (module docstring); radii and lane width mirror data_gen.road (a test checks
+# the turn stretch (module docstring); radii and lane width mirror data_gen.sim.road (a test checks
 # they agree) so the narration stays free of numpy
-LANE_WIDTH_M = 3.5  # [m] = data_gen.road.LANE_WIDTH
-LEFT_TURN_RADIUS_M = 10.5  # [m] = data_gen.road.LEFT_TURN_RADIUS, centre line of a left turn
-RIGHT_TURN_RADIUS_M = 6.5  # [m] = data_gen.road.RIGHT_TURN_RADIUS
+LANE_WIDTH_M = 3.5  # [m] = data_gen.sim.road.LANE_WIDTH
+LEFT_TURN_RADIUS_M = 10.5  # [m] = data_gen.sim.road.LEFT_TURN_RADIUS, centre line of a left turn
+RIGHT_TURN_RADIUS_M = 6.5  # [m] = data_gen.sim.road.RIGHT_TURN_RADIUS
 TURN_ZONE_BEFORE_M = 5.0  # [m] the turn stretch starts this far before the junction entry (corner, crosswalk)
 TURN_REACH_M = {  # [m] the turn stretch ends this far past the junction entry: far edge of the exit lane
     "left": LEFT_TURN_RADIUS_M + LANE_WIDTH_M / 2,

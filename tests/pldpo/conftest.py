@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from pldpo.tiny_model import TinyModelSpec, build_tiny_model
+from pldpo.training.tiny_model import TinyModelSpec, build_tiny_model
 
 # one intra-op thread: on shared cores OpenMP spin-waiting makes 2 threads several times slower
 torch.set_num_threads(1)
@@ -86,6 +86,6 @@ def tiny_model_dir(tmp_path_factory, pref_dataset):
 
 @pytest.fixture(scope="session")
 def tiny_tokenizer(tiny_model_dir):
-    from pldpo.model import load_tokenizer
+    from pldpo.training.model import load_tokenizer
 
     return load_tokenizer(str(tiny_model_dir))

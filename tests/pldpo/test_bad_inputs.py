@@ -82,7 +82,7 @@ def test_output_is_a_file(tmp_path, capsys, tiny_model_dir, pref_dataset):
 
 @pytest.mark.parametrize("code, name", [(errno.EACCES, "Permission denied"), (errno.ENOSPC, "No space left")])
 def test_read_only_output_and_full_disk(tmp_path, capsys, monkeypatch, code, name):
-    import data_gen.generate_cli as gen_cli
+    import pldpo.commands.generate as gen_cli
 
     def failing(*args, **kwargs):
         raise OSError(code, os.strerror(code), str(tmp_path / "o" / "chunks" / "batch-000000.jsonl"))

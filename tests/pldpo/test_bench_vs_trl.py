@@ -65,8 +65,8 @@ def test_arguments_to_settings(bench):
 
 
 def test_rankings_follow_the_schema_and_the_sizes(bench, small):
-    from pldpo.config import DataConfig
-    from pldpo.data import prepare_samples
+    from pldpo.training.config import DataConfig
+    from pldpo.training.data import prepare_samples
 
     settings, tokenizer, rows = small
     assert len(rows) == settings.rankings == 4

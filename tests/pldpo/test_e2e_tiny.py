@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from pldpo import tiny_model
-from pldpo.config import load_train_config
-from pldpo.trainer import train
+from pldpo.commands import build_tiny_model
+from pldpo.training.config import load_train_config
+from pldpo.training.trainer import train
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -18,12 +18,12 @@ REPO = Path(__file__).resolve().parents[2]
 @pytest.mark.slow
 def test_pldpo_on_tiny_model_beats_chance(pref_dataset, tiny_spec, tmp_path):
     parser = argparse.ArgumentParser()
-    tiny_model.add_arguments(parser)
+    build_tiny_model.add_arguments(parser)
     args = parser.parse_args(["--data", str(pref_dataset), "--out", str(tmp_path / "tiny"),
                               "--vocab-size", str(tiny_spec.vocab_size), "--hidden-size", str(tiny_spec.hidden_size),
                               "--num-layers", str(tiny_spec.num_layers), "--intermediate-size",
                               str(tiny_spec.intermediate_size)])
-    assert tiny_model.run(args) == 0
+    assert build_tiny_model.run(args) == 0
     meta = json.loads((tmp_path / "tiny" / "tiny_model.json").read_text())
     assert meta["parameters"] < 5_000_000
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from data_gen.config_io import ConfigError, load_config
+from pldpo.evaluation.paired_stats import NOT_DISTINGUISHABLE
 from pldpo.experiment import (
     OBJECTIVES,
     QUICK,
@@ -23,7 +24,6 @@ from pldpo.experiment import (
     row_records,
     run_experiment,
 )
-from pldpo.paired_stats import NOT_DISTINGUISHABLE
 
 REPO = Path(__file__).resolve().parents[2]
 YAML = REPO / "configs" / "experiments" / "miniature.yaml"
@@ -157,9 +157,9 @@ def test_trainer_action_check_reads_eval_noise(monkeypatch, tmp_path):
     """eval.noise_* reach the trainer's generated-action check as a NoiseConfig (speed as a share → %)."""
     from types import SimpleNamespace
 
-    import pldpo.action_check
-    from pldpo.config import load_train_config
-    from pldpo.trainer import Trainer
+    import pldpo.evaluation.action_check
+    from pldpo.training.config import load_train_config
+    from pldpo.training.trainer import Trainer
 
     seen = {}
 
@@ -167,7 +167,7 @@ def test_trainer_action_check_reads_eval_noise(monkeypatch, tmp_path):
         seen.update(kw)
         return {"csn": {"all": {"parse_rate": 1.0, "ade": 0.5, "fde": 1.0, "turn_acc": None, "stop_go_bal_acc": None}}}
 
-    monkeypatch.setattr(pldpo.action_check, "check_actions", fake_check)
+    monkeypatch.setattr(pldpo.evaluation.action_check, "check_actions", fake_check)
     acc = SimpleNamespace(is_main_process=True, unwrap_model=lambda m: m)
     for overrides, expect in (([], None), (["eval.noise_distance_sigma=1.5", "eval.noise_speed=0.2",
                                             "eval.noise_miss_rate=0.1", "eval.seed=7"], (1.5, 20.0, 0.1, 7))):

@@ -1,0 +1,295 @@
+"""Rule-based expert planner, and the plan modifiers the perturbation families use.
+
+In the spirit of CARLA's agents (DESIGN §8): follow the route, brake for leaders in the
+lane, for pedestrians and cyclists whose path crosses the ego lane, for non-green lights,
+slow for turns and curves.  The longitudinal plan integrates the Intelligent Driver Model
+along the route path with every hazard as a (possibly moving) leader,
+
+    a = A [1 − (v / v0(s))^4] − A max_j (s*_j / gap_j)^2,   s*_j = s0_j + v T + v (v − v_j) / (2 sqrt(A B)),
+
+for PLAN_HORIZON = 4 s at 20 Hz (waypoints from the first 2.5 s, the target speed is the
+planned speed at 4 s, so an action that ends braking says where braking is going); v0(s) is the speed limit capped by the turn
+envelope sqrt(v_turn² + 2 B d) before a junction turn (v_turn = sqrt(a_lat R)) and the
+curve speed sqrt(a_lat/|κ|) on curves.  Hazards, all projected on the route path:
+
+* leaders: vehicles, cyclists and obstacles in the ego lane moving along it (speed v_j);
+* crossers: anything moving across the lane (pedestrians, cyclists, cross traffic) that will
+  be inside the ego's swept corridor within YIELD_HORIZON s: a standing leader at its
+  crossing point until it has left the corridor (cross traffic its own light will hold is not);
+* the stop line of a red light, or of a yellow one that can still be stopped for at B (or,
+  harder, when the ego would not pass it before red), and of a stop sign until the ego has
+  stood at it;
+* turning left: the junction entry, while oncoming traffic reaches the junction within
+  ONCOMING_GAP s (and until it has passed).
+
+Only the actors the ego perceives (``perceived_at``: the box of the row's scene JSON) are
+hazards; the speed limit is lowered by the weather factor of ``data_gen.sim.conflict`` (wet, fog,
+night); the plan decelerates at most COMFORT_DECEL = 3 m/s² unless the kinematic deceleration a
+hazard needs, (v − v_j)² / (2 (gap − 1 m)), exceeds it (an emergency, up to the tyres' limit);
+a right turn ignores oncoming traffic (it does not cross its lanes).
+
+For standing hazards the plan also brakes at the constant rate v²/(2 d) once that rate
+reaches STOP_TRIGGER (or within STOP_CLOSE m of the stop point), so stops start early, stay
+gentle instead of IDM's late peak, and end standing instead of IDM's slow creep.
+
+The waypoints are the path poses at the planned arc lengths every 0.5 s, the target speed the
+planned speed at 2.5 s; the same function re-plans from any state for closed-loop driving.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from data_gen.schema.actions import NUM_WAYPOINTS, WAYPOINT_DT
+from data_gen.sim import conflict, road
+from data_gen.sim.lights import YELLOW_TIME, light_at, light_phase
+from data_gen.sim.scenario import A_LAT_COMFORT, curve_speed
+from data_gen.sim.scene_batch import (
+    BICYCLE,
+    EGO_LENGTH,
+    EGO_WIDTH,
+    GREEN,
+    LIGHT_CROSS,
+    NONE,
+    PEDESTRIAN,
+    PERCEPTION_BEHIND,
+    PERCEPTION_LATERAL,
+    RED,
+    VEHICLE,
+    YELLOW,
+    SceneBatch,
+)
+from data_gen.sim.simulator import DT, EGO_MAX_ACCEL, EGO_MAX_BRAKE, IDM_COMFORT_BRAKE, WorldState, ego_frame
+
+PLAN_ACCEL = 1.5  # [m/s^2] A
+PLAN_BRAKE = 2.5  # [m/s^2] B, comfortable deceleration
+PLAN_TIME_GAP = 1.2  # [s] T
+GAP_VEHICLE = 4.0  # [m] s0 behind a vehicle, cyclist or obstacle
+GAP_CROSSER = 3.0  # [m] s0 before a crossing pedestrian's path
+GAP_STOP_LINE = 0.8  # [m] s0 before a stop line
+YIELD_HORIZON = conflict.CONFLICT_HORIZON_S  # [s] crossers entering the corridor later than this are ignored
+CROSS_MARGIN = 0.8  # [m] clearance kept to a crossing actor on each side
+LEADER_MATCH = 0.5 * road.LANE_WIDTH + 0.3  # [m] |lateral| of a leader in the ego lane
+ONCOMING_GAP = conflict.ONCOMING_GAP_S  # [s] gap a left turn accepts in oncoming traffic
+PLAN_RANGE = 60.0  # [m] hazards farther along the path are not planned for
+STOP_TRIGGER = 1.0  # [m/s^2] a standing hazard asking this deceleration starts a steady stop
+STOP_CLOSE = 3.0  # [m] closer than this to a standing hazard's stop point the steady stop always applies
+LINE_COMMITTED = 1.5  # [m] once the ego's front is this far past the stop line it drives on
+PLAN_HORIZON = 4.0  # [s] the target speed is the planned speed at this time
+SLOW_GAIN = 1.5  # [1/s] deceleration per m/s above the envelope speed v0 (bounded by PLAN_BRAKE)
+COMFORT_DECEL = 3.0  # [m/s^2] the plan decelerates at most this hard unless a hazard needs more (emergency)
+
+
+@dataclass
+class PlanModifiers:
+    """Per-candidate (S, C) changes to the expert plan; ``expert_modifiers`` is the identity."""
+
+    ignore_hazards: np.ndarray  # bool: plan as if no hazard or light existed
+    speed_scale: np.ndarray  # × speed limit
+    ignore_turn_speed: np.ndarray  # bool: no slowing for turns and curves
+    brake_delay: np.ndarray  # [s] hazards are ignored until this plan time
+    decel_cap: np.ndarray  # [m/s^2] the plan never decelerates harder
+    lateral_offset: np.ndarray  # [m] left +, reached at the last waypoint, growing as (t / 2.5 s)^1.5
+    stop_decel: np.ndarray  # [m/s^2] > 0: brake to a standstill at this rate whatever the scene
+    turn: np.ndarray  # road.STRAIGHT / LEFT / RIGHT to take at the junction, −1 = the command's
+    ignore_lights: np.ndarray | None = None  # bool: plan as if no light or stop sign existed (None: False)
+
+    def take(self, idx) -> PlanModifiers:
+        return PlanModifiers(*(None if getattr(self, f.name) is None else getattr(self, f.name)[idx]
+                               for f in fields(self)))
+
+
+def expert_modifiers(shape) -> PlanModifiers:
+    return PlanModifiers(np.zeros(shape, bool), np.ones(shape), np.zeros(shape, bool), np.zeros(shape),
+                         np.full(shape, np.inf), np.zeros(shape), np.zeros(shape), np.full(shape, -1))
+
+
+def candidate_paths(scenes: SceneBatch, mods: PlanModifiers) -> road.Path:
+    """(S, C) route path of each candidate (the route's, or the modifier's turn)."""
+    turn = np.where(mods.turn >= 0, mods.turn, scenes.turn[:, None])
+    return scenes.path_of(turn)
+
+
+def perceived_at(scenes: SceneBatch, st: WorldState) -> np.ndarray:
+    """(S, C, A) bool: the actors the ego perceives in state ``st`` (``SceneBatch.perceived`` at that pose).
+
+    The perception box of the row's scene JSON: present, −PERCEPTION_BEHIND <= x <= range,
+    |y| <= PERCEPTION_LATERAL in the ego frame, range = ``scene_batch.perception_range`` (fog, night).
+    The expert plans from these actors only, so its action is a function of the row's scene.
+    """
+    fx, fy = ego_frame(st)
+    rng = scenes.perception_range[:, None, None]
+    return (scenes.kind[:, None, :] != NONE) & (fx <= rng) & (fx >= -PERCEPTION_BEHIND) & (np.abs(fy) <= PERCEPTION_LATERAL)
+
+
+def weather_factor(scenes: SceneBatch) -> np.ndarray:
+    """(S,) [× limit] ``conflict.weather_speed_factor`` of each scene's weather (wet, fog, night)."""
+    wet = (scenes.wetness >= conflict.WET_PCT) | (scenes.precipitation >= conflict.WET_PCT)
+    f = np.ones(len(scenes))
+    f = np.where(wet, np.minimum(f, conflict.WEATHER_SPEED_FACTOR["wet"]), f)
+    f = np.where(scenes.fog >= conflict.FOG_PCT, np.minimum(f, conflict.WEATHER_SPEED_FACTOR["fog"]), f)
+    return np.where(scenes.sun_altitude < conflict.NIGHT_SUN_DEG, np.minimum(f, conflict.WEATHER_SPEED_FACTOR["night"]), f)
+
+
+def _hazards(scenes: SceneBatch, st: WorldState, path: road.Path, s_ego):
+    """Leaders and crossers as (S, C, A) arrays: position s_j [m], speed v_j, half length, active-until [s]."""
+    p = path[..., None]
+    s_j, lat = p.project(st.ax, st.ay)
+    _, _, th = p.pose(s_j)
+    vx, vy = st.av * np.cos(st.ayaw), st.av * np.sin(st.ayaw)
+    v_along = vx * np.cos(th) + vy * np.sin(th)
+    v_lat = -vx * np.sin(th) + vy * np.cos(th)
+    kind = scenes.kind[:, None, :]
+    half_w = 0.5 * scenes.awidth[:, None, :]
+    # only what the ego perceives (the row's scene): one observation for expert, scene JSON and text
+    ahead = perceived_at(scenes, st) & (s_j > s_ego[..., None]) & (s_j < s_ego[..., None] + PLAN_RANGE)
+    across = (np.abs(v_lat) > 0.3) & (np.abs(v_lat) >= 0.5 * np.abs(v_along))
+    leader = ahead & ~across & (kind != PEDESTRIAN) & (np.abs(lat) < LEADER_MATCH + half_w)
+    # crossers: corridor |lat| < H swept by the ego, entered at t_in, left at t_out
+    h = 0.5 * EGO_WIDTH + CROSS_MARGIN + half_w
+    closing = -np.sign(lat) * v_lat
+    inside = np.abs(lat) < h
+    t_in = np.where(inside, 0.0, np.where(closing > 0.05, (np.abs(lat) - h) / np.maximum(closing, 1e-6), np.inf))
+    t_out = np.where(closing > 0.05, (np.abs(lat) + h) / np.maximum(closing, 1e-6),
+                     np.where(inside, np.where(np.abs(v_lat) > 0.05, (h - np.abs(lat)) / np.maximum(np.abs(v_lat), 1e-6),
+                                               np.inf), -1.0))
+    standing_ped = ahead & (kind == PEDESTRIAN) & inside
+    # cross traffic that its own red (or stoppable yellow) light will stop is not a crosser
+    t_now = scenes.t0[:, None, None] + st.t
+    cross_light = light_at(scenes.light[:, None, None], scenes.light_elapsed[:, None, None], t_now, cross=True)
+    line_gap = ((scenes.aline_x[:, None, :] - st.ax) * np.cos(st.ayaw)
+                + (scenes.aline_y[:, None, :] - st.ay) * np.sin(st.ayaw))
+    held = (scenes.obeys_light & (scenes.alight == LIGHT_CROSS))[:, None, :] & (cross_light != GREEN) & (
+        line_gap > st.av ** 2 / (2.0 * IDM_COMFORT_BRAKE))
+    crosser = ((ahead & (across | standing_ped) & (t_in < YIELD_HORIZON) & (t_out > 0.0)) & ~held) | standing_ped
+    # left turn: yield at the junction entry to oncoming traffic that reaches the junction soon
+    l_a = path.l_a[..., None]
+    heading_rel = st.ayaw - st.eyaw[..., None]
+    oncoming = (((kind == VEHICLE) | (kind == BICYCLE)) & (np.cos(heading_rel) < conflict.ONCOMING_COS)
+                & (st.av >= conflict.STATIONARY_SPEED_MS))
+    # a right turn does not cross the oncoming lanes: oncoming traffic is neither crosser nor leader
+    # (projected on the turn's exit it looked like one, #13)
+    right_turn = path.k_b[..., None] < -1e-6
+    crosser &= ~(oncoming & right_turn)
+    leader &= ~(oncoming & right_turn)
+    # distance along the approach axis (the straight on through the junction), not the turning path
+    ex, ey, eth = path.pose(path.l_a)
+    s_lin = l_a + (st.ax - ex[..., None]) * np.cos(eth)[..., None] + (st.ay - ey[..., None]) * np.sin(eth)[..., None]
+    to_box = (s_lin - (l_a + road.JUNCTION_BOX)) / np.maximum(st.av, 0.1)
+    yield_to = (oncoming & perceived_at(scenes, st) & (path.k_b[..., None] > 1e-6) & (s_ego[..., None] < l_a)
+                & (s_lin > l_a - conflict.ONCOMING_PASSED_M) & (to_box < ONCOMING_GAP))
+    leader &= ~yield_to
+    crosser &= ~yield_to
+    v_j = np.where(leader, v_along, 0.0)
+    active_until = np.where(leader, np.inf, np.where(crosser, t_out, np.where(
+        yield_to, (s_lin - l_a + conflict.ONCOMING_PASSED_M) / np.maximum(st.av, 0.1), -1.0)))
+    s_j = np.where(yield_to, l_a, s_j)
+    gap0 = np.where(leader, GAP_VEHICLE, np.where(yield_to, GAP_STOP_LINE, GAP_CROSSER))
+    half_len = np.where(leader, 0.5 * scenes.alength[:, None, :], np.where(yield_to, 0.0, 0.5))
+    return s_j, v_j, half_len, active_until, gap0
+
+
+def speed_envelope(scenes: SceneBatch, path: road.Path, s, mods: PlanModifiers):
+    """v0(s) [m/s]: limit × speed_scale × weather factor, capped by the turn / curve envelope (module doc).
+
+    The weather factor (``weather_factor``: wet, fog, night) applies to plans at or below the
+    limit; an over-speed plan (speed_scale > 1) is the limit × speed_scale.
+    """
+    wf = weather_factor(scenes)[:, None]
+    limit = scenes.speed_limit[:, None] * np.where(mods.speed_scale > 1.0, mods.speed_scale, mods.speed_scale * wf)
+    turning = np.abs(path.k_b) > 1e-6
+    v_turn = np.sqrt(A_LAT_COMFORT / np.maximum(np.abs(path.k_b), 1e-6))
+    to_turn = np.maximum(path.l_a - s, 0.0)
+    past_turn = s > path.l_a + path.l_b
+    turn_cap = np.where(turning & ~past_turn, np.sqrt(v_turn ** 2 + 2.0 * PLAN_BRAKE * to_turn), np.inf)
+    curve_cap = np.where(s < path.l_a, curve_speed(path.k_a), np.inf)
+    # the next road's curve, braked for in time: sqrt(v_c² + 2 B d)
+    next_start = path.l_a + path.l_b
+    next_cap = np.where((path.l_c > 0) & (s < next_start + path.l_c),
+                        np.sqrt(curve_speed(path.k_c) ** 2 + 2.0 * PLAN_BRAKE * np.maximum(next_start - s, 0.0)), np.inf)
+    cap = np.where(mods.ignore_turn_speed, np.inf, np.minimum(np.minimum(turn_cap, curve_cap), next_cap))
+    return np.minimum(limit, cap)
+
+
+def plan(scenes: SceneBatch, st: WorldState, mods: PlanModifiers) -> np.ndarray:
+    """(S, C, 11) waypoint actions, in each candidate's ego frame at state ``st`` (module doc)."""
+    path = candidate_paths(scenes, mods)
+    s, _ = path.project(st.ex, st.ey)
+    v = st.ev.copy()
+    s_j, v_j, half_len, active_until, gap0 = _hazards(scenes, st, path, s)
+    # stop line (junction entry) of a non-green light
+    light, in_state = light_phase(scenes.light, scenes.light_elapsed, scenes.t0 + st.t)
+    light, in_state = light[:, None], in_state[:, None]
+    line_gap = path.l_a - s - 0.5 * EGO_LENGTH
+    # yellow: stop if that is comfortable, or if the front would not pass the line before red and
+    # a harder stop (up to the tyres' limit) still holds it
+    comfortable = v ** 2 / (2.0 * PLAN_BRAKE) <= line_gap - 1.0
+    late = (line_gap / np.maximum(v, 0.1) >= YELLOW_TIME - in_state) & (
+        v ** 2 / (2.0 * EGO_MAX_BRAKE * scenes.friction[:, None]) <= line_gap)
+    line = (((light == RED) | ((light == YELLOW) & (comfortable | late)))
+            & (line_gap > -LINE_COMMITTED) & scenes.has_junction[:, None])
+    # a stop sign: stop at the line until the ego has stood there (``WorldState.stopped``)
+    line |= scenes.stop_sign[:, None] & ~st.stopped & (line_gap > -LINE_COMMITTED)
+    if mods.ignore_lights is not None:
+        line &= ~mods.ignore_lights
+    mu = scenes.friction[:, None]
+    max_brake = np.minimum(EGO_MAX_BRAKE * mu, mods.decel_cap)
+    steps_per_wp = int(round(WAYPOINT_DT / DT))
+    s_wp = []
+    for i in range(int(round(PLAN_HORIZON / DT))):
+        tau = i * DT
+        v0 = speed_envelope(scenes, path, s, mods)
+        free = PLAN_ACCEL * (1.0 - (v / np.maximum(v0, 0.1)) ** 4)
+        # above v0 (a lower limit, weather, a turn ahead): at least SLOW_GAIN (v − v0), so the plan
+        # reaches v0 instead of IDM's slow approach from above
+        free = np.where(v > v0, np.minimum(free, -SLOW_GAIN * (v - v0)), free)
+        gap = s_j + v_j * tau - s[..., None] - 0.5 * EGO_LENGTH - half_len
+        s_star = gap0 + np.maximum(0.0, v[..., None] * PLAN_TIME_GAP
+                                   + v[..., None] * (v[..., None] - v_j) / (2.0 * np.sqrt(PLAN_ACCEL * PLAN_BRAKE)))
+        term = np.where(active_until > tau, (s_star / np.maximum(gap, 0.1)) ** 2, 0.0).max(axis=-1)
+        line_now = path.l_a - s - 0.5 * EGO_LENGTH
+        line_star = GAP_STOP_LINE + v * PLAN_TIME_GAP + v * v / (2.0 * np.sqrt(PLAN_ACCEL * PLAN_BRAKE))
+        line_term = np.where(line, (line_star / np.maximum(line_now, 0.1)) ** 2, 0.0)
+        interaction = np.maximum(term, line_term)
+        # constant-deceleration stop for standing hazards once it asks for STOP_TRIGGER
+        standing = (active_until > tau) & (np.abs(v_j) < 0.5)
+        stop_gap = np.where(standing, gap - 1.0, np.inf).min(axis=-1)
+        stop_gap = np.minimum(stop_gap, np.where(line, line_now - GAP_STOP_LINE, np.inf))
+        a_req = v * v / (2.0 * np.maximum(stop_gap, 0.1))
+        hazards_on = ~mods.ignore_hazards & (tau >= mods.brake_delay)
+        a = np.maximum(free, -PLAN_BRAKE) - np.where(hazards_on, PLAN_ACCEL * interaction, 0.0)
+        steady = (a_req >= STOP_TRIGGER) | (stop_gap < STOP_CLOSE)
+        a = np.where(hazards_on & steady, np.minimum(a, -a_req), a)
+        # comfort: at most COMFORT_DECEL unless holding a hazard needs more, (v − v_j)² / (2 (gap − 1 m))
+        closing = np.maximum(v[..., None] - v_j, 0.0)
+        a_need = np.where(active_until > tau, closing ** 2 / (2.0 * np.maximum(gap - 1.0, 0.1)), 0.0).max(axis=-1)
+        a_need = np.maximum(a_need, np.where(line, v * v / (2.0 * np.maximum(line_now - GAP_STOP_LINE, 0.1)), 0.0))
+        emergency = hazards_on & (a_need > COMFORT_DECEL)
+        a = np.where(emergency, a, np.maximum(a, -COMFORT_DECEL))
+        a = np.where(mods.stop_decel > 0, -mods.stop_decel, a)
+        a = np.clip(a, -max_brake, EGO_MAX_ACCEL)
+        v_new = np.maximum(v + a * DT, 0.0)
+        s = s + 0.5 * (v + v_new) * DT
+        v = v_new
+        if (i + 1) % steps_per_wp == 0 and len(s_wp) < NUM_WAYPOINTS:
+            s_wp.append(s)
+    return waypoints_on_path(path, np.stack(s_wp, axis=-1), v, st, mods)
+
+
+def waypoints_on_path(path: road.Path, s_wp: np.ndarray, v_end: np.ndarray, st: WorldState,
+                      mods: PlanModifiers) -> np.ndarray:
+    """Action numbers of path poses at arc lengths ``s_wp`` (S, C, 5), shifted by the lateral modifier."""
+    x, y, th = path[..., None].pose(s_wp)
+    grow = (np.arange(1, NUM_WAYPOINTS + 1) / NUM_WAYPOINTS) ** 1.5
+    off = mods.lateral_offset[..., None] * grow
+    x, y = x - off * np.sin(th), y + off * np.cos(th)
+    c, sn = np.cos(st.eyaw)[..., None], np.sin(st.eyaw)[..., None]
+    dx, dy = x - st.ex[..., None], y - st.ey[..., None]
+    fx, fy = dx * c + dy * sn, -dx * sn + dy * c
+    out = np.empty(s_wp.shape[:-1] + (2 * NUM_WAYPOINTS + 1,))
+    out[..., 0:2 * NUM_WAYPOINTS:2] = fx
+    out[..., 1:2 * NUM_WAYPOINTS:2] = fy
+    out[..., -1] = v_end
+    return out

@@ -1,0 +1,39 @@
+"""``pldpo import-lmdrive``: its options. The import: :mod:`data_gen.carla_bridge.lmdrive_import` (its docstring is this command's help)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from data_gen.carla_bridge import lmdrive_import
+from data_gen.carla_bridge.lmdrive_import import LMDriveImportConfig, import_lmdrive
+from data_gen.config_io import add_override_arguments, override_args
+from data_gen.schema.vocab import TEXT_CONDITIONS
+
+HELP = lmdrive_import.__doc__
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("root", help="LMDrive dataset root (route folders with measurements/)")
+    parser.add_argument("--out", required=True, help="output directory (HF dataset + scenes.jsonl + summary.json)")
+    parser.add_argument("--config", default=None, help="YAML with LMDriveImportConfig fields")
+    parser.add_argument("--condition", choices=TEXT_CONDITIONS, default=None,
+                        help="prompt condition (default from config: csn)")
+    parser.add_argument("--frame-stride", type=int, default=None, help="keep every N-th frame (default 10)")
+    parser.add_argument("--max-routes", type=int, default=None, help="import at most N routes")
+    parser.add_argument("--scenes-only", action="store_true", help="write scenes.jsonl only, no preference samples")
+    add_override_arguments(parser, "config overrides as KEY=VALUE pairs after the options, e.g. seed=3 horizon_s=4")
+
+
+def run(args: argparse.Namespace) -> int:
+    from data_gen.config_io import load_config
+
+    overrides = override_args(args, "pldpo import-lmdrive")
+    for flag, name in (("condition", "condition"), ("frame_stride", "frame_stride"), ("max_routes", "max_routes")):
+        value = getattr(args, flag)
+        if value is not None:
+            overrides.append(f"{name}={value}")
+    cfg = load_config(LMDriveImportConfig, args.config, overrides)
+    summary = import_lmdrive(args.root, args.out, cfg, scenes_only=args.scenes_only)
+    print(json.dumps(summary, indent=2))
+    return 0

@@ -1,0 +1,354 @@
+"""Generated-action check: does the policy drive from its prompt? (greedy, batched, cheap)
+
+    from pldpo.evaluation.action_check import check_actions
+    report = check_actions(model, tokenizer, rows, conditions=["template", "flat", "csn"])
+    report["csn"]["all"]["turn_acc"], report["csn"]["turn"]["ade"]
+
+For every held-out row the policy generates its action greedily from the row's prompt,
+re-rendered from the row's ``scene`` under each text condition; the action is parsed
+(``data_gen.schema.actions``) and compared with the expert's (``chosen_action``):
+
+* ``parse_rate``   — share of generations that parse as a waypoint action;
+* ``ade`` [m]      — mean over the 5 waypoints of ‖w_gen − w_expert‖ (parsed rows only);
+* ``fde`` [m]      — ‖w_gen,5 − w_expert,5‖, the last waypoint;
+* ``speed_mae`` [m/s] — |v_gen − v_expert| of the target speed;
+* ``turn_acc``     — on *turn rows* (expert's last waypoint more than ``TURN_LATERAL_M`` to
+  the side): share whose generated last waypoint is on the same side by at least
+  ``TURN_HIT_M`` (an unparsable generation counts as wrong);
+* ``stop_go_bal_acc`` — balanced accuracy of stop vs go, a *stop* being a target speed
+  ≤ ``STOP_SPEED`` while the ego moves faster than ``MOVING_SPEED`` (DESIGN §8's label
+  checks): ½ (recall_stop + recall_go), over rows where the ego moves; null with no stop
+  or no go row. ``stop_go_bal_acc_reasoned`` is the same on rows whose prompt names a
+  reason to stop (``REASON_WORDS``), so a label the text cannot explain is told apart.
+
+All metrics are given overall (``"all"``) and per scene type, with their row counts.
+
+A vision policy (``pldpo.training.vision.load_vision_policy`` -> model, tokenizer, encoder) passes ``encoder=``:
+each row's visual prefix (its ``scene`` as a BEV raster, or its ``visual_features``) is encoded once
+and put before the prompt of every condition, and condition ``vision_only`` (the fixed prompt
+``pldpo.training.vision.VISION_ONLY_PROMPT``, no scene text) is available; :func:`vision_rows` gives an
+experiment its ``vision+csn`` and ``vision_only`` rows (texts to roll out, and their metrics).
+:func:`action_metrics` is the pure part (numbers in, numbers out) and also scores a fixed
+baseline such as :func:`constant_action` ("straight ahead at cruise speed").
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from data_gen.schema.actions import NUM_WAYPOINTS, WAYPOINT_DT, format_action, parse_action
+
+__all__ = ["generate_texts", "action_metrics", "check_actions", "vision_rows", "VISION_ROWS", "constant_action", "format_action_check",
+           "load_check_rows", "compare_policies", "format_comparison",
+           "TURN_LATERAL_M", "TURN_HIT_M", "STOP_SPEED", "MOVING_SPEED", "REASON_WORDS"]
+
+TURN_LATERAL_M = 1.0  # [m] |y| of the expert's last waypoint that makes a row a turn row
+TURN_HIT_M = 0.5  # [m] |y| the generated last waypoint needs, on the expert's side, to count as turning
+STOP_SPEED = 0.5  # [m/s] target speed at or below which an action is a stop
+MOVING_SPEED = 1.0  # [m/s] ego speed above which stop vs go is scored
+REASON_WORDS = ("YIELD", "BUT", "stop", "red", "wait", "Stop", "Red", "Wait", "yield")
+CHECK_COLUMNS = ("id", "scene", "prompt", "scene_type", "chosen_action")
+
+
+def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: int = 96,
+                   max_prompt_tokens: int = 768, use_chat_template: bool = False, batch_size: int = 32,
+                   use_adapter: bool = True, prefix_embeds=None) -> list[str]:
+    """Greedy completions of ``prompts`` (left-padded batches), stopping at EOS or ``max_new_tokens``.
+
+    The prompt is tokenised exactly like training (``pldpo.training.data.tokenize_prompt``) and cut from the
+    left to ``max_prompt_tokens`` (a leading BOS is kept). ``use_adapter=False`` generates with
+    the reference policy (adapter disabled). ``prefix_embeds`` (N, L, H), one per prompt, is a visual
+    prefix placed before each prompt as in training (``pldpo.training.vision``): the model gets
+    ``inputs_embeds`` = [pads | prefix | prompt], positions counted from the first real slot.
+    """
+    import torch
+
+    from pldpo.training.data import tokenize_prompt
+    from pldpo.training.model import reference_mode
+
+    tok = tokenizer
+    pad = tok.pad_token_id if tok.pad_token_id is not None else tok.eos_token_id
+    device = next(model.parameters()).device
+    texts: list[str] = []
+    ctx = contextlib.nullcontext() if use_adapter else reference_mode(model)
+    was_training = model.training
+    model.eval()
+    with torch.no_grad(), ctx:
+        for start in range(0, len(prompts), batch_size):
+            ids = []
+            for p in prompts[start:start + batch_size]:
+                x, _ = tokenize_prompt(tok, p, use_chat_template=use_chat_template, protect_from=None)
+                if len(x) > max_prompt_tokens:
+                    head = x[:1] if tok.bos_token_id is not None and x[0] == tok.bos_token_id else []
+                    x = head + x[len(x) - (max_prompt_tokens - len(head)):]
+                ids.append(x)
+            T = max(len(x) for x in ids)
+            input_ids = torch.full((len(ids), T), pad, dtype=torch.long)
+            attn = torch.zeros((len(ids), T), dtype=torch.long)
+            for i, x in enumerate(ids):
+                input_ids[i, T - len(x):] = torch.tensor(x)
+                attn[i, T - len(x):] = 1
+            common = {"do_sample": False, "max_new_tokens": max_new_tokens, "pad_token_id": pad,
+                      "eos_token_id": tok.eos_token_id, "use_cache": True}  # training loads set use_cache=False
+            if prefix_embeds is None:
+                gen = model.generate(input_ids=input_ids.to(device), attention_mask=attn.to(device), **common)
+                texts += tok.batch_decode(gen[:, T:], skip_special_tokens=True)
+                continue
+            embeds, attn = _with_prefix(model, input_ids.to(device), attn.to(device),
+                                        prefix_embeds[start:start + len(ids)].to(device))
+            gen = model.generate(inputs_embeds=embeds, attention_mask=attn, **common)  # returns the new tokens only
+            texts += tok.batch_decode(gen, skip_special_tokens=True)
+    model.train(was_training)
+    return [t.strip() for t in texts]
+
+
+def _with_prefix(model, input_ids, attn, prefix):
+    """Left-padded (b, T) ids -> (b, L + T, H) embeddings [pads | prefix | prompt] and their (b, L + T) mask."""
+    import torch
+
+    emb = model.get_input_embeddings()(input_ids)  # (b, T, H)
+    b, T, _ = emb.shape
+    L = prefix.shape[1]
+    lengths = attn.sum(1).tolist()
+    embeds = torch.cat([emb[:, :1].expand(b, L, -1), emb], dim=1).clone()  # pad embeddings in front
+    mask = torch.zeros(b, L + T, dtype=attn.dtype, device=attn.device)
+    for i, n in enumerate(lengths):
+        first = T - n  # slots [T - n, T - n + L) hold the prefix, right before the prompt's n tokens
+        embeds[i, first:first + L] = prefix[i].to(emb.dtype)
+        embeds[i, first + L:] = emb[i, T - n:]
+        mask[i, first:] = 1
+    return embeds, mask
+
+
+def constant_action(speed: float = 8.3) -> str:
+    """The prompt-blind baseline: straight ahead at ``speed`` [m/s] (waypoints at v·0.5 s steps)."""
+    pts = [(speed * WAYPOINT_DT * (i + 1), 0.0) for i in range(NUM_WAYPOINTS)]
+    return format_action([c for p in pts for c in p] + [speed])
+
+
+def _ratio(num: float, den: float) -> float | None:
+    return float(num / den) if den else None
+
+
+def _group_metrics(gen: np.ndarray, ok: np.ndarray, expert: np.ndarray, ego_speed: np.ndarray,
+                   reasoned: np.ndarray) -> dict:
+    """Metrics of one group; ``gen`` (N, 11) with NaN rows where ``ok`` is False."""
+    n = len(expert)
+    out: dict = {"n": n, "parse_rate": _ratio(ok.sum(), n)}
+    w_gen = gen[:, :2 * NUM_WAYPOINTS].reshape(n, NUM_WAYPOINTS, 2)
+    w_exp = expert[:, :2 * NUM_WAYPOINTS].reshape(n, NUM_WAYPOINTS, 2)
+    dist = np.linalg.norm(w_gen - w_exp, axis=-1)  # (N, 5)
+    out["ade"] = float(dist[ok].mean()) if ok.any() else None
+    out["fde"] = float(dist[ok, -1].mean()) if ok.any() else None
+    out["speed_mae"] = float(np.abs(gen[ok, -1] - expert[ok, -1]).mean()) if ok.any() else None
+    y_exp, y_gen = w_exp[:, -1, 1], np.nan_to_num(w_gen[:, -1, 1], nan=0.0)
+    turn = np.abs(y_exp) > TURN_LATERAL_M
+    hit = ok & (np.sign(y_gen) == np.sign(y_exp)) & (np.abs(y_gen) >= TURN_HIT_M)
+    out["turn_n"] = int(turn.sum())
+    out["turn_acc"] = _ratio((hit & turn).sum(), turn.sum())
+    moving = ego_speed > MOVING_SPEED
+    for suffix, rows in (("", moving), ("_reasoned", moving & reasoned)):
+        stop_exp = expert[:, -1] <= STOP_SPEED
+        stop_gen = ok & (np.nan_to_num(gen[:, -1], nan=np.inf) <= STOP_SPEED)
+        n_stop, n_go = int((rows & stop_exp).sum()), int((rows & ~stop_exp).sum())
+        rec_stop = _ratio((rows & stop_exp & stop_gen).sum(), n_stop)
+        rec_go = _ratio((rows & ~stop_exp & ok & ~stop_gen).sum(), n_go)
+        out[f"stop_n{suffix}"], out[f"go_n{suffix}"] = n_stop, n_go
+        out[f"stop_go_bal_acc{suffix}"] = None if rec_stop is None or rec_go is None else 0.5 * (rec_stop + rec_go)
+    return out
+
+
+def action_metrics(texts: Sequence[str], expert_actions, scene_types: Sequence[str], ego_speeds,
+                   prompts: Sequence[str] | None = None) -> dict[str, dict]:
+    """Scores of generated action ``texts`` against the expert's numbers, overall and per scene type.
+
+    ``expert_actions`` (N, 11) waypoint-action numbers, ``ego_speeds`` (N,) [m/s]; ``prompts``
+    (optional) mark the rows whose text names a reason to stop (see module doc).
+    """
+    expert = np.asarray(expert_actions, dtype=float).reshape(len(texts), -1)
+    gen = np.full_like(expert, np.nan)
+    ok = np.zeros(len(texts), dtype=bool)
+    for i, t in enumerate(texts):
+        try:
+            gen[i] = parse_action(t)
+            ok[i] = True
+        except ValueError:
+            pass
+    ego = np.asarray(ego_speeds, dtype=float)
+    reasoned = np.array([any(w in p for w in REASON_WORDS) for p in prompts]) if prompts is not None \
+        else np.zeros(len(texts), dtype=bool)
+    types = np.asarray(scene_types)
+    report = {"all": _group_metrics(gen, ok, expert, ego, reasoned)}
+    for t in sorted(set(types.tolist())):
+        sel = types == t
+        report[t] = _group_metrics(gen[sel], ok[sel], expert[sel], ego[sel], reasoned[sel])
+    return report
+
+
+def _check_conditions(conditions: Sequence[str], encoder) -> None:
+    """Known conditions; :data:`pldpo.training.vision.VISION_ONLY` only with a visual encoder."""
+    from data_gen.narration import CONDITIONS
+    from pldpo.training.vision import VISION_ONLY
+
+    valid = (*CONDITIONS, VISION_ONLY, "prompt")
+    unknown = [c for c in conditions if c not in valid]
+    if unknown or not conditions:
+        raise ValueError(f"conditions {unknown or list(conditions)} invalid (valid: {', '.join(valid)})")
+    if VISION_ONLY in conditions and encoder is None:
+        raise ValueError(f"condition {VISION_ONLY!r} gives the policy no scene text, only its visual prefix: it "
+                         f"needs a vision policy's encoder (pldpo.training.vision.load_vision_policy)")
+
+
+def check_actions(model, tokenizer, rows: list[dict], *, conditions: Sequence[str] = ("template", "flat", "csn"),
+                  batch_size: int = 32, use_chat_template: bool = False, use_adapter: bool = True,
+                  noise=None, samples_out: list | None = None, encoder=None, vision: str | None = None,
+                  texts_out: dict | None = None) -> dict[str, dict]:
+    """:func:`action_metrics` of the policy's greedy actions per condition, on ``rows``.
+
+    ``rows`` need ``CHECK_COLUMNS``; conditions are ``template`` / ``flat`` / ``csn`` (re-rendered from the
+    row's ``scene``), ``prompt`` (the row's own prompt as stored) and, with an encoder, ``vision_only``
+    (the fixed ``pldpo.training.vision.VISION_ONLY_PROMPT``: no scene text). ``samples_out`` (a list) receives
+    ``{id, condition, prompt, generated, expert}`` per row; ``texts_out`` (a dict) the generated texts
+    per condition. With a visual ``encoder`` (``pldpo.training.vision``; ``vision`` = its kind, bev | features, read
+    from the encoder when omitted) every generation gets the row's visual prefix, encoded once per row and
+    shared by all conditions; without one the policy is text-only, as before.
+    """
+    from pldpo.training.vision import condition_prompts, row_prefix
+
+    _check_conditions(conditions, encoder)
+    scenes = [r["scene"] for r in rows]
+    ids = [r["id"] for r in rows]
+    expert = [r["chosen_action"] for r in rows]
+    ego = [json.loads(s)["ego"]["speed"] for s in scenes]
+    types = [r["scene_type"] for r in rows]
+    prefix = None
+    if encoder is not None:
+        if vision is not None and vision != encoder.spec["kind"]:
+            raise ValueError(f"vision={vision!r} but the encoder is a {encoder.spec['kind']} encoder")
+        prefix = row_prefix(encoder, rows)  # (N, L, H), once per row
+    report = {}
+    for cond in conditions:
+        prompts = condition_prompts(rows, cond, noise)
+        texts = generate_texts(model, tokenizer, prompts, batch_size=batch_size,
+                               use_chat_template=use_chat_template, use_adapter=use_adapter, prefix_embeds=prefix)
+        report[cond] = action_metrics(texts, expert, types, ego, prompts)
+        if texts_out is not None:
+            texts_out[cond] = texts
+        if samples_out is not None:
+            samples_out += [{"id": i, "condition": cond, "prompt": p, "generated": g, "expert": format_action(e)}
+                            for i, p, g, e in zip(ids, prompts, texts, expert)]
+    return report
+
+
+#: the vision rows of a check: name -> condition (the visual prefix with csn text, and with no scene text)
+VISION_ROWS = {"vision+csn": "csn", "vision_only": "vision_only"}
+
+
+def vision_rows(model, tokenizer, encoder, rows: list[dict], *, rows_spec: dict[str, str] | None = None,
+                noise=None, batch_size: int = 32, use_adapter: bool = True) -> dict[str, dict]:
+    """Generated actions of a vision policy for the rows of an experiment's check, ready to be rolled out.
+
+    ``rows_spec`` maps a row name to its condition (default :data:`VISION_ROWS`: ``vision+csn`` = prefix + csn
+    text, ``vision_only`` = prefix + the fixed prompt without scene text). Returns ``{name: {"condition",
+    "prompts", "texts", "actions"}}`` with ``actions`` = :func:`action_metrics` (overall and per scene type);
+    the prefix is encoded once per row for all names; ``noise`` perturbs the re-rendered text (the raster is
+    drawn from the row's scene as stored).
+
+        model, tok, encoder, _ = pldpo.training.vision.load_vision_policy(base, adapter)
+        out = vision_rows(model, tok, encoder, rows)
+        texts = out["vision_only"]["texts"]          # e.g. for data_gen.generation.action_risk.BranchPointScorer.score
+    """
+    spec = dict(rows_spec or VISION_ROWS)
+    texts: dict[str, list[str]] = {}
+    conditions = list(dict.fromkeys(spec.values()))
+    report = check_actions(model, tokenizer, rows, conditions=conditions, batch_size=batch_size,
+                           use_adapter=use_adapter, noise=noise, encoder=encoder, texts_out=texts)
+    from pldpo.training.vision import condition_prompts
+
+    return {name: {"condition": cond, "prompts": condition_prompts(rows, cond, noise), "texts": texts[cond],
+                   "actions": report[cond]} for name, cond in spec.items()}
+
+
+def _fmt(v) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    return f"{v:.2f}" if isinstance(v, float) else str(v)
+
+
+def format_action_check(report: dict[str, dict], title: str = "Generated actions (greedy, held-out)") -> str:
+    """Markdown table: one line per condition × group."""
+    cols = ("n", "parse_rate", "ade", "fde", "speed_mae", "turn_acc", "turn_n", "stop_go_bal_acc",
+            "stop_go_bal_acc_reasoned")
+    lines = [f"### {title}", "", "| condition | group | " + " | ".join(cols) + " |",
+             "|---|---|" + "---|" * len(cols)]
+    for cond, groups in report.items():
+        for group, m in groups.items():
+            lines.append(f"| {cond} | {group} | " + " | ".join(_fmt(m.get(c)) for c in cols) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def load_check_rows(data_dir, max_rows: int | None = None) -> list[dict]:
+    """The first ``max_rows`` rows of a dataset directory with the columns the check reads."""
+    from pldpo.training.data import load_rows
+
+    rows = load_rows(data_dir, CHECK_COLUMNS, why=" (the generated-action check needs the scene and the "
+                                                  "expert's action numbers)")
+    if not rows:
+        raise ValueError(f"dataset {data_dir} has no rows to check")
+    return rows[:max_rows] if max_rows else rows
+
+
+def compare_policies(model, tokenizer, data_dir, *, conditions: Sequence[str] = ("template", "flat", "csn"),
+                     max_rows: int | None = 300, batch_size: int = 32, encoder=None, ref_encoder=None) -> dict:
+    """Generated-action reports of ``model`` (adapter on), its base (adapter off, when it has an adapter) and
+    the prompt-blind baseline :func:`constant_action` at the rows' median expert target speed.
+
+    A vision policy (``encoder``, from ``pldpo.training.vision.load_vision_policy``) generates with each row's prefix;
+    its base gets the prefix of ``ref_encoder`` (the encoder saved with the base model), and is text-only
+    when there is none (the base it started from never saw a prefix; ``vision_only`` is then left out).
+
+    Returns ``{"rows": N, "source": str, "policies": {name: {condition: {group: metrics}}}}``.
+    """
+    rows = load_check_rows(data_dir, max_rows)
+    policies = {}
+    if hasattr(model, "disable_adapter"):
+        from pldpo.training.vision import VISION_ONLY
+
+        base_conditions = [c for c in conditions if ref_encoder is not None or c != VISION_ONLY]
+        if base_conditions:
+            policies["base"] = check_actions(model, tokenizer, rows, conditions=base_conditions,
+                                             batch_size=batch_size, use_adapter=False, encoder=ref_encoder)
+        policies["policy"] = check_actions(model, tokenizer, rows, conditions=conditions, batch_size=batch_size,
+                                           encoder=encoder)
+    else:
+        policies["base"] = check_actions(model, tokenizer, rows, conditions=conditions, batch_size=batch_size,
+                                         encoder=encoder)
+    expert = np.array([r["chosen_action"] for r in rows], dtype=float)
+    const = constant_action(float(np.median(expert[:, -1])))
+    ego = [json.loads(r["scene"])["ego"]["speed"] for r in rows]
+    policies["constant"] = {"any": action_metrics([const] * len(rows), expert, [r["scene_type"] for r in rows], ego,
+                                                  [r["prompt"] for r in rows])}
+    return {"rows": len(rows), "source": str(data_dir), "constant_action": const, "policies": policies}
+
+
+def format_comparison(result: dict, groups: Sequence[str] = ("all", "turn")) -> str:
+    """Markdown: one line per policy × condition (``groups`` of scene types), then the baseline's action."""
+    cols = ("n", "parse_rate", "ade", "fde", "speed_mae", "turn_acc", "turn_n", "stop_go_bal_acc",
+            "stop_go_bal_acc_reasoned")
+    lines = [f"{result['rows']} rows of `{Path(result['source']).name}`; turn = expert's last waypoint > "
+             f"{TURN_LATERAL_M:.0f} m to the side; stop = target ≤ {STOP_SPEED} m/s; `constant` = "
+             f"`{result['constant_action']}` for every prompt.", "",
+             "| policy | condition | group | " + " | ".join(cols) + " |", "|---|---|---|" + "---|" * len(cols)]
+    for name, report in result["policies"].items():
+        for cond, by_group in report.items():
+            for group in groups:
+                if group in by_group:
+                    m = by_group[group]
+                    lines.append(f"| {name} | {cond} | {group} | " + " | ".join(_fmt(m.get(c)) for c in cols) + " |")
+    return "\n".join(lines) + "\n"

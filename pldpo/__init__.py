@@ -1,4 +1,9 @@
-"""pldpo: listwise Plackett-Luce DPO for driving language models."""
+"""pldpo: listwise Plackett-Luce DPO for driving language models.
+
+Subpackages: ``training`` (config, data, log-probs, loss, model, the loop), ``evaluation``
+(offline checks, closed loop, scores), ``commands`` (the ``pldpo`` subcommands); beside them
+``safety``, ``carla_agent``, ``demo``, ``experiment`` and ``cli``.
+"""
 
 from pathlib import Path
 

@@ -47,8 +47,8 @@ from pathlib import Path
 import numpy as np
 
 from data_gen.config_io import load_config, save_config, to_dict
+from pldpo import CONFIGS
 from pldpo.demo import (
-    CONFIGS,
     DEMO_MODEL,
     TEST_SEED_OFFSET,
     DemoData,

@@ -198,20 +198,22 @@ def test_import_writes_a_schema_v1_dataset(lmdrive_root, tmp_path):
 
 
 def test_cli_main_and_errors(lmdrive_root, tmp_path, capsys):
+    from pldpo.cli import main
+
     out = tmp_path / "scenes"
-    assert li.main([str(lmdrive_root), "--out", str(out), "--scenes-only", "--frame-stride", "20"]) == 0
+    assert main(["import-lmdrive", str(lmdrive_root), "--out", str(out), "--scenes-only", "--frame-stride", "20"]) == 0
     assert len((out / "scenes.jsonl").read_text().splitlines()) == 5 + 3
     bad = lmdrive_root / ROUTE_A / "measurements" / "0003.json"
     m = json.loads(bad.read_text())
     del m["speed"]
     bad.write_text(json.dumps(m))
-    assert li.main([str(lmdrive_root), "--out", str(out), "--scenes-only"]) == 2
+    assert main(["import-lmdrive", str(lmdrive_root), "--out", str(out), "--scenes-only"]) == 2
     err = capsys.readouterr().err
     assert "0003.json: missing field 'speed'" in err
-    assert li.main([str(tmp_path / "nowhere"), "--out", str(out)]) == 2
+    assert main(["import-lmdrive", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
     assert "dataset root not found" in capsys.readouterr().err
-    assert li.main([str(lmdrive_root), "--out", str(out), "frame_stride=0"]) == 2
+    assert main(["import-lmdrive", str(lmdrive_root), "--out", str(out), "frame_stride=0"]) == 2
     assert "frame_stride must be >= 1" in capsys.readouterr().err
-    assert li.main([str(lmdrive_root), "--out", str(out), "--set", "frame_stride=0"]) == 2  # the old spelling
+    assert main(["import-lmdrive", str(lmdrive_root), "--out", str(out), "--set", "frame_stride=0"]) == 2  # the old spelling
     err = capsys.readouterr().err
     assert "--set is deprecated" in err and "frame_stride must be >= 1" in err

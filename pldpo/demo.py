@@ -42,10 +42,10 @@ from pldpo.training.tiny_model import TinyModelSpec
 
 TEST_SEED_OFFSET = 1000  # the test dataset's seed = data.seed + this
 #: the demo's model and pretraining budget, chosen by the measured sweep in the README
-#: ("The base policy"): 0.93 M parameters, 1,500 steps of 16 samples (4,000 reach the turn and ADE targets,
+#: ("The base policy"): 0.93 M parameters, 1,300 steps of 16 samples (4,000 steps reach the ADE target,
 #: about 3x the demo's budget: `pldpo demo pretrain.max_steps=4000`)
 DEMO_MODEL = TinyModelSpec(hidden_size=128, num_layers=4, num_heads=4, intermediate_size=384)
-PRETRAIN_STEPS = 1500
+PRETRAIN_STEPS = 1300
 
 
 @dataclass
@@ -139,7 +139,7 @@ class DemoConfig:
     data: DemoData = field(default_factory=DemoData)
     model: TinyModelSpec = field(default_factory=lambda: replace(DEMO_MODEL))
     pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=PRETRAIN_STEPS, lr=2.0e-3, batch_size=16))
-    pldpo: DemoStage = field(default_factory=lambda: DemoStage(max_steps=120, lr=1.0e-3))
+    pldpo: DemoStage = field(default_factory=lambda: DemoStage(max_steps=100, lr=1.0e-3))
     vision: DemoVision = field(default_factory=DemoVision)
     offline: DemoOffline = field(default_factory=DemoOffline)
     closed_loop: DemoClosedLoop = field(default_factory=DemoClosedLoop)

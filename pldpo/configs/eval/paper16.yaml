@@ -1,9 +1,9 @@
 # The paper's closed-loop suite: 16 routes over the 8 town families (two each),
 # weather mix 4 night / 5 rain / 3 dense fog / 4 clear, a few hundred metres each through
 # junctions with traffic lights and stop signs, on the world data generation uses
-# (data_gen.route_drive): traffic ahead and oncoming at town densities, cross traffic at
+# (data_gen.sim.route_drive): traffic ahead and oncoming at town densities, cross traffic at
 # junctions, pedestrians crossing as the ego approaches, parked cars.
-# Mirrors pldpo.closed_loop.EvalSuite / RouteConfig.
+# Mirrors pldpo.evaluation.closed_loop.EvalSuite / RouteConfig.
 #   pldpo evaluate closed-loop --suite configs/eval/paper16.yaml --agent expert --repetitions 1 --out runs/eval/expert
 #   (--agent noop | straight | ignore_hazards for the other references; --plot for route pictures)
 name: paper16

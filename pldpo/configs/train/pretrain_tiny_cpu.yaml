@@ -4,7 +4,7 @@
 # aligns it, as in the paper. Its model/ directory is the next stage's model.name_or_path.
 #   pldpo train --config configs/train/pretrain_tiny_cpu.yaml model.name_or_path=runs/tiny \
 #       data.path=runs/data train.output_dir=runs/pretrain
-# Same keys as the other configs (pldpo/config.py); lora is unused by this stage.
+# Same keys as the other configs (pldpo/training/config.py); lora is unused by this stage.
 stage: pretrain
 model:
   name_or_path: runs/demo/tiny_model   # `pldpo build-tiny-model` output, or an SFT run's merged/ directory

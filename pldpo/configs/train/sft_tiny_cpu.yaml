@@ -2,7 +2,7 @@
 # stage a meaningful reference policy; its merged/ model is the next stage's model.name_or_path.
 #   pldpo train --config configs/train/sft_tiny_cpu.yaml model.name_or_path=runs/tiny \
 #       data.path=runs/data train.output_dir=runs/sft
-# Same keys as the full-size configs (pldpo/config.py); only the sizes and the lr are scaled down.
+# Same keys as the full-size configs (pldpo/training/config.py); only the sizes and the lr are scaled down.
 stage: sft
 model:
   name_or_path: runs/demo/tiny_model   # `pldpo build-tiny-model` output, or an SFT run's merged/ directory

@@ -1,7 +1,7 @@
 # PL-DPO + NLL on the embedded tiny Llama, CPU, a few minutes.
 #   pldpo train --config configs/train/tiny_cpu.yaml model.name_or_path=runs/sft/merged \
 #       data.path=runs/data train.output_dir=runs/pldpo
-# Same keys as the full-size configs (pldpo/config.py); only the sizes and the lr are scaled down.
+# Same keys as the full-size configs (pldpo/training/config.py); only the sizes and the lr are scaled down.
 stage: pldpo
 model:
   name_or_path: runs/demo/tiny_model   # `pldpo build-tiny-model` output, or an SFT run's merged/ directory

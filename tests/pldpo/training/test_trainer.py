@@ -160,7 +160,7 @@ def test_non_finite_loss_stops_and_keeps_last_checkpoint(tiny_model_dir, pref_da
 KILL_SCRIPT = """
 import os, signal, sys
 from pldpo.training.config import load_train_config
-from pldpo import trainer as T
+from pldpo.training import trainer as T
 kill_at, resume, args = int(sys.argv[1]), sys.argv[2] == "1", sys.argv[3:]
 orig = T.Trainer._loss
 count = {"n": 0}

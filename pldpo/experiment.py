@@ -1,6 +1,6 @@
 """The paper's experiment in miniature: objectives side by side, text conditions, supervisor and noise.
 
-    pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment   # ~34 min on 2 busy cores
+    pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment   # ~18 min on 2 idle cores
     pldpo experiment --config configs/experiments/miniature.yaml --out runs/exp-quick --quick   # seconds
     pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment \\
         objectives.max_steps=300 closed_loop.repetitions=3

@@ -37,6 +37,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from data_gen.config_io import load_config, save_config, to_dict
+from data_gen.schema.vocab import VISION_ONLY
 from pldpo import CONFIGS
 from pldpo.training.tiny_model import TinyModelSpec
 
@@ -125,7 +126,7 @@ class DemoVision:
     # vision_only condition is one the policy was trained on (chosen by a hash of the row id)
     vision_only_share: float = 0.5
     # conditions of the vision row's generated-action check (test dataset, offline.action_rows rows)
-    conditions: list[str] = field(default_factory=lambda: ["csn", "vision_only"])
+    conditions: list[str] = field(default_factory=lambda: ["csn", VISION_ONLY])
 
     def check(self) -> list[str]:
         problems = [f"{n} must be >= 0" for n in ("max_steps", "lr", "batch_size") if getattr(self, n) < 0]

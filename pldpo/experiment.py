@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from data_gen.config_io import load_config, save_config, to_dict
+from data_gen.schema.vocab import VISION_ONLY
 from pldpo import CONFIGS
 from pldpo.demo import (
     DEMO_MODEL,
@@ -96,7 +97,7 @@ OBJECTIVE_COMPARISONS: tuple[tuple[str, str, str], ...] = (
 )
 #: text-condition comparisons (A, B) made for every policy
 CONDITION_COMPARISONS: tuple[tuple[str, str], ...] = (("csn", "flat"), ("csn", "template"), ("flat", "template"),
-                                                      ("csn", "vision_only"))
+                                                      ("csn", VISION_ONLY))
 #: per-row metrics compared: name -> higher is better
 ROW_METRICS: dict[str, bool] = {"ade": False, "turn_hit": True, "stop_go_correct": True, "risk": False}
 #: per-row outcomes of a generated action's rollout kept in the records (``data_gen.generation.action_risk`` names)

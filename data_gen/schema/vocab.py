@@ -64,6 +64,10 @@ TEXT_CONDITIONS = ("template", "flat", "csn")
 #: A closed-loop policy's prompt condition: a text condition, or csn under perception noise.
 CSN_NOISE = "csn+noise"
 PROMPT_CONDITIONS = (*TEXT_CONDITIONS, CSN_NOISE)
+#: An evaluation condition without scene text: every row gets the same fixed prompt, so all that is
+#: scene-specific (the command too: the raster's route channel) comes from a vision policy's visual prefix
+#: (``pldpo.training.vision``).
+VISION_ONLY = "vision_only"
 
 # --------------------------------------------------------------------------- #
 # closed-loop scoring (Leaderboard 1.0, DESIGN §8)

@@ -42,7 +42,7 @@ import json
 from pathlib import Path
 
 from data_gen.config_io import add_override_arguments, atomic_write_text, override_args
-from data_gen.schema.vocab import PROMPT_CONDITIONS
+from data_gen.schema.vocab import PROMPT_CONDITIONS, VISION_ONLY
 from pldpo import CONFIGS
 
 __all__ = ["add_arguments", "run"]
@@ -70,7 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="policy (a model), or a reference: expert, noop, straight (constant heading and speed), "
                          "ignore_hazards (the expert blind to leaders, crossers and lights)")
     _model_args(cl)
-    cl.add_argument("--condition", default="csn", choices=(*PROMPT_CONDITIONS, "vision_only"),
+    cl.add_argument("--condition", default="csn", choices=(*PROMPT_CONDITIONS, VISION_ONLY),
                     help="prompt text condition of --agent policy")
     cl.add_argument("--safety", default="none", choices=("none", "semantic", "ttc"),
                     help="runtime safety layer of --agent policy")

@@ -191,20 +191,6 @@ def action_metrics(texts: Sequence[str], expert_actions, scene_types: Sequence[s
     return report
 
 
-def _check_conditions(conditions: Sequence[str], encoder) -> None:
-    """Known conditions; :data:`pldpo.training.vision.VISION_ONLY` only with a visual encoder."""
-    from data_gen.narration import CONDITIONS
-    from pldpo.training.vision import VISION_ONLY
-
-    valid = (*CONDITIONS, VISION_ONLY, "prompt")
-    unknown = [c for c in conditions if c not in valid]
-    if unknown or not conditions:
-        raise ValueError(f"conditions {unknown or list(conditions)} invalid (valid: {', '.join(valid)})")
-    if VISION_ONLY in conditions and encoder is None:
-        raise ValueError(f"condition {VISION_ONLY!r} gives the policy no scene text, only its visual prefix: it "
-                         f"needs a vision policy's encoder (pldpo.training.vision.load_vision_policy)")
-
-
 def check_actions(model, tokenizer, rows: list[dict], *, conditions: Sequence[str] = ("template", "flat", "csn"),
                   batch_size: int = 32, use_chat_template: bool = False, use_adapter: bool = True,
                   noise=None, samples_out: list | None = None, encoder=None, vision: str | None = None,
@@ -219,9 +205,9 @@ def check_actions(model, tokenizer, rows: list[dict], *, conditions: Sequence[st
     from the encoder when omitted) every generation gets the row's visual prefix, encoded once per row and
     shared by all conditions; without one the policy is text-only, as before.
     """
-    from pldpo.training.vision import condition_prompts, row_prefix
+    from pldpo.training.vision import check_conditions, condition_prompts, row_prefix
 
-    _check_conditions(conditions, encoder)
+    check_conditions(conditions, encoder, extra=("prompt",))
     scenes = [r["scene"] for r in rows]
     ids = [r["id"] for r in rows]
     expert = [r["chosen_action"] for r in rows]

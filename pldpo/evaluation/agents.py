@@ -32,7 +32,7 @@ from collections.abc import Callable
 import numpy as np
 
 from data_gen.schema.actions import NUM_WAYPOINTS, parse_action
-from data_gen.schema.vocab import PROMPT_CONDITIONS
+from data_gen.schema.vocab import PROMPT_CONDITIONS, VISION_ONLY
 from data_gen.sim.expert import expert_modifiers
 from data_gen.sim.simulator import Tracker, controls_of
 from data_gen.sim.world import ExpertDriver
@@ -172,8 +172,6 @@ class PolicyAgent:
     name = "policy"
 
     def __init__(self, generator: TextGenerator, condition: str = "csn", noise=None, period: int | None = None):
-        from pldpo.training.vision import VISION_ONLY
-
         if condition == VISION_ONLY and not getattr(generator, "wants_scenes", False):
             raise ValueError(f"condition {VISION_ONLY!r} gives the policy no scene text, only its visual prefix: it "
                              f"needs a vision policy's generator (pldpo.training.vision.VisionLMGenerator)")
@@ -200,7 +198,7 @@ class PolicyAgent:
 
     def _query(self, world) -> None:
         from data_gen.narration import render
-        from pldpo.training.vision import VISION_ONLY, VISION_ONLY_PROMPT
+        from pldpo.training.vision import VISION_ONLY_PROMPT
 
         active = np.nonzero(world.active)[0]
         prompts = []

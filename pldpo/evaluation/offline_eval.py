@@ -139,20 +139,13 @@ def evaluate_offline(model, tokenizer, rows: list[dict], spec: OfflineEvalSpec |
     """
     import torch
 
-    from data_gen.narration import CONDITIONS
     from pldpo.evaluation.scoring import candidate_logps
     from pldpo.training.data import beta_for_scene
     from pldpo.training.metrics import aggregate, ranking_metrics
-    from pldpo.training.vision import VISION_ONLY, condition_prompts, row_prefix
+    from pldpo.training.vision import check_conditions, condition_prompts, row_prefix
 
     spec = spec or OfflineEvalSpec()
-    valid = (*CONDITIONS, VISION_ONLY)
-    unknown = [c for c in spec.conditions if c not in valid]
-    if unknown or not spec.conditions:
-        raise ValueError(f"conditions {unknown or spec.conditions} invalid (valid: {', '.join(valid)})")
-    if VISION_ONLY in spec.conditions and encoder is None:
-        raise ValueError(f"condition {VISION_ONLY!r} gives the policy no scene text, only its visual prefix: it "
-                         f"needs a vision policy's encoder (pldpo.training.vision.load_vision_policy)")
+    check_conditions(spec.conditions, encoder)
     if not rows:
         raise ValueError("evaluate_offline needs at least one row")
     noise = spec.noise()

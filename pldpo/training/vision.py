@@ -48,7 +48,9 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["VISION_ONLY", "VISION_ONLY_PROMPT", "condition_prompts", "VISION_FILE", "WEIGHTS_FILE", "FEATURES_COLUMN", "BevEncoder", "FeatureProjector", "build_encoder",
+from data_gen.schema.vocab import VISION_ONLY
+
+__all__ = ["VISION_ONLY", "VISION_ONLY_PROMPT", "condition_prompts", "check_conditions", "VISION_FILE", "WEIGHTS_FILE", "FEATURES_COLUMN", "BevEncoder", "FeatureProjector", "build_encoder",
            "save_encoder", "load_encoder", "encoder_for", "frozen_copy", "row_visual", "visual_inputs",
            "prefix_embeds", "scene_prefix", "row_prefix", "load_policy_encoder", "load_vision_policy", "VisionLMGenerator",
            "VisualInputError"]
@@ -56,9 +58,6 @@ __all__ = ["VISION_ONLY", "VISION_ONLY_PROMPT", "condition_prompts", "VISION_FIL
 VISION_FILE = "vision.json"
 WEIGHTS_FILE = "vision.safetensors"
 FEATURES_COLUMN = "visual_features"  # L × F precomputed visual tokens of a row (model.vision = features)
-#: evaluation condition without scene text: every row gets the same fixed prompt, so all that is
-#: scene-specific (the command too: the raster's route channel) comes from the visual prefix
-VISION_ONLY = "vision_only"
 VISION_ONLY_PROMPT = "Drive along the route."
 SPEC_VERSION = 1
 
@@ -249,6 +248,20 @@ def load_policy_encoder(model_path: str | Path, adapter_dir: str | Path | None =
             if encoder is not None:
                 return encoder.eval()
     return None
+
+
+def check_conditions(conditions, encoder, extra: tuple[str, ...] = ()) -> None:
+    """Raise a clear error unless every evaluation condition is known (a text condition, :data:`VISION_ONLY`, or one of
+    ``extra``) and :data:`VISION_ONLY` comes with a visual ``encoder`` (it gives the policy no scene text)."""
+    from data_gen.narration import CONDITIONS
+
+    valid = (*CONDITIONS, VISION_ONLY, *extra)
+    unknown = [c for c in conditions if c not in valid]
+    if unknown or not conditions:
+        raise ValueError(f"conditions {unknown or list(conditions)} invalid (valid: {', '.join(valid)})")
+    if VISION_ONLY in conditions and encoder is None:
+        raise ValueError(f"condition {VISION_ONLY!r} gives the policy no scene text, only its visual prefix: it "
+                         f"needs a vision policy's encoder (pldpo.training.vision.load_vision_policy)")
 
 
 def condition_prompts(rows: list[dict], condition: str, noise=None) -> list[str]:

@@ -26,8 +26,7 @@ All metrics are given overall (``"all"``) and per scene type, with their row cou
 A vision policy (``pldpo.training.vision.load_vision_policy`` -> model, tokenizer, encoder) passes ``encoder=``:
 each row's visual prefix (its ``scene`` as a BEV raster, or its ``visual_features``) is encoded once
 and put before the prompt of every condition, and condition ``vision_only`` (the fixed prompt
-``pldpo.training.vision.VISION_ONLY_PROMPT``, no scene text) is available; :func:`vision_rows` gives an
-experiment its ``vision+csn`` and ``vision_only`` rows (texts to roll out, and their metrics).
+``pldpo.training.vision.VISION_ONLY_PROMPT``, no scene text) is available.
 :func:`action_metrics` is the pure part (numbers in, numbers out) and also scores a fixed
 baseline such as :func:`constant_action` ("straight ahead at cruise speed").
 """
@@ -44,7 +43,7 @@ import numpy as np
 
 from data_gen.schema.actions import NUM_WAYPOINTS, WAYPOINT_DT, format_action, parse_action
 
-__all__ = ["generate_texts", "action_metrics", "check_actions", "vision_rows", "VISION_ROWS", "constant_action", "format_action_check",
+__all__ = ["generate_texts", "action_metrics", "check_actions", "constant_action", "format_action_check",
            "load_check_rows", "compare_policies", "format_comparison",
            "TURN_LATERAL_M", "TURN_HIT_M", "STOP_SPEED", "MOVING_SPEED", "REASON_WORDS"]
 
@@ -230,35 +229,6 @@ def check_actions(model, tokenizer, rows: list[dict], *, conditions: Sequence[st
             samples_out += [{"id": i, "condition": cond, "prompt": p, "generated": g, "expert": format_action(e)}
                             for i, p, g, e in zip(ids, prompts, texts, expert)]
     return report
-
-
-#: the vision rows of a check: name -> condition (the visual prefix with csn text, and with no scene text)
-VISION_ROWS = {"vision+csn": "csn", "vision_only": "vision_only"}
-
-
-def vision_rows(model, tokenizer, encoder, rows: list[dict], *, rows_spec: dict[str, str] | None = None,
-                noise=None, batch_size: int = 32, use_adapter: bool = True) -> dict[str, dict]:
-    """Generated actions of a vision policy for the rows of an experiment's check, ready to be rolled out.
-
-    ``rows_spec`` maps a row name to its condition (default :data:`VISION_ROWS`: ``vision+csn`` = prefix + csn
-    text, ``vision_only`` = prefix + the fixed prompt without scene text). Returns ``{name: {"condition",
-    "prompts", "texts", "actions"}}`` with ``actions`` = :func:`action_metrics` (overall and per scene type);
-    the prefix is encoded once per row for all names; ``noise`` perturbs the re-rendered text (the raster is
-    drawn from the row's scene as stored).
-
-        model, tok, encoder, _ = pldpo.training.vision.load_vision_policy(base, adapter)
-        out = vision_rows(model, tok, encoder, rows)
-        texts = out["vision_only"]["texts"]          # e.g. for data_gen.generation.action_risk.BranchPointScorer.score
-    """
-    spec = dict(rows_spec or VISION_ROWS)
-    texts: dict[str, list[str]] = {}
-    conditions = list(dict.fromkeys(spec.values()))
-    report = check_actions(model, tokenizer, rows, conditions=conditions, batch_size=batch_size,
-                           use_adapter=use_adapter, noise=noise, encoder=encoder, texts_out=texts)
-    from pldpo.training.vision import condition_prompts
-
-    return {name: {"condition": cond, "prompts": condition_prompts(rows, cond, noise), "texts": texts[cond],
-                   "actions": report[cond]} for name, cond in spec.items()}
 
 
 def _fmt(v) -> str:

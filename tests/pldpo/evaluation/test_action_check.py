@@ -94,9 +94,8 @@ def vision_policy(tiny_model_dir, tmp_path_factory):
 
 def test_generated_actions_with_a_visual_prefix(vision_policy):
     """Greedy texts with the prefix differ from the same weights without it and are the same twice; vision_only
-    (one fixed prompt for every row) runs; vision_rows gives the experiment's two rows; vision_only without an
-    encoder is refused."""
-    from pldpo.evaluation.action_check import check_actions, vision_rows
+    (one fixed prompt for every row) runs; vision_only without an encoder is refused."""
+    from pldpo.evaluation.action_check import check_actions
     from pldpo.training.vision import VISION_ONLY_PROMPT
 
     rows, model, tok, encoder, _ = vision_policy
@@ -109,10 +108,6 @@ def test_generated_actions_with_a_visual_prefix(vision_policy):
     assert with_prefix["csn"] != text_only["csn"]
     assert set(report) == {"csn", "vision_only"} and report["vision_only"]["all"]["n"] == len(rows)
     assert {s["prompt"] for s in samples if s["condition"] == "vision_only"} == {VISION_ONLY_PROMPT}
-    out = vision_rows(model, tok, encoder, rows)
-    assert set(out) == {"vision+csn", "vision_only"}
-    assert out["vision+csn"]["texts"] == with_prefix["csn"] and out["vision_only"]["texts"] == with_prefix["vision_only"]
-    assert out["vision_only"]["actions"] == report["vision_only"]
     with pytest.raises(ValueError, match="vision_only"):
         check_actions(model, tok, rows, conditions=["vision_only"])
     with pytest.raises(ValueError, match="conditions"):

@@ -528,18 +528,14 @@ class Trainer:
 
     def _action_check(self, report_path: Path | None) -> dict:
         """Greedy actions of the held-out rows per ``eval.conditions`` (main process only; pldpo.evaluation.action_check)."""
-        from data_gen.narration import NoiseConfig
         from pldpo.evaluation.action_check import check_actions
 
         acc, cfg = self.accelerator, self.cfg
         if not acc.is_main_process:
             return {}
-        e = cfg.eval  # eval.noise_*: the perception noise of the prompts (noise_speed is a share, 0.1 = ±10 %)
-        noise = NoiseConfig(distance_sigma_m=e.noise_distance_sigma, speed_noise_pct=100.0 * e.noise_speed,
-                            miss_rate=e.noise_miss_rate, seed=e.seed)
         report = check_actions(acc.unwrap_model(self.model), self.tokenizer, self.action_rows,
                                conditions=cfg.eval.conditions, batch_size=cfg.eval.batch_size,
-                               use_chat_template=cfg.model.use_chat_template, noise=None if noise.is_identity else noise,
+                               use_chat_template=cfg.model.use_chat_template, noise=cfg.eval.noise_config(),
                                **({} if self.encoder is None else {"encoder": acc.unwrap_model(self.encoder),
                                                                    "vision": cfg.model.vision}))
         if report_path is not None:

@@ -76,7 +76,11 @@ OBJECTIVES: dict[str, tuple[str, str, str, bool, bool]] = {
     "pl": ("PL-DPO", "pldpo", "pl", False, False),
     "pl_nll": ("PL-DPO-NLL (scene-adaptive β)", "pldpo", "pl", True, False),
     "pl_nll_fixed_beta": ("PL-DPO-NLL, fixed β", "pldpo", "pl", True, True),
+    "pl_nll_negatives": ("PL-DPO-NLL + policy negatives", "pldpo", "pl", True, False),
 }
+#: objectives trained on the dataset with the base policy's own riskier greedy actions added as rejected
+#: candidates (``pldpo.training.policy_negatives``: the "negatives" stage), the others on the generated dataset
+POLICY_NEGATIVE_OBJECTIVES = ("pl_nll_negatives",)
 BASE = "base"
 #: the vision policy (``vision`` section): LoRA SFT + a BEV encoder, checked under ``vision.conditions``
 VISION = "vision"
@@ -91,6 +95,8 @@ OBJECTIVE_COMPARISONS: tuple[tuple[str, str, str], ...] = (
     ("pl", "dpo_pairs", "PL − pairwise DPO"),
     ("pl_nll", "pl", "+NLL − without (PL)"),
     ("pl_nll", "pl_nll_fixed_beta", "scene-adaptive β − fixed β"),
+    ("pl_nll_negatives", "sft", "PL-DPO-NLL + policy negatives − SFT"),
+    ("pl_nll_negatives", "pl_nll", "policy negatives − without (PL-DPO-NLL)"),
     ("sft", BASE, "SFT − base"),
     ("pl_nll", BASE, "PL-DPO-NLL − base"),
     (VISION, "sft", "vision + csn − SFT (text only)"),
@@ -110,7 +116,8 @@ CHECK_VERSION = "risk-1"
 
 @dataclass
 class ExpObjectives:
-    # objectives trained side by side (OBJECTIVES ids: sft, dpo_pairs, pl, pl_nll, pl_nll_fixed_beta)
+    # objectives trained side by side (OBJECTIVES ids: sft, dpo_pairs, pl, pl_nll, pl_nll_fixed_beta,
+    # pl_nll_negatives = pl_nll on the data with the base policy's own risky actions added as rejected)
     names: list[str] = field(default_factory=lambda: list(OBJECTIVES))
     # optimiser steps of every objective (the same for all)
     max_steps: int = 120
@@ -256,7 +263,7 @@ class ExperimentConfig:
 QUICK = [
     "data.num_samples=120", "data.test_samples=30", "model.hidden_size=32", "model.num_layers=1",
     "model.num_heads=2", "model.intermediate_size=64", "model.vocab_size=512", "pretrain.max_steps=6",
-    "pretrain.batch_size=8", "objectives.names=[sft,pl_nll]", "objectives.max_steps=4",
+    "pretrain.batch_size=8", "objectives.names=[sft,pl_nll,pl_nll_negatives]", "objectives.max_steps=4",
     "objectives.batch_size=4", "offline.action_rows=12", "offline.ranking_rows=8", "offline.conditions=[flat,csn]",
     "noise.levels={clean: [0, 0, 0], extreme: [3.0, 30, 0.3]}", "noise.policies=[base,pl_nll]",
     "offline.bootstrap_resamples=200", "closed_loop.configurations=[base,pldpo]", "closed_loop.routes=[r00-town01]",
@@ -387,12 +394,24 @@ def _stage_objective(name: str, cfg: ExperimentConfig, base: Path, data_dir: Pat
     config_file, overrides = objective_overrides(name, o)
     if o.share_reference and OBJECTIVES[name][1] == "pldpo":
         # the cache validates its own key (samples, base weights, numerics): a changed base recomputes it
-        overrides = overrides + ["train.precompute_ref=true", f"train.ref_cache_dir={stage.dir.parent / 'ref_cache'}"]
+        cache = "ref_cache-negatives" if name in POLICY_NEGATIVE_OBJECTIVES else "ref_cache"  # one per dataset
+        overrides = overrides + ["train.precompute_ref=true", f"train.ref_cache_dir={stage.dir.parent / cache}"]
     summary = _train(config_file, overrides + [
         f"model.name_or_path={base}", f"data.path={data_dir}", f"train.output_dir={stage.dir}",
         f"train.max_steps={o.max_steps}", f"train.lr={o.lr}", f"train.per_device_batch_size={o.batch_size}",
         f"train.seed={o.seed}", "train.save_every=0", "train.eval_every=0", "eval.action_check_samples=0"])
     stage.finish(summary=_final_metrics(summary), overrides=overrides)
+
+
+def _stage_negatives(base: Path, data_dir: Path, stage: Stage) -> None:
+    """The training dataset with the base policy's riskier greedy actions added (``policy_negatives``)."""
+    from pldpo.training.policy_negatives import add_policy_negatives
+
+    summary = add_policy_negatives(base, data_dir, stage.dir / "dataset")
+    print(f"  policy negatives: {summary['added']} of {summary['rows']} rows got one "
+          f"({summary['added_by_scene_type']}), {summary['unparsed']} unparsable; base policy's mean risk "
+          f"{_num(summary['policy_mean_risk'], '.3f')}, expert's {summary['chosen_mean_risk']:.3f}", flush=True)
+    stage.finish(**{k: v for k, v in summary.items() if k not in ("policy", "adapter", "source")})
 
 
 def _stage_vision(cfg: ExperimentConfig, base: Path, data_dir: Path, stage: Stage) -> None:
@@ -747,7 +766,16 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
     shares = ", ".join(f"{t} {v:.1%}" for t, v in ds["scene_type_share"].items())
     lines += ["## Data", "", f"- {ds['samples']} town01 samples (seed {cfg.data.seed}); scene types: {shares}",
               f"- rejected per sample (K): {ds['k_distribution']}; mean chosen risk {ds['chosen_risk_mean']:.3f}",
-              f"- test dataset: {cfg.data.test_samples} samples", ""]
+              f"- test dataset: {cfg.data.test_samples} samples"]
+    if "negatives" in stages:
+        ng = stages["negatives"].info()
+        lines.append(f"- policy negatives (`{', '.join(POLICY_NEGATIVE_OBJECTIVES)}`): the base policy's greedy action "
+                     f"on every training row, rolled out at its branch point, is added as a rejected candidate "
+                     f"where its risk exceeds the chosen one's by more than {ng.get('margin')}: {ng.get('added')} of "
+                     f"{ng.get('rows')} rows ({ng.get('added_by_scene_type')}); the base policy's mean risk on "
+                     f"the training rows {_num(ng.get('policy_mean_risk'), '.3f')} against the expert's "
+                     f"{_num(ng.get('chosen_mean_risk'), '.3f')}; {ng.get('unparsed')} unparsable actions")
+    lines.append("")
 
     lines += ["## Training", "", "| stage | objective | steps | seconds | final held-out metrics |",
               "|---|---|---:|---:|---|"]
@@ -902,12 +930,18 @@ def run_experiment(out: str | Path, config: str | Path | None = None, overrides=
              (tiny, "build the tiny Llama and its digit tokenizer", lambda: _stage_tiny_model(cfg, data_dir, tiny)),
              (pre, f"full-parameter pretraining, {cfg.pretrain.max_steps} steps (the base policy)",
               lambda: _stage_pretrain(cfg, tiny.dir / "model", data_dir, pre))]
+    neg = Stage(out, "negatives", _key("policy-negatives-1", pre.key, data.key))
+    if any(n in POLICY_NEGATIVE_OBJECTIVES for n in o.names):
+        steps.append((neg, "add the base policy's own risky actions to the training data as rejected candidates",
+                      lambda: _stage_negatives(base, data_dir, neg)))
     obj_stages = {}
     for name in o.names:
-        st = Stage(out, f"obj-{name}", _key(name, shared, pre.key))
+        negatives = name in POLICY_NEGATIVE_OBJECTIVES
+        st = Stage(out, f"obj-{name}", _key(name, shared, neg.key if negatives else pre.key))
         obj_stages[name] = st
         steps.append((st, f"LoRA {OBJECTIVES[name][0]}, {o.max_steps} steps",
-                      lambda n=name, s=st: _stage_objective(n, cfg, base, data_dir, s)))
+                      lambda n=name, s=st, d=neg.dir / "dataset" if negatives else data_dir:
+                      _stage_objective(n, cfg, base, d, s)))
     adapters = {n: s.dir / "adapter" for n, s in obj_stages.items()}
     if cfg.vision.max_steps > 0:
         vis = Stage(out, f"obj-{VISION}", _key(to_dict(cfg.vision), pre.key))

@@ -111,8 +111,20 @@ def test_quick_experiment_runs_end_to_end_and_resumes(tmp_path):
                     "## Paired differences offline", "## Closed loop", "## Noise ablation"):
         assert section in text, section
     assert "PL-DPO-NLL − SFT" in text and "Paired differences of DS" in text
-    for name in ("obj-sft", "obj-pl_nll"):
+    for name in ("obj-sft", "obj-pl_nll", "obj-pl_nll_negatives"):
         assert (out / name / "adapter" / "adapter_config.json").exists()
+    # policy negatives: the base policy's riskier actions joined the training rows, the schema still holds
+    neg = json.loads((out / "negatives" / "dataset" / "policy_negatives.json").read_text())
+    # (at this size the base policy's actions rarely parse, so the insertion itself is tested in test_policy_negatives)
+    assert neg["rows"] == 120 and neg["added"] + neg["unparsed"] <= neg["rows"] and "policy negatives" in text
+    trained_on = (out / "obj-pl_nll_negatives" / "config.yaml").read_text()
+    assert str(out / "negatives" / "dataset") in trained_on
+    from datasets import load_from_disk
+    for r in load_from_disk(str(out / "negatives" / "dataset")):
+        risks = r["rejected_risk"]
+        assert risks == sorted(risks) and min(risks) > r["chosen_risk"], r["id"]
+        assert len(r["rejected"]) == len(r["rejected_family"]) == len(r["rejected_actions"]) == len(risks)
+    assert "PL-DPO-NLL + policy negatives − SFT" in text
     check = json.loads((out / "check-pl_nll" / "check.json").read_text())
     assert {"flat", "csn", "csn@extreme"} <= set(check["actions"]) and check["ranking"]["n"] > 0
     assert len(check["records"]["csn"]) == check["rows"] == 12

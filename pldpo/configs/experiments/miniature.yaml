@@ -22,7 +22,7 @@ pretrain:                  # full-parameter NLL: the base policy shared by all o
   lr: 2.0e-3
   batch_size: 16
 objectives:
-  names: [sft, dpo_pairs, pl, pl_nll, pl_nll_fixed_beta]
+  names: [sft, dpo_pairs, pl, pl_nll, pl_nll_fixed_beta, pl_nll_negatives]   # pl_nll_negatives: + the base policy's own risky actions as rejected
   max_steps: 120
   lr: 1.0e-3
   batch_size: 8

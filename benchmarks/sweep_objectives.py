@@ -1,0 +1,96 @@
+"""Why does PL-DPO-NLL not beat SFT? The objectives re-trained with more steps, another λ / β, other seeds.
+
+    python benchmarks/sweep_objectives.py --base runs/experiment --out runs/sweep-objectives \
+        --variant steps480 objectives.max_steps=480 \
+        --variant steps480-lam1 objectives.max_steps=480 objectives.nll_weight=1.0
+
+``--base`` is a finished ``pldpo experiment`` folder. Each variant is the same experiment with
+its overrides, in ``OUT/<variant>``, sharing the base's data, tiny model, pretrained base
+policy, base check, policy negatives and reference cache (linked, never written: their keys
+do not depend on the objectives' settings), with the closed loop off and only the objectives
+of ``--names``. So every variant trains and checks its objectives on the same pretrained base and
+test rows as the base experiment, and the script prints, per variant and objective, the
+generated-action risk / ADE under ``--condition`` text with the paired 95 % bootstrap CI of its
+difference to the reference policy (``--reference``, default: the base experiment's SFT) over
+the same test rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+#: stage folders of the base experiment a variant links to (their keys do not depend on the objectives)
+SHARED = ("data", "tiny_model", "pretrain", "check-base", "negatives", "ref_cache", "ref_cache-negatives",
+          "obj-vision", "check-vision")
+
+
+def _link_shared(base: Path, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    for name in SHARED:
+        src, dst = base / name, out / name
+        if src.exists() and not dst.exists():
+            os.symlink(src.resolve(), dst)
+
+
+def _records(exp: Path, policy: str, condition: str) -> list[dict] | None:
+    path = exp / f"check-{policy}" / "check.json"
+    if not path.is_file():
+        return None
+    return json.loads(path.read_text())["records"][condition]
+
+
+def main() -> int:
+    from pldpo.experiment import paired_rows, run_experiment
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--base", type=Path, required=True, help="a finished `pldpo experiment --out` folder")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--variant", nargs="+", action="append", default=[], metavar=("NAME", "KEY=VALUE"),
+                    help="a variant: its name, then experiment overrides (repeat --variant for more)")
+    ap.add_argument("--names", default="sft,pl_nll,pl_nll_negatives", help="objectives trained per variant")
+    ap.add_argument("--condition", default="csn")
+    ap.add_argument("--reference", default="sft", help="policy of the base experiment every objective is paired with")
+    args = ap.parse_args()
+    cfg_file = args.base / "experiment_config.yaml"
+    if not cfg_file.is_file():
+        raise SystemExit(f"{args.base} is not an experiment folder (no experiment_config.yaml)")
+    ref = _records(args.base, args.reference, args.condition)
+    if ref is None:
+        raise SystemExit(f"{args.base} has no check-{args.reference}: run the experiment with it first")
+    lines = [f"reference: {args.reference} of {args.base} ({args.condition} text); A − reference per test row, "
+             "paired bootstrap 95 % CI", "",
+             "| variant | objective | risk | Δ risk [95 % CI] | verdict | ADE [m] | Δ ADE [95 % CI] | parse |",
+             "|---|---|---:|---|---|---:|---|---:|"]
+    variants = [("base", [])] + [(v[0], v[1:]) for v in args.variant]
+    for name, overrides in variants:
+        exp = args.base
+        if overrides:
+            exp = args.out / name
+            _link_shared(args.base, exp)
+            run_experiment(exp, cfg_file, [*overrides, f"objectives.names=[{args.names}]",
+                                           "closed_loop.enabled=false"])
+        for policy in args.names.split(","):
+            recs = _records(exp, policy, args.condition)
+            if recs is None:
+                continue
+            r = paired_rows(recs, ref, "risk", higher_is_better=False, names=(policy, args.reference))
+            a = paired_rows(recs, ref, "ade", higher_is_better=False, names=(policy, args.reference))
+            parse = sum(x["ok"] for x in recs) / len(recs)
+            lines.append(f"| {name} | {policy} | {r['a_mean']:.3f} | {r['mean']:+.3f} [{r['ci_low']:+.3f}, "
+                         f"{r['ci_high']:+.3f}] | {r['verdict']} | {a['a_mean']:.2f} | {a['mean']:+.2f} "
+                         f"[{a['ci_low']:+.2f}, {a['ci_high']:+.2f}] | {parse:.2f} |")
+        print("\n".join(lines), flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "sweep.md").write_text("\n".join(lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

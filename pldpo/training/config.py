@@ -134,9 +134,19 @@ class DataConfig:
     # re-render every training row's prompt from its `scene` under each listed text condition
     # (template | flat | csn; one sample per row and condition); empty = the stored prompt
     prompt_conditions: list[str] = field(default_factory=list)
+    # share of the training rows re-rendered under a listed condition (default 1 = every row), e.g.
+    # {template: 0.25}: template prompts do not determine the action (no distances, no states), so a full
+    # share of them slows the learning of the conditions that do; picked by a hash of (row id, condition)
+    prompt_condition_share: dict[str, float] = field(default_factory=dict)
 
     def check(self) -> list[str]:
         problems = _positive("max_length", self.max_length)
+        for c, v in self.prompt_condition_share.items():
+            if c not in self.prompt_conditions:
+                problems.append(f"prompt_condition_share names {c!r}, which is not in prompt_conditions "
+                                f"{self.prompt_conditions}")
+            if not 0.0 < v <= 1.0:
+                problems.append(f"prompt_condition_share.{c} must be in (0, 1], got {v}")
         if not 0.0 <= self.eval_fraction < 1.0:
             problems.append(f"eval_fraction must be in [0, 1), got {self.eval_fraction}")
         if self.max_samples is not None and self.max_samples <= 0:

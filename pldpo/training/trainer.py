@@ -41,6 +41,7 @@ optimiser step (:class:`NonFiniteLossError`); checkpoints already written stay i
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -144,22 +145,34 @@ def _logps(model, batch, prefix):
     return forward_logps(model, batch) if prefix is None else forward_logps(model, batch, prefix_embeds=prefix)
 
 
-def rerender_rows(rows: list[dict], indices: list[int], conditions: list[str], source: str) -> tuple[list[dict], list[int]]:
+def rerender_rows(rows: list[dict], indices: list[int], conditions: list[str], source: str,
+                  share: dict[str, float] | None = None) -> tuple[list[dict], list[int]]:
     """``rows`` extended by one copy of each ``rows[indices]`` per text condition, its prompt re-rendered from the
-    row's ``scene`` (id ``<id>/<condition>``); returns (rows, indices of the copies, row-major)."""
+    row's ``scene`` (id ``<id>/<condition>``); returns (rows, indices of the copies, row-major).
+
+    ``share[c]`` < 1 keeps condition c's copy of a row only when ``u(id, c) < share[c]``, u uniform in [0, 1)
+    from the SHA-256 of ``"<id>/<c>"``: the same rows on every run and resume, independent of the order."""
     from data_gen.narration import rerender_prompts
 
+    share = share or {}
     picked = [rows[i] for i in indices]
     scenes, ids = [r["scene"] for r in picked], [r["id"] for r in picked]
     out, new_idx = list(rows), []
     by_condition = {c: rerender_prompts(scenes, c, ids=ids) for c in conditions}
     for k, row in enumerate(picked):
         for c in conditions:
+            if c in share and _unit_hash(f"{row['id']}/{c}") >= share[c]:
+                continue
             new_idx.append(len(out))
             out.append({**row, "id": f"{row['id']}/{c}", "prompt": by_condition[c][k]})
     if not new_idx:
         raise ValueError(f"{source}: no training rows to re-render under data.prompt_conditions")
     return out, new_idx
+
+
+def _unit_hash(text: str) -> float:
+    """A number in [0, 1) fixed by ``text`` (the first 8 bytes of its SHA-256)."""
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "big") / 2.0 ** 64
 
 
 def _chosen_nll(out, reduction: str) -> torch.Tensor:
@@ -199,7 +212,8 @@ class Trainer:
             train_idx = train_idx[: cfg.data.max_samples]
         self.action_rows = [rows[i] for i in eval_idx[: cfg.eval.action_check_samples]]
         if cfg.data.prompt_conditions:
-            rows, train_idx = rerender_rows(rows, train_idx, cfg.data.prompt_conditions, str(cfg.data.path))
+            rows, train_idx = rerender_rows(rows, train_idx, cfg.data.prompt_conditions, str(cfg.data.path),
+                                            cfg.data.prompt_condition_share)
         self.skipped = {"train": SkipCounter(), "eval": SkipCounter()}
         common = {"use_chat_template": cfg.model.use_chat_template, "source": str(cfg.data.path)}
         self.prefix_len = self._prefix_len(rows, train_idx + eval_idx)

@@ -41,6 +41,7 @@ data:
   protect_prompt_tokens: 32
   protect_from: null
   prompt_conditions: []
+  prompt_condition_share: {}     # {condition: share of rows} re-rendered under it (default all rows)
 train:
   output_dir: runs/pldpo_7b
   lr: 1.0e-5

@@ -38,6 +38,7 @@ data:
   protect_prompt_tokens: 32
   protect_from: null
   prompt_conditions: [template, flat, csn]
+  prompt_condition_share: {}     # {condition: share of rows} re-rendered under it (default all rows)
 train:
   output_dir: runs/demo/pretrain
   lr: 3.0e-3

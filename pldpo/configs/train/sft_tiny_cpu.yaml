@@ -36,6 +36,7 @@ data:
   protect_prompt_tokens: 32
   protect_from: null
   prompt_conditions: []
+  prompt_condition_share: {}     # {condition: share of rows} re-rendered under it (default all rows)
 train:
   output_dir: runs/demo/sft
   lr: 3.0e-3

@@ -35,6 +35,7 @@ data:
   protect_prompt_tokens: 32
   protect_from: null
   prompt_conditions: []
+  prompt_condition_share: {}     # {condition: share of rows} re-rendered under it (default all rows)
 train:
   output_dir: runs/demo/pldpo
   lr: 2.0e-3

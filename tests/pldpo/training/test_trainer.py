@@ -13,8 +13,16 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from data_gen.config_io import ConfigError
 from pldpo.training.config import load_train_config
-from pldpo.training.trainer import NonFiniteLossError, latest_checkpoint, length_grouped, lr_factor, train
+from pldpo.training.trainer import (
+    NonFiniteLossError,
+    latest_checkpoint,
+    length_grouped,
+    lr_factor,
+    rerender_rows,
+    train,
+)
 
 REPO = Path(__file__).resolve().parents[3]
 TINY_CONFIG = REPO / "configs" / "train" / "tiny_cpu.yaml"
@@ -66,6 +74,25 @@ def test_length_grouped_is_a_seeded_permutation_of_similar_lengths():
     spread = [max(lengths[i] for i in blk) - min(lengths[i] for i in blk) for blk in a[:992].view(-1, 16).tolist()]
     random_spread = [max(lengths[i] for i in blk) - min(lengths[i] for i in blk) for blk in perm[:992].view(-1, 16).tolist()]
     assert sum(spread) < 0.2 * sum(random_spread)  # padding within a micro-batch mostly gone
+
+
+def test_rerender_rows_share_keeps_a_fixed_fraction_of_one_condition(monkeypatch):
+    """template share 0.25 of 2,000 rows: about 500 template copies (binomial sd ≈ 19), every flat copy,
+    the same rows whatever the order, and no row twice."""
+    import data_gen.narration
+
+    monkeypatch.setattr(data_gen.narration, "rerender_prompts", lambda scenes, c, ids: [f"{c}:{i}" for i in ids])
+    rows = [{"id": f"r{i:04d}", "scene": "{}", "prompt": "stored"} for i in range(2000)]
+    out, idx = rerender_rows(rows, list(range(2000)), ["template", "flat"], "src", {"template": 0.25})
+    copies = [out[i] for i in idx]
+    n_template = sum(r["id"].endswith("/template") for r in copies)
+    assert 440 <= n_template <= 560 and sum(r["id"].endswith("/flat") for r in copies) == 2000
+    assert all(r["prompt"] == f"{r['id'].split('/')[1]}:{r['id'].split('/')[0]}" for r in copies)
+    back, back_idx = rerender_rows(rows[::-1], list(range(2000)), ["template", "flat"], "src", {"template": 0.25})
+    assert {back[i]["id"] for i in back_idx} == {r["id"] for r in copies}
+    assert len({r["id"] for r in copies}) == len(copies)
+    with pytest.raises(ConfigError, match="prompt_condition_share"):
+        load_train_config(TINY_CONFIG, ["data.prompt_conditions=[csn]", "data.prompt_condition_share={flat: 0.5}"])
 
 
 def test_sft_then_cli_outputs(tiny_model_dir, pref_dataset, tmp_path):
@@ -159,6 +186,7 @@ def test_non_finite_loss_stops_and_keeps_last_checkpoint(tiny_model_dir, pref_da
 
 KILL_SCRIPT = """
 import os, signal, sys
+from data_gen.config_io import ConfigError
 from pldpo.training.config import load_train_config
 from pldpo.training import trainer as T
 kill_at, resume, args = int(sys.argv[1]), sys.argv[2] == "1", sys.argv[3:]

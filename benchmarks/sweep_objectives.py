@@ -54,7 +54,8 @@ def main() -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--variant", nargs="+", action="append", default=[], metavar=("NAME", "KEY=VALUE"),
                     help="a variant: its name, then experiment overrides (repeat --variant for more)")
-    ap.add_argument("--names", default="sft,pl_nll,pl_nll_negatives", help="objectives trained per variant")
+    ap.add_argument("--names", default="sft,pl_nll,pl_nll_negatives",
+                    help="objectives trained per variant (a variant's own objectives.names=[...] wins) and tabled")
     ap.add_argument("--condition", default="csn")
     ap.add_argument("--reference", default="sft", help="policy of the base experiment every objective is paired with")
     args = ap.parse_args()
@@ -74,14 +75,16 @@ def main() -> int:
         if overrides:
             exp = args.out / name
             _link_shared(args.base, exp)
-            run_experiment(exp, cfg_file, [*overrides, f"objectives.names=[{args.names}]",
-                                           "closed_loop.enabled=false"])
+            names = [] if any(o.startswith("objectives.names=") for o in overrides) else [
+                f"objectives.names=[{args.names}]"]
+            run_experiment(exp, cfg_file, [*names, *overrides, "closed_loop.enabled=false"])
         for policy in args.names.split(","):
             recs = _records(exp, policy, args.condition)
             if recs is None:
                 continue
-            r = paired_rows(recs, ref, "risk", higher_is_better=False, names=(policy, args.reference))
-            a = paired_rows(recs, ref, "ade", higher_is_better=False, names=(policy, args.reference))
+            pair = (f"{name}/{policy}", f"base/{args.reference}")
+            r = paired_rows(recs, ref, "risk", higher_is_better=False, names=pair)
+            a = paired_rows(recs, ref, "ade", higher_is_better=False, names=pair)
             parse = sum(x["ok"] for x in recs) / len(recs)
             lines.append(f"| {name} | {policy} | {r['a_mean']:.3f} | {r['mean']:+.3f} [{r['ci_low']:+.3f}, "
                          f"{r['ci_high']:+.3f}] | {r['verdict']} | {a['a_mean']:.2f} | {a['mean']:+.2f} "

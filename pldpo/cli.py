@@ -34,6 +34,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "data-report": ("pldpo.commands.data_report", "dataset card (report.md + PNGs, label-consistency checks) or one row drawn"),
     "build-tiny-model": ("pldpo.commands.build_tiny_model", "train a BPE tokenizer and build the small embedded Llama from a dataset"),
     "train": ("pldpo.commands.train", "LoRA training: SFT or listwise PL-DPO + NLL"),
+    "policy-negatives": ("pldpo.commands.policy_negatives",
+                         "add a policy's own riskier actions to a dataset as rejected candidates (rolled out in the world)"),
     "evaluate": ("pldpo.commands.evaluate", "offline ranking checks per text condition and closed-loop driving"),
     "import-lmdrive": ("pldpo.commands.import_lmdrive", "import LMDrive logs as scenes and Plackett-Luce preference samples"),
     "demo": ("pldpo.commands.demo", "the whole pipeline end to end on the embedded default (CPU, minutes)"),

@@ -104,3 +104,13 @@ def test_written_dataset_holds_the_scored_actions_and_the_schema(generated, tmp_
     assert (tmp_path / "neg" / "config.yaml").read_text() == (generated / "config.yaml").read_text()
     with pytest.raises(ValueError, match="must not be the input dataset"):
         write_negatives(generated, generated, rows, texts)
+
+
+def test_cli_refuses_to_overwrite_its_input(generated, capsys):
+    from pldpo.cli import main
+
+    rc = main(["policy-negatives", "--model", "no-model-here", "--data", str(generated), "--out", str(generated)])
+    assert rc == 2 and "must not be the input dataset" in capsys.readouterr().err
+    rc = main(["policy-negatives", "--model", "no-model-here", "--data", str(generated.parent / "nothing"),
+               "--out", str(generated.parent / "out")])
+    assert rc == 2 and "no config.yaml" in capsys.readouterr().err

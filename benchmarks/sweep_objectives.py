@@ -5,10 +5,10 @@
         --variant steps480-lam1 objectives.max_steps=480 objectives.nll_weight=1.0
 
 ``--base`` is a finished ``pldpo experiment`` folder. Each variant is the same experiment with
-its overrides, in ``OUT/<variant>``, sharing the base's data, tiny model, pretrained base
-policy, base check, policy negatives and reference cache (linked, never written: their keys
-do not depend on the objectives' settings), with the closed loop off and only the objectives
-of ``--names``. So every variant trains and checks its objectives on the same pretrained base and
+its overrides, in ``OUT/<variant>``, starting from copies of the base's data, tiny model,
+pretrained base policy, base check, policy negatives and reference cache (their keys do not
+depend on the objectives' settings, so they are reused), with the closed loop off and only the
+objectives of ``--names`` (or the variant's own ``objectives.names=[...]``). So every variant trains and checks its objectives on the same pretrained base and
 test rows as the base experiment, and the script prints, per variant and objective, the
 generated-action risk / ADE under ``--condition`` text with the paired 95 % bootstrap CI of its
 difference to the reference policy (``--reference``, default: the base experiment's SFT) over
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -31,12 +31,13 @@ SHARED = ("data", "tiny_model", "pretrain", "check-base", "negatives", "ref_cach
           "obj-vision", "check-vision")
 
 
-def _link_shared(base: Path, out: Path) -> None:
+def _copy_shared(base: Path, out: Path) -> None:
+    """Copies, not links: a variant whose overrides do change a shared stage's key redoes it in its own folder."""
     out.mkdir(parents=True, exist_ok=True)
     for name in SHARED:
         src, dst = base / name, out / name
         if src.exists() and not dst.exists():
-            os.symlink(src.resolve(), dst)
+            shutil.copytree(src, dst, symlinks=True)
 
 
 def _records(exp: Path, policy: str, condition: str) -> list[dict] | None:
@@ -74,7 +75,7 @@ def main() -> int:
         exp = args.base
         if overrides:
             exp = args.out / name
-            _link_shared(args.base, exp)
+            _copy_shared(args.base, exp)
             names = [] if any(o.startswith("objectives.names=") for o in overrides) else [
                 f"objectives.names=[{args.names}]"]
             run_experiment(exp, cfg_file, [*names, *overrides, "closed_loop.enabled=false"])

@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from data_gen.config_io import load_config, save_config, to_dict
-from data_gen.schema.vocab import VISION_ONLY
+from data_gen.schema.vocab import TEXT_CONDITIONS, VISION_ONLY
 from pldpo import CONFIGS
 from pldpo.demo import (
     DEMO_MODEL,
@@ -133,6 +133,8 @@ class ExpObjectives:
     beta_by_scene: dict[str, float] = field(default_factory=lambda: dict(PAPER_BETA_BY_SCENE))
     # the fixed β of pl_nll_fixed_beta for every scene type (null = the mean of beta_by_scene)
     fixed_beta: float | None = None
+    # policy negatives (pl_nll_negatives): only rows whose prompt_condition is listed get one (empty = every row)
+    negatives_conditions: list[str] = field(default_factory=list)
     # the preference objectives read one reference log-prob cache (OUT/ref_cache, train.precompute_ref): the
     # reference is the same pretrained base for all of them, so its forward passes are made once, not per objective
     share_reference: bool = True
@@ -147,6 +149,8 @@ class ExpObjectives:
             problems.append(f"nll_weight must be >= 0, got {self.nll_weight}")
         if self.fixed_beta is not None and not self.fixed_beta > 0:
             problems.append(f"fixed_beta must be > 0 or null, got {self.fixed_beta}")
+        problems += [f"negatives_conditions has unknown condition {c!r} (known: {', '.join(TEXT_CONDITIONS)})"
+                     for c in self.negatives_conditions if c not in TEXT_CONDITIONS]
         return problems
 
     def beta_fixed(self) -> float:
@@ -403,12 +407,12 @@ def _stage_objective(name: str, cfg: ExperimentConfig, base: Path, data_dir: Pat
     stage.finish(summary=_final_metrics(summary), overrides=overrides)
 
 
-def _stage_negatives(base: Path, data_dir: Path, stage: Stage) -> None:
+def _stage_negatives(base: Path, data_dir: Path, conditions: list[str], stage: Stage) -> None:
     """The training dataset with the base policy's riskier greedy actions added (``policy_negatives``)."""
     from pldpo.training.policy_negatives import add_policy_negatives
 
-    summary = add_policy_negatives(base, data_dir, stage.dir / "dataset")
-    print(f"  policy negatives: {summary['added']} of {summary['rows']} rows got one "
+    summary = add_policy_negatives(base, data_dir, stage.dir / "dataset", conditions=conditions or None)
+    print(f"  policy negatives: {summary['added']} of {summary['asked']} rows asked ({summary['rows']} rows) got one "
           f"({summary['added_by_scene_type']}), {summary['unparsed']} unparsable; base policy's mean risk "
           f"{_num(summary['policy_mean_risk'], '.3f')}, expert's {summary['chosen_mean_risk']:.3f}", flush=True)
     stage.finish(**{k: v for k, v in summary.items() if k not in ("policy", "adapter", "source")})
@@ -769,11 +773,13 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
               f"- test dataset: {cfg.data.test_samples} samples"]
     if "negatives" in stages:
         ng = stages["negatives"].info()
+        which = "every training row" if not o.negatives_conditions else (
+            f"the training rows with {' / '.join(o.negatives_conditions)} prompts ({ng.get('asked')} of {ng.get('rows')})")
         lines.append(f"- policy negatives (`{', '.join(POLICY_NEGATIVE_OBJECTIVES)}`): the base policy's greedy action "
-                     f"on every training row, rolled out at its branch point, is added as a rejected candidate "
-                     f"where its risk exceeds the chosen one's by more than {ng.get('margin')}: {ng.get('added')} of "
-                     f"{ng.get('rows')} rows ({ng.get('added_by_scene_type')}); the base policy's mean risk on "
-                     f"the training rows {_num(ng.get('policy_mean_risk'), '.3f')} against the expert's "
+                     f"on {which}, rolled out at its branch point, is added as a rejected candidate where its risk "
+                     f"exceeds the chosen one's by more than {ng.get('margin')}: {ng.get('added')} rows "
+                     f"({ng.get('added_by_scene_type')}); the base policy's mean risk on those rows "
+                     f"{_num(ng.get('policy_mean_risk'), '.3f')} against the expert's "
                      f"{_num(ng.get('chosen_mean_risk'), '.3f')}; {ng.get('unparsed')} unparsable actions")
     lines.append("")
 
@@ -925,15 +931,15 @@ def run_experiment(out: str | Path, config: str | Path | None = None, overrides=
     pre = Stage(out, "pretrain", _key(to_dict(cfg.pretrain), tiny.key))
     data_dir, test_dir, base = data.dir / "dataset", data.dir / "test", pre.dir / "model"
     o = cfg.objectives
-    shared = {k: v for k, v in to_dict(o).items() if k != "names"}
+    shared = {k: v for k, v in to_dict(o).items() if k not in ("names", "negatives_conditions")}
     steps = [(data, "generate the town01 data and the test dataset", lambda: _stage_data(cfg, data)),
              (tiny, "build the tiny Llama and its digit tokenizer", lambda: _stage_tiny_model(cfg, data_dir, tiny)),
              (pre, f"full-parameter pretraining, {cfg.pretrain.max_steps} steps (the base policy)",
               lambda: _stage_pretrain(cfg, tiny.dir / "model", data_dir, pre))]
-    neg = Stage(out, "negatives", _key("policy-negatives-1", pre.key, data.key))
+    neg = Stage(out, "negatives", _key("policy-negatives-1", o.negatives_conditions, pre.key, data.key))
     if any(n in POLICY_NEGATIVE_OBJECTIVES for n in o.names):
         steps.append((neg, "add the base policy's own risky actions to the training data as rejected candidates",
-                      lambda: _stage_negatives(base, data_dir, neg)))
+                      lambda: _stage_negatives(base, data_dir, o.negatives_conditions, neg)))
     obj_stages = {}
     for name in o.names:
         negatives = name in POLICY_NEGATIVE_OBJECTIVES

@@ -17,11 +17,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output dataset directory (not --data)")
     parser.add_argument("--batch-size", type=int, default=32, help="generation micro-batch")
     parser.add_argument("--max-rows", type=int, default=None, help="only the first N rows (a quick run)")
+    parser.add_argument("--conditions", nargs="+", default=None, metavar="CONDITION",
+                        help="only rows whose prompt_condition is listed (e.g. flat csn); default every row")
 
 
 def run(args: argparse.Namespace) -> int:
     summary = policy_negatives.add_policy_negatives(args.model, args.data, args.out, adapter=args.adapter,
-                                                    batch_size=args.batch_size, max_rows=args.max_rows)
+                                                    batch_size=args.batch_size, max_rows=args.max_rows,
+                                                    conditions=args.conditions)
     print(f"policy negatives: {summary['added']} of {summary['rows']} rows got one, {summary['unparsed']} unparsable "
           f"-> {args.out}")
     print(json.dumps(summary, indent=2))

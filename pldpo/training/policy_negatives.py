@@ -46,7 +46,7 @@ __all__ = ["POLICY_FAMILY", "insert_negatives", "load_dataset_rows", "write_nega
 
 POLICY_FAMILY = "policy"  # rejected_family of an added policy action
 #: columns the step reads (and rewrites) besides the rest of the row
-NEEDED_COLUMNS = ("id", "seed", "prompt", "scene_type", "chosen_action", "chosen_risk", "rejected", "rejected_risk",
+NEEDED_COLUMNS = ("id", "seed", "prompt", "prompt_condition", "scene_type", "chosen_action", "chosen_risk", "rejected", "rejected_risk",
                   "rejected_level", "rejected_family", "rejected_actions", "risk_components")
 
 
@@ -114,12 +114,13 @@ def load_dataset_rows(data_dir: str | Path, max_rows: int | None = None) -> list
     return rows
 
 
-def write_negatives(data_dir: str | Path, out_dir: str | Path, rows: Sequence[dict], texts: Sequence[str],
+def write_negatives(data_dir: str | Path, out_dir: str | Path, rows: Sequence[dict], texts: Sequence[str | None],
                     **info) -> dict:
     """Score ``texts[i]`` at ``rows[i]``'s branch point, insert the riskier ones and write ``out_dir``.
 
     ``rows`` are rows of the dataset in ``data_dir`` (:func:`load_dataset_rows`), ``texts`` one action text
-    per row from any source (a policy's greedy actions, samples, another model's). The summary written to
+    per row from any source (a policy's greedy actions, samples, another model's), None for a row left as it
+    is (not asked). The summary written to
     ``out_dir/policy_negatives.json`` (and returned) holds the counts, ``info`` and the timings.
     ``out_dir`` must not be ``data_dir``; an existing one is replaced only once the new dataset is complete.
     """
@@ -133,8 +134,13 @@ def write_negatives(data_dir: str | Path, out_dir: str | Path, rows: Sequence[di
         raise ValueError(f"policy negatives: the output {out_dir} must not be the input dataset (write a new folder)")
     t0 = time.perf_counter()
     cfg = load_config(GenerateConfig, str(data_dir / "config.yaml"))
-    scores = BranchPointScorer(cfg).score(rows, texts)
-    new_rows, added = insert_negatives(rows, texts, scores, cfg.candidates.min_risk_margin)
+    asked = [i for i, t in enumerate(texts) if t is not None]
+    scores = BranchPointScorer(cfg).score([rows[i] for i in asked], [texts[i] for i in asked])
+    new_rows, added = list(rows), [False] * len(rows)
+    changed, flags = insert_negatives([rows[i] for i in asked], [texts[i] for i in asked], scores,
+                                      cfg.candidates.min_risk_margin)
+    for i, row, flag in zip(asked, changed, flags):
+        new_rows[i], added[i] = row, flag
     tmp = out_dir.parent / f".{out_dir.name}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -143,10 +149,11 @@ def write_negatives(data_dir: str | Path, out_dir: str | Path, rows: Sequence[di
     ok = [s for s in scores if s["ok"]]
     types = Counter(r["scene_type"] for r, a in zip(rows, added) if a)
     summary = {
-        **info, "source": str(data_dir), "rows": len(rows), "added": int(sum(added)), "unparsed": len(rows) - len(ok),
+        **info, "source": str(data_dir), "rows": len(rows), "asked": len(asked), "added": int(sum(added)),
+        "unparsed": len(asked) - len(ok),
         "added_by_scene_type": dict(sorted(types.items())),
         "policy_mean_risk": float(np.mean([s["risk"] for s in ok])) if ok else None,
-        "chosen_mean_risk": float(np.mean([r["chosen_risk"] for r in rows])),
+        "chosen_mean_risk": float(np.mean([rows[i]["chosen_risk"] for i in asked])) if asked else None,
         "margin": cfg.candidates.min_risk_margin, "score_seconds": round(time.perf_counter() - t0, 1),
     }
     (tmp / "policy_negatives.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -156,12 +163,14 @@ def write_negatives(data_dir: str | Path, out_dir: str | Path, rows: Sequence[di
 
 def add_policy_negatives(model_path: str | Path, data_dir: str | Path, out_dir: str | Path, *,
                          adapter: str | Path | None = None, batch_size: int = 32,
-                         max_rows: int | None = None) -> dict:
+                         max_rows: int | None = None, conditions: Sequence[str] | None = None) -> dict:
     """Write ``out_dir``: the dataset of ``data_dir`` with the policy's riskier greedy actions added (module doc).
 
     The policy is ``model_path`` (a full model, e.g. a pretrain stage's ``model/``) with an optional LoRA
-    ``adapter``; it generates from each row's own ``prompt``. ``max_rows`` keeps only the first rows (a
-    quick run). Returns :func:`write_negatives`'s summary.
+    ``adapter``; it generates from each row's own ``prompt``. ``conditions`` (e.g. ``["flat", "csn"]``) asks
+    only the rows whose ``prompt_condition`` is listed: a template prompt does not determine the action
+    (no distances, no states), so a policy's mistake on it may not be learnable from its text. ``max_rows``
+    keeps only the first rows (a quick run). Returns :func:`write_negatives`'s summary.
     """
     from pldpo.evaluation.action_check import generate_texts
     from pldpo.training.model import load_policy
@@ -171,7 +180,11 @@ def add_policy_negatives(model_path: str | Path, data_dir: str | Path, out_dir: 
     rows = load_dataset_rows(data_dir, max_rows)
     t0 = time.perf_counter()
     model, tok = load_policy(str(model_path), None if adapter is None else str(adapter))
-    texts = generate_texts(model, tok, [r["prompt"] for r in rows], batch_size=batch_size)
+    asked = [i for i, r in enumerate(rows) if conditions is None or r["prompt_condition"] in conditions]
+    texts: list[str | None] = [None] * len(rows)
+    for i, text in zip(asked, generate_texts(model, tok, [rows[i]["prompt"] for i in asked], batch_size=batch_size)):
+        texts[i] = text
     return write_negatives(data_dir, out_dir, rows, texts, policy=str(model_path),
                            adapter=None if adapter is None else str(adapter),
+                           conditions=None if conditions is None else list(conditions),
                            generate_seconds=round(time.perf_counter() - t0, 1))

@@ -31,6 +31,7 @@ objectives:
   beta_by_scene: {turn: 0.35, normal: 0.12, braking: 0.25, speed_adjust: 0.20, junction: 0.18,
                   pedestrian: 0.35, red_light: 0.35}
   fixed_beta: null         # β of pl_nll_fixed_beta for every scene type (null = the table's mean)
+  negatives_conditions: []  # pl_nll_negatives: only rows with these prompt conditions get one ([] = every row)
   share_reference: true    # one reference log-prob cache (OUT/ref_cache) for every preference objective
 offline:
   conditions: [template, flat, csn]

@@ -86,19 +86,19 @@ def test_written_dataset_holds_the_scored_actions_and_the_schema(generated, tmp_
     from pldpo.training.policy_negatives import load_dataset_rows, write_negatives
 
     rows = load_dataset_rows(generated)
-    texts = [constant_action(8.3)] * len(rows)
+    texts = [constant_action(8.3) if i % 4 else None for i in range(len(rows))]  # None: a row not asked
     summary = write_negatives(generated, tmp_path / "neg", rows, texts, policy="constant")
-    want = BranchPointScorer(generated).score(rows, texts)
+    want = BranchPointScorer(generated).score(rows, [constant_action(8.3)] * len(rows))
     out = datasets.load_from_disk(str(tmp_path / "neg")).to_list()
     assert [r["id"] for r in out] == [r["id"] for r in rows] and summary["policy"] == "constant"
-    riskier = [w["risk"] > r["chosen_risk"] + 0.05 for r, w in zip(rows, want)]
-    assert summary["added"] == sum(riskier) > 0 and summary["unparsed"] == 0
+    riskier = [t is not None and w["risk"] > r["chosen_risk"] + 0.05 for r, w, t in zip(rows, want, texts)]
+    assert summary["added"] == sum(riskier) > 0 and summary["unparsed"] == 0 and summary["asked"] == 30
     for old, new, w, more in zip(rows, out, want, riskier):
         assert (POLICY_FAMILY in new["rejected_family"]) == more, old["id"]
         assert len(new["rejected"]) == len(old["rejected"]) + more
         if more:
             k = new["rejected_family"].index(POLICY_FAMILY)
-            assert new["rejected_risk"][k] == pytest.approx(w["risk"]) and new["rejected"][k] == texts[0]
+            assert new["rejected_risk"][k] == pytest.approx(w["risk"]) and new["rejected"][k] == constant_action(8.3)
         assert new["rejected_risk"] == sorted(new["rejected_risk"])
         check_row(new, 0, PAPER_BETA_BY_SCENE)  # the trainer's row check accepts it
     assert (tmp_path / "neg" / "config.yaml").read_text() == (generated / "config.yaml").read_text()

@@ -936,7 +936,8 @@ def run_experiment(out: str | Path, config: str | Path | None = None, overrides=
              (tiny, "build the tiny Llama and its digit tokenizer", lambda: _stage_tiny_model(cfg, data_dir, tiny)),
              (pre, f"full-parameter pretraining, {cfg.pretrain.max_steps} steps (the base policy)",
               lambda: _stage_pretrain(cfg, tiny.dir / "model", data_dir, pre))]
-    neg = Stage(out, "negatives", _key("policy-negatives-1", o.negatives_conditions, pre.key, data.key))
+    neg_settings = ("policy-negatives-1", *([o.negatives_conditions] if o.negatives_conditions else []))
+    neg = Stage(out, "negatives", _key(*neg_settings, pre.key, data.key))
     if any(n in POLICY_NEGATIVE_OBJECTIVES for n in o.names):
         steps.append((neg, "add the base policy's own risky actions to the training data as rejected candidates",
                       lambda: _stage_negatives(base, data_dir, o.negatives_conditions, neg)))

@@ -91,9 +91,10 @@ class DemoOffline:
 
 @dataclass
 class DemoClosedLoop:
-    # configurations (pldpo.evaluation.experiments ids) driven in closed loop
+    # configurations (pldpo.evaluation.experiments ids) driven in closed loop: base = the pretrained (SFT) policy
+    # under template text, base+csn = the same policy reading the scene, pldpo* = + the PL-DPO-NLL adapter
     configurations: list[str] = field(
-        default_factory=lambda: ["base", "pldpo", "pldpo+flat", "pldpo+csn", "pldpo+csn+semantic"])
+        default_factory=lambda: ["base", "base+csn", "pldpo", "pldpo+flat", "pldpo+csn", "pldpo+csn+semantic"])
     # also drive the rule-based expert (upper reference) and a do-nothing agent (lower reference)
     references: bool = True
     # routes of configs/eval/paper16.yaml driven (their names; empty = all 16): night, rain, clear, fog

@@ -1,7 +1,7 @@
 # Pretraining of the embedded tiny Llama: full-parameter NLL on prompt + chosen action, every
-# training row rendered in all three text conditions. The stand-in for a VLA's own driving
-# training (LMDrive): the model that comes out drives from its text, and LoRA PL-DPO then
-# aligns it, as in the paper. Its model/ directory is the next stage's model.name_or_path.
+# training row rendered as flat and csn text, a quarter of them also as template text. The
+# stand-in for a VLA's own driving training (LMDrive): the model that comes out drives from its
+# text, and LoRA PL-DPO then aligns it, as in the paper. Its model/ directory is the next stage's model.name_or_path.
 #   pldpo train --config configs/train/pretrain_tiny_cpu.yaml model.name_or_path=runs/tiny \
 #       data.path=runs/data train.output_dir=runs/pretrain
 # Same keys as the other configs (pldpo/training/config.py); lora is unused by this stage.
@@ -38,7 +38,9 @@ data:
   protect_prompt_tokens: 32
   protect_from: null
   prompt_conditions: [template, flat, csn]
-  prompt_condition_share: {}     # {condition: share of rows} re-rendered under it (default all rows)
+  # a quarter of the rows as template text: template prompts do not determine the action, and a full share
+  # of them slows the learning of flat / csn (README, "The base policy"); enough to keep reading template
+  prompt_condition_share: {template: 0.25}
 train:
   output_dir: runs/demo/pretrain
   lr: 3.0e-3

@@ -140,7 +140,7 @@ class DemoVision:
 class DemoConfig:
     data: DemoData = field(default_factory=DemoData)
     model: TinyModelSpec = field(default_factory=lambda: replace(DEMO_MODEL))
-    pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=PRETRAIN_STEPS, lr=2.0e-3, batch_size=16))
+    pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=PRETRAIN_STEPS, lr=1.2e-3, batch_size=16))
     pldpo: DemoStage = field(default_factory=lambda: DemoStage(max_steps=100, lr=1.0e-3))
     vision: DemoVision = field(default_factory=DemoVision)
     offline: DemoOffline = field(default_factory=DemoOffline)

@@ -245,7 +245,7 @@ class ExpClosedLoop:
 class ExperimentConfig:
     data: DemoData = field(default_factory=lambda: DemoData(num_samples=2000, test_samples=200))
     model: TinyModelSpec = field(default_factory=lambda: replace(DEMO_MODEL))
-    pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=800, lr=2.0e-3, batch_size=16))
+    pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=800, lr=1.2e-3, batch_size=16))
     objectives: ExpObjectives = field(default_factory=ExpObjectives)
     offline: ExpOffline = field(default_factory=ExpOffline)
     noise: ExpNoise = field(default_factory=ExpNoise)

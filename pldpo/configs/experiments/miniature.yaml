@@ -19,7 +19,7 @@ model:                     # the demo's 0.93 M model, digit tokenizer
   numbers: digits
 pretrain:                  # full-parameter NLL: the base policy shared by all objectives
   max_steps: 800
-  lr: 2.0e-3
+  lr: 1.2e-3
   batch_size: 16
 objectives:
   names: [sft, dpo_pairs, pl, pl_nll, pl_nll_fixed_beta, pl_nll_negatives]   # pl_nll_negatives: + the base policy's own risky actions as rejected

@@ -43,7 +43,7 @@ data:
   prompt_condition_share: {template: 0.25}
 train:
   output_dir: runs/demo/pretrain
-  lr: 3.0e-3
+  lr: 1.2e-3                    # the best of 4e-3 / 2e-3 / 1.2e-3 / 8e-4 at 1,300 steps (README, "The base policy")
   per_device_batch_size: 8
   gradient_accumulation_steps: 1
   epochs: 3.0

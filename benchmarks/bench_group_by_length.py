@@ -2,8 +2,8 @@
 
     python benchmarks/bench_group_by_length.py --model runs/demo/tiny_model/model --data runs/demo/data
 
-Runs the same pretraining (configs/train/pretrain_tiny_cpu.yaml, every row in template / flat /
-csn text, so prompt lengths differ about 2x) twice *at the same time*, one process per setting
+Runs the same pretraining (configs/train/pretrain_tiny_cpu.yaml, rows in template / flat / csn
+text, so prompt lengths differ about 2x) twice *at the same time*, one process per setting
 with one CPU thread each, so both see the same machine load; prints the samples/s of each (the
 median of the trainer's `train/samples_per_s` over its logging windows: a grouped run's windows
 differ in length by design, and whichever run ends first leaves the other the machine) and their

@@ -5,7 +5,7 @@
 
 Each grid point builds a tiny Llama (``pldpo build-tiny-model``) and pretrains it
 full-parameter (``configs/train/pretrain_tiny_cpu.yaml``: prompt + chosen action, every row
-in template / flat / csn), with held-out evaluations at ``--eval-every`` that include the
+in flat / csn and, by default, a quarter of them in template text), with held-out evaluations at ``--eval-every`` that include the
 generated-action check (greedy; ``pldpo.evaluation.action_check``). The table lists, per evaluation,
 the held-out chosen NLL [nats/token; not comparable across tokenizers] and, per text
 condition, turn-direction accuracy, stop-vs-go balanced accuracy and ADE [m].
@@ -24,13 +24,16 @@ REPO = Path(__file__).resolve().parents[1]
 
 SMALL = ["--hidden-size", "128", "--intermediate-size", "384"]  # the demo's 0.93 M model
 #: name -> (build-tiny-model flags, rows used (None = all), steps, lr, extra train overrides)
+ALL3 = ["data.prompt_condition_share={}"]  # every row in all three conditions (the points measured before that knob)
 GRID = {
-    "2.8M-bpe": (["--numbers", "bpe"], None, 800, 1e-3, []),
-    "2.8M-digits": ([], None, 800, 1e-3, []),
-    "0.93M-digits": (SMALL, None, 1500, 2e-3, []),
-    "0.93M-digits-half-data": (SMALL, 3000, 1500, 2e-3, []),
-    "0.93M-digits-4000": (SMALL, None, 4000, 2e-3, []),
-    "0.93M-digits-4000-grouped": (SMALL, None, 4000, 2e-3, ["train.group_by_length=true"]),
+    "2.8M-bpe": (["--numbers", "bpe"], None, 800, 1e-3, ALL3),
+    "2.8M-digits": ([], None, 800, 1e-3, ALL3),
+    "0.93M-digits": (SMALL, None, 1500, 2e-3, ALL3),
+    "0.93M-digits-half-data": (SMALL, 3000, 1500, 2e-3, ALL3),
+    "0.93M-digits-4000": (SMALL, None, 4000, 2e-3, ALL3),
+    "0.93M-digits-4000-grouped": (SMALL, None, 4000, 2e-3, [*ALL3, "train.group_by_length=true"]),
+    # the config's defaults: lr 1.2e-3, a quarter of the rows as template text (README, "The base policy")
+    "0.93M-digits-1300-defaults": (SMALL, None, 1300, 1.2e-3, []),
 }
 
 

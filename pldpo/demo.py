@@ -12,9 +12,9 @@ what depends on it:
 1. ``data``        — ``pldpo generate``: a town01 preference dataset (prompts mixed template / flat / csn),
                      and a smaller test dataset of another seed (fresh scenes for the action check)
 2. ``tiny_model``  — ``pldpo build-tiny-model``: number-aware BPE tokenizer + a small Llama
-3. ``pretrain``    — full-parameter pretraining on prompt + chosen action, every row in all three
-                     text conditions: the base policy, a stand-in for the VLA's own driving training
-                     (``pretrain/model``)
+3. ``pretrain``    — full-parameter pretraining on prompt + chosen action, every row as flat and csn
+                     text, a quarter as template: the base policy, a stand-in for the VLA's own driving
+                     training (``pretrain/model``)
 4. ``pldpo``       — LoRA PL-DPO + λ·NLL (r = 32 on all projections) on the pretrained model,
                      reference = adapter disabled (= the pretrained model)
    ``vision``      — the vision row: LoRA SFT + a fresh BEV encoder (``model.vision=bev``) on the

@@ -39,6 +39,7 @@ def test_pretrained_tiny_model_beats_the_prompt_blind_baseline(tmp_path):
     out = tmp_path / "pretrain"
     cfg = load_train_config(str(REPO / "configs" / "train" / "pretrain_tiny_cpu.yaml"), [
         f"model.name_or_path={tiny}", f"data.path={data}", f"train.output_dir={out}", "data.prompt_conditions=[csn]",
+        "data.prompt_condition_share={}",
         "train.max_steps=350", "train.per_device_batch_size=16", "train.lr=3e-3", "train.eval_every=0",
         "train.save_every=0", "train.log_every=50", "eval.action_check_samples=16", "eval.conditions=[csn]"])
     summary = train(cfg)

@@ -92,9 +92,9 @@ class DemoOffline:
 @dataclass
 class DemoClosedLoop:
     # configurations (pldpo.evaluation.experiments ids) driven in closed loop: base = the pretrained (SFT) policy
-    # under template text, base+csn = the same policy reading the scene, pldpo* = + the PL-DPO-NLL adapter
+    # under template text, pldpo* = + the PL-DPO-NLL adapter (the experiment also drives base+csn, base+flat, ...)
     configurations: list[str] = field(
-        default_factory=lambda: ["base", "base+csn", "pldpo", "pldpo+flat", "pldpo+csn", "pldpo+csn+semantic"])
+        default_factory=lambda: ["base", "pldpo", "pldpo+flat", "pldpo+csn", "pldpo+csn+semantic"])
     # also drive the rule-based expert (upper reference) and a do-nothing agent (lower reference)
     references: bool = True
     # routes of configs/eval/paper16.yaml driven (their names; empty = all 16): night, rain, clear, fog
@@ -141,7 +141,9 @@ class DemoConfig:
     data: DemoData = field(default_factory=DemoData)
     model: TinyModelSpec = field(default_factory=lambda: replace(DEMO_MODEL))
     pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=PRETRAIN_STEPS, lr=1.2e-3, batch_size=16))
-    pldpo: DemoStage = field(default_factory=lambda: DemoStage(max_steps=100, lr=1.0e-3))
+    # lr 5e-4: at 1e-3 the PL-DPO-NLL adapter on this base wrote unparsable actions on 10 % of fresh rows
+    # ("speed: (3.9"), at 5e-4 on 2 % (README, demo results)
+    pldpo: DemoStage = field(default_factory=lambda: DemoStage(max_steps=100, lr=5.0e-4))
     vision: DemoVision = field(default_factory=DemoVision)
     offline: DemoOffline = field(default_factory=DemoOffline)
     closed_loop: DemoClosedLoop = field(default_factory=DemoClosedLoop)

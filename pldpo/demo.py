@@ -42,11 +42,11 @@ from pldpo import CONFIGS
 from pldpo.training.tiny_model import TinyModelSpec
 
 TEST_SEED_OFFSET = 1000  # the test dataset's seed = data.seed + this
-#: the demo's model and pretraining budget, chosen by the measured sweep in the README
-#: ("The base policy"): 0.93 M parameters, 1,300 steps of 16 samples (4,000 steps reach the ADE target,
-#: about 3x the demo's budget: `pldpo demo pretrain.max_steps=4000`)
+#: the demo's model and pretraining budget, chosen by the measured sweeps in the README
+#: ("The base policy"): 0.93 M parameters, 1,200 steps of 16 samples at lr 1.2e-3 (what fits the 15 min
+#: beside the other stages; `pldpo demo pretrain.max_steps=4000` gives the longer run)
 DEMO_MODEL = TinyModelSpec(hidden_size=128, num_layers=4, num_heads=4, intermediate_size=384)
-PRETRAIN_STEPS = 1300
+PRETRAIN_STEPS = 1200
 
 
 @dataclass
@@ -100,7 +100,7 @@ class DemoClosedLoop:
     # routes of configs/eval/paper16.yaml driven (their names; empty = all 16): night, rain, clear, fog
     routes: list[str] = field(default_factory=lambda: ["r00-town01", "r01-town01", "r02-town02", "r03-town02"])
     # route length [m] (the paper suite's routes are longer)
-    route_length_m: float = 150.0
+    route_length_m: float = 120.0
     # repetitions with distinct seeds
     repetitions: int = 2
     # policy query period [s]

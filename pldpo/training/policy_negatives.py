@@ -46,8 +46,9 @@ __all__ = ["POLICY_FAMILY", "insert_negatives", "load_dataset_rows", "write_nega
 
 POLICY_FAMILY = "policy"  # rejected_family of an added policy action
 #: columns the step reads (and rewrites) besides the rest of the row
-NEEDED_COLUMNS = ("id", "seed", "prompt", "prompt_condition", "scene_type", "chosen_action", "chosen_risk", "rejected", "rejected_risk",
-                  "rejected_level", "rejected_family", "rejected_actions", "risk_components")
+NEEDED_COLUMNS = ("id", "seed", "prompt", "prompt_condition", "scene_type", "chosen_action", "chosen_risk",
+                  "rejected", "rejected_risk", "rejected_level", "rejected_family", "rejected_actions",
+                  "risk_components")
 
 
 def insert_negatives(rows: Sequence[dict], texts: Sequence[str], scores: Sequence[dict],
@@ -65,14 +66,11 @@ def insert_negatives(rows: Sequence[dict], texts: Sequence[str], scores: Sequenc
                          f"{len(texts)} texts and {len(scores)} scores")
     out, added = [], []
     for row, text, score in zip(rows, texts, scores):
-        if not score.get("ok") or score["risk"] <= row["chosen_risk"] + margin:
-            out.append(row)
-            added.append(False)
-            continue
-        numbers = parse_action(text)
+        riskier = bool(score.get("ok")) and score["risk"] > row["chosen_risk"] + margin
+        numbers = parse_action(text) if riskier else None
         known = [row["chosen_action"], *row["rejected_actions"]]
-        if any(np.allclose(numbers, np.asarray(k, dtype=float), atol=1e-9) for k in known):
-            out.append(row)
+        if numbers is None or any(np.allclose(numbers, np.asarray(k, dtype=float), atol=1e-9) for k in known):
+            out.append(row)  # not worse than the expert's, unparsable, or already one of the row's candidates
             added.append(False)
             continue
         risks = list(row["rejected_risk"])

@@ -130,6 +130,8 @@ def write_negatives(data_dir: str | Path, out_dir: str | Path, rows: Sequence[di
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     if out_dir.resolve() == data_dir.resolve():
         raise ValueError(f"policy negatives: the output {out_dir} must not be the input dataset (write a new folder)")
+    if len(texts) != len(rows):
+        raise ValueError(f"policy negatives: one action text (or None) per row, got {len(texts)} for {len(rows)} rows")
     t0 = time.perf_counter()
     cfg = load_config(GenerateConfig, str(data_dir / "config.yaml"))
     asked = [i for i, t in enumerate(texts) if t is not None]

@@ -8,8 +8,9 @@
 its overrides, in ``OUT/<variant>``, starting from copies of the base's data, tiny model,
 pretrained base policy, base check, policy negatives and reference cache (their keys do not
 depend on the objectives' settings, so they are reused), with the closed loop off and only the
-objectives of ``--names`` (or the variant's own ``objectives.names=[...]``). So every variant trains and checks its objectives on the same pretrained base and
-test rows as the base experiment, and the script prints, per variant and objective, the
+objectives of ``--names`` (or the variant's own ``objectives.names=[...]``). So every variant
+trains and checks its objectives on the same pretrained base and test rows as the base
+experiment, and the script prints, per variant and objective, the
 generated-action risk / ADE under ``--condition`` text with the paired 95 % bootstrap CI of its
 difference to the reference policy (``--reference``, default: the base experiment's SFT) over
 the same test rows.
@@ -26,7 +27,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-#: stage folders of the base experiment a variant links to (their keys do not depend on the objectives)
+#: stage folders of the base experiment a variant starts from a copy of (their keys do not depend on the objectives)
 SHARED = ("data", "tiny_model", "pretrain", "check-base", "negatives", "ref_cache", "ref_cache-negatives",
           "obj-vision", "check-vision")
 

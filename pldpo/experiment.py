@@ -287,7 +287,13 @@ def row_records(texts, expert_actions, ego_speeds) -> list[dict]:
     (None when the ego does not move; an unparsed text is wrong).
     """
     from data_gen.schema.actions import NUM_WAYPOINTS, parse_action
-    from pldpo.evaluation.action_check import MOVING_SPEED, STOP_SPEED, TURN_HIT_M, TURN_LATERAL_M
+    from pldpo.evaluation.action_check import (
+        MOVING_SPEED,
+        STOP_SPEED,
+        TURN_HIT_M,
+        TURN_LATERAL_M,
+        waypoint_errors,
+    )
 
     out = []
     for text, exp, ego in zip(texts, expert_actions, ego_speeds):
@@ -299,7 +305,7 @@ def row_records(texts, expert_actions, ego_speeds) -> list[dict]:
         w_exp = exp[:2 * NUM_WAYPOINTS].reshape(NUM_WAYPOINTS, 2)
         rec: dict = {"ok": gen is not None, "ade": None, "fde": None}
         if gen is not None:
-            d = np.linalg.norm(gen[:2 * NUM_WAYPOINTS].reshape(NUM_WAYPOINTS, 2) - w_exp, axis=-1)
+            d = waypoint_errors(gen, exp)
             rec["ade"], rec["fde"] = float(d.mean()), float(d[-1])
         y_exp = w_exp[-1, 1]
         turn = abs(y_exp) > TURN_LATERAL_M

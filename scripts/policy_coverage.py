@@ -28,8 +28,9 @@ import numpy as np
 
 
 def _ade(a, b) -> float:
-    a, b = np.asarray(a[:10], float).reshape(5, 2), np.asarray(b[:10], float).reshape(5, 2)
-    return float(np.linalg.norm(a - b, axis=1).mean())
+    from pldpo.evaluation.action_check import waypoint_errors
+
+    return float(waypoint_errors(a, b).mean())
 
 
 def coverage(exp: Path, policy: str, condition: str, failure: float, compare: list[str]) -> dict:
@@ -43,20 +44,21 @@ def coverage(exp: Path, policy: str, condition: str, failure: float, compare: li
     others = {p: json.loads((exp / f"check-{p}" / "check.json").read_text()) for p in compare
               if (exp / f"check-{p}" / "check.json").is_file()}
     recs, texts = check["records"][condition], check["texts"][condition]
-    excess, near, near_rejected, moved = [], [], [], {p: [] for p in others}
+    risk, excess, near, near_rejected, moved = [], [], [], [], {p: [] for p in others}
     for i, rid in enumerate(check["ids"]):
         if not recs[i]["ok"]:
             continue
         row, g = rows[rid], parse_action(texts[i])
         d_chosen = _ade(g, row["chosen_action"])
         d_rej = min(_ade(g, a) for a in row["rejected_actions"])
+        risk.append(recs[i]["risk"])
         excess.append(recs[i]["risk"] - row["chosen_risk"])
         near.append(min(d_chosen, d_rej))
         near_rejected.append(d_rej < d_chosen)
         for p, c in others.items():
             ok = c["records"][condition][i]["ok"]
             moved[p].append(_ade(g, parse_action(c["texts"][condition][i])) if ok else np.nan)
-    excess, near, near_rejected = np.array(excess), np.array(near), np.array(near_rejected)
+    risk, excess, near, near_rejected = np.array(risk), np.array(excess), np.array(near), np.array(near_rejected)
     fail = excess > failure
     out = {"policy": policy, "condition": condition, "rows": int(len(excess)), "failures": int(fail.sum()),
            "failure_share_of_excess": float(excess[fail].sum() / excess[excess > 0].sum()),
@@ -64,13 +66,12 @@ def coverage(exp: Path, policy: str, condition: str, failure: float, compare: li
            "nearest_candidate_ade_failures": float(np.median(near[fail])),
            "nearest_candidate_ade_all": float(np.median(near)),
            "nearest_is_rejected_failures": float(near_rejected[fail].mean()),
-           "nearest_is_rejected_all": float(near_rejected.mean()), "compare": {}}
+           "nearest_is_rejected_all": float(near_rejected.mean()), "risk_on_failures": float(risk[fail].mean()),
+           "compare": {}}
     for p in others:
         m = np.array(moved[p])
         out["compare"][p] = {"moved_median_all": float(np.nanmedian(m)), "moved_over_half_m_all": float(np.nanmean(m > 0.5)),
                              "moved_median_failures": float(np.nanmedian(m[fail]))}
-    pol_risk = np.array([recs[i]["risk"] for i in range(len(recs)) if recs[i]["ok"]])
-    out["risk_on_failures"] = float(pol_risk[fail].mean())
     return out
 
 

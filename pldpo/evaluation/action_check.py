@@ -43,7 +43,7 @@ import numpy as np
 
 from data_gen.schema.actions import NUM_WAYPOINTS, WAYPOINT_DT, format_action, parse_action
 
-__all__ = ["generate_texts", "action_metrics", "check_actions", "constant_action", "format_action_check",
+__all__ = ["generate_texts", "waypoint_errors", "action_metrics", "check_actions", "constant_action", "format_action_check",
            "load_check_rows", "compare_policies", "format_comparison",
            "TURN_LATERAL_M", "TURN_HIT_M", "STOP_SPEED", "MOVING_SPEED", "REASON_WORDS"]
 
@@ -135,6 +135,13 @@ def _ratio(num: float, den: float) -> float | None:
     return float(num / den) if den else None
 
 
+def waypoint_errors(gen, expert) -> np.ndarray:
+    """‖w_gen,k − w_expert,k‖ [m] per waypoint k: (..., 5) from two (..., 11) waypoint actions (ADE = mean, FDE = last)."""
+    w_gen = np.asarray(gen, dtype=float)[..., :2 * NUM_WAYPOINTS]
+    w_exp = np.asarray(expert, dtype=float)[..., :2 * NUM_WAYPOINTS]
+    return np.linalg.norm((w_gen - w_exp).reshape(*w_gen.shape[:-1], NUM_WAYPOINTS, 2), axis=-1)
+
+
 def _group_metrics(gen: np.ndarray, ok: np.ndarray, expert: np.ndarray, ego_speed: np.ndarray,
                    reasoned: np.ndarray) -> dict:
     """Metrics of one group; ``gen`` (N, 11) with NaN rows where ``ok`` is False."""
@@ -142,7 +149,7 @@ def _group_metrics(gen: np.ndarray, ok: np.ndarray, expert: np.ndarray, ego_spee
     out: dict = {"n": n, "parse_rate": _ratio(ok.sum(), n)}
     w_gen = gen[:, :2 * NUM_WAYPOINTS].reshape(n, NUM_WAYPOINTS, 2)
     w_exp = expert[:, :2 * NUM_WAYPOINTS].reshape(n, NUM_WAYPOINTS, 2)
-    dist = np.linalg.norm(w_gen - w_exp, axis=-1)  # (N, 5)
+    dist = waypoint_errors(gen, expert)  # (N, 5)
     out["ade"] = float(dist[ok].mean()) if ok.any() else None
     out["fde"] = float(dist[ok, -1].mean()) if ok.any() else None
     out["speed_mae"] = float(np.abs(gen[ok, -1] - expert[ok, -1]).mean()) if ok.any() else None

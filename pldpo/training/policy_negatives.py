@@ -112,6 +112,11 @@ def load_dataset_rows(data_dir: str | Path, max_rows: int | None = None) -> list
     return rows
 
 
+def _check_output(data_dir: Path, out_dir: Path) -> None:
+    if out_dir.resolve() == data_dir.resolve():
+        raise ValueError(f"policy negatives: the output {out_dir} must not be the input dataset (write a new folder)")
+
+
 def write_negatives(data_dir: str | Path, out_dir: str | Path, rows: Sequence[dict], texts: Sequence[str | None],
                     **info) -> dict:
     """Score ``texts[i]`` at ``rows[i]``'s branch point, insert the riskier ones and write ``out_dir``.
@@ -128,8 +133,7 @@ def write_negatives(data_dir: str | Path, out_dir: str | Path, rows: Sequence[di
     from data_gen.schema.dataset_io import rows_to_dataset, save_dataset
 
     data_dir, out_dir = Path(data_dir), Path(out_dir)
-    if out_dir.resolve() == data_dir.resolve():
-        raise ValueError(f"policy negatives: the output {out_dir} must not be the input dataset (write a new folder)")
+    _check_output(data_dir, out_dir)
     if len(texts) != len(rows):
         raise ValueError(f"policy negatives: one action text (or None) per row, got {len(texts)} for {len(rows)} rows")
     t0 = time.perf_counter()
@@ -175,8 +179,7 @@ def add_policy_negatives(model_path: str | Path, data_dir: str | Path, out_dir: 
     from pldpo.evaluation.action_check import generate_texts
     from pldpo.training.model import load_policy
 
-    if Path(out_dir).resolve() == Path(data_dir).resolve():
-        raise ValueError(f"policy negatives: the output {out_dir} must not be the input dataset (write a new folder)")
+    _check_output(Path(data_dir), Path(out_dir))  # before minutes of generation
     rows = load_dataset_rows(data_dir, max_rows)
     t0 = time.perf_counter()
     model, tok = load_policy(str(model_path), None if adapter is None else str(adapter))

@@ -100,10 +100,12 @@ class Branches(NamedTuple):
 def warmup_modifiers(scenes: SceneBatch, types: np.ndarray):
     """(S, 1) plan modifiers of the drive before the branch point: the expert, except that a
     speed_adjust drive is driven at its (over) speed, as a car that enters a lower speed zone
-    or a curve too fast."""
+    or a curve too fast, and a drive that starts at rest (``scenes.ego_v`` 0) stays at rest, so
+    its branch point is a standstill."""
     mods = expert_modifiers((len(scenes), 1))
     fast = (np.asarray(types) == SCENE_TYPES.index("speed_adjust"))[:, None]
     mods.speed_scale = np.where(fast, np.maximum(scenes.ego_v / scenes.speed_limit, 1.0)[:, None], 1.0)
+    mods.stop_decel = np.where((scenes.ego_v <= 0.0)[:, None], 2.0, 0.0)  # [m/s²] held at rest
     mods.ignore_turn_speed = fast
     return mods
 

@@ -4,7 +4,7 @@
 start* per requested scene type from the seeded ``numpy.random.Generator`` passed in: a leg
 of the sample's route (its window is the scene frame), a branch position on it (roads and
 curves; for turns and junctions the approach, the junction itself or its exit; standing at
-a red light), weather from the town's mix, a *key* actor that makes the scene what its type
+a red light; at rest on a clear road or before a junction, about to pull away), weather from the town's mix, a *key* actor that makes the scene what its type
 asks (a slow leader for ``braking``, a crossing pedestrian for ``pedestrian``, …) and
 background traffic (follower, adjacent-lane and oncoming vehicles in their lanes, sidewalk
 pedestrians, parked cars, cross traffic held by its own light).  The ego starts about
@@ -55,6 +55,7 @@ JUNCTION_RELEVANT = 45.0  # [m] a junction or light this close makes a turn / ju
 CORRIDOR_HALF = 0.5 * road.LANE_WIDTH  # [m] half-width of the ego lane
 CROSSING_HORIZON = 6.0  # [s] an actor entering the ego lane within this counts as crossing
 CROSSING_RANGE = 35.0  # [m] crossing conflicts farther along the path are not classified
+STARTING_SHARE = 0.08  # share of normal scenes, and of turn / junction approaches, whose ego is at rest (pulling away)
 
 
 def curve_speed(k) -> np.ndarray:
@@ -102,11 +103,11 @@ def sample_scenes(rng: np.random.Generator, scene_types: np.ndarray, town: TownF
     draw = _Draw(rng, len(t))
     precipitation, wetness, fog, sun, mu = _weather(draw, town)
     lanes_right, lanes_left, oncoming, branches = _lanes(draw, w)
-    s_b, standing = _branch_point(draw, t, w)
+    s_b, standing, starting = _branch_point(draw, t, w)
     in_junction = w.junction & (s_b + 0.5 * EGO_LENGTH > w.l_a)
     ahead_j = np.where(w.junction & (s_b < w.l_a), w.l_a - s_b, np.inf)  # [m] junction entry ahead of s_b
     state0, el0 = _light(draw, t, w, standing, warmup_s)
-    v0 = _ego_speed(draw, t, w, mu, s_b, in_junction, ahead_j, standing)
+    v0 = _ego_speed(draw, t, w, mu, s_b, in_junction, ahead_j, standing | starting)
     actors = _Actors(draw, w.path, s_b, warmup_s)
     v0 = _key_actor(draw, actors, t, mu, v0, fog, sun, ahead_j, standing)
     _background(draw, actors, town, w, v0, s_b, lanes_left, lanes_right, oncoming, in_junction, ahead_j, t)
@@ -189,7 +190,8 @@ def _lanes(draw: _Draw, w: _Window):
 
 
 def _branch_point(draw: _Draw, t: np.ndarray, w: _Window):
-    """(branch arc length s_b [m] on the window, red-light scenes already standing at the line)."""
+    """(branch arc length s_b [m] on the window, red-light scenes already standing at the line, scenes at rest
+    about to pull away: a route start, or a car that waited, on a normal road or a turn / junction approach)."""
     u = draw.u
     l_a = w.l_a
     phase_draw = draw.rng.random(draw.n)
@@ -202,7 +204,9 @@ def _branch_point(draw: _Draw, t: np.ndarray, w: _Window):
         s_b = np.where(t == typ, crossing if typ != RED_LIGHT else s_app, s_b)
     standing = (t == RED_LIGHT) & draw.coin(0.3)  # red_light: sometimes already standing at the line
     s_b = np.where(standing, l_a - 0.5 * EGO_LENGTH - u(0.8, 3.0), s_b)
-    return np.maximum(s_b, 2.0), standing
+    approaching = np.isin(t, (TURN, JUNCTION)) & (phase_draw < 0.55)
+    starting = ((t == NORMAL) | approaching) & draw.coin(STARTING_SHARE)
+    return np.maximum(s_b, 2.0), standing, starting
 
 
 def _light(draw: _Draw, t: np.ndarray, w: _Window, standing: np.ndarray, warmup_s: float):
@@ -219,8 +223,9 @@ def _light(draw: _Draw, t: np.ndarray, w: _Window, standing: np.ndarray, warmup_
     return light_phase(light, light_elapsed, -warmup_s)
 
 
-def _ego_speed(draw: _Draw, t, w: _Window, mu, s_b, in_junction, ahead_j, standing) -> np.ndarray:
-    """[m/s] ego speed at the branch: near the limit, over it for speed_adjust, feasible for turns and red lights."""
+def _ego_speed(draw: _Draw, t, w: _Window, mu, s_b, in_junction, ahead_j, at_rest) -> np.ndarray:
+    """[m/s] ego speed at the branch: near the limit, over it for speed_adjust, feasible for turns and red lights,
+    0 where ``at_rest``."""
     u, limit, k_a = draw.u, w.limit, w.k_a
     curve_ok = np.abs(k_a) > 0
     v0 = np.minimum(limit, np.where(curve_ok, curve_speed(k_a), np.inf)) * u(0.7, 1.0)
@@ -237,7 +242,7 @@ def _ego_speed(draw: _Draw, t, w: _Window, mu, s_b, in_junction, ahead_j, standi
                   v0)
     v_stop = np.sqrt(2.0 * B_FEASIBLE * mu * np.maximum(to_entry - 4.0, 1.0))
     v0 = np.where(t == RED_LIGHT, np.minimum(v0, v_stop), v0)
-    return np.where(standing, 0.0, v0)
+    return np.where(at_rest, 0.0, v0)
 
 
 class _Actors:
@@ -262,9 +267,11 @@ class _Actors:
         [m] (left +) of the window's path, or at (``x``, ``y``); moving actors set back by v × warm-up."""
         n = self.n
         if s is not None:
-            px, py, th = self.path.pose(self.s_b + s)
+            s_abs = self.s_b + s
+            px, py, th = self.path.pose(s_abs)
+            behind = np.minimum(s_abs, 0.0)  # [m] before the window's start: straight back along its heading
             lat_ = np.broadcast_to(lat, (n,))
-            x, y = px - lat_ * np.sin(th), py + lat_ * np.cos(th)
+            x, y = px + behind * np.cos(th) - lat_ * np.sin(th), py + behind * np.sin(th) + lat_ * np.cos(th)
             yaw = th if yaw is None else th + yaw
         v = np.broadcast_to(v, (n,))
         yaw = np.broadcast_to(yaw, (n,))

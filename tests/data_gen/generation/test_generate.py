@@ -186,3 +186,18 @@ def test_mixed_prompt_condition(tmp_path):
     assert set(ds["prompt_condition"]) == {"template", "flat", "csn"}
     for row in ds:
         assert row["prompt"] == render(json.loads(row["scene"]), row["prompt_condition"]).text
+
+
+def test_standstill_branch_points_pull_away(tmp_path):
+    """Some normal rows start at rest (a route start): the prompt says 0 km/h, the expert pulls away, and
+    staying at rest (over_timid_stop) is among the rejected, riskier than the expert by its lost progress."""
+    generate_dataset(small_config("num_samples=160", "scene_mix={normal: 1.0, turn: 0, braking: 0, speed_adjust: 0, junction: 0, pedestrian: 0, red_light: 0}", "prompt_condition=csn"),
+                     tmp_path / "s", progress=False)
+    rest = [r for r in load_from_disk(str(tmp_path / "s")) if json.loads(r["scene"])["ego"]["speed"] == 0.0]
+    assert 5 <= len(rest) <= 25  # STARTING_SHARE = 8 % of 160
+    for row in rest:
+        assert row["prompt"].startswith("[EGO] speed 0 km/h")
+        chosen = np.asarray(row["chosen_action"])
+        assert chosen[8] > 2.0 and chosen[10] > 2.0, row["chosen"]  # last waypoint ahead, target speed [m/s]
+        stay = [r for f, r in zip(row["rejected_family"], row["rejected_risk"]) if f == "over_timid_stop"]
+        assert stay and stay[0] > row["chosen_risk"] + 0.5, row["id"]

@@ -44,11 +44,11 @@ def test_pedestrian_walking_away_is_not_a_crossing():
 
 @pytest.mark.parametrize("town", sorted(TOWNS))
 def test_sampled_scenes_mostly_match_their_type(town):
-    """Every town can make every scene type; redraws are rare (< 15 %)."""
+    """Every town can make every scene type; redraws are rare (< 15 %), on 120 scenes per type."""
     family = get_town(town)
     routes = [build_route(family, i) for i in range(8)]
     rng = np.random.default_rng(1)
-    types = np.repeat(np.arange(len(SCENE_TYPES)), 40)
+    types = np.repeat(np.arange(len(SCENE_TYPES)), 120)
     scenes = sample_scenes(rng, types, family, routes, rng.integers(0, 8, len(types)))
     label = classify(scenes)
     for t in range(len(SCENE_TYPES)):

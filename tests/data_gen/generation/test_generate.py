@@ -195,9 +195,14 @@ def test_standstill_branch_points_pull_away(tmp_path):
                      tmp_path / "s", progress=False)
     rest = [r for r in load_from_disk(str(tmp_path / "s")) if json.loads(r["scene"])["ego"]["speed"] == 0.0]
     assert 5 <= len(rest) <= 25  # STARTING_SHARE = 8 % of 160
+    stays = 0
     for row in rest:
         assert row["prompt"].startswith("[EGO] speed 0 km/h")
         chosen = np.asarray(row["chosen_action"])
         assert chosen[8] > 2.0 and chosen[10] > 2.0, row["chosen"]  # last waypoint ahead, target speed [m/s]
-        stay = [r for f, r in zip(row["rejected_family"], row["rejected_risk"]) if f == "over_timid_stop"]
-        assert stay and stay[0] > row["chosen_risk"] + 0.5, row["id"]
+        # K = 2 for normal rows: staying at rest is one of the two accepted candidates unless drawn late
+        for family, r in zip(row["rejected_family"], row["rejected_risk"]):
+            if family == "over_timid_stop":
+                assert r > row["chosen_risk"] + 0.5, row["id"]
+                stays += 1
+    assert stays >= len(rest) // 2

@@ -6,8 +6,9 @@ of the sample's route (its window is the scene frame), a branch position on it (
 curves; for turns and junctions the approach, the junction itself or its exit; standing at
 a red light; at rest on a clear road or before a junction, about to pull away), weather
 from the town's mix, a *key* actor that makes the scene what its type asks (a slow leader
-for ``braking``, a crossing pedestrian for ``pedestrian``, …) and background traffic (follower, adjacent-lane and oncoming vehicles in their lanes, sidewalk
-pedestrians, parked cars, cross traffic held by its own light).  The ego starts about
+for ``braking``, a crossing pedestrian for ``pedestrian``, …) and background traffic
+(follower, adjacent-lane and oncoming vehicles in their lanes, sidewalk pedestrians, parked
+cars, cross traffic held by its own light).  The ego starts about
 ``warmup_s`` s before the branch position; the engine lets the expert drive there
 (``world.World``) and ``classify`` labels the state it reached (``snapshot``) from its
 perceivable facts alone; a drive whose label differs from the requested type is redrawn,

@@ -51,8 +51,10 @@ PRETRAIN_STEPS = 1200
 
 @dataclass
 class DemoData:
-    # samples generated in town01 (scene mix and K as in the paper)
-    num_samples: int = 6000
+    # samples generated in town01 (scene mix and K as in the paper). 12,000 rather than 6,000: at 1,300 pretraining
+    # steps, 2 runs of each on the same fresh rows gave csn turn 0.86 / 0.88 against 0.80 / 0.74 (README, "The base
+    # policy"); generating them takes about 30 s
+    num_samples: int = 12000
     # generation seed
     seed: int = 0
     # prompt text of the training data: mixed = template / flat / csn per sample, so the model reads

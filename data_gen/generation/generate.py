@@ -28,6 +28,7 @@ from data_gen.generation.label_checks import (
     checks_to_json,
     consistency_checks,
     format_checks,
+    label_check_rows,
 )
 from data_gen.generation.perturbations import FAMILIES
 from data_gen.generation.risk import LEVELS
@@ -166,7 +167,8 @@ def generate_dataset(cfg: GenerateConfig, out: str | Path, *, shard: tuple[int, 
     wall = time.perf_counter() - t0
     summary = summarise(cfg, stats, shard=shard, resumed_batches=len(mine) - len(todo),
                         generated_samples=made, generate_seconds=gen_seconds, wall_seconds=wall)
-    summary["label_checks"] = checks_to_json(consistency_checks(rows))  # the dataset card's checks (#13)
+    checked, summary["label_checks_rows"] = label_check_rows(rows)
+    summary["label_checks"] = checks_to_json(consistency_checks(checked))  # the dataset card's checks
     dataset_io.atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary
 
@@ -228,5 +230,5 @@ def format_summary(summary: dict) -> str:
              f"impossible: {summary.get('characteristic_impossible', {})}; "
              f"expert emergency brakes (> 3.5 m/s²): {summary.get('expert_hard_brakes', 0)}"]
     if "label_checks" in summary:
-        lines.append(format_checks(checks_from_json(summary["label_checks"])))
+        lines.append(format_checks(checks_from_json(summary["label_checks"]), summary.get("label_checks_rows", "")))
     return "\n".join(lines)

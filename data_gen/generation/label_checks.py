@@ -10,6 +10,10 @@ re-rendered):
     checks = consistency_checks(rows)      # {name: (count, total, share)}
     print(format_checks(checks))
 
+A dataset that mixes text conditions (``prompt_condition=mixed``) is checked on its csn rows
+(``label_check_rows``): the checks read csn's causal words (YIELD / BUT / BECAUSE, DESIGN §7), which
+template and flat text do not have by design, so their rows would only measure the condition.
+
 ``CHECKS`` names each one with its description and its target (``">="`` share at least /
 ``"<="`` share at most). Definitions (v = ego speed [m/s] from the scene, target = the
 action's last number, the target speed [m/s]; rows in the ``controls`` format have no
@@ -57,8 +61,8 @@ from collections.abc import Iterable
 
 from data_gen.sim.conflict import path_frame, path_velocity, weather_conditions, weather_speed_factor
 
-__all__ = ["CHECKS", "consistency_checks", "format_checks", "checks_to_json", "checks_from_json", "target_met",
-           "row_scene"]
+__all__ = ["CHECKS", "consistency_checks", "label_check_rows", "format_checks", "checks_to_json", "checks_from_json",
+           "target_met", "row_scene"]
 
 STOP_TARGET_MS = 0.5  # [m/s] a chosen target speed at or below this is a stop
 MOVING_MS = 1.0  # [m/s] ... when the ego drives faster than this
@@ -223,9 +227,19 @@ def checks_from_json(data: dict) -> dict[str, tuple[int, int, float]]:
             for name, v in data.items() if name in CHECKS}
 
 
-def format_checks(checks: dict) -> str:
-    """One line per check: share, count / total, target and whether it is met."""
-    lines = ["label consistency (from the rows):"]
+def label_check_rows(rows: list[dict]) -> tuple[list[dict], str]:
+    """(rows the label checks read, what they are): a dataset that mixes csn with other text conditions is
+    checked on its csn rows (module doc); any other dataset on every row."""
+    csn = [r for r in rows if r.get("prompt_condition", "csn") == "csn"]
+    if not csn or len(csn) == len(rows):
+        return rows, "every row"
+    return csn, f"the {len(csn)} csn rows of {len(rows)}; template and flat text have no causal words"
+
+
+def format_checks(checks: dict, rows: str = "") -> str:
+    """One line per check: share, count / total, target and whether it is met; ``rows`` says which rows were
+    checked (``label_check_rows``)."""
+    lines = [f"label consistency (from the rows{': ' + rows if rows else ''}):"]
     for name, (n, t, share) in checks.items():
         _, direction, goal = CHECKS[name]
         pct = "   n/a" if math.isnan(share) else f"{100 * share:5.1f}%"

@@ -29,7 +29,13 @@ from dataclasses import asdict
 from pathlib import Path
 
 from data_gen.generation.generation_config import RiskWeights
-from data_gen.generation.label_checks import CHECKS, checks_to_json, consistency_checks, target_met
+from data_gen.generation.label_checks import (
+    CHECKS,
+    checks_to_json,
+    consistency_checks,
+    label_check_rows,
+    target_met,
+)
 
 __all__ = ["load_dataset_rows", "load_run_config", "risk_contributions", "dataset_card", "card_markdown",
            "write_report", "DEFAULT_WEIGHTS"]
@@ -106,6 +112,7 @@ def dataset_card(rows: list[dict], config: dict | None = None) -> dict:
     """Every table of the card as plain data (module doc); ``config`` is the run's config dict."""
     config = config or {}
     n = len(rows)
+    checked, checks_rows = label_check_rows(rows)
     weights = dict(DEFAULT_WEIGHTS)
     weights.update({k: float(v) for k, v in (config.get("risk") or {}).items() if isinstance(v, (int, float))})
     mix = config.get("scene_mix") or {}
@@ -151,7 +158,8 @@ def dataset_card(rows: list[dict], config: dict | None = None) -> dict:
         "family_names": fam_names,
         "component_share": comp_share,
         "main_component_by_rank": {k: dict(v.most_common()) for k, v in sorted(main_by_rank.items())},
-        "checks": consistency_checks(rows),
+        "checks": consistency_checks(checked),
+        "checks_rows": checks_rows,
     }
 
 
@@ -167,7 +175,7 @@ def card_markdown(card: dict, title: str = "dataset", figures: str | None = "rep
     """The card as Markdown; ``figures`` is the PNG folder relative to the report (None: no images)."""
     img = (lambda name: f"\n![{name}]({figures}/{name}.png)\n") if figures else (lambda name: "")
     out = [f"# Dataset card: {title}", "", f"{card['samples']} samples.", "",
-           "## Label consistency (from the rows)", "",
+           "## Label consistency (from the rows)", "", f"Rows checked: {card['checks_rows']}.", "",
            "| check | share | count / total | target | met |", "|---|---:|---:|---:|:---:|"]
     for name, (n, t, share) in card["checks"].items():
         desc, direction, goal = CHECKS[name]

@@ -35,6 +35,6 @@ def run(args: argparse.Namespace) -> int:
     from data_gen.generation.report import write_report
 
     out, card = write_report(args.data, args.out, figures=not args.no_figures)
-    print(format_checks(card["checks"]))
+    print(format_checks(card["checks"], card["checks_rows"]))
     print(f"dataset card: {out}")
     return 0

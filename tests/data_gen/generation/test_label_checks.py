@@ -142,3 +142,13 @@ def test_generate_summary_prints_the_checks():
                "label_checks": checks_to_json(consistency_checks([row(chosen=wp(0.3))]))}
     text = format_summary(summary)
     assert "label consistency (from the rows):" in text and re.search(r"stops_explained +0.0%  \(0/1\)", text)
+
+
+def test_a_mixed_dataset_is_checked_on_its_csn_rows():
+    from data_gen.generation.label_checks import label_check_rows
+
+    rows = [{"id": i, "prompt_condition": c} for i, c in enumerate(["template", "csn", "flat", "csn"])]
+    checked, note = label_check_rows(rows)
+    assert [r["id"] for r in checked] == [1, 3] and note.startswith("the 2 csn rows of 4")
+    for same in (rows[1::2], rows[:1], [{"id": 0}]):  # csn only, template only, no condition column (csn)
+        assert label_check_rows(same) == (same, "every row")

@@ -47,6 +47,7 @@ TEST_SEED_OFFSET = 1000  # the test dataset's seed = data.seed + this
 #: beside the other stages; `pldpo demo pretrain.max_steps=4000` gives the longer run)
 DEMO_MODEL = TinyModelSpec(hidden_size=128, num_layers=4, num_heads=4, intermediate_size=384)
 PRETRAIN_STEPS = 1200
+TRAIN_EVAL_ROWS = 300  # held-out rows scored by a training stage's evaluations (the offline stage checks fresh rows)
 
 
 @dataclass
@@ -244,7 +245,8 @@ def _stage_train(name: str, st: DemoStage, model_dir: Path, data_dir: Path, stag
     config_file = {"pretrain": "pretrain_tiny_cpu.yaml", "sft": "sft_tiny_cpu.yaml"}.get(name, "tiny_cpu.yaml")
     overrides = [f"model.name_or_path={model_dir}", f"data.path={data_dir}", f"train.output_dir={stage.dir}",
                  f"train.max_steps={st.max_steps}", f"train.lr={st.lr}", f"train.per_device_batch_size={st.batch_size}",
-                 "train.save_every=0", f"train.eval_every={max(st.max_steps // 2, 1)}"]
+                 "train.save_every=0", f"train.eval_every={max(st.max_steps // 2, 1)}",
+                 f"eval.max_samples={TRAIN_EVAL_ROWS}"]
     if name == "pretrain":  # one held-out check at the end; the offline stage checks fresh scenes
         overrides += ["train.eval_every=0", "eval.action_check_samples=60"]
     summary = _train(config_file, overrides)
@@ -317,7 +319,8 @@ def train_vision_policy(v: DemoVision, base: Path, data_dir: Path, out: Path) ->
     overrides = [f"model.name_or_path={base}", f"data.path={out / 'data'}", f"train.output_dir={out / 'train'}",
                  f"train.max_steps={v.max_steps}", f"train.lr={v.lr}", f"train.per_device_batch_size={v.batch_size}",
                  "train.save_every=0", "train.eval_every=0", "train.merge_adapter=false", "data.prompt_conditions=[]",
-                 "eval.action_check_samples=0", "model.vision=bev", f"model.vision_tokens={v.tokens}"]
+                 "eval.action_check_samples=0", f"eval.max_samples={TRAIN_EVAL_ROWS}", "model.vision=bev",
+                 f"model.vision_tokens={v.tokens}"]
     summary = _train("sft_tiny_cpu.yaml", overrides)
     return summary, changed, time.perf_counter() - t0
 

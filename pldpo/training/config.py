@@ -245,7 +245,8 @@ class EvalConfig:
     noise_miss_rate: float = 0.0
     # seed of the perception noise
     seed: int = 0
-    # `pldpo evaluate offline`: rank at most this many held-out rows (null = all)
+    # held-out rows scored, the first N of the held-out split (null = all): by the trainer's evaluations and by
+    # `pldpo evaluate offline`
     max_samples: int | None = None
     # held-out rows whose greedy action is generated under each of `conditions` at every evaluation
     # and compared with the expert's (pldpo.evaluation.action_check: turn direction, stop vs go, ADE); 0 = off

@@ -210,6 +210,7 @@ class Trainer:
         train_idx, eval_idx = split_train_eval(rows, cfg.data.eval_fraction)  # data-derived: same for every stage
         if cfg.data.max_samples is not None:
             train_idx = train_idx[: cfg.data.max_samples]
+        eval_idx = eval_idx[: cfg.eval.max_samples]  # None: all
         self.action_rows = [rows[i] for i in eval_idx[: cfg.eval.action_check_samples]]
         if cfg.data.prompt_conditions:
             rows, train_idx = rerender_rows(rows, train_idx, cfg.data.prompt_conditions, str(cfg.data.path),

@@ -123,6 +123,16 @@ def test_sft_then_cli_outputs(tiny_model_dir, pref_dataset, tmp_path):
     assert (out / "merged" / "config.json").exists() and (out / "merged" / "tokenizer.json").exists()
 
 
+def test_eval_max_samples_caps_the_held_out_rows_scored(tiny_model_dir, pref_dataset, tmp_path):
+    def run(name, *extra):
+        return train(load_train_config(TINY_CONFIG, overrides(tiny_model_dir, pref_dataset, tmp_path / name,
+                                                              "stage=sft", "train.max_steps=2", *extra)))
+
+    every, capped = run("all"), run("capped", "eval.max_samples=3")
+    assert every["eval_samples"] > 3 and capped["eval_samples"] == 3
+    assert capped["train_samples"] == every["train_samples"]
+
+
 def test_pldpo_pairs_naive_with_reference_cache(tiny_model_dir, pref_dataset, tmp_path):
     def run(out, *extra):
         cfg = load_train_config(TINY_CONFIG, overrides(tiny_model_dir, pref_dataset, out, "train.max_steps=4",

@@ -77,9 +77,13 @@ class DemoStage:
     lr: float = 2.0e-3
     # samples per step
     batch_size: int = 8
+    # reduction of the chosen action's NLL (loss.nll_reduction): mean over its tokens, or their sum
+    nll_reduction: str = "mean"
 
     def check(self) -> list[str]:
-        return [f"{n} must be > 0" for n in ("max_steps", "lr", "batch_size") if getattr(self, n) <= 0]
+        problems = [f"{n} must be > 0" for n in ("max_steps", "lr", "batch_size") if getattr(self, n) <= 0]
+        return problems + ([] if self.nll_reduction in ("mean", "sum") else
+                           [f"nll_reduction must be mean or sum, got {self.nll_reduction!r}"])
 
 
 @dataclass
@@ -145,7 +149,8 @@ class DemoConfig:
     model: TinyModelSpec = field(default_factory=lambda: replace(DEMO_MODEL))
     pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=PRETRAIN_STEPS, lr=1.2e-3, batch_size=16))
     # lr 5e-4: at 1e-3 the PL-DPO-NLL adapter on this base wrote unparsable actions on 10 % of fresh rows
-    # ("speed: (3.9"), at 5e-4 on 2 % (README, demo results)
+    # ("speed: (3.9"), at 5e-4 on 2 % (README, demo results). The token-mean NLL: `pldpo.nll_reduction=sum` cuts
+    # the closed loop's unparseable flat / csn queries from 66 / 38 to 14 / 3 but lowers their DS (README, Known limits)
     pldpo: DemoStage = field(default_factory=lambda: DemoStage(max_steps=100, lr=5.0e-4))
     vision: DemoVision = field(default_factory=DemoVision)
     offline: DemoOffline = field(default_factory=DemoOffline)
@@ -245,7 +250,7 @@ def _stage_train(name: str, st: DemoStage, model_dir: Path, data_dir: Path, stag
     config_file = {"pretrain": "pretrain_tiny_cpu.yaml", "sft": "sft_tiny_cpu.yaml"}.get(name, "tiny_cpu.yaml")
     overrides = [f"model.name_or_path={model_dir}", f"data.path={data_dir}", f"train.output_dir={stage.dir}",
                  f"train.max_steps={st.max_steps}", f"train.lr={st.lr}", f"train.per_device_batch_size={st.batch_size}",
-                 "train.save_every=0", f"train.eval_every={max(st.max_steps // 2, 1)}",
+                 f"loss.nll_reduction={st.nll_reduction}", "train.save_every=0", f"train.eval_every={max(st.max_steps // 2, 1)}",
                  f"eval.max_samples={TRAIN_EVAL_ROWS}"]
     if name == "pretrain":  # one held-out check at the end; the offline stage checks fresh scenes
         overrides += ["train.eval_every=0", "eval.action_check_samples=60"]

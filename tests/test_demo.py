@@ -39,3 +39,10 @@ def test_quick_demo_runs_end_to_end_and_skips_finished_stages(tmp_path):
     assert (out / "pldpo" / "stage.json").read_text() == stamp
     rows = json.loads((out / "closed_loop" / "results.json").read_text())
     assert all(r["n"] == 2 for r in rows)
+
+
+def test_a_demo_stage_names_a_bad_nll_reduction():
+    from pldpo.demo import DemoStage
+
+    assert DemoStage().check() == [] and DemoStage(nll_reduction="sum").check() == []
+    assert DemoStage(nll_reduction="max").check() == ["nll_reduction must be mean or sum, got 'max'"]

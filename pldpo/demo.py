@@ -85,6 +85,11 @@ class DemoStage:
         return problems + ([] if self.nll_reduction in ("mean", "sum") else
                            [f"nll_reduction must be mean or sum, got {self.nll_reduction!r}"])
 
+    def train_overrides(self) -> list[str]:
+        """The stage's settings as ``pldpo train`` overrides."""
+        return [f"train.max_steps={self.max_steps}", f"train.lr={self.lr}",
+                f"train.per_device_batch_size={self.batch_size}", f"loss.nll_reduction={self.nll_reduction}"]
+
 
 @dataclass
 class DemoOffline:
@@ -249,8 +254,7 @@ def _train(config_file: str, overrides: list[str]) -> dict:
 def _stage_train(name: str, st: DemoStage, model_dir: Path, data_dir: Path, stage: Stage) -> dict:
     config_file = {"pretrain": "pretrain_tiny_cpu.yaml", "sft": "sft_tiny_cpu.yaml"}.get(name, "tiny_cpu.yaml")
     overrides = [f"model.name_or_path={model_dir}", f"data.path={data_dir}", f"train.output_dir={stage.dir}",
-                 f"train.max_steps={st.max_steps}", f"train.lr={st.lr}", f"train.per_device_batch_size={st.batch_size}",
-                 f"loss.nll_reduction={st.nll_reduction}", "train.save_every=0", f"train.eval_every={max(st.max_steps // 2, 1)}",
+                 *st.train_overrides(), "train.save_every=0", f"train.eval_every={max(st.max_steps // 2, 1)}",
                  f"eval.max_samples={TRAIN_EVAL_ROWS}"]
     if name == "pretrain":  # one held-out check at the end; the offline stage checks fresh scenes
         overrides += ["train.eval_every=0", "eval.action_check_samples=60"]

@@ -382,8 +382,7 @@ def _stage_pretrain(cfg: ExperimentConfig, model_dir: Path, data_dir: Path, stag
     st = cfg.pretrain
     summary = _train("pretrain_tiny_cpu.yaml", [
         f"model.name_or_path={model_dir}", f"data.path={data_dir}", f"train.output_dir={stage.dir}",
-        f"train.max_steps={st.max_steps}", f"train.lr={st.lr}", f"train.per_device_batch_size={st.batch_size}",
-        "train.save_every=0", "train.eval_every=0", "eval.action_check_samples=0"])
+        *st.train_overrides(), "train.save_every=0", "train.eval_every=0", "eval.action_check_samples=0"])
     stage.finish(summary=_final_metrics(summary))
 
 

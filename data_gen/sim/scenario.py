@@ -196,17 +196,17 @@ def _branch_point(draw: _Draw, t: np.ndarray, w: _Window):
     u = draw.u
     l_a = w.l_a
     phase_draw = draw.rng.random(draw.n)
+    in_approach = phase_draw < 0.55  # turn and junction scenes: the approach, else the box (30 %) or the exit
     in_box = l_a + u(0.1, 0.95) * np.maximum(w.l_b, 1.0)
     exiting = l_a + w.l_b + u(0.0, JUNCTION_EXIT_ZONE)
     approach = {TURN: l_a - u(3, 25), JUNCTION: l_a - u(5, 30), RED_LIGHT: l_a - u(12, 45)}
     s_b = np.where(w.junction, u(0.05, 1.0) * np.maximum(l_a - COMMAND_DISTANCE - 8.0, 5.0), u(0.1, 0.9) * l_a)
     for typ, s_app in approach.items():
-        crossing = np.where(phase_draw < 0.55, s_app, np.where(phase_draw < 0.85, in_box, exiting))
+        crossing = np.where(in_approach, s_app, np.where(phase_draw < 0.85, in_box, exiting))
         s_b = np.where(t == typ, crossing if typ != RED_LIGHT else s_app, s_b)
     standing = (t == RED_LIGHT) & draw.coin(0.3)  # red_light: sometimes already standing at the line
     s_b = np.where(standing, l_a - 0.5 * EGO_LENGTH - u(0.8, 3.0), s_b)
-    approaching = np.isin(t, (TURN, JUNCTION)) & (phase_draw < 0.55)
-    starting = ((t == NORMAL) | approaching) & draw.coin(STARTING_SHARE)
+    starting = ((t == NORMAL) | (np.isin(t, (TURN, JUNCTION)) & in_approach)) & draw.coin(STARTING_SHARE)
     return np.maximum(s_b, 2.0), standing, starting
 
 

@@ -13,7 +13,11 @@ trains and checks its objectives on the same pretrained base and test rows as th
 experiment, and the script prints, per variant and objective, the
 generated-action risk / ADE under ``--condition`` text with the paired 95 % bootstrap CI of its
 difference to the reference policy (``--reference``, default: the base experiment's SFT) over
-the same test rows.
+the same test rows, and of stop/go correctness. ``--reference same`` pairs each objective with
+the base experiment's run of the same objective, so the table is what the variant's overrides did:
+
+    python benchmarks/sweep_objectives.py --base runs/experiment --out runs/sweep-nll --reference same \
+        --names pl_nll,pl_nll_negatives --variant mean objectives.nll_reduction=mean "noise.policies=[base]"
 """
 
 from __future__ import annotations
@@ -59,18 +63,24 @@ def main() -> int:
     ap.add_argument("--names", default="sft,pl_nll,pl_nll_negatives",
                     help="objectives trained per variant (a variant's own objectives.names=[...] wins) and tabled")
     ap.add_argument("--condition", default="csn")
-    ap.add_argument("--reference", default="sft", help="policy of the base experiment every objective is paired with")
+    ap.add_argument("--reference", default="sft",
+                    help="policy of the base experiment every objective is paired with; 'same' pairs each "
+                         "objective with the base experiment's run of the same objective (what the variant changed)")
     args = ap.parse_args()
     cfg_file = args.base / "experiment_config.yaml"
     if not cfg_file.is_file():
         raise SystemExit(f"{args.base} is not an experiment folder (no experiment_config.yaml)")
-    ref = _records(args.base, args.reference, args.condition)
-    if ref is None:
-        raise SystemExit(f"{args.base} has no check-{args.reference}: run the experiment with it first")
-    lines = [f"reference: {args.reference} of {args.base} ({args.condition} text); A − reference per test row, "
-             "paired bootstrap 95 % CI", "",
-             "| variant | objective | risk | Δ risk [95 % CI] | verdict | ADE [m] | Δ ADE [95 % CI] | parse |",
-             "|---|---|---:|---|---|---:|---|---:|"]
+    policies = args.names.split(",")
+    refs = {p: _records(args.base, p if args.reference == "same" else args.reference, args.condition)
+            for p in policies}
+    missing = sorted({p if args.reference == "same" else args.reference for p, r in refs.items() if r is None})
+    if missing:
+        raise SystemExit(f"{args.base} has no check-{', check-'.join(missing)}: run the experiment with it first")
+    lines = [f"reference: {'each objective itself' if args.reference == 'same' else args.reference} of "
+             f"{args.base} ({args.condition} text); A − reference per test row, paired bootstrap 95 % CI", "",
+             "| variant | objective | risk | Δ risk [95 % CI] | verdict | ADE [m] | Δ ADE [95 % CI] "
+             "| Δ stop/go correct [95 % CI] | parse |",
+             "|---|---|---:|---|---|---:|---|---|---:|"]
     variants = [("base", [])] + [(v[0], v[1:]) for v in args.variant]
     for name, overrides in variants:
         exp = args.base
@@ -80,17 +90,20 @@ def main() -> int:
             names = [] if any(o.startswith("objectives.names=") for o in overrides) else [
                 f"objectives.names=[{args.names}]"]
             run_experiment(exp, cfg_file, [*names, *overrides, "closed_loop.enabled=false"])
-        for policy in args.names.split(","):
+        for policy in policies:
             recs = _records(exp, policy, args.condition)
             if recs is None:
                 continue
-            pair = (f"{name}/{policy}", f"base/{args.reference}")
-            r = paired_rows(recs, ref, "risk", higher_is_better=False, names=pair)
-            a = paired_rows(recs, ref, "ade", higher_is_better=False, names=pair)
+            pair = (f"{name}/{policy}", f"base/{policy if args.reference == 'same' else args.reference}")
+            r = paired_rows(recs, refs[policy], "risk", higher_is_better=False, names=pair)
+            a = paired_rows(recs, refs[policy], "ade", higher_is_better=False, names=pair)
+            g = paired_rows(recs, refs[policy], "stop_go_correct", higher_is_better=True, names=pair) or {
+                "mean": float("nan"), "ci_low": float("nan"), "ci_high": float("nan")}  # no row where the ego moves
             parse = sum(x["ok"] for x in recs) / len(recs)
             lines.append(f"| {name} | {policy} | {r['a_mean']:.3f} | {r['mean']:+.3f} [{r['ci_low']:+.3f}, "
                          f"{r['ci_high']:+.3f}] | {r['verdict']} | {a['a_mean']:.2f} | {a['mean']:+.2f} "
-                         f"[{a['ci_low']:+.2f}, {a['ci_high']:+.2f}] | {parse:.2f} |")
+                         f"[{a['ci_low']:+.2f}, {a['ci_high']:+.2f}] | {g['mean']:+.3f} [{g['ci_low']:+.3f}, "
+                         f"{g['ci_high']:+.3f}] | {parse:.2f} |")
         print("\n".join(lines), flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "sweep.md").write_text("\n".join(lines) + "\n")

@@ -154,9 +154,10 @@ class DemoConfig:
     model: TinyModelSpec = field(default_factory=lambda: replace(DEMO_MODEL))
     pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=PRETRAIN_STEPS, lr=1.2e-3, batch_size=16))
     # lr 5e-4: at 1e-3 the PL-DPO-NLL adapter on this base wrote unparsable actions on 10 % of fresh rows
-    # ("speed: (3.9"), at 5e-4 on 2 % (README, demo results). The token-mean NLL: `pldpo.nll_reduction=sum` cuts
-    # the closed loop's unparseable flat / csn queries from 66 / 38 to 14 / 3 but lowers their DS (README, Known limits)
-    pldpo: DemoStage = field(default_factory=lambda: DemoStage(max_steps=100, lr=5.0e-4))
+    # ("speed: (3.9"), at 5e-4 on 2 % (README, demo results). NLL summed over the chosen action's ~60 tokens: the
+    # token mean gives each token λ/60 against the PL term's β-scale push, and the closed loop's flat / csn queries
+    # came out unparseable 66 / 38 times against 14 / 3 (README, Known limits)
+    pldpo: DemoStage = field(default_factory=lambda: DemoStage(max_steps=100, lr=5.0e-4, nll_reduction="sum"))
     vision: DemoVision = field(default_factory=DemoVision)
     offline: DemoOffline = field(default_factory=DemoOffline)
     closed_loop: DemoClosedLoop = field(default_factory=DemoClosedLoop)

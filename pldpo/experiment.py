@@ -129,6 +129,9 @@ class ExpObjectives:
     seed: int = 0
     # λ of the "+NLL" objectives
     nll_weight: float = 0.1
+    # reduction of their chosen-action NLL (loss.nll_reduction): mean over its tokens, or their sum. Sum: with the
+    # mean, λ = 0.1 weighs each of the ~60 action tokens λ/60 and PL-DPO-NLL trained the same adapter as PL-DPO
+    nll_reduction: str = "sum"
     # scene-adaptive β table (DESIGN §3)
     beta_by_scene: dict[str, float] = field(default_factory=lambda: dict(PAPER_BETA_BY_SCENE))
     # the fixed β of pl_nll_fixed_beta for every scene type (null = the mean of beta_by_scene)
@@ -147,6 +150,8 @@ class ExpObjectives:
         problems += [f"{n} must be > 0" for n in ("max_steps", "lr", "batch_size") if getattr(self, n) <= 0]
         if self.nll_weight < 0:
             problems.append(f"nll_weight must be >= 0, got {self.nll_weight}")
+        if self.nll_reduction not in ("mean", "sum"):
+            problems.append(f"nll_reduction must be mean or sum, got {self.nll_reduction!r}")
         if self.fixed_beta is not None and not self.fixed_beta > 0:
             problems.append(f"fixed_beta must be > 0 or null, got {self.fixed_beta}")
         problems += [f"negatives_conditions has unknown condition {c!r} (known: {', '.join(TEXT_CONDITIONS)})"
@@ -392,7 +397,7 @@ def objective_overrides(name: str, o: ExpObjectives) -> tuple[str, list[str]]:
     beta = {s: o.beta_fixed() for s in o.beta_by_scene} if fixed else o.beta_by_scene
     flow = "{" + ", ".join(f"{s}: {b}" for s, b in beta.items()) + "}"
     overrides = [f"loss.type={loss_type}", f"loss.nll_weight={o.nll_weight if uses_nll else 0.0}",
-                 f"loss.beta_by_scene={flow}"]
+                 f"loss.beta_by_scene={flow}"] + ([f"loss.nll_reduction={o.nll_reduction}"] if uses_nll else [])
     if stage == "sft":
         return "sft_tiny_cpu.yaml", overrides + ["train.merge_adapter=false"]
     return "tiny_cpu.yaml", overrides

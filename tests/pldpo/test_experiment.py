@@ -48,6 +48,11 @@ def test_objectives_differ_only_in_their_loss():
     assert files["sft"][0] == "sft_tiny_cpu.yaml" and files["pl"][0] == "tiny_cpu.yaml"
     assert "loss.type=dpo_pairs" in files["dpo_pairs"][1] and "loss.nll_weight=0.0" in files["dpo_pairs"][1]
     assert "loss.nll_weight=0.0" in files["pl"][1] and "loss.nll_weight=0.1" in files["pl_nll"][1]
+    # the NLL reduction reaches the +NLL objectives only; SFT's own loss keeps the training config's
+    summed = {n: objective_overrides(n, ExpObjectives(nll_reduction="sum"))[1] for n in OBJECTIVES}
+    assert all(("loss.nll_reduction=sum" in summed[n]) == OBJECTIVES[n][3] for n in OBJECTIVES)
+    assert "loss.nll_reduction=sum" in summed["pl_nll"] and not any("nll_reduction" in x for x in summed["sft"])
+    assert "nll_reduction must be mean or sum" in " ".join(ExpObjectives(nll_reduction="max").check())
     # fixed β: every scene type the table's mean (0.257...)
     fixed = [x for x in files["pl_nll_fixed_beta"][1] if x.startswith("loss.beta_by_scene")][0]
     assert fixed.count(f"{o.beta_fixed()}") == len(o.beta_by_scene) and abs(o.beta_fixed() - 1.8 / 7) < 1e-12

@@ -28,6 +28,7 @@ objectives:
   batch_size: 8
   seed: 0
   nll_weight: 0.1          # λ of the +NLL objectives
+  nll_reduction: sum       # their NLL summed over the chosen action's tokens (mean: λ/60 per token, = PL-DPO)
   beta_by_scene: {turn: 0.35, normal: 0.12, braking: 0.25, speed_adjust: 0.20, junction: 0.18,
                   pedestrian: 0.35, red_light: 0.35}
   fixed_beta: null         # β of pl_nll_fixed_beta for every scene type (null = the table's mean)

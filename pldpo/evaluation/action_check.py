@@ -43,7 +43,7 @@ import numpy as np
 
 from data_gen.schema.actions import NUM_WAYPOINTS, WAYPOINT_DT, format_action, parse_action
 
-__all__ = ["generate_texts", "waypoint_errors", "action_metrics", "check_actions", "constant_action", "format_action_check",
+__all__ = ["generate_texts", "waypoint_errors", "action_metrics", "expert_stops", "check_actions", "constant_action", "format_action_check",
            "load_check_rows", "compare_policies", "format_comparison",
            "TURN_LATERAL_M", "TURN_HIT_M", "STOP_SPEED", "MOVING_SPEED", "REASON_WORDS"]
 
@@ -53,6 +53,16 @@ STOP_SPEED = 0.5  # [m/s] target speed at or below which an action is a stop
 MOVING_SPEED = 1.0  # [m/s] ego speed above which stop vs go is scored
 REASON_WORDS = ("YIELD", "BUT", "stop", "red", "wait", "Stop", "Red", "Wait", "yield")
 CHECK_COLUMNS = ("id", "scene", "prompt", "scene_type", "chosen_action")
+
+
+def expert_stops(row: dict) -> bool:
+    """Whether ``row`` is a *stop row* of the stop-vs-go check: its expert's target speed (``chosen_action[-1]``)
+    is at most ``STOP_SPEED`` while the ego (``scene`` JSON, ``ego.speed``) moves faster than ``MOVING_SPEED``."""
+    try:
+        return float(row["chosen_action"][-1]) <= STOP_SPEED and json.loads(row["scene"])["ego"]["speed"] > MOVING_SPEED
+    except (KeyError, TypeError, IndexError, ValueError) as exc:
+        raise ValueError(f"row {row.get('id')!r}: cannot tell whether its expert stops (needs chosen_action numbers "
+                         f"and a scene with ego.speed): {type(exc).__name__}: {exc}") from None
 
 
 def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: int = 96,

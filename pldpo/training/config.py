@@ -138,9 +138,13 @@ class DataConfig:
     # {template: 0.25}: template prompts do not determine the action (no distances, no states), so a full
     # share of them slows the learning of the conditions that do; picked by a hash of (row id, condition)
     prompt_condition_share: dict[str, float] = field(default_factory=dict)
+    # every training sample whose expert stops while the ego moves (chosen target speed <= 0.5 m/s at an ego
+    # speed above 1 m/s: the action check's stop rows) appears this many times per epoch (1 = once, like every
+    # other sample); stops are about 4 % of the generated rows. Reads the rows' scene and chosen_action
+    stop_repeat: int = 1
 
     def check(self) -> list[str]:
-        problems = _positive("max_length", self.max_length)
+        problems = _positive("max_length", self.max_length) + _positive("stop_repeat", self.stop_repeat)
         for c, v in self.prompt_condition_share.items():
             if c not in self.prompt_conditions:
                 problems.append(f"prompt_condition_share names {c!r}, which is not in prompt_conditions "

@@ -134,8 +134,8 @@ def _columns(cfg: RunConfig) -> tuple[str, ...]:
     """Dataset columns this run reads: the required ones, plus ``scene`` / ``chosen_action`` when re-rendering
     prompts or checking generated actions."""
     extra = ()
-    if cfg.data.prompt_conditions or cfg.eval.action_check_samples:
-        extra = ("scene", "chosen_action") if cfg.eval.action_check_samples else ("scene",)
+    if cfg.data.prompt_conditions or cfg.eval.action_check_samples or cfg.data.stop_repeat > 1:
+        extra = ("scene", "chosen_action") if cfg.eval.action_check_samples or cfg.data.stop_repeat > 1 else ("scene",)
     vision = {"none": (), "bev": ("scene",), "features": (FEATURES_COLUMN,)}[cfg.model.vision]
     return tuple(dict.fromkeys(REQUIRED_COLUMNS + extra + vision))
 
@@ -168,6 +168,15 @@ def rerender_rows(rows: list[dict], indices: list[int], conditions: list[str], s
     if not new_idx:
         raise ValueError(f"{source}: no training rows to re-render under data.prompt_conditions")
     return out, new_idx
+
+
+def repeat_stop_samples(samples: list, rows: list[dict], repeat: int) -> list:
+    """``samples`` followed by ``repeat − 1`` more copies of those whose row's expert stops while the ego moves
+    (``pldpo.evaluation.action_check.expert_stops``): each stop sample is seen ``repeat`` times per epoch."""
+    from pldpo.evaluation.action_check import expert_stops
+
+    stops = {r["id"] for r in rows if expert_stops(r)}
+    return samples + [s for s in samples if s.id in stops] * (repeat - 1)
 
 
 def _unit_hash(text: str) -> float:
@@ -223,6 +232,9 @@ class Trainer:
         self.train_samples, _ = prepare_samples(rows, self.tokenizer, cfg.data, cfg.loss.beta_by_scene,
                                                 indices=train_idx, chosen_only=cfg.stage in NLL_STAGES,
                                                 skipped=self.skipped["train"], **common)
+        if cfg.data.stop_repeat > 1:
+            self.train_samples = repeat_stop_samples(self.train_samples, [rows[i] for i in train_idx],
+                                                     cfg.data.stop_repeat)
         # eval scores every candidate (ranking metrics are meaningful after SFT too), except in pretraining:
         # without an adapter there is no reference, so only the chosen NLL is measured
         self.eval_samples, _ = prepare_samples(rows, self.tokenizer, cfg.data, cfg.loss.beta_by_scene,

@@ -20,6 +20,7 @@ from pldpo.training.trainer import (
     latest_checkpoint,
     length_grouped,
     lr_factor,
+    repeat_stop_samples,
     rerender_rows,
     train,
 )
@@ -93,6 +94,49 @@ def test_rerender_rows_share_keeps_a_fixed_fraction_of_one_condition(monkeypatch
     assert len({r["id"] for r in copies}) == len(copies)
     with pytest.raises(ConfigError, match="prompt_condition_share"):
         load_train_config(TINY_CONFIG, ["data.prompt_conditions=[csn]", "data.prompt_condition_share={flat: 0.5}"])
+
+
+def test_stop_repeat_copies_only_the_rows_whose_expert_stops_while_moving():
+    """Three rows: a stop at 5 m/s (target 0.2 m/s), a standstill (ego 0.3 m/s, target 0: not scored as a stop)
+    and a go (target 6 m/s). stop_repeat 3 → the stop sample three times, the others once; a row without
+    numbers is named."""
+    from types import SimpleNamespace
+
+    def row(i, ego, target):
+        return {"id": i, "scene": json.dumps({"ego": {"speed": ego}}), "chosen_action": [0.0] * 10 + [target]}
+
+    rows = [row("stop", 5.0, 0.2), row("standstill", 0.3, 0.0), row("go", 5.0, 6.0)]
+    samples = [SimpleNamespace(id=r["id"]) for r in rows]
+    out = repeat_stop_samples(samples, rows, 3)
+    assert [s.id for s in out] == ["stop", "standstill", "go", "stop", "stop"]
+    assert repeat_stop_samples(samples, rows, 1) == samples
+    with pytest.raises(ValueError, match="'bad'.*chosen_action"):
+        repeat_stop_samples(samples, [{"id": "bad", "scene": "{}", "chosen_action": []}], 2)
+    with pytest.raises(ConfigError, match="stop_repeat must be > 0"):
+        load_train_config(TINY_CONFIG, ["data.stop_repeat=0"])
+
+
+def test_stop_repeat_adds_the_stop_samples_of_the_training_split(tiny_model_dir, pref_rows, tmp_path):
+    """The trainer wiring: with stop_repeat 3 the training split has 2 more copies of each of its stop rows."""
+    import datasets
+
+    from data_gen.schema.actions import parse_action
+    from pldpo.evaluation.action_check import expert_stops
+    from pldpo.training.data import split_train_eval
+
+    rows = [{**r, "scene": json.dumps({"ego": {"speed": 6.0}}),
+             "chosen_action": [float(x) for x in parse_action(r["chosen"], "waypoints")]} for r in pref_rows]
+    data = tmp_path / "data"
+    datasets.Dataset.from_list(rows).save_to_disk(str(data))
+    train_idx, _ = split_train_eval(rows, 0.25)
+    n_stop = sum(expert_stops(rows[i]) for i in train_idx)
+    assert n_stop > 0
+
+    def run(name, repeat):
+        return train(load_train_config(TINY_CONFIG, overrides(tiny_model_dir, data, tmp_path / name, "stage=sft",
+                                                              "train.max_steps=1", f"data.stop_repeat={repeat}")))
+
+    assert run("repeat3", 3)["train_samples"] - run("once", 1)["train_samples"] == 2 * n_stop
 
 
 def test_sft_then_cli_outputs(tiny_model_dir, pref_dataset, tmp_path):

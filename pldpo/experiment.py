@@ -771,7 +771,8 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
     o, off = cfg.objectives, cfg.offline
     lines = ["# pldpo experiment report", "",
              f"Every objective: LoRA on the same pretrained base, {o.max_steps} steps × {o.batch_size} samples at lr "
-             f"{o.lr:g}, seed {o.seed}, λ = {o.nll_weight:g} for the +NLL objectives, fixed β = {o.beta_fixed():.3f}. "
+             f"{o.lr:g}, seed {o.seed}, λ = {o.nll_weight:g} for the +NLL objectives (their NLL: the {o.nll_reduction} "
+             f"over the chosen action's tokens), fixed β = {o.beta_fixed():.3f}. "
              f"Generated actions on {checks[next(iter(checks))]['rows']} rows of a test dataset of seed "
              f"{cfg.data.seed + TEST_SEED_OFFSET} (no training scene). Wall time of this run: {seconds:.0f} s "
              f"(stages reused from an earlier run count 0); the stages' own times add up to "

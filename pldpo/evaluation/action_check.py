@@ -43,8 +43,8 @@ import numpy as np
 
 from data_gen.schema.actions import NUM_WAYPOINTS, WAYPOINT_DT, format_action, parse_action
 
-__all__ = ["generate_texts", "waypoint_errors", "action_metrics", "expert_stops", "check_actions", "constant_action", "format_action_check",
-           "load_check_rows", "compare_policies", "format_comparison",
+__all__ = ["generate_texts", "waypoint_errors", "action_metrics", "expert_stops", "check_actions", "constant_action",
+           "format_action_check", "load_check_rows", "compare_policies", "format_comparison",
            "TURN_LATERAL_M", "TURN_HIT_M", "STOP_SPEED", "MOVING_SPEED", "REASON_WORDS"]
 
 TURN_LATERAL_M = 1.0  # [m] |y| of the expert's last waypoint that makes a row a turn row

@@ -131,11 +131,10 @@ def latest_checkpoint(output_dir: str | Path) -> Path | None:
 
 
 def _columns(cfg: RunConfig) -> tuple[str, ...]:
-    """Dataset columns this run reads: the required ones, plus ``scene`` / ``chosen_action`` when re-rendering
-    prompts or checking generated actions."""
-    extra = ()
-    if cfg.data.prompt_conditions or cfg.eval.action_check_samples or cfg.data.stop_repeat > 1:
-        extra = ("scene", "chosen_action") if cfg.eval.action_check_samples or cfg.data.stop_repeat > 1 else ("scene",)
+    """Dataset columns this run reads: the required ones, plus ``scene`` when re-rendering prompts, and
+    ``scene`` and ``chosen_action`` when checking generated actions or repeating the stop rows."""
+    needs_action = bool(cfg.eval.action_check_samples) or cfg.data.stop_repeat > 1
+    extra = ("scene", "chosen_action") if needs_action else ("scene",) if cfg.data.prompt_conditions else ()
     vision = {"none": (), "bev": ("scene",), "features": (FEATURES_COLUMN,)}[cfg.model.vision]
     return tuple(dict.fromkeys(REQUIRED_COLUMNS + extra + vision))
 

@@ -18,6 +18,12 @@ the base experiment's run of the same objective, so the table is what the varian
 
     python benchmarks/sweep_objectives.py --base runs/experiment --out runs/sweep-nll --reference same \
         --names pl_nll,pl_nll_negatives --variant mean objectives.nll_reduction=mean "noise.policies=[base]"
+
+``--within`` pairs each variant's objectives with the variant's own reference policy instead, e.g. another
+objective seed against its own SFT:
+
+    python benchmarks/sweep_objectives.py --base runs/experiment --out runs/sweep-seed --within \
+        --variant seed1 objectives.seed=1 "noise.policies=[base]"
 """
 
 from __future__ import annotations
@@ -66,7 +72,12 @@ def main() -> int:
     ap.add_argument("--reference", default="sft",
                     help="policy of the base experiment every objective is paired with; 'same' pairs each "
                          "objective with the base experiment's run of the same objective (what the variant changed)")
+    ap.add_argument("--within", action="store_true",
+                    help="pair each variant's objectives with that variant's own --reference policy (e.g. its own "
+                         "SFT, for a variant that changes every objective's seed) instead of the base experiment's")
     args = ap.parse_args()
+    if args.within and args.reference == "same":
+        raise SystemExit("--within pairs with a variant's own --reference policy; --reference same has none")
     cfg_file = args.base / "experiment_config.yaml"
     if not cfg_file.is_file():
         raise SystemExit(f"{args.base} is not an experiment folder (no experiment_config.yaml)")
@@ -77,7 +88,7 @@ def main() -> int:
     if missing:
         raise SystemExit(f"{args.base} has no check-{', check-'.join(missing)}: run the experiment with it first")
     lines = [f"reference: {'each objective itself' if args.reference == 'same' else args.reference} of "
-             f"{args.base} ({args.condition} text); A − reference per test row, paired bootstrap 95 % CI", "",
+             f"{'each variant' if args.within else args.base} ({args.condition} text); A − reference per test row, paired bootstrap 95 % CI", "",
              "| variant | objective | risk | Δ risk [95 % CI] | verdict | ADE [m] | Δ ADE [95 % CI] "
              "| Δ stop/go correct [95 % CI] | parse |",
              "|---|---|---:|---|---|---:|---|---|---:|"]
@@ -94,10 +105,14 @@ def main() -> int:
             recs = _records(exp, policy, args.condition)
             if recs is None:
                 continue
-            pair = (f"{name}/{policy}", f"base/{policy if args.reference == 'same' else args.reference}")
-            r = paired_rows(recs, refs[policy], "risk", higher_is_better=False, names=pair)
-            a = paired_rows(recs, refs[policy], "ade", higher_is_better=False, names=pair)
-            g = paired_rows(recs, refs[policy], "stop_go_correct", higher_is_better=True, names=pair) or {
+            ref = _records(exp, args.reference, args.condition) if args.within else refs[policy]
+            if ref is None:
+                raise SystemExit(f"{exp} has no check-{args.reference} to pair with (--within): add it to --names")
+            pair = (f"{name}/{policy}", f"{name if args.within else 'base'}/"
+                                        f"{policy if args.reference == 'same' else args.reference}")
+            r = paired_rows(recs, ref, "risk", higher_is_better=False, names=pair)
+            a = paired_rows(recs, ref, "ade", higher_is_better=False, names=pair)
+            g = paired_rows(recs, ref, "stop_go_correct", higher_is_better=True, names=pair) or {
                 "mean": float("nan"), "ci_low": float("nan"), "ci_high": float("nan")}  # no row where the ego moves
             parse = sum(x["ok"] for x in recs) / len(recs)
             lines.append(f"| {name} | {policy} | {r['a_mean']:.3f} | {r['mean']:+.3f} [{r['ci_low']:+.3f}, "

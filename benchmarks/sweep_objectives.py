@@ -19,11 +19,12 @@ the base experiment's run of the same objective, so the table is what the varian
     python benchmarks/sweep_objectives.py --base runs/experiment --out runs/sweep-nll --reference same \
         --names pl_nll,pl_nll_negatives --variant mean objectives.nll_reduction=mean "noise.policies=[base]"
 
-``--within`` pairs each variant's objectives with the variant's own reference policy instead, e.g. another
-objective seed against its own SFT:
+``--within`` pairs each variant's objectives with the variant's own reference policy instead, e.g. other
+objective seeds against their own SFT; it then also prints, per objective, the mean over the variants
+(the base included) of each row's difference, bootstrapped over rows:
 
     python benchmarks/sweep_objectives.py --base runs/experiment --out runs/sweep-seed --within \
-        --variant seed1 objectives.seed=1 "noise.policies=[base]"
+        --variant seed1 objectives.seed=1 "noise.policies=[base]" --variant seed2 objectives.seed=2 "noise.policies=[base]"
 """
 
 from __future__ import annotations
@@ -58,7 +59,24 @@ def _records(exp: Path, policy: str, condition: str) -> list[dict] | None:
     return json.loads(path.read_text())["records"][condition]
 
 
+def _variant_mean(pairs: list[tuple[list[dict], list[dict]]], metric: str) -> tuple[float, float, float, int]:
+    """(Δ, low, high, rows): per test row, the mean over the variants of A − reference of ``metric``, on the rows
+    where every variant has both values; the percentile bootstrap over rows of those means."""
+    import numpy as np
+
+    from pldpo.evaluation.paired_stats import bootstrap_difference
+
+    per_row = []
+    for i in range(len(pairs[0][0])):
+        d = [a[i][metric] - b[i][metric] for a, b in pairs if a[i].get(metric) is not None
+             and b[i].get(metric) is not None]
+        if len(d) == len(pairs):
+            per_row.append(float(np.mean(d)))
+    return (*bootstrap_difference(per_row), len(per_row))
+
+
 def main() -> int:
+    from pldpo.evaluation.paired_stats import verdict
     from pldpo.experiment import paired_rows, run_experiment
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -88,11 +106,13 @@ def main() -> int:
     if missing:
         raise SystemExit(f"{args.base} has no check-{', check-'.join(missing)}: run the experiment with it first")
     lines = [f"reference: {'each objective itself' if args.reference == 'same' else args.reference} of "
-             f"{'each variant' if args.within else args.base} ({args.condition} text); A − reference per test row, paired bootstrap 95 % CI", "",
+             f"{'each variant' if args.within else args.base} ({args.condition} text); A − reference per test "
+             "row, paired bootstrap 95 % CI", "",
              "| variant | objective | risk | Δ risk [95 % CI] | verdict | ADE [m] | Δ ADE [95 % CI] "
              "| Δ stop/go correct [95 % CI] | parse |",
              "|---|---|---:|---|---|---:|---|---|---:|"]
     variants = [("base", [])] + [(v[0], v[1:]) for v in args.variant]
+    pairs_of: dict[str, list[tuple[list[dict], list[dict]]]] = {p: [] for p in policies}  # (recs, ref) per variant
     for name, overrides in variants:
         exp = args.base
         if overrides:
@@ -108,6 +128,7 @@ def main() -> int:
             ref = _records(exp, args.reference, args.condition) if args.within else refs[policy]
             if ref is None:
                 raise SystemExit(f"{exp} has no check-{args.reference} to pair with (--within): add it to --names")
+            pairs_of[policy].append((recs, ref))
             pair = (f"{name}/{policy}", f"{name if args.within else 'base'}/"
                                         f"{policy if args.reference == 'same' else args.reference}")
             r = paired_rows(recs, ref, "risk", higher_is_better=False, names=pair)
@@ -120,6 +141,19 @@ def main() -> int:
                          f"[{a['ci_low']:+.2f}, {a['ci_high']:+.2f}] | {g['mean']:+.3f} [{g['ci_low']:+.3f}, "
                          f"{g['ci_high']:+.3f}] | {parse:.2f} |")
         print("\n".join(lines), flush=True)
+    if args.within and len(variants) > 1:
+        pooled = ["", f"mean over the {len(variants)} variants of each row's A − reference (rows where every "
+                      "variant has both), bootstrap over rows:", "",
+                  "| objective | Δ risk [95 % CI] | verdict | Δ ADE [95 % CI] | rows |", "|---|---|---|---|---:|"]
+        for policy in policies:
+            if policy == args.reference or len(pairs_of[policy]) < 2:
+                continue
+            r, a = (_variant_mean(pairs_of[policy], m) for m in ("risk", "ade"))
+            pooled.append(f"| {policy} | {r[0]:+.3f} [{r[1]:+.3f}, {r[2]:+.3f}] | "
+                          f"{verdict(r[1], r[2], (policy, args.reference), False)} | "
+                          f"{a[0]:+.2f} [{a[1]:+.2f}, {a[2]:+.2f}] | {r[3]} |")
+        print("\n".join(pooled), flush=True)
+        lines += pooled
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "sweep.md").write_text("\n".join(lines) + "\n")
     return 0

@@ -100,9 +100,9 @@ def main() -> int:
     if not cfg_file.is_file():
         raise SystemExit(f"{args.base} is not an experiment folder (no experiment_config.yaml)")
     policies = args.names.split(",")
-    refs = {p: _records(args.base, p if args.reference == "same" else args.reference, args.condition)
-            for p in policies}
-    missing = sorted({p if args.reference == "same" else args.reference for p, r in refs.items() if r is None})
+    ref_of = {p: p if args.reference == "same" else args.reference for p in policies}  # reference policy per objective
+    refs = {p: _records(args.base, ref_of[p], args.condition) for p in policies}
+    missing = sorted({ref_of[p] for p, r in refs.items() if r is None})
     if missing:
         raise SystemExit(f"{args.base} has no check-{', check-'.join(missing)}: run the experiment with it first")
     lines = [f"reference: {'each objective itself' if args.reference == 'same' else args.reference} of "
@@ -121,16 +121,16 @@ def main() -> int:
             names = [] if any(o.startswith("objectives.names=") for o in overrides) else [
                 f"objectives.names=[{args.names}]"]
             run_experiment(exp, cfg_file, [*names, *overrides, "closed_loop.enabled=false"])
+        own_ref = _records(exp, args.reference, args.condition) if args.within else None
+        if args.within and own_ref is None:
+            raise SystemExit(f"{exp} has no check-{args.reference} to pair with (--within): add it to --names")
         for policy in policies:
             recs = _records(exp, policy, args.condition)
             if recs is None:
                 continue
-            ref = _records(exp, args.reference, args.condition) if args.within else refs[policy]
-            if ref is None:
-                raise SystemExit(f"{exp} has no check-{args.reference} to pair with (--within): add it to --names")
+            ref = own_ref if args.within else refs[policy]
             pairs_of[policy].append((recs, ref))
-            pair = (f"{name}/{policy}", f"{name if args.within else 'base'}/"
-                                        f"{policy if args.reference == 'same' else args.reference}")
+            pair = (f"{name}/{policy}", f"{name if args.within else 'base'}/{ref_of[policy]}")
             r = paired_rows(recs, ref, "risk", higher_is_better=False, names=pair)
             a = paired_rows(recs, ref, "ade", higher_is_better=False, names=pair)
             g = paired_rows(recs, ref, "stop_go_correct", higher_is_better=True, names=pair) or {

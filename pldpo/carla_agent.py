@@ -506,7 +506,7 @@ class _AgentLogic:
         self.pid = WaypointPID(cfg.pid)
         self.noise = None if cfg.noise.is_identity else cfg.noise
         self.step = -1
-        self.unparseable = 0  # policy outputs that did not parse (the car braked)
+        self.unparseable = 0  # policy outputs that did not parse (the last valid plan was kept)
         self.world = self.vehicle = self.carla_map = None
         self.route: RouteCommands | None = None
         self._plan: tuple | None = None
@@ -632,13 +632,13 @@ class _AgentLogic:
         if self._plan is None or self.step % cfg.policy_every == 0:
             try:
                 self._plan = self._query_policy(prompt)
-            except ValueError as exc:  # an unparseable action brakes until the next query (logged)
-                self._plan = None
+            except ValueError as exc:  # unparseable (logged): the last valid plan stays in force, or brake
                 self.unparseable += 1
                 self._log({"event": "unparseable_action", "step": self.step, "timestamp": float(timestamp),
-                           "error": str(exc)})
-                self.last = {"source": "unparseable", "prompt": prompt, "command": command, "waypoints": None}
-                return carla.VehicleControl(steer=0.0, throttle=0.0, brake=1.0)
+                           "error": str(exc), "held_last_plan": self._plan is not None})
+                if self._plan is None:
+                    self.last = {"source": "unparseable", "prompt": prompt, "command": command, "waypoints": None}
+                    return carla.VehicleControl(steer=0.0, throttle=0.0, brake=1.0)
         waypoints, target_speed, controls = self._plan
         if controls is not None:
             steer, throttle, brake = -controls[0], controls[1], controls[2]

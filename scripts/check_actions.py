@@ -3,11 +3,20 @@
     python scripts/check_actions.py --model runs/demo/pretrain/model --data runs/demo/data/test --rows 300
     python scripts/check_actions.py --model runs/demo/pretrain/model --adapter runs/demo/pldpo/adapter \
         --data runs/demo/data/test --out runs/check.json
+    python scripts/check_actions.py --model runs/demo/pretrain/model --data runs/demo/data/test --rows 600 \
+        --stops csn
 
 Prints turn-direction accuracy, stop-vs-go balanced accuracy, ADE / FDE and parse rate per text
 condition for the model (and, with an adapter, its base), next to the prompt-blind
 "straight at cruise speed" baseline. Use a dataset generated with another seed than the
 training data, so every scene is new to the model.
+
+``--stops COND`` then lists the stop-vs-go errors of the policy under that text condition: every row
+where the ego moves and the expert stops but the policy does not, or the policy stops and the expert
+does not, with both target speeds and both actions rolled out at the row's branch point
+(``data_gen.action_risk``: risk, collision, red light / stop sign). It tells a miss that matters
+(the rollout hits something or runs a line) from one that only lands on the other side of the
+``STOP_SPEED`` threshold. It needs a dataset this code can re-generate (the generator's columns).
 """
 
 from __future__ import annotations
@@ -30,6 +39,8 @@ def main() -> None:
     p.add_argument("--conditions", default=",".join(TEXT_CONDITIONS), help="comma list of text conditions")
     p.add_argument("--groups", default="all,turn,braking,red_light,pedestrian", help="scene-type groups printed")
     p.add_argument("--out", default=None, help="write the full report (JSON) here")
+    p.add_argument("--stops", default=None, metavar="COND", help="list the stop-vs-go errors under this condition, "
+                                                                 "rolled out (see above)")
     a = p.parse_args()
     import torch
 
@@ -39,6 +50,55 @@ def main() -> None:
     print(format_comparison(result, groups=a.groups.split(",")))
     if a.out:
         Path(a.out).write_text(json.dumps(result, indent=2) + "\n")
+    if a.stops:
+        print(stop_errors(model, tok, a.data, a.rows, a.stops))
+
+
+def stop_errors(model, tok, data_dir: str, n_rows: int, condition: str) -> str:
+    """Markdown table of the policy's stop-vs-go errors under ``condition``, each rolled out (module doc)."""
+    from data_gen.action_risk import BranchPointScorer
+    from pldpo.evaluation.action_check import CHECK_COLUMNS, MOVING_SPEED, STOP_SPEED, check_actions
+    from pldpo.training.data import load_rows
+
+    rows = load_rows(data_dir, (*CHECK_COLUMNS, "town", "seed", "chosen_risk", "rejected_risk", "rejected_actions"),
+                     why=" (--stops rolls actions out at the rows' branch points)")[:n_rows]
+    samples: list = []
+    check_actions(model, tok, rows, conditions=[condition], samples_out=samples)
+    wrong = []
+    for r, smp in zip(rows, samples):
+        gen = parse_or_none(smp["generated"])
+        exp_stop = float(r["chosen_action"][-1]) <= STOP_SPEED
+        gen_stop = gen is not None and gen[-1] <= STOP_SPEED
+        if json.loads(r["scene"])["ego"]["speed"] > MOVING_SPEED and exp_stop != gen_stop:
+            wrong.append((r, smp["generated"], gen, exp_stop))
+    lines = [f"### Stop-vs-go errors under {condition} text ({len(wrong)} of {len(rows)} rows)", "",
+             "| row | scene type | ego [m/s] | expert stops | target expert / policy [m/s] | risk expert / policy "
+             "| policy rollout |", "|---|---|---:|---|---:|---:|---|"]
+    if not wrong:
+        return "\n".join(lines) + "\n"
+    scorer = BranchPointScorer(data_dir)
+    picked = [w[0] for w in wrong]
+    by_expert = scorer.score(picked, [r["chosen_action"] for r in picked])
+    by_policy = scorer.score(picked, [w[1] for w in wrong])
+    for (r, _, gen, exp_stop), e, g in zip(wrong, by_expert, by_policy):
+        what = ", ".join(k for k, on in (("collision " + str(g["collision_kind"]), g["collision"]),
+                                         ("red light", g["red_light"]), ("stop sign", g["stop_sign"]),
+                                         ("off road", g["off_road"])) if on) or "–"
+        target = "unparseable" if gen is None else f"{gen[-1]:.1f}"
+        risk = "–" if g["risk"] is None else f"{g['risk']:.2f}"
+        lines.append(f"| {r['id']} | {r['scene_type']} | {json.loads(r['scene'])['ego']['speed']:.1f} | "
+                     f"{'yes' if exp_stop else 'no'} | {float(r['chosen_action'][-1]):.1f} / {target} | "
+                     f"{e['risk']:.2f} / {risk} | {what} |")
+    return "\n".join(lines) + "\n"
+
+
+def parse_or_none(text: str):
+    from data_gen.schema.actions import parse_action
+
+    try:
+        return parse_action(text, "waypoints")
+    except ValueError:
+        return None
 
 
 if __name__ == "__main__":

@@ -15,8 +15,10 @@ lower speed), ``ignore_lights=True`` a scripted red-light runner for tests.
 keeps its heading at a constant speed; :class:`NoopAgent` never moves (lower reference).
 :class:`PolicyAgent` is a text generator: prompt from the current observation rendered in
 the chosen text condition, greedy action text, parsed by ``data_gen.schema.actions.parse_action``
-into waypoints + target speed, tracked by the same waypoint tracker; an unparseable action
-brakes until the next query and is counted. The policy is queried every
+into waypoints + target speed, tracked by the same waypoint tracker; an unparseable action is
+counted and the run repeats its last valid action from where it stands (it brakes only when it has
+none yet), so a failed query meets the consequences of the plan it leaves in force instead of a
+free stop. The policy is queried every
 ``policy_period_s`` (0.5 s = 10 physics steps, the waypoint spacing): one batched
 ``generate`` per query for all runs.
 
@@ -165,8 +167,9 @@ class PolicyAgent:
     for ``csn+noise``) | vision_only (no scene text: every prompt is ``pldpo.training.vision.VISION_ONLY_PROMPT``;
     needs a generator that sees the scenes, ``pldpo.training.vision.VisionLMGenerator``). Every ``period`` steps the runs' observations are rendered, the
     generator is called once for all active runs, each text is parsed (waypoints format) and
-    tracked with ``data_gen.sim.simulator.Tracker``; an unparseable text brakes fully until the
-    next query and is counted in ``unparseable``.
+    tracked with ``data_gen.sim.simulator.Tracker``; an unparseable text is counted in ``unparseable``
+    and the run repeats its last valid action, issued again from its current pose (full brake until
+    the next query when no text of the run has parsed yet).
     """
 
     name = "policy"
@@ -193,6 +196,7 @@ class PolicyAgent:
         self.queries = 0
         self.tracker: Tracker | None = None
         self.braking = np.ones(world.B, dtype=bool)
+        self.last_action = np.zeros((world.B, 2 * NUM_WAYPOINTS + 1))  # the last action that parsed, per run
         self.waypoints = [[(0.0, 0.0)] * NUM_WAYPOINTS for _ in range(world.B)]  # ego frame at the query
         self._step = 0
 
@@ -220,12 +224,13 @@ class PolicyAgent:
         for b, text in zip(active, texts):
             try:
                 a = parse_action(text, "waypoints")
+                self.braking[b] = False
+                self.last_action[b] = a
             except ValueError:
                 self.unparseable[b] += 1
-                self.braking[b] = True
-                self.waypoints[b] = [(0.0, 0.0)] * NUM_WAYPOINTS
-                continue
-            self.braking[b] = False
+                if self.braking[b]:  # nothing has parsed yet: stand still
+                    continue
+                a = self.last_action[b]
             actions[b, 0] = a
             self.waypoints[b] = [(float(a[2 * k]), float(a[2 * k + 1])) for k in range(NUM_WAYPOINTS)]
         self.tracker = Tracker.from_actions(actions, world.world.state)

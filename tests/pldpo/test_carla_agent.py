@@ -311,7 +311,7 @@ def test_missing_agents_package_is_a_clear_error(junction_map, tmp_path, monkeyp
         agent.attach(standins.StandInWorld(junction_map, [ego]), ego, junction_map)
 
 
-def test_unparseable_action_brakes_and_is_logged(junction_map, tmp_path):
+def test_unparseable_first_action_brakes_and_is_logged(junction_map, tmp_path):
     agent, _ = make_agent(junction_map, tmp_path, ScriptedPolicy("go left", LEFT))
     c = agent.run_step({}, 0.0)
     assert (c.throttle, c.brake) == (0.0, 1.0) and agent.last["source"] == "unparseable"
@@ -320,6 +320,19 @@ def test_unparseable_action_brakes_and_is_logged(junction_map, tmp_path):
     agent.destroy()
     log = read_log(tmp_path / "interventions.jsonl")
     assert log[0]["event"] == "unparseable_action" and "cannot parse waypoints action 'go left'" in log[0]["error"]
+    assert log[-1]["unparseable_actions"] == 1 and log[0]["held_last_plan"] is False
+
+
+def test_unparseable_action_after_a_valid_one_keeps_the_last_plan(junction_map, tmp_path):
+    agent, _ = make_agent(junction_map, tmp_path, ScriptedPolicy(LEFT, "go left"))
+    first = agent.run_step({}, 0.0)
+    second = agent.run_step({}, 0.05)  # unparseable: the LEFT plan stays in force (a brake would not steer)
+    assert agent.last["source"] == "policy" and agent.last["waypoints"] is not None
+    assert first.steer < -0.02 and second.steer == pytest.approx(first.steer, abs=0.03)  # still steering left
+    assert (second.throttle, second.brake) == (first.throttle, first.brake)
+    agent.destroy()
+    log = read_log(tmp_path / "interventions.jsonl")
+    assert log[0]["event"] == "unparseable_action" and log[0]["held_last_plan"] is True
     assert log[-1]["unparseable_actions"] == 1
 
 

@@ -173,7 +173,7 @@ def test_repetitions_use_distinct_seeds_and_are_reproducible():
         run_suite(suite, ExpertAgent(), routes=["nope"])
 
 
-def test_policy_unparseable_action_brakes_and_is_counted():
+def test_policy_unparseable_first_action_brakes_and_is_counted():
     suite = short_suite(80.0, blocked_time_s=3.0)
     gen = ScriptedGenerator("I would rather not drive today.")
     agent = PolicyAgent(gen, "template")
@@ -182,6 +182,18 @@ def test_policy_unparseable_action_brakes_and_is_counted():
         assert r.termination == "blocked" and r.rc == 0.0
         assert r.unparseable_actions == gen.calls  # every query failed, one per 10 steps
     assert gen.calls == int(np.ceil(res[0].steps / 10))
+
+
+def test_policy_unparseable_action_after_a_valid_one_repeats_it():
+    suite = short_suite(60.0)
+    routes = [suite.routes[0].name, suite.routes[1].name]
+    gen = ScriptedGenerator(STRAIGHT)
+    gen.fn = lambda _p: STRAIGHT if gen.calls == 1 else "waypoints: (2.0,0.0) (4."  # only the first query parses
+    held = run_suite(suite, PolicyAgent(gen, "template"), repetitions=1, routes=routes)
+    always = run_suite(suite, PolicyAgent(ScriptedGenerator(STRAIGHT), "template"), repetitions=1, routes=routes)
+    for h, a in zip(held, always):
+        assert h.unparseable_actions == gen.calls - 1 > 0  # counted ...
+        assert {**h.to_dict(), "unparseable_actions": 0} == a.to_dict()  # ... and driven as the repeated action
 
 
 def test_policy_drives_from_its_action_text_batched():

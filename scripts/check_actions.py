@@ -57,48 +57,37 @@ def main() -> None:
 def stop_errors(model, tok, data_dir: str, n_rows: int, condition: str) -> str:
     """Markdown table of the policy's stop-vs-go errors under ``condition``, each rolled out (module doc)."""
     from data_gen.action_risk import BranchPointScorer
-    from pldpo.evaluation.action_check import CHECK_COLUMNS, MOVING_SPEED, STOP_SPEED, check_actions
+    from data_gen.schema.actions import parse_action
+    from pldpo.evaluation.action_check import CHECK_COLUMNS, check_actions, stop_go_errors
     from pldpo.training.data import load_rows
 
     rows = load_rows(data_dir, (*CHECK_COLUMNS, "town", "seed", "chosen_risk", "rejected_risk", "rejected_actions"),
                      why=" (--stops rolls actions out at the rows' branch points)")[:n_rows]
-    samples: list = []
-    check_actions(model, tok, rows, conditions=[condition], samples_out=samples)
-    wrong = []
-    for r, smp in zip(rows, samples):
-        gen = parse_or_none(smp["generated"])
-        exp_stop = float(r["chosen_action"][-1]) <= STOP_SPEED
-        gen_stop = gen is not None and gen[-1] <= STOP_SPEED
-        if json.loads(r["scene"])["ego"]["speed"] > MOVING_SPEED and exp_stop != gen_stop:
-            wrong.append((r, smp["generated"], gen, exp_stop))
+    texts: dict = {}
+    check_actions(model, tok, rows, conditions=[condition], texts_out=texts)
+    wrong = stop_go_errors(rows, texts[condition])
     lines = [f"### Stop-vs-go errors under {condition} text ({len(wrong)} of {len(rows)} rows)", "",
              "| row | scene type | ego [m/s] | expert stops | target expert / policy [m/s] | risk expert / policy "
              "| policy rollout |", "|---|---|---:|---|---:|---:|---|"]
     if not wrong:
         return "\n".join(lines) + "\n"
+    picked = [rows[i] for i, _ in wrong]
+    generated = [texts[condition][i] for i, _ in wrong]
     scorer = BranchPointScorer(data_dir)
-    picked = [w[0] for w in wrong]
     by_expert = scorer.score(picked, [r["chosen_action"] for r in picked])
-    by_policy = scorer.score(picked, [w[1] for w in wrong])
-    for (r, _, gen, exp_stop), e, g in zip(wrong, by_expert, by_policy):
-        what = ", ".join(k for k, on in (("collision " + str(g["collision_kind"]), g["collision"]),
-                                         ("red light", g["red_light"]), ("stop sign", g["stop_sign"]),
-                                         ("off road", g["off_road"])) if on) or "–"
-        target = "unparseable" if gen is None else f"{gen[-1]:.1f}"
-        risk = "–" if g["risk"] is None else f"{g['risk']:.2f}"
+    by_policy = scorer.score(picked, generated)
+    for (_, exp_stop), r, text, e, g in zip(wrong, picked, generated, by_expert, by_policy):
+        what = ", ".join(name for name, on in ((f"collision {g['collision_kind']}", g["collision"]),
+                                               ("red light", g["red_light"]), ("stop sign", g["stop_sign"]),
+                                               ("off road", g["off_road"])) if on) or "–"
+        if g["ok"]:
+            target, risk = f"{parse_action(text)[-1]:.1f}", f"{g['risk']:.2f}"
+        else:
+            target, risk, what = "unparseable", "–", "–"
         lines.append(f"| {r['id']} | {r['scene_type']} | {json.loads(r['scene'])['ego']['speed']:.1f} | "
                      f"{'yes' if exp_stop else 'no'} | {float(r['chosen_action'][-1]):.1f} / {target} | "
                      f"{e['risk']:.2f} / {risk} | {what} |")
     return "\n".join(lines) + "\n"
-
-
-def parse_or_none(text: str):
-    from data_gen.schema.actions import parse_action
-
-    try:
-        return parse_action(text, "waypoints")
-    except ValueError:
-        return None
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ import numpy as np
 
 from data_gen.schema.actions import NUM_WAYPOINTS, WAYPOINT_DT, format_action, parse_action
 
-__all__ = ["generate_texts", "waypoint_errors", "action_metrics", "expert_stops", "check_actions", "constant_action",
+__all__ = ["generate_texts", "waypoint_errors", "action_metrics", "expert_stops", "stop_go_errors", "check_actions", "constant_action",
            "format_action_check", "load_check_rows", "compare_policies", "format_comparison",
            "TURN_LATERAL_M", "TURN_HIT_M", "STOP_SPEED", "MOVING_SPEED", "REASON_WORDS"]
 
@@ -63,6 +63,23 @@ def expert_stops(row: dict) -> bool:
     except (KeyError, TypeError, IndexError, ValueError) as exc:
         raise ValueError(f"row {row.get('id')!r}: cannot tell whether its expert stops (needs chosen_action numbers "
                          f"and a scene with ego.speed): {type(exc).__name__}: {exc}") from None
+
+
+def stop_go_errors(rows: Sequence[dict], texts: Sequence[str]) -> list[tuple[int, bool]]:
+    """``(index, expert stops)`` of every row where the ego moves (> ``MOVING_SPEED``) and the generated text
+    and the expert disagree on stop vs go: the errors behind the stop-vs-go balanced accuracy. A text stops
+    when it parses with a target speed ≤ ``STOP_SPEED``; an unparseable text counts as go, as in the metric."""
+    out = []
+    for i, (row, text) in enumerate(zip(rows, texts, strict=True)):
+        if json.loads(row["scene"])["ego"]["speed"] <= MOVING_SPEED:
+            continue
+        try:
+            gen_stops = float(parse_action(text, "waypoints")[-1]) <= STOP_SPEED
+        except ValueError:
+            gen_stops = False
+        if gen_stops != expert_stops(row):
+            out.append((i, not gen_stops))
+    return out
 
 
 def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: int = 96,

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pytest
 
 from data_gen.schema.actions import format_action, parse_action
-from pldpo.evaluation.action_check import action_metrics, constant_action
+from pldpo.evaluation.action_check import action_metrics, constant_action, stop_go_errors
 
 
 def wp(last_y: float, speed: float, step: float = 2.0) -> list[float]:
@@ -42,6 +43,23 @@ def test_hand_computed_metrics():
     assert m["stop_go_bal_acc"] == pytest.approx(0.5 * (1.0 + 2.0 / 3.0))
     # reasoned subset: only row 2 names a reason; it has no go row -> undefined
     assert m["stop_n_reasoned"] == 1 and m["go_n_reasoned"] == 0 and m["stop_go_bal_acc_reasoned"] is None
+
+
+def test_stop_go_errors_are_the_rows_the_balanced_accuracy_counts_wrong():
+    """Rows (ego speed, expert target, generated text): 0 moving, expert stops, policy goes (1.8) -> error, expert
+    stops; 1 moving, both stop -> fine; 2 moving, expert goes, policy stops (0.5, at the threshold) -> error;
+    3 standing ego, expert goes, policy stops -> not scored; 4 moving, expert stops, text unparseable (a go) -> error."""
+    def row(ego: float, target: float) -> dict:
+        return {"id": "r", "scene": json.dumps({"ego": {"speed": ego}}), "chosen_action": wp(0.0, target)}
+
+    rows = [row(5.0, 0.1), row(5.0, 0.0), row(5.0, 0.6), row(0.0, 3.0), row(4.0, 0.0)]
+    texts = [format_action(wp(0.0, 1.8)), format_action(wp(0.0, 0.2)), format_action(wp(0.0, 0.5)),
+             format_action(wp(0.0, 0.0)), "waypoints: (1.0,"]
+    assert stop_go_errors(rows, texts) == [(0, True), (2, False), (4, True)]
+    m = action_metrics(texts, [r["chosen_action"] for r in rows], ["braking"] * 5, [5.0, 5.0, 5.0, 0.0, 4.0])["all"]
+    assert m["stop_go_bal_acc"] == pytest.approx(0.5 * (1 / 3 + 0 / 1))  # the same three rows are wrong
+    with pytest.raises(ValueError):
+        stop_go_errors(rows, texts[:2])  # one text per row
 
 
 def test_per_scene_type_groups_and_stationary_rows():

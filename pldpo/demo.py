@@ -43,10 +43,11 @@ from pldpo.training.tiny_model import TinyModelSpec
 
 TEST_SEED_OFFSET = 1000  # the test dataset's seed = data.seed + this
 #: the demo's model and pretraining budget, chosen by the measured sweeps in the README
-#: ("The base policy"): 0.93 M parameters, 1,200 steps of 16 samples at lr 1.2e-3 (what fits the 15 min
-#: beside the other stages; `pldpo demo pretrain.max_steps=4000` gives the longer run)
+#: ("The base policy"): 0.93 M parameters, 2,400 steps of 16 samples at lr 1.2e-3 on all CPU cores (what fits
+#: the 15 min beside the other stages on 2 cores: the turn target needs the samples, 1,200 steps turn the right
+#: way on 0.83–0.86 of the fresh turn rows, 2,400 on 0.96; `pldpo demo pretrain.max_steps=4000` gives a longer run)
 DEMO_MODEL = TinyModelSpec(hidden_size=128, num_layers=4, num_heads=4, intermediate_size=384)
-PRETRAIN_STEPS = 1200
+PRETRAIN_STEPS = 2400
 TRAIN_EVAL_ROWS = 300  # held-out rows scored by a training stage's evaluations (the offline stage checks fresh rows)
 
 
@@ -161,6 +162,13 @@ class DemoConfig:
     vision: DemoVision = field(default_factory=DemoVision)
     offline: DemoOffline = field(default_factory=DemoOffline)
     closed_loop: DemoClosedLoop = field(default_factory=DemoClosedLoop)
+    # torch CPU threads of every stage (null = all cores: 1.77x the pretraining samples/s of one thread on an
+    # idle 2-core machine, benchmarks/bench_cpu_precision.py). Set 1 on a machine shared with other jobs, where
+    # OpenMP spin-waiting makes extra threads slower. Not part of any stage's key: it changes speed, not settings
+    threads: int | None = None
+
+    def check(self) -> list[str]:
+        return [] if self.threads is None or self.threads > 0 else [f"threads must be > 0 or null, got {self.threads}"]
 
 
 #: the reduced sizes of ``--quick`` (and of the test that runs the demo)
@@ -252,11 +260,11 @@ def _train(config_file: str, overrides: list[str]) -> dict:
     return train(load_train_config(str(CONFIGS / "train" / config_file), overrides))
 
 
-def _stage_train(name: str, st: DemoStage, model_dir: Path, data_dir: Path, stage: Stage) -> dict:
+def _stage_train(name: str, st: DemoStage, model_dir: Path, data_dir: Path, stage: Stage, threads: int) -> dict:
     config_file = {"pretrain": "pretrain_tiny_cpu.yaml", "sft": "sft_tiny_cpu.yaml"}.get(name, "tiny_cpu.yaml")
     overrides = [f"model.name_or_path={model_dir}", f"data.path={data_dir}", f"train.output_dir={stage.dir}",
                  *st.train_overrides(), "train.save_every=0", f"train.eval_every={max(st.max_steps // 2, 1)}",
-                 f"eval.max_samples={TRAIN_EVAL_ROWS}"]
+                 f"eval.max_samples={TRAIN_EVAL_ROWS}", f"train.cpu_threads={threads}"]
     if name == "pretrain":  # one held-out check at the end; the offline stage checks fresh scenes
         overrides += ["train.eval_every=0", "eval.action_check_samples=60"]
     summary = _train(config_file, overrides)
@@ -320,28 +328,30 @@ def _vision_rows_dataset(data_dir: Path, out: Path, share: float) -> int:
     return sum(flags)
 
 
-def train_vision_policy(v: DemoVision, base: Path, data_dir: Path, out: Path) -> tuple[dict, int, float]:
+def train_vision_policy(v: DemoVision, base: Path, data_dir: Path, out: Path,
+                        threads: int | None = None) -> tuple[dict, int, float]:
     """LoRA SFT + a fresh BEV encoder from ``base`` on ``data_dir`` with a ``v.vision_only_share`` of its rows
     given the vision_only prompt; the adapter and encoder go to ``out/train/adapter``. Returns (training summary,
-    rows given the vision_only prompt, seconds). Used by the demo's and the experiment's vision stages."""
+    rows given the vision_only prompt, seconds). Used by the demo's and the experiment's vision stages;
+    ``threads`` = torch CPU threads of the training (None: the config's)."""
     t0 = time.perf_counter()
     changed = _vision_rows_dataset(data_dir, out / "data", v.vision_only_share)
     overrides = [f"model.name_or_path={base}", f"data.path={out / 'data'}", f"train.output_dir={out / 'train'}",
                  f"train.max_steps={v.max_steps}", f"train.lr={v.lr}", f"train.per_device_batch_size={v.batch_size}",
                  "train.save_every=0", "train.eval_every=0", "train.merge_adapter=false", "data.prompt_conditions=[]",
                  "eval.action_check_samples=0", f"eval.max_samples={TRAIN_EVAL_ROWS}", "model.vision=bev",
-                 f"model.vision_tokens={v.tokens}"]
+                 f"model.vision_tokens={v.tokens}", *([f"train.cpu_threads={threads}"] if threads else [])]
     summary = _train("sft_tiny_cpu.yaml", overrides)
     return summary, changed, time.perf_counter() - t0
 
 
-def _stage_vision(cfg: DemoConfig, base: Path, data_dir: Path, test_dir: Path, stage: Stage) -> None:
+def _stage_vision(cfg: DemoConfig, base: Path, data_dir: Path, test_dir: Path, stage: Stage, threads: int) -> None:
     """The vision row: LoRA SFT with a BEV prefix from the pretrained model, then its generated actions."""
     from pldpo.evaluation.action_check import check_actions, load_check_rows
     from pldpo.training.vision import load_vision_policy
 
     v = cfg.vision
-    summary, changed, train_s = train_vision_policy(v, base, data_dir, stage.dir)
+    summary, changed, train_s = train_vision_policy(v, base, data_dir, stage.dir, threads=threads)
     t1 = time.perf_counter()
     model, tok, encoder, _ = load_vision_policy(base, stage.dir / "train" / "adapter")
     rows = load_check_rows(test_dir, cfg.offline.action_rows)
@@ -474,6 +484,11 @@ def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "demo_config.yaml")
     t0 = time.perf_counter()
+    import torch
+
+    threads = cfg.threads or torch.get_num_threads()
+    torch.set_num_threads(threads)  # the check stages; the training stages set it from train.cpu_threads
+    print(f"torch CPU threads: {threads}")
 
     data = Stage(out, "data", _key(to_dict(cfg.data)))
     tiny = Stage(out, "tiny_model", _key(to_dict(cfg.model), data.key))
@@ -490,11 +505,11 @@ def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
         (data, f"generate {cfg.data.num_samples} town01 samples", lambda: _stage_data(cfg, data)),
         (tiny, "build the tiny Llama and its tokenizer", lambda: _stage_tiny_model(cfg, data_dir, tiny)),
         (pre, f"full-parameter pretraining, {cfg.pretrain.max_steps} steps",
-         lambda: _stage_train("pretrain", cfg.pretrain, tiny.dir / "model", data_dir, pre)),
+         lambda: _stage_train("pretrain", cfg.pretrain, tiny.dir / "model", data_dir, pre, threads)),
         (pl, f"LoRA PL-DPO-NLL, {cfg.pldpo.max_steps} steps",
-         lambda: _stage_train("pldpo", cfg.pldpo, base_model, data_dir, pl)),
+         lambda: _stage_train("pldpo", cfg.pldpo, base_model, data_dir, pl, threads)),
         *([(vision, f"vision row: LoRA SFT + BEV encoder, {cfg.vision.max_steps} steps",
-            lambda: _stage_vision(cfg, base_model, data_dir, test_dir, vision))] if cfg.vision.max_steps else []),
+            lambda: _stage_vision(cfg, base_model, data_dir, test_dir, vision, threads))] if cfg.vision.max_steps else []),
         (offline, "offline checks: " + ", ".join(cfg.offline.conditions),
          lambda: _stage_offline(cfg, base_model, adapter, data_dir, test_dir, offline)),
         (loop, "closed loop: " + ", ".join(cfg.closed_loop.configurations),

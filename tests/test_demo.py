@@ -29,9 +29,9 @@ def test_quick_demo_runs_end_to_end_and_skips_finished_stages(tmp_path):
     assert (out / "vision" / "train" / "adapter" / "vision.json").exists()
     assert "## Vision row" in text and "| vision SFT | bev | vision_only |" in text
 
-    # a second run with the same settings redoes nothing
+    # a second run with the same settings redoes nothing, whatever its thread count
     t0 = time.perf_counter()
-    run_demo(out, QUICK)
+    run_demo(out, QUICK + ["threads=2"])
     assert time.perf_counter() - t0 < 10
     # changing a closed-loop knob redoes only the closed loop
     stamp = (out / "pldpo" / "stage.json").read_text()
@@ -46,3 +46,12 @@ def test_a_demo_stage_names_a_bad_nll_reduction():
 
     assert DemoStage().check() == [] and DemoStage(nll_reduction="sum").check() == []
     assert DemoStage(nll_reduction="max").check() == ["nll_reduction must be mean or sum, got 'max'"]
+
+
+def test_demo_threads_must_be_positive():
+    from data_gen.config_io import ConfigError, load_config
+    from pldpo.demo import DemoConfig
+
+    assert load_config(DemoConfig, None, ["threads=2"]).threads == 2
+    with pytest.raises(ConfigError, match="threads must be > 0 or null, got 0"):
+        load_config(DemoConfig, None, ["threads=0"])

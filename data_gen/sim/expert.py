@@ -33,7 +33,7 @@ reaches STOP_TRIGGER (or within STOP_CLOSE m of the stop point), so stops start 
 gentle instead of IDM's late peak, and end standing instead of IDM's slow creep.
 
 The waypoints are the path poses at the planned arc lengths every 0.5 s, the target speed the
-planned speed at 2.5 s; the same function re-plans from any state for closed-loop driving.
+planned speed at PLAN_HORIZON (4 s); the same function re-plans from any state for closed-loop driving.
 """
 
 from __future__ import annotations

@@ -80,16 +80,20 @@ class DemoStage:
     batch_size: int = 8
     # reduction of the chosen action's NLL (loss.nll_reduction): mean over its tokens, or their sum
     nll_reduction: str = "mean"
+    # each training row whose expert stops while the ego moves, this many times per epoch (data.stop_repeat)
+    stop_repeat: int = 1
 
     def check(self) -> list[str]:
-        problems = [f"{n} must be > 0" for n in ("max_steps", "lr", "batch_size") if getattr(self, n) <= 0]
+        problems = [f"{n} must be > 0" for n in ("max_steps", "lr", "batch_size", "stop_repeat")
+                    if getattr(self, n) <= 0]
         return problems + ([] if self.nll_reduction in ("mean", "sum") else
                            [f"nll_reduction must be mean or sum, got {self.nll_reduction!r}"])
 
     def train_overrides(self) -> list[str]:
         """The stage's settings as ``pldpo train`` overrides."""
         return [f"train.max_steps={self.max_steps}", f"train.lr={self.lr}",
-                f"train.per_device_batch_size={self.batch_size}", f"loss.nll_reduction={self.nll_reduction}"]
+                f"train.per_device_batch_size={self.batch_size}", f"loss.nll_reduction={self.nll_reduction}",
+                f"data.stop_repeat={self.stop_repeat}"]
 
 
 @dataclass
@@ -153,7 +157,10 @@ class DemoVision:
 class DemoConfig:
     data: DemoData = field(default_factory=DemoData)
     model: TinyModelSpec = field(default_factory=lambda: replace(DEMO_MODEL))
-    pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=PRETRAIN_STEPS, lr=1.2e-3, batch_size=16))
+    # stop rows 3 times per epoch: at 2,400 steps csn stop/go 0.89 / 0.89 over two seeds against 0.82 / 0.82, the
+    # missed stops that collide or run a line when rolled out 2 / 2 against 5 / 4; turn 0.93 / 0.93 against 0.96 / 0.98
+    pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=PRETRAIN_STEPS, lr=1.2e-3, batch_size=16,
+                                                                  stop_repeat=3))
     # lr 5e-4: at 1e-3 the PL-DPO-NLL adapter on this base wrote unparsable actions on 10 % of fresh rows
     # ("speed: (3.9"), at 5e-4 on 2 % (README, demo results). NLL summed over the chosen action's ~60 tokens: the
     # token mean gives each token λ/60 against the PL term's β-scale push, and the closed loop's flat / csn queries

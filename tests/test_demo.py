@@ -46,6 +46,8 @@ def test_a_demo_stage_names_a_bad_nll_reduction():
 
     assert DemoStage().check() == [] and DemoStage(nll_reduction="sum").check() == []
     assert DemoStage(nll_reduction="max").check() == ["nll_reduction must be mean or sum, got 'max'"]
+    assert DemoStage(stop_repeat=0).check() == ["stop_repeat must be > 0"]
+    assert "data.stop_repeat=3" in DemoStage(stop_repeat=3).train_overrides()
 
 
 def test_demo_threads_must_be_positive():

@@ -15,23 +15,13 @@ ratios. bf16 autocast is fast only on CPUs with bf16 matrix units (AMX or AVX512
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import subprocess
-import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from pretrain_bench import logged_samples_per_s, pretrain_command
+
 SETTINGS = [(False, 1), (True, 1), (False, 2), (True, 2)]  # (bf16, cpu_threads)
-
-
-def samples_per_s(run: Path) -> float:
-    """Median ``train/samples_per_s`` over the run's logging windows (the first one, with warm-up, left out)."""
-    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    rates = [r["train/samples_per_s"] for r in rows if "train/samples_per_s" in r]
-    if len(rates) < 2:
-        raise SystemExit(f"{run}/metrics.jsonl has {len(rates)} throughput windows: raise --steps")
-    return statistics.median(rates[1:])
 
 
 def main() -> None:
@@ -47,14 +37,11 @@ def main() -> None:
     for rep in range(a.repeats):
         for bf16, threads in SETTINGS:
             run = Path(a.out) / f"bf16-{bf16}-threads-{threads}"
-            subprocess.run([sys.executable, "-m", "pldpo.cli", "train", "--config",
-                            str(REPO / "configs" / "train" / "pretrain_tiny_cpu.yaml"), "--overwrite",
-                            f"model.name_or_path={a.model}", f"data.path={a.data}", f"train.output_dir={run}",
-                            f"train.max_steps={a.steps}", f"train.per_device_batch_size={a.batch_size}",
-                            f"train.bf16={str(bf16).lower()}", f"train.cpu_threads={threads}", "train.log_every=10",
-                            "train.eval_every=0", "train.save_every=0", "eval.action_check_samples=0"],
+            subprocess.run(pretrain_command(a.model, a.data, run, a.steps, a.batch_size,
+                                            f"train.bf16={str(bf16).lower()}", f"train.cpu_threads={threads}",
+                                            "train.log_every=10"),
                            check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            rates[(bf16, threads)].append(samples_per_s(run))
+            rates[(bf16, threads)].append(logged_samples_per_s(run, skip_first=True))
             print(f"round {rep + 1}: bf16={bf16} threads={threads}: {rates[(bf16, threads)][-1]:.1f} samples/s",
                   flush=True)
     base = statistics.median(rates[(False, 1)])

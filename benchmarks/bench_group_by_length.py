@@ -13,13 +13,10 @@ ratio. On a shared machine read the ratio, not the absolute numbers.
 from __future__ import annotations
 
 import argparse
-import json
-import statistics
 import subprocess
-import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from pretrain_bench import logged_samples_per_s, pretrain_command
 
 
 def main() -> None:
@@ -34,19 +31,14 @@ def main() -> None:
     for grouped in (False, True):
         run = Path(a.out) / ("grouped" if grouped else "plain")
         procs[grouped] = (run, subprocess.Popen(
-            [sys.executable, "-m", "pldpo.cli", "train", "--config",
-             str(REPO / "configs" / "train" / "pretrain_tiny_cpu.yaml"), "--overwrite",
-             f"model.name_or_path={a.model}", f"data.path={a.data}", f"train.output_dir={run}",
-             f"train.max_steps={a.steps}", f"train.per_device_batch_size={a.batch_size}",
-             "train.eval_every=0", "train.save_every=0", "eval.action_check_samples=0", "train.cpu_threads=1",
-             f"train.group_by_length={str(grouped).lower()}"],
+            pretrain_command(a.model, a.data, run, a.steps, a.batch_size, "train.cpu_threads=1",
+                             f"train.group_by_length={str(grouped).lower()}"),
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
     rate = {}
     for grouped, (run, proc) in procs.items():
         if proc.wait() != 0:
             raise SystemExit(f"training run {run} failed (exit {proc.returncode}); rerun it by hand to see why")
-        logs = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-        rate[grouped] = statistics.median(r["train/samples_per_s"] for r in logs if "train/samples_per_s" in r)
+        rate[grouped] = logged_samples_per_s(run)
     print("| batching | samples/s |\n|---|---:|")
     print(f"| epoch permutation | {rate[False]:.1f} |\n| group_by_length | {rate[True]:.1f} |")
     print(f"group_by_length / permutation: {rate[True] / rate[False]:.2f}x")

@@ -370,9 +370,8 @@ def _stage_vision(cfg: DemoConfig, base: Path, data_dir: Path, test_dir: Path, s
 
 def _vision_markdown(cfg: DemoConfig, stages: dict[str, Stage]) -> str:
     """The vision row's generated actions next to the text-only policies' (the offline stage's, same rows)."""
-    from pldpo.evaluation.action_check import _fmt
+    from pldpo.evaluation.action_check import TABLE_COLUMNS as cols, metric_cell
 
-    cols = ("n", "parse_rate", "ade", "fde", "speed_mae", "turn_acc", "stop_go_bal_acc", "stop_go_bal_acc_reasoned")
     text = json.loads((stages["offline"].dir / "actions.json").read_text())["policies"]
     vision = json.loads((stages["vision"].dir / "actions.json").read_text())
     info = stages["vision"].info()
@@ -384,13 +383,13 @@ def _vision_markdown(cfg: DemoConfig, stages: dict[str, Stage]) -> str:
     for name, label in (("base", "pretrained (text only)"), ("policy", "PL-DPO (text only)")):
         for cond in [c for c in cfg.vision.conditions if c in text.get(name, {})]:
             m = text[name][cond]["all"]
-            lines.append(f"| {label} | – | {cond} | " + " | ".join(_fmt(m.get(c)) for c in cols) + " |")
+            lines.append(f"| {label} | – | {cond} | " + " | ".join(metric_cell(m, c) for c in cols) + " |")
     for cond, groups in vision.items():
         m = groups["all"]
-        lines.append(f"| vision SFT | bev | {cond} | " + " | ".join(_fmt(m.get(c)) for c in cols) + " |")
+        lines.append(f"| vision SFT | bev | {cond} | " + " | ".join(metric_cell(m, c) for c in cols) + " |")
     if "constant" in text:  # the prompt-blind baseline: what vision_only must beat
         m = text["constant"]["any"]["all"]
-        lines.append("| constant (straight at cruise) | – | any | " + " | ".join(_fmt(m.get(c)) for c in cols) + " |")
+        lines.append("| constant (straight at cruise) | – | any | " + " | ".join(metric_cell(m, c) for c in cols) + " |")
     return "\n".join(lines) + "\n"
 
 

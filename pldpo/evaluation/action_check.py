@@ -21,6 +21,13 @@ re-rendered from the row's ``scene`` under each text condition; the action is pa
   or no go row. ``stop_go_bal_acc_reasoned`` is the same on rows whose prompt names a
   reason to stop (``REASON_WORDS``), so a label the text cannot explain is told apart.
 
+The two accuracies come with 95 % intervals (``turn_acc_ci``, ``stop_go_bal_acc_ci``: ``[low, high]``), since
+a few dozen stop rows leave them wide. ``turn_acc``: Wilson's score interval. ``stop_go_bal_acc``: the
+Agresti–Caffo interval, used here for a half-sum rather than a difference. Each recall is adjusted to
+p̃ = (x + 1) / (n + 2). The interval is ½ (p̃_stop + p̃_go) ± z · ½ √(p̃_stop (1 − p̃_stop) / (n_stop + 2) +
+p̃_go (1 − p̃_go) / (n_go + 2)), clipped to [0, 1]. The intervals reach the tables as ``0.92 [0.88, 0.95]``
+(:func:`metric_cell`).
+
 All metrics are given overall (``"all"``) and per scene type, with their row counts.
 
 A vision policy (``pldpo.training.vision.load_vision_policy`` -> model, tokenizer, encoder) passes ``encoder=``:
@@ -43,7 +50,8 @@ import numpy as np
 
 from data_gen.schema.actions import NUM_WAYPOINTS, WAYPOINT_DT, format_action, parse_action
 
-__all__ = ["generate_texts", "waypoint_errors", "action_metrics", "expert_stops", "stop_go_errors", "check_actions", "constant_action",
+__all__ = ["generate_texts", "waypoint_errors", "action_metrics", "expert_stops", "stop_go_errors", "check_actions",
+           "constant_action", "wilson_interval", "balanced_accuracy_interval", "metric_cell", "TABLE_COLUMNS",
            "format_action_check", "load_check_rows", "compare_policies", "format_comparison",
            "TURN_LATERAL_M", "TURN_HIT_M", "STOP_SPEED", "MOVING_SPEED", "REASON_WORDS"]
 
@@ -53,6 +61,10 @@ STOP_SPEED = 0.5  # [m/s] target speed at or below which an action is a stop
 MOVING_SPEED = 1.0  # [m/s] ego speed above which stop vs go is scored
 REASON_WORDS = ("YIELD", "BUT", "stop", "red", "wait", "Stop", "Red", "Wait", "yield")
 CHECK_COLUMNS = ("id", "scene", "prompt", "scene_type", "chosen_action")
+Z95 = 1.959964  # two-sided 95 % normal quantile
+#: the metrics of a generated-action table, in order (:func:`metric_cell` renders one)
+TABLE_COLUMNS = ("n", "parse_rate", "ade", "fde", "speed_mae", "turn_acc", "turn_n", "stop_n", "stop_go_bal_acc",
+                 "stop_go_bal_acc_reasoned")
 
 
 def expert_stops(row: dict) -> bool:
@@ -162,6 +174,25 @@ def _ratio(num: float, den: float) -> float | None:
     return float(num / den) if den else None
 
 
+def wilson_interval(hits: int, n: int, z: float = Z95) -> list[float] | None:
+    """Wilson score interval of a proportion ``hits / n``: (p + z²/2n ± z √(p(1−p)/n + z²/4n²)) / (1 + z²/n)."""
+    if n <= 0:
+        return None
+    p, z2 = hits / n, z * z
+    centre, half = p + z2 / (2 * n), z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
+    return [float((centre - half) / (1 + z2 / n)), float((centre + half) / (1 + z2 / n))]
+
+
+def balanced_accuracy_interval(hits_a: int, n_a: int, hits_b: int, n_b: int, z: float = Z95) -> list[float] | None:
+    """Agresti–Caffo-style interval of ½ (hits_a / n_a + hits_b / n_b) (module doc), clipped to [0, 1]."""
+    if n_a <= 0 or n_b <= 0:
+        return None
+    pa, pb = (hits_a + 1) / (n_a + 2), (hits_b + 1) / (n_b + 2)
+    half = z * 0.5 * math.sqrt(pa * (1 - pa) / (n_a + 2) + pb * (1 - pb) / (n_b + 2))
+    centre = 0.5 * (pa + pb)
+    return [float(max(0.0, centre - half)), float(min(1.0, centre + half))]
+
+
 def waypoint_errors(gen, expert) -> np.ndarray:
     """‖w_gen,k − w_expert,k‖ [m] per waypoint k: (..., 5) from two (..., 11) waypoint actions (ADE = mean, FDE = last)."""
     w_gen = np.asarray(gen, dtype=float)[..., :2 * NUM_WAYPOINTS]
@@ -185,15 +216,17 @@ def _group_metrics(gen: np.ndarray, ok: np.ndarray, expert: np.ndarray, ego_spee
     hit = ok & (np.sign(y_gen) == np.sign(y_exp)) & (np.abs(y_gen) >= TURN_HIT_M)
     out["turn_n"] = int(turn.sum())
     out["turn_acc"] = _ratio((hit & turn).sum(), turn.sum())
+    out["turn_acc_ci"] = wilson_interval(int((hit & turn).sum()), int(turn.sum()))
     moving = ego_speed > MOVING_SPEED
     for suffix, rows in (("", moving), ("_reasoned", moving & reasoned)):
         stop_exp = expert[:, -1] <= STOP_SPEED
         stop_gen = ok & (np.nan_to_num(gen[:, -1], nan=np.inf) <= STOP_SPEED)
         n_stop, n_go = int((rows & stop_exp).sum()), int((rows & ~stop_exp).sum())
-        rec_stop = _ratio((rows & stop_exp & stop_gen).sum(), n_stop)
-        rec_go = _ratio((rows & ~stop_exp & ok & ~stop_gen).sum(), n_go)
+        hit_stop, hit_go = int((rows & stop_exp & stop_gen).sum()), int((rows & ~stop_exp & ok & ~stop_gen).sum())
+        rec_stop, rec_go = _ratio(hit_stop, n_stop), _ratio(hit_go, n_go)
         out[f"stop_n{suffix}"], out[f"go_n{suffix}"] = n_stop, n_go
         out[f"stop_go_bal_acc{suffix}"] = None if rec_stop is None or rec_go is None else 0.5 * (rec_stop + rec_go)
+        out[f"stop_go_bal_acc{suffix}_ci"] = balanced_accuracy_interval(hit_stop, n_stop, hit_go, n_go)
     return out
 
 
@@ -265,21 +298,25 @@ def check_actions(model, tokenizer, rows: list[dict], *, conditions: Sequence[st
     return report
 
 
-def _fmt(v) -> str:
+def metric_cell(m: dict, key: str) -> str:
+    """One table cell: ``–`` when missing, counts as integers, ratios to 2 decimals followed by their 95 %
+    interval when ``m`` has one (``key + "_ci"``), e.g. ``0.92 [0.88, 0.95]``."""
+    v = m.get(key)
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "–"
-    return f"{v:.2f}" if isinstance(v, float) else str(v)
+    if not isinstance(v, float):
+        return str(v)
+    ci = m.get(f"{key}_ci")
+    return f"{v:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
 
 
 def format_action_check(report: dict[str, dict], title: str = "Generated actions (greedy, held-out)") -> str:
     """Markdown table: one line per condition × group."""
-    cols = ("n", "parse_rate", "ade", "fde", "speed_mae", "turn_acc", "turn_n", "stop_go_bal_acc",
-            "stop_go_bal_acc_reasoned")
-    lines = [f"### {title}", "", "| condition | group | " + " | ".join(cols) + " |",
-             "|---|---|" + "---|" * len(cols)]
+    lines = [f"### {title}", "", "| condition | group | " + " | ".join(TABLE_COLUMNS) + " |",
+             "|---|---|" + "---|" * len(TABLE_COLUMNS)]
     for cond, groups in report.items():
         for group, m in groups.items():
-            lines.append(f"| {cond} | {group} | " + " | ".join(_fmt(m.get(c)) for c in cols) + " |")
+            lines.append(f"| {cond} | {group} | " + " | ".join(metric_cell(m, c) for c in TABLE_COLUMNS) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -329,16 +366,15 @@ def compare_policies(model, tokenizer, data_dir, *, conditions: Sequence[str] = 
 
 def format_comparison(result: dict, groups: Sequence[str] = ("all", "turn")) -> str:
     """Markdown: one line per policy × condition (``groups`` of scene types), then the baseline's action."""
-    cols = ("n", "parse_rate", "ade", "fde", "speed_mae", "turn_acc", "turn_n", "stop_go_bal_acc",
-            "stop_go_bal_acc_reasoned")
+    cols = TABLE_COLUMNS
     lines = [f"{result['rows']} rows of `{Path(result['source']).name}`; turn = expert's last waypoint > "
-             f"{TURN_LATERAL_M:.0f} m to the side; stop = target ≤ {STOP_SPEED} m/s; `constant` = "
-             f"`{result['constant_action']}` for every prompt.", "",
+             f"{TURN_LATERAL_M:.0f} m to the side; stop = target ≤ {STOP_SPEED} m/s; [95 % interval]; "
+             f"`constant` = `{result['constant_action']}` for every prompt.", "",
              "| policy | condition | group | " + " | ".join(cols) + " |", "|---|---|---|" + "---|" * len(cols)]
     for name, report in result["policies"].items():
         for cond, by_group in report.items():
             for group in groups:
                 if group in by_group:
                     m = by_group[group]
-                    lines.append(f"| {name} | {cond} | {group} | " + " | ".join(_fmt(m.get(c)) for c in cols) + " |")
+                    lines.append(f"| {name} | {cond} | {group} | " + " | ".join(metric_cell(m, c) for c in cols) + " |")
     return "\n".join(lines) + "\n"

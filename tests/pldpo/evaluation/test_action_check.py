@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from data_gen.schema.actions import format_action, parse_action
-from pldpo.evaluation.action_check import action_metrics, constant_action, stop_go_errors
+from pldpo.evaluation.action_check import (action_metrics, balanced_accuracy_interval, constant_action, metric_cell,
+                                           stop_go_errors, wilson_interval)
 
 
 def wp(last_y: float, speed: float, step: float = 2.0) -> list[float]:
@@ -43,6 +44,31 @@ def test_hand_computed_metrics():
     assert m["stop_go_bal_acc"] == pytest.approx(0.5 * (1.0 + 2.0 / 3.0))
     # reasoned subset: only row 2 names a reason; it has no go row -> undefined
     assert m["stop_n_reasoned"] == 1 and m["go_n_reasoned"] == 0 and m["stop_go_bal_acc_reasoned"] is None
+    # intervals: Wilson for the turns (1 of 2), Agresti–Caffo for stop 1/1 and go 2/3 (see test_intervals)
+    assert m["turn_acc_ci"] == pytest.approx([0.09453, 0.90547], abs=1e-5)
+    assert m["stop_go_bal_acc_ci"] == pytest.approx([0.29093, 0.97574], abs=1e-5)
+    assert m["stop_go_bal_acc_reasoned_ci"] is None
+
+
+def test_intervals():
+    """By hand, z = 1.96:
+    Wilson 1 of 2: p = 0.5, z²/n = 1.92073; centre (0.5 + 0.96037) / 2.92073, half 1.96 √(0.125 + 0.24009) / 2.92073
+    -> [0.09453, 0.90547].
+    Agresti–Caffo half-sum, stop 1/1, go 2/3: p̃ = 2/3 and 3/5, centre 0.63333,
+    half 0.98 √((2/3)(1/3)/3 + 0.6·0.4/5) = 0.98 · 0.34939 = 0.34240 -> [0.29093, 0.97574].
+    A 3,000-row check, stop 82/95, go 2,692/2,750: p̃ = 83/97 = 0.85567 and 2693/2752 = 0.97856, centre 0.91712,
+    half 0.98 √(0.0012732 + 0.0000076) = 0.03507 -> [0.88204, 0.95219]. Cells print a ratio with its interval."""
+    assert wilson_interval(1, 2) == pytest.approx([0.09453, 0.90547], abs=1e-5)
+    assert wilson_interval(5, 5)[1] == pytest.approx(1.0) and wilson_interval(0, 3)[0] == pytest.approx(0.0, abs=1e-12)
+    assert wilson_interval(0, 0) is None
+    assert balanced_accuracy_interval(1, 1, 2, 3) == pytest.approx([0.29093, 0.97574], abs=1e-5)
+    assert balanced_accuracy_interval(82, 95, 2692, 2750) == pytest.approx([0.88204, 0.95219], abs=1e-5)
+    assert balanced_accuracy_interval(0, 0, 3, 3) is None
+    # 1/1 and 1/1: p̃ = 2/3 twice, half 0.98 √(2 · (2/9) / 3) = 0.37720 -> [0.28947, 1.04387], clipped at 1
+    assert balanced_accuracy_interval(1, 1, 1, 1) == pytest.approx([0.28947, 1.0], abs=1e-5)
+    m = {"turn_acc": 0.9234, "turn_acc_ci": [0.881, 0.952], "ade": 0.3777, "n": 12, "fde": None}
+    assert metric_cell(m, "turn_acc") == "0.92 [0.88, 0.95]"
+    assert metric_cell(m, "ade") == "0.38" and metric_cell(m, "n") == "12" and metric_cell(m, "fde") == "–"
 
 
 def test_stop_go_errors_are_the_rows_the_balanced_accuracy_counts_wrong():

@@ -1,6 +1,6 @@
 """The paper's experiment in miniature: objectives side by side, text conditions, supervisor and noise.
 
-    pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment   # ~18 min on 2 idle cores
+    pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment   # ~25 min on 2 idle cores
     pldpo experiment --config configs/experiments/miniature.yaml --out runs/exp-quick --quick   # seconds
     pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment \\
         objectives.max_steps=300 closed_loop.repetitions=3
@@ -12,9 +12,11 @@ row and bootstrapped over rows (``pldpo.evaluation.paired_stats``). Stages, each
 and skipped when its ``stage.json`` key (a hash of its settings and of every stage it
 reads; ``pldpo.demo.Stage``) matches:
 
-1. ``data``            — town01 preference data (one seed) and a test dataset (seed + 1000)
+1. ``data``            — town01 preference data (one seed), a test dataset (seed + 1000) and the base
+                         policy's own driving data (``data.pretrain_samples`` rows of seed + 2000)
 2. ``tiny_model``      — digit tokenizer + small Llama (``pldpo.training.tiny_model``)
-3. ``pretrain``        — full-parameter NLL pretraining: the base policy shared by all objectives
+3. ``pretrain``        — full-parameter NLL pretraining on the driving data, the demo's recipe (the
+                         stand-in for LMDrive's own training): the base policy shared by all objectives
 4. ``obj-<name>``      — one LoRA run per objective (:data:`OBJECTIVES`): SFT only; pairwise DPO
                          (``loss.type=dpo_pairs``, λ = 0); PL-DPO (λ = 0); PL-DPO + λ·NLL with the
                          scene-adaptive β table; PL-DPO + λ·NLL with one fixed β for every scene type;
@@ -52,6 +54,7 @@ from pldpo import CONFIGS
 from pldpo.demo import (
     DEMO_MODEL,
     TEST_SEED_OFFSET,
+    DemoConfig,
     DemoData,
     DemoStage,
     DemoVision,
@@ -62,6 +65,7 @@ from pldpo.demo import (
     _train,
     train_vision_policy,
 )
+from pldpo.evaluation.action_check import TABLE_COLUMNS, metric_cell
 from pldpo.evaluation.paired_stats import NOT_DISTINGUISHABLE, bootstrap_difference, verdict
 from pldpo.training.config import PAPER_BETA_BY_SCENE
 from pldpo.training.tiny_model import TinyModelSpec
@@ -247,10 +251,26 @@ class ExpClosedLoop:
 
 
 @dataclass
+class ExpData(DemoData):
+    # rows of the base policy's own driving data (seed + PRETRAIN_SEED_OFFSET), which the pretrain stage and the
+    # tokenizer learn from, apart from the preference data (num_samples rows) the objectives train on; 0 = pretrain
+    # on the preference data. 12,000 as in the demo: its base policy meets the targets of "The base policy" (README)
+    pretrain_samples: int = 12000
+
+    def check(self) -> list[str]:
+        return super().check() + ([] if self.pretrain_samples == 0 or self.pretrain_samples >= 50 else
+                                  [f"pretrain_samples must be 0 or >= 50, got {self.pretrain_samples}"])
+
+
+PRETRAIN_SEED_OFFSET = 2000  # the driving data's seed = data.seed + this (the test dataset's is + 1000)
+
+
+@dataclass
 class ExperimentConfig:
-    data: DemoData = field(default_factory=lambda: DemoData(num_samples=2000, test_samples=200))
+    data: ExpData = field(default_factory=lambda: ExpData(num_samples=2000, test_samples=200))
     model: TinyModelSpec = field(default_factory=lambda: replace(DEMO_MODEL))
-    pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=800, lr=1.2e-3, batch_size=16))
+    # the demo's pretraining (steps, lr, batch, stop rows repeated)
+    pretrain: DemoStage = field(default_factory=lambda: replace(DemoConfig().pretrain))
     objectives: ExpObjectives = field(default_factory=ExpObjectives)
     offline: ExpOffline = field(default_factory=ExpOffline)
     noise: ExpNoise = field(default_factory=ExpNoise)
@@ -258,20 +278,21 @@ class ExperimentConfig:
     # the vision policy: LoRA SFT + a BEV encoder from the base, checked under vision.conditions (csn text with the
     # prefix, and vision_only: the prefix alone); vision.max_steps=0 leaves it out
     vision: DemoVision = field(default_factory=DemoVision)
-    # torch intra-op CPU threads of the check and closed-loop stages (null = torch default); on shared cores 1 is
-    # fastest (OpenMP spin-waiting makes 2 threads many times slower); training uses its configs' cpu_threads: 1
-    cpu_threads: int | None = 1
+    # torch CPU threads of every stage, as the demo's ``threads`` (null = all cores; 1 on a machine shared with other
+    # jobs, where OpenMP spin-waiting makes extra threads slower). Not part of any stage's key
+    threads: int | None = None
 
     def check(self) -> list[str]:
+        problems = [] if self.threads is None or self.threads > 0 else [f"threads must be > 0 or null, got {self.threads}"]
         if self.closed_loop.noise_level not in self.noise.levels:
-            return [f"closed_loop.noise_level {self.closed_loop.noise_level!r} is not a noise.levels name"]
-        return []
+            problems.append(f"closed_loop.noise_level {self.closed_loop.noise_level!r} is not a noise.levels name")
+        return problems
 
 
 #: the reduced sizes of ``--quick`` (and of the test that runs the experiment): two objectives, seconds
 QUICK = [
-    "data.num_samples=120", "data.test_samples=30", "model.hidden_size=32", "model.num_layers=1",
-    "model.num_heads=2", "model.intermediate_size=64", "model.vocab_size=512", "pretrain.max_steps=6",
+    "data.num_samples=120", "data.test_samples=30", "data.pretrain_samples=60", "model.hidden_size=32",
+    "model.num_layers=1", "model.num_heads=2", "model.intermediate_size=64", "model.vocab_size=512", "pretrain.max_steps=6",
     "pretrain.batch_size=8", "objectives.names=[sft,pl_nll,pl_nll_negatives]", "objectives.max_steps=4",
     "objectives.batch_size=4", "offline.action_rows=12", "offline.ranking_rows=8", "offline.conditions=[flat,csn]",
     "noise.levels={clean: [0, 0, 0], extreme: [3.0, 30, 0.3]}", "noise.policies=[base,pl_nll]",
@@ -372,22 +393,26 @@ def _stage_data(cfg: ExperimentConfig, stage: Stage) -> None:
     from data_gen.generation.generate import format_summary, generate_dataset
     from data_gen.generation.generation_config import GenerateConfig
 
-    for name, n, seed in (("dataset", cfg.data.num_samples, cfg.data.seed),
-                          ("test", cfg.data.test_samples, cfg.data.seed + TEST_SEED_OFFSET)):
+    d = cfg.data
+    for name, n, seed in (("dataset", d.num_samples, d.seed), ("test", d.test_samples, d.seed + TEST_SEED_OFFSET),
+                          ("pretrain", d.pretrain_samples, d.seed + PRETRAIN_SEED_OFFSET)):
+        if not n:
+            continue
         gen = load_config(GenerateConfig, CONFIGS / "data" / "town01.yaml",
                           [f"num_samples={n}", f"seed={seed}", "batch_size=128",
                            f"prompt_condition={cfg.data.prompt_condition}"])
-        summary = generate_dataset(gen, stage.dir / name, overwrite=True, progress=name == "dataset")
-        if name == "dataset":
+        summary = generate_dataset(gen, stage.dir / name, overwrite=True, progress=name != "test")
+        if name != "test":
             print(format_summary(summary))
     stage.finish()
 
 
-def _stage_pretrain(cfg: ExperimentConfig, model_dir: Path, data_dir: Path, stage: Stage) -> None:
+def _stage_pretrain(cfg: ExperimentConfig, model_dir: Path, data_dir: Path, stage: Stage, threads: int) -> None:
     st = cfg.pretrain
     summary = _train("pretrain_tiny_cpu.yaml", [
         f"model.name_or_path={model_dir}", f"data.path={data_dir}", f"train.output_dir={stage.dir}",
-        *st.train_overrides(), "train.save_every=0", "train.eval_every=0", "eval.action_check_samples=0"])
+        *st.train_overrides(), "train.save_every=0", "train.eval_every=0", "eval.action_check_samples=0",
+        f"train.cpu_threads={threads}"])
     stage.finish(summary=_final_metrics(summary))
 
 
@@ -403,7 +428,7 @@ def objective_overrides(name: str, o: ExpObjectives) -> tuple[str, list[str]]:
     return "tiny_cpu.yaml", overrides
 
 
-def _stage_objective(name: str, cfg: ExperimentConfig, base: Path, data_dir: Path, stage: Stage) -> None:
+def _stage_objective(name: str, cfg: ExperimentConfig, base: Path, data_dir: Path, stage: Stage, threads: int) -> None:
     o = cfg.objectives
     config_file, overrides = objective_overrides(name, o)
     if o.share_reference and OBJECTIVES[name][1] == "pldpo":
@@ -413,7 +438,8 @@ def _stage_objective(name: str, cfg: ExperimentConfig, base: Path, data_dir: Pat
     summary = _train(config_file, overrides + [
         f"model.name_or_path={base}", f"data.path={data_dir}", f"train.output_dir={stage.dir}",
         f"train.max_steps={o.max_steps}", f"train.lr={o.lr}", f"train.per_device_batch_size={o.batch_size}",
-        f"train.seed={o.seed}", "train.save_every=0", "train.eval_every=0", "eval.action_check_samples=0"])
+        f"train.seed={o.seed}", "train.save_every=0", "train.eval_every=0", "eval.action_check_samples=0",
+        f"train.cpu_threads={threads}"])
     stage.finish(summary=_final_metrics(summary), overrides=overrides)
 
 
@@ -428,9 +454,9 @@ def _stage_negatives(base: Path, data_dir: Path, conditions: list[str], stage: S
     stage.finish(**{k: v for k, v in summary.items() if k not in ("policy", "adapter", "source")})
 
 
-def _stage_vision(cfg: ExperimentConfig, base: Path, data_dir: Path, stage: Stage) -> None:
+def _stage_vision(cfg: ExperimentConfig, base: Path, data_dir: Path, stage: Stage, threads: int) -> None:
     """The vision policy (``pldpo.demo.train_vision_policy``); its adapter is ``stage.dir/train/adapter``."""
-    summary, changed, seconds = train_vision_policy(cfg.vision, base, data_dir, stage.dir)
+    summary, changed, seconds = train_vision_policy(cfg.vision, base, data_dir, stage.dir, threads=threads)
     stage.finish(summary=_final_metrics(summary), vision_only_rows=changed, train_seconds=round(seconds, 1))
 
 
@@ -781,7 +807,10 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
     shares = ", ".join(f"{t} {v:.1%}" for t, v in ds["scene_type_share"].items())
     lines += ["## Data", "", f"- {ds['samples']} town01 samples (seed {cfg.data.seed}); scene types: {shares}",
               f"- rejected per sample (K): {ds['k_distribution']}; mean chosen risk {ds['chosen_risk_mean']:.3f}",
-              f"- test dataset: {cfg.data.test_samples} samples"]
+              f"- test dataset: {cfg.data.test_samples} samples",
+              "- the base policy's driving data (pretraining and tokenizer): " + (
+                  f"{cfg.data.pretrain_samples} samples of seed {cfg.data.seed + PRETRAIN_SEED_OFFSET}, no scene "
+                  f"of the preference data" if cfg.data.pretrain_samples else "the preference data")]
     if "negatives" in stages:
         ng = stages["negatives"].info()
         which = "every training row" if not o.negatives_conditions else (
@@ -806,18 +835,15 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
         label = "full-parameter NLL (base policy)" if name == "pretrain" else _label(name[4:])
         lines.append(f"| {name} | {label} | {s.get('steps', '?')} | {info.get('seconds')} | {metrics} |")
 
-    cols = ("n", "parse_rate", "ade", "fde", "speed_mae", "turn_acc", "turn_n", "stop_go_bal_acc",
-            "stop_go_bal_acc_reasoned")
     lines += ["", "## Generated actions per objective × condition (fresh scenes, greedy)", "",
               "ADE / FDE [m] and speed MAE [m/s] against the expert (parsed rows), turn accuracy on rows whose "
-              "expert turns, stop-vs-go balanced accuracy (also on rows whose prompt names a reason); "
-              "`cond@level` = under that perception-noise level.", "",
-              "| policy | condition | " + " | ".join(cols) + " |", "|---|---|" + "---:|" * len(cols)]
+              "expert turns, stop-vs-go balanced accuracy (also on rows whose prompt names a reason), each with its "
+              "95 % interval; `cond@level` = under that perception-noise level.", "",
+              "| policy | condition | " + " | ".join(TABLE_COLUMNS) + " |", "|---|---|" + "---:|" * len(TABLE_COLUMNS)]
     for policy, c in checks.items():
         for key, groups in c["actions"].items():
             m = groups["all"]
-            lines.append(f"| {policy} | {key} | " + " | ".join(_num(m.get(k)) if k not in ("n", "turn_n")
-                                                              else str(m.get(k)) for k in cols) + " |")
+            lines.append(f"| {policy} | {key} | " + " | ".join(metric_cell(m, k) for k in TABLE_COLUMNS) + " |")
     cc = off.compare_condition
     groups = sorted({g for c in checks.values() for g in c["actions"].get(cc, {}) if g != "all"})
     lines += ["", f"Per scene type ({cc} text): ADE [m] / turn accuracy / stop-go balanced accuracy", "",
@@ -931,22 +957,24 @@ def run_experiment(out: str | Path, config: str | Path | None = None, overrides=
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "experiment_config.yaml")
-    if cfg.cpu_threads:
-        import torch
+    import torch
 
-        torch.set_num_threads(cfg.cpu_threads)
+    threads = cfg.threads or torch.get_num_threads()
+    torch.set_num_threads(threads)  # the check and closed-loop stages; the training stages pass train.cpu_threads
+    print(f"torch CPU threads: {threads}")
     t0 = time.perf_counter()
 
     data = Stage(out, "data", _key("experiment", to_dict(cfg.data)))
     tiny = Stage(out, "tiny_model", _key(to_dict(cfg.model), data.key))
     pre = Stage(out, "pretrain", _key(to_dict(cfg.pretrain), tiny.key))
     data_dir, test_dir, base = data.dir / "dataset", data.dir / "test", pre.dir / "model"
+    drive_dir = data.dir / "pretrain" if cfg.data.pretrain_samples else data_dir  # the base policy's driving data
     o = cfg.objectives
     shared = {k: v for k, v in to_dict(o).items() if k not in ("names", "negatives_conditions")}
     steps = [(data, "generate the town01 data and the test dataset", lambda: _stage_data(cfg, data)),
-             (tiny, "build the tiny Llama and its digit tokenizer", lambda: _stage_tiny_model(cfg, data_dir, tiny)),
+             (tiny, "build the tiny Llama and its digit tokenizer", lambda: _stage_tiny_model(cfg, drive_dir, tiny)),
              (pre, f"full-parameter pretraining, {cfg.pretrain.max_steps} steps (the base policy)",
-              lambda: _stage_pretrain(cfg, tiny.dir / "model", data_dir, pre))]
+              lambda: _stage_pretrain(cfg, tiny.dir / "model", drive_dir, pre, threads))]
     neg_settings = ("policy-negatives-1", *([o.negatives_conditions] if o.negatives_conditions else []))
     neg = Stage(out, "negatives", _key(*neg_settings, pre.key, data.key))
     if any(n in POLICY_NEGATIVE_OBJECTIVES for n in o.names):
@@ -959,13 +987,13 @@ def run_experiment(out: str | Path, config: str | Path | None = None, overrides=
         obj_stages[name] = st
         steps.append((st, f"LoRA {OBJECTIVES[name][0]}, {o.max_steps} steps",
                       lambda n=name, s=st, d=neg.dir / "dataset" if negatives else data_dir:
-                      _stage_objective(n, cfg, base, d, s)))
+                      _stage_objective(n, cfg, base, d, s, threads)))
     adapters = {n: s.dir / "adapter" for n, s in obj_stages.items()}
     if cfg.vision.max_steps > 0:
         vis = Stage(out, f"obj-{VISION}", _key(to_dict(cfg.vision), pre.key))
         obj_stages[VISION], adapters[VISION] = vis, vis.dir / "train" / "adapter"
         steps.append((vis, f"LoRA SFT + BEV encoder (the vision policy), {cfg.vision.max_steps} steps",
-                      lambda: _stage_vision(cfg, base, data_dir, vis)))
+                      lambda: _stage_vision(cfg, base, data_dir, vis, threads)))
     check_settings = (to_dict(cfg.offline), to_dict(cfg.noise), to_dict(cfg.vision), CHECK_VERSION)
     checks = {BASE: Stage(out, f"check-{BASE}", _key(check_settings, pre.key, data.key))}
     checks.update({n: Stage(out, f"check-{n}", _key(check_settings, s.key, data.key)) for n, s in obj_stages.items()})

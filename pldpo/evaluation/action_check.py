@@ -175,12 +175,13 @@ def _ratio(num: float, den: float) -> float | None:
 
 
 def wilson_interval(hits: int, n: int, z: float = Z95) -> list[float] | None:
-    """Wilson score interval of a proportion ``hits / n``: (p + z²/2n ± z √(p(1−p)/n + z²/4n²)) / (1 + z²/n)."""
+    """Wilson score interval of a proportion ``hits / n``: (p + z²/2n ± z √(p(1−p)/n + z²/4n²)) / (1 + z²/n)
+    (its ends are in [0, 1]; the clip only removes rounding below 0 or above 1)."""
     if n <= 0:
         return None
     p, z2 = hits / n, z * z
     centre, half = p + z2 / (2 * n), z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
-    return [float((centre - half) / (1 + z2 / n)), float((centre + half) / (1 + z2 / n))]
+    return [max(0.0, float((centre - half) / (1 + z2 / n))), min(1.0, float((centre + half) / (1 + z2 / n)))]
 
 
 def balanced_accuracy_interval(hits_a: int, n_a: int, hits_b: int, n_b: int, z: float = Z95) -> list[float] | None:

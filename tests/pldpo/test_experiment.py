@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 
 from data_gen.config_io import ConfigError, load_config
 from pldpo.evaluation.paired_stats import NOT_DISTINGUISHABLE
@@ -37,9 +38,11 @@ def test_yaml_mirrors_the_config_defaults():
 def test_bad_settings_are_reported_at_once():
     with pytest.raises(ConfigError) as err:
         load_config(ExperimentConfig, None, ["objectives.names=[sft,nope]", "closed_loop.noise_level=loud",
-                                             "offline.compare_condition=template", "offline.conditions=[csn]"])
+                                             "offline.compare_condition=template", "offline.conditions=[csn]",
+                                             "data.pretrain_samples=10", "threads=0"])
     text = str(err.value)
     assert "nope" in text and "loud" in text and "compare_condition" in text
+    assert "pretrain_samples" in text and "threads" in text
 
 
 def test_objectives_differ_only_in_their_loss():
@@ -118,6 +121,10 @@ def test_quick_experiment_runs_end_to_end_and_resumes(tmp_path):
     assert "PL-DPO-NLL − SFT" in text and "Paired differences of DS" in text
     for name in ("obj-sft", "obj-pl_nll", "obj-pl_nll_negatives"):
         assert (out / name / "adapter" / "adapter_config.json").exists()
+    # the base policy learns from its own driving data (seed + 2000), the objectives from the preference data
+    for stage, data in (("pretrain", "pretrain"), ("obj-sft", "dataset")):
+        assert yaml.safe_load((out / stage / "config.yaml").read_text())["data"]["path"] == str(out / "data" / data)
+    assert "the base policy's driving data (pretraining and tokenizer): 60 samples of seed 2000" in text
     # policy negatives: the base policy's riskier actions joined the training rows, the schema still holds
     neg = json.loads((out / "negatives" / "dataset" / "policy_negatives.json").read_text())
     # (at this size the base policy's actions rarely parse, so the insertion itself is tested in test_policy_negatives)

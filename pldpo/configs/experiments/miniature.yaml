@@ -1,5 +1,5 @@
-# The paper's experiment in miniature (pldpo/experiment.py; mirrors ExperimentConfig). Measured: 34.4 min of stage
-# time on 2 CPU cores shared with other jobs (load 4.5-6.3); stage times and numbers in docs/experiment.md.
+# The paper's experiment in miniature (pldpo/experiment.py; mirrors ExperimentConfig). Stage times and numbers
+# in docs/experiment.md.
 #   pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment
 #   pldpo experiment --config configs/experiments/miniature.yaml --out runs/exp-quick --quick
 # Every objective is a LoRA run on the same pretrained base, same data, steps and seed.
@@ -8,6 +8,7 @@ data:
   seed: 0
   prompt_condition: mixed  # template / flat / csn per sample
   test_samples: 200        # test dataset of seed + 1000 (fresh scenes for the generated-action checks)
+  pretrain_samples: 12000  # the base policy's driving data, seed + 2000 (pretraining and tokenizer; 0 = the above)
 model:                     # the demo's 0.93 M model, digit tokenizer
   vocab_size: 2048
   hidden_size: 128
@@ -17,10 +18,12 @@ model:                     # the demo's 0.93 M model, digit tokenizer
   max_position_embeddings: 2048
   seed: 0
   numbers: digits
-pretrain:                  # full-parameter NLL: the base policy shared by all objectives
-  max_steps: 800
+pretrain:                  # full-parameter NLL: the base policy shared by all objectives (the demo's recipe)
+  max_steps: 2400
   lr: 1.2e-3
   batch_size: 16
+  nll_reduction: mean
+  stop_repeat: 3           # rows whose expert stops while moving, 3 times per epoch
 objectives:
   names: [sft, dpo_pairs, pl, pl_nll, pl_nll_fixed_beta, pl_nll_negatives]   # pl_nll_negatives: + the base policy's own risky actions as rejected
   max_steps: 120
@@ -64,4 +67,4 @@ vision:                    # the vision policy: LoRA SFT + a fresh BEV encoder f
   tokens: 4                # visual prefix tokens L
   vision_only_share: 0.5   # training rows given the fixed vision_only prompt (no scene text)
   conditions: [csn, vision_only]   # checked with the prefix: csn text, and the prefix alone
-cpu_threads: 1              # torch CPU threads of the check and closed-loop stages (null = torch default)
+threads: null              # torch CPU threads of every stage (null = all cores; 1 on a machine shared with other jobs)

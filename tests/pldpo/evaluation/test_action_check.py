@@ -59,7 +59,8 @@ def test_intervals():
     A 3,000-row check, stop 82/95, go 2,692/2,750: p̃ = 83/97 = 0.85567 and 2693/2752 = 0.97856, centre 0.91712,
     half 0.98 √(0.0012732 + 0.0000076) = 0.03507 -> [0.88204, 0.95219]. Cells print a ratio with its interval."""
     assert wilson_interval(1, 2) == pytest.approx([0.09453, 0.90547], abs=1e-5)
-    assert wilson_interval(5, 5)[1] == pytest.approx(1.0) and wilson_interval(0, 3)[0] == pytest.approx(0.0, abs=1e-12)
+    assert wilson_interval(0, 7) == pytest.approx([0.0, 0.35433], abs=1e-5) and wilson_interval(0, 7)[0] >= 0.0
+    assert wilson_interval(7, 7)[1] <= 1.0
     assert wilson_interval(0, 0) is None
     assert balanced_accuracy_interval(1, 1, 2, 3) == pytest.approx([0.29093, 0.97574], abs=1e-5)
     assert balanced_accuracy_interval(82, 95, 2692, 2750) == pytest.approx([0.88204, 0.95219], abs=1e-5)

@@ -370,7 +370,7 @@ def _stage_vision(cfg: DemoConfig, base: Path, data_dir: Path, test_dir: Path, s
 
 def _vision_markdown(cfg: DemoConfig, stages: dict[str, Stage]) -> str:
     """The vision row's generated actions next to the text-only policies' (the offline stage's, same rows)."""
-    from pldpo.evaluation.action_check import TABLE_COLUMNS as cols, metric_cell
+    from pldpo.evaluation.action_check import TABLE_COLUMNS, metric_cells
 
     text = json.loads((stages["offline"].dir / "actions.json").read_text())["policies"]
     vision = json.loads((stages["vision"].dir / "actions.json").read_text())
@@ -379,17 +379,18 @@ def _vision_markdown(cfg: DemoConfig, stages: dict[str, Stage]) -> str:
              f"{info['summary'].get('steps', '?')} steps of {cfg.vision.batch_size}; "
              f"{info['vision_only_rows']} of its training rows carry the fixed `vision_only` prompt "
              f"(no scene text). Training {info['train_seconds']} s, check {info['check_seconds']} s.", "",
-             "| policy | prefix | condition | " + " | ".join(cols) + " |", "|---|---|---|" + "---|" * len(cols)]
+             "| policy | prefix | condition | " + " | ".join(TABLE_COLUMNS) + " |",
+             "|---|---|---|" + "---|" * len(TABLE_COLUMNS)]
     for name, label in (("base", "pretrained (text only)"), ("policy", "PL-DPO (text only)")):
         for cond in [c for c in cfg.vision.conditions if c in text.get(name, {})]:
             m = text[name][cond]["all"]
-            lines.append(f"| {label} | – | {cond} | " + " | ".join(metric_cell(m, c) for c in cols) + " |")
+            lines.append(f"| {label} | – | {cond} | {metric_cells(m)} |")
     for cond, groups in vision.items():
         m = groups["all"]
-        lines.append(f"| vision SFT | bev | {cond} | " + " | ".join(metric_cell(m, c) for c in cols) + " |")
+        lines.append(f"| vision SFT | bev | {cond} | {metric_cells(m)} |")
     if "constant" in text:  # the prompt-blind baseline: what vision_only must beat
         m = text["constant"]["any"]["all"]
-        lines.append("| constant (straight at cruise) | – | any | " + " | ".join(metric_cell(m, c) for c in cols) + " |")
+        lines.append(f"| constant (straight at cruise) | – | any | {metric_cells(m)} |")
     return "\n".join(lines) + "\n"
 
 

@@ -65,7 +65,7 @@ from pldpo.demo import (
     _train,
     train_vision_policy,
 )
-from pldpo.evaluation.action_check import TABLE_COLUMNS, metric_cell
+from pldpo.evaluation.action_check import TABLE_COLUMNS, metric_cells
 from pldpo.evaluation.paired_stats import NOT_DISTINGUISHABLE, bootstrap_difference, verdict
 from pldpo.training.config import PAPER_BETA_BY_SCENE
 from pldpo.training.tiny_model import TinyModelSpec
@@ -842,8 +842,7 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
               "| policy | condition | " + " | ".join(TABLE_COLUMNS) + " |", "|---|---|" + "---:|" * len(TABLE_COLUMNS)]
     for policy, c in checks.items():
         for key, groups in c["actions"].items():
-            m = groups["all"]
-            lines.append(f"| {policy} | {key} | " + " | ".join(metric_cell(m, k) for k in TABLE_COLUMNS) + " |")
+            lines.append(f"| {policy} | {key} | {metric_cells(groups['all'])} |")
     cc = off.compare_condition
     groups = sorted({g for c in checks.values() for g in c["actions"].get(cc, {}) if g != "all"})
     lines += ["", f"Per scene type ({cc} text): ADE [m] / turn accuracy / stop-go balanced accuracy", "",

@@ -51,7 +51,8 @@ import numpy as np
 from data_gen.schema.actions import NUM_WAYPOINTS, WAYPOINT_DT, format_action, parse_action
 
 __all__ = ["generate_texts", "waypoint_errors", "action_metrics", "expert_stops", "stop_go_errors", "check_actions",
-           "constant_action", "wilson_interval", "balanced_accuracy_interval", "metric_cell", "TABLE_COLUMNS",
+           "constant_action", "wilson_interval", "balanced_accuracy_interval", "metric_cell", "metric_cells",
+           "TABLE_COLUMNS",
            "format_action_check", "load_check_rows", "compare_policies", "format_comparison",
            "TURN_LATERAL_M", "TURN_HIT_M", "STOP_SPEED", "MOVING_SPEED", "REASON_WORDS"]
 
@@ -311,13 +312,18 @@ def metric_cell(m: dict, key: str) -> str:
     return f"{v:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
 
 
+def metric_cells(m: dict) -> str:
+    """The :data:`TABLE_COLUMNS` cells of one metrics dict, joined as a Markdown row's middle (``a | b | …``)."""
+    return " | ".join(metric_cell(m, c) for c in TABLE_COLUMNS)
+
+
 def format_action_check(report: dict[str, dict], title: str = "Generated actions (greedy, held-out)") -> str:
     """Markdown table: one line per condition × group."""
     lines = [f"### {title}", "", "| condition | group | " + " | ".join(TABLE_COLUMNS) + " |",
              "|---|---|" + "---|" * len(TABLE_COLUMNS)]
     for cond, groups in report.items():
         for group, m in groups.items():
-            lines.append(f"| {cond} | {group} | " + " | ".join(metric_cell(m, c) for c in TABLE_COLUMNS) + " |")
+            lines.append(f"| {cond} | {group} | {metric_cells(m)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -367,15 +373,15 @@ def compare_policies(model, tokenizer, data_dir, *, conditions: Sequence[str] = 
 
 def format_comparison(result: dict, groups: Sequence[str] = ("all", "turn")) -> str:
     """Markdown: one line per policy × condition (``groups`` of scene types), then the baseline's action."""
-    cols = TABLE_COLUMNS
     lines = [f"{result['rows']} rows of `{Path(result['source']).name}`; turn = expert's last waypoint > "
              f"{TURN_LATERAL_M:.0f} m to the side; stop = target ≤ {STOP_SPEED} m/s; [95 % interval]; "
              f"`constant` = `{result['constant_action']}` for every prompt.", "",
-             "| policy | condition | group | " + " | ".join(cols) + " |", "|---|---|---|" + "---|" * len(cols)]
+             "| policy | condition | group | " + " | ".join(TABLE_COLUMNS) + " |",
+             "|---|---|---|" + "---|" * len(TABLE_COLUMNS)]
     for name, report in result["policies"].items():
         for cond, by_group in report.items():
             for group in groups:
                 if group in by_group:
                     m = by_group[group]
-                    lines.append(f"| {name} | {cond} | {group} | " + " | ".join(metric_cell(m, c) for c in cols) + " |")
+                    lines.append(f"| {name} | {cond} | {group} | {metric_cells(m)} |")
     return "\n".join(lines) + "\n"

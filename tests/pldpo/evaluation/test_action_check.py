@@ -9,8 +9,15 @@ import numpy as np
 import pytest
 
 from data_gen.schema.actions import format_action, parse_action
-from pldpo.evaluation.action_check import (action_metrics, balanced_accuracy_interval, constant_action, metric_cell,
-                                           stop_go_errors, wilson_interval)
+from pldpo.evaluation.action_check import (
+    action_metrics,
+    balanced_accuracy_interval,
+    constant_action,
+    metric_cell,
+    metric_cells,
+    stop_go_errors,
+    wilson_interval,
+)
 
 
 def wp(last_y: float, speed: float, step: float = 2.0) -> list[float]:
@@ -70,6 +77,8 @@ def test_intervals():
     m = {"turn_acc": 0.9234, "turn_acc_ci": [0.881, 0.952], "ade": 0.3777, "n": 12, "fde": None}
     assert metric_cell(m, "turn_acc") == "0.92 [0.88, 0.95]"
     assert metric_cell(m, "ade") == "0.38" and metric_cell(m, "n") == "12" and metric_cell(m, "fde") == "–"
+    row = metric_cells({**m, "stop_n": 3})  # every TABLE_COLUMNS cell, in order
+    assert row.split(" | ") == ["12", "–", "0.38", "–", "–", "0.92 [0.88, 0.95]", "–", "3", "–", "–"]
 
 
 def test_stop_go_errors_are_the_rows_the_balanced_accuracy_counts_wrong():

@@ -483,6 +483,17 @@ def _report(out: Path, stages: dict[str, Stage], cfg: DemoConfig | None = None) 
 
 # --------------------------------------------------------------------------- #
 # entry point
+def use_threads(threads: int | None) -> int:
+    """Set torch's CPU threads for this process (None: keep torch's default, all cores) and return the number;
+    the check stages run on it, the training stages are given it as ``train.cpu_threads``."""
+    import torch
+
+    n = threads or torch.get_num_threads()
+    torch.set_num_threads(n)
+    print(f"torch CPU threads: {n}")
+    return n
+
+
 # --------------------------------------------------------------------------- #
 def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
     """Run (or resume) every stage into ``out``; returns the report path."""
@@ -491,11 +502,7 @@ def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "demo_config.yaml")
     t0 = time.perf_counter()
-    import torch
-
-    threads = cfg.threads or torch.get_num_threads()
-    torch.set_num_threads(threads)  # the check stages; the training stages set it from train.cpu_threads
-    print(f"torch CPU threads: {threads}")
+    threads = use_threads(cfg.threads)
 
     data = Stage(out, "data", _key(to_dict(cfg.data)))
     tiny = Stage(out, "tiny_model", _key(to_dict(cfg.model), data.key))

@@ -64,6 +64,7 @@ from pldpo.demo import (
     _stage_tiny_model,
     _train,
     train_vision_policy,
+    use_threads,
 )
 from pldpo.evaluation.action_check import TABLE_COLUMNS, metric_cells
 from pldpo.evaluation.paired_stats import NOT_DISTINGUISHABLE, bootstrap_difference, verdict
@@ -956,11 +957,7 @@ def run_experiment(out: str | Path, config: str | Path | None = None, overrides=
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "experiment_config.yaml")
-    import torch
-
-    threads = cfg.threads or torch.get_num_threads()
-    torch.set_num_threads(threads)  # the check and closed-loop stages; the training stages pass train.cpu_threads
-    print(f"torch CPU threads: {threads}")
+    threads = use_threads(cfg.threads)
     t0 = time.perf_counter()
 
     data = Stage(out, "data", _key("experiment", to_dict(cfg.data)))
@@ -970,7 +967,7 @@ def run_experiment(out: str | Path, config: str | Path | None = None, overrides=
     drive_dir = data.dir / "pretrain" if cfg.data.pretrain_samples else data_dir  # the base policy's driving data
     o = cfg.objectives
     shared = {k: v for k, v in to_dict(o).items() if k not in ("names", "negatives_conditions")}
-    steps = [(data, "generate the town01 data and the test dataset", lambda: _stage_data(cfg, data)),
+    steps = [(data, "generate the town01 data, the test dataset and the driving data", lambda: _stage_data(cfg, data)),
              (tiny, "build the tiny Llama and its digit tokenizer", lambda: _stage_tiny_model(cfg, drive_dir, tiny)),
              (pre, f"full-parameter pretraining, {cfg.pretrain.max_steps} steps (the base policy)",
               lambda: _stage_pretrain(cfg, tiny.dir / "model", drive_dir, pre, threads))]

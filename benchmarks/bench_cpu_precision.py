@@ -14,23 +14,17 @@ ratios. bf16 autocast is fast only on CPUs with bf16 matrix units (AMX or AVX512
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import subprocess
 from pathlib import Path
 
-from pretrain_bench import logged_samples_per_s, pretrain_command
+from pretrain_bench import logged_samples_per_s, pretrain_command, pretrain_parser
 
 SETTINGS = [(False, 1), (True, 1), (False, 2), (True, 2)]  # (bf16, cpu_threads)
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", required=True, help="tiny model directory (pldpo build-tiny-model output)")
-    p.add_argument("--data", required=True, help="training dataset (pldpo generate output)")
-    p.add_argument("--out", default="runs/bench-cpu-precision")
-    p.add_argument("--steps", type=int, default=80)
-    p.add_argument("--batch-size", type=int, default=16)
+    p = pretrain_parser(__doc__, "runs/bench-cpu-precision", 80)
     p.add_argument("--repeats", type=int, default=2)
     a = p.parse_args()
     rates: dict[tuple[bool, int], list[float]] = {s: [] for s in SETTINGS}

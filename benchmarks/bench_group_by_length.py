@@ -12,21 +12,14 @@ ratio. On a shared machine read the ratio, not the absolute numbers.
 
 from __future__ import annotations
 
-import argparse
 import subprocess
 from pathlib import Path
 
-from pretrain_bench import logged_samples_per_s, pretrain_command
+from pretrain_bench import logged_samples_per_s, pretrain_command, pretrain_parser
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", required=True, help="tiny model directory (pldpo build-tiny-model output)")
-    p.add_argument("--data", required=True, help="training dataset (pldpo generate output)")
-    p.add_argument("--out", default="runs/bench-group-by-length")
-    p.add_argument("--steps", type=int, default=150)
-    p.add_argument("--batch-size", type=int, default=16)
-    a = p.parse_args()
+    a = pretrain_parser(__doc__, "runs/bench-group-by-length", 150).parse_args()
     procs = {}
     for grouped in (False, True):
         run = Path(a.out) / ("grouped" if grouped else "plain")

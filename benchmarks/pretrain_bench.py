@@ -7,12 +7,25 @@ so this folder is on ``sys.path``).
 
 from __future__ import annotations
 
+import argparse
 import json
 import statistics
 import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def pretrain_parser(description: str, out: str, steps: int) -> argparse.ArgumentParser:
+    """The arguments every pretraining benchmark takes: the tiny model, its data, the output folder (default
+    ``out``), steps per run (default ``steps``) and the batch size; a benchmark adds its own."""
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", required=True, help="tiny model directory (pldpo build-tiny-model output)")
+    p.add_argument("--data", required=True, help="training dataset (pldpo generate output)")
+    p.add_argument("--out", default=out)
+    p.add_argument("--steps", type=int, default=steps)
+    p.add_argument("--batch-size", type=int, default=16)
+    return p
 
 
 def pretrain_command(model: str, data: str, run: Path, steps: int, batch_size: int, *overrides: str) -> list[str]:

@@ -175,7 +175,12 @@ class DemoConfig:
     threads: int | None = None
 
     def check(self) -> list[str]:
-        return [] if self.threads is None or self.threads > 0 else [f"threads must be > 0 or null, got {self.threads}"]
+        return threads_problems(self.threads)
+
+
+def threads_problems(threads: int | None) -> list[str]:
+    """The config check of a ``threads`` knob (the demo's and the experiment's): null or a positive count."""
+    return [] if threads is None or threads > 0 else [f"threads must be > 0 or null, got {threads}"]
 
 
 #: the reduced sizes of ``--quick`` (and of the test that runs the demo)
@@ -483,6 +488,7 @@ def _report(out: Path, stages: dict[str, Stage], cfg: DemoConfig | None = None) 
 
 # --------------------------------------------------------------------------- #
 # entry point
+# --------------------------------------------------------------------------- #
 def use_threads(threads: int | None) -> int:
     """Set torch's CPU threads for this process (None: keep torch's default, all cores) and return the number;
     the check stages run on it, the training stages are given it as ``train.cpu_threads``."""
@@ -494,7 +500,6 @@ def use_threads(threads: int | None) -> int:
     return n
 
 
-# --------------------------------------------------------------------------- #
 def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
     """Run (or resume) every stage into ``out``; returns the report path."""
     cfg = load_config(DemoConfig, None, overrides)

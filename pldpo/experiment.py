@@ -63,6 +63,7 @@ from pldpo.demo import (
     _key,
     _stage_tiny_model,
     _train,
+    threads_problems,
     train_vision_policy,
     use_threads,
 )
@@ -284,7 +285,7 @@ class ExperimentConfig:
     threads: int | None = None
 
     def check(self) -> list[str]:
-        problems = [] if self.threads is None or self.threads > 0 else [f"threads must be > 0 or null, got {self.threads}"]
+        problems = threads_problems(self.threads)
         if self.closed_loop.noise_level not in self.noise.levels:
             problems.append(f"closed_loop.noise_level {self.closed_loop.noise_level!r} is not a noise.levels name")
         return problems

@@ -216,13 +216,14 @@ def _group_metrics(gen: np.ndarray, ok: np.ndarray, expert: np.ndarray, ego_spee
     y_exp, y_gen = w_exp[:, -1, 1], np.nan_to_num(w_gen[:, -1, 1], nan=0.0)
     turn = np.abs(y_exp) > TURN_LATERAL_M
     hit = ok & (np.sign(y_gen) == np.sign(y_exp)) & (np.abs(y_gen) >= TURN_HIT_M)
-    out["turn_n"] = int(turn.sum())
-    out["turn_acc"] = _ratio((hit & turn).sum(), turn.sum())
-    out["turn_acc_ci"] = wilson_interval(int((hit & turn).sum()), int(turn.sum()))
+    n_turn, turn_hits = int(turn.sum()), int((hit & turn).sum())
+    out["turn_n"] = n_turn
+    out["turn_acc"] = _ratio(turn_hits, n_turn)
+    out["turn_acc_ci"] = wilson_interval(turn_hits, n_turn)
     moving = ego_speed > MOVING_SPEED
+    stop_exp = expert[:, -1] <= STOP_SPEED
+    stop_gen = ok & (np.nan_to_num(gen[:, -1], nan=np.inf) <= STOP_SPEED)
     for suffix, rows in (("", moving), ("_reasoned", moving & reasoned)):
-        stop_exp = expert[:, -1] <= STOP_SPEED
-        stop_gen = ok & (np.nan_to_num(gen[:, -1], nan=np.inf) <= STOP_SPEED)
         n_stop, n_go = int((rows & stop_exp).sum()), int((rows & ~stop_exp).sum())
         hit_stop, hit_go = int((rows & stop_exp & stop_gen).sum()), int((rows & ~stop_exp & ok & ~stop_gen).sum())
         rec_stop, rec_go = _ratio(hit_stop, n_stop), _ratio(hit_go, n_go)

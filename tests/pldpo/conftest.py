@@ -9,14 +9,17 @@ rejected candidates (M = 4), clear ones 2 (M = 3), so M varies in a batch.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
 
 from pldpo.training.tiny_model import TinyModelSpec, build_tiny_model
 
-# one intra-op thread: on shared cores OpenMP spin-waiting makes 2 threads several times slower
-torch.set_num_threads(1)
+# one intra-op thread by default: on shared cores OpenMP spin-waiting makes 2 threads several times slower;
+# PLDPO_TEST_THREADS=2 runs the suite with two (another summation order, for tolerance checks)
+torch.set_num_threads(int(os.environ.get("PLDPO_TEST_THREADS", "1")))
 
 HAZARDS = ["pedestrian crossing", "stopped vehicle", "cyclist crossing", "red light"]
 SCENE_OF_HAZARD = {"pedestrian crossing": "pedestrian", "stopped vehicle": "braking",

@@ -16,6 +16,8 @@ from pldpo.evaluation.offline_eval import (
 )
 from pldpo.training.tiny_model import TinyModelSpec
 
+from ..logp_close import assert_logps_close
+
 #: a ~0.1 M parameter model: fast on 2 cores
 TEST_SPEC = TinyModelSpec(vocab_size=384, hidden_size=64, num_layers=2, num_heads=4, intermediate_size=128)
 
@@ -302,7 +304,8 @@ def test_candidate_logps_with_a_prefix_packed_equals_naive(eval_setup):
     prefix = torch.randn(3, 2, model.config.hidden_size, generator=torch.Generator().manual_seed(0))
     packed, naive = (candidate_logps(model, tok, prompts, cands, max_length=512, packed=p, prefix=prefix,
                                      ref_prefix=0.5 * prefix) for p in (True, False))
-    for a, b in zip(packed, naive):
-        assert torch.allclose(a.double(), b.double(), atol=1e-4)
+    for a, b in zip(packed[:2], naive[:2]):  # policy and reference log-probs
+        assert_logps_close(a, b)
+    assert all(torch.equal(a, b) for a, b in zip(packed[2:], naive[2:]))  # counts and mask: exact
     plain = candidate_logps(model, tok, prompts, cands, max_length=512)
     assert not torch.allclose(plain[0], packed[0])  # the prefix is really fed

@@ -10,6 +10,8 @@ import torch
 from pldpo.training.config import LoraConfig, ModelConfig, TrainConfig
 from pldpo.training.model import apply_lora, build_optimizer, load_base_model, load_policy, reference_mode
 
+from ..logp_close import REAL_ERROR, assert_logps_close
+
 
 def _model(model_dir, **lora):
     torch.manual_seed(0)
@@ -77,8 +79,8 @@ def test_load_policy_round_trip_and_scoring(tiny_model_dir, tmp_path, pref_rows)
     assert pol.shape == (5, 4) and mask.sum(1).tolist() == [len(c) for c in cands]
     pol_n, ref_n, counts_n, mask_n = candidate_logps(policy, tok, prompts, cands, max_length=512, batch_size=3,
                                                       packed=False)
-    torch.testing.assert_close(pol, pol_n, rtol=0, atol=1e-4)
-    torch.testing.assert_close(ref, ref_n, rtol=0, atol=1e-4)
+    assert_logps_close(pol, pol_n)
+    assert_logps_close(ref, ref_n)
     assert torch.equal(counts, counts_n) and not torch.allclose(pol[mask], ref[mask])
     # the saved adapter reproduces the in-memory policy; the reference is the base model
     from pldpo.evaluation.scoring import tokenize_candidates
@@ -87,10 +89,14 @@ def test_load_policy_round_trip_and_scoring(tiny_model_dir, tmp_path, pref_rows)
     samples = tokenize_candidates(tok, prompts, cands, max_length=512)
     with torch.no_grad():
         direct = forward_packed(model, pack_samples(samples, tok.pad_token_id)).logps
-    torch.testing.assert_close(pol, direct, rtol=0, atol=1e-5)
+    assert_logps_close(pol, direct)
+    off = direct.clone()
+    off[4, 1] += REAL_ERROR  # one token's log-prob off by 1e-3: the check still sees it
+    with pytest.raises(AssertionError):
+        assert_logps_close(pol, off)
     base, _ = load_policy(str(tiny_model_dir))
     pol_b, ref_b, _, _ = candidate_logps(base, tok, prompts, cands, max_length=512)
-    torch.testing.assert_close(pol_b, ref, rtol=0, atol=1e-5)
+    assert_logps_close(pol_b, ref)
     assert torch.equal(pol_b, ref_b)  # no adapter: its own reference
 
 
@@ -116,7 +122,7 @@ def test_ref_cache_key_and_staleness(tiny_model_dir, tmp_path, pref_rows, tiny_t
 
     with torch.no_grad():
         expected = forward_packed(base, pack_samples(samples, tiny_tokenizer.pad_token_id)).logps
-    torch.testing.assert_close(again.lookup(samples, 4), expected, rtol=0, atol=1e-5)
+    assert_logps_close(again.lookup(samples, 4), expected)
     # a different length budget, model or layout gives another key: the old file is not reused
     short, _ = prepare_samples(pref_rows[:6], tiny_tokenizer, DataConfig(max_length=230, protect_prompt_tokens=4),
                                PAPER_BETA_BY_SCENE)

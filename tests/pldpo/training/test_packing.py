@@ -12,6 +12,8 @@ from pldpo.training.loss import pl_dpo_loss
 from pldpo.training.model import apply_lora, load_base_model
 from pldpo.training.packing import additive_mask, forward_naive, forward_packed, pack_samples, pad_samples
 
+from ..logp_close import assert_logps_close
+
 
 def random_samples(n: int, vocab: int, seed: int = 0) -> list[Sample]:
     """Variable prompt length (3-24), M (2-4) and candidate length (1-7)."""
@@ -65,8 +67,8 @@ def test_packed_equals_naive_per_token(tiny_model_dir, attn):
         a = forward_packed(model, pack_samples(samples, 0))
         b = forward_naive(model, pad_samples(samples, 0))
     assert a.token_logps.shape == b.token_logps.shape == (sum(len(c) for s in samples for c in s.completion_ids),)
-    torch.testing.assert_close(a.token_logps, b.token_logps, rtol=0, atol=2e-5)
-    torch.testing.assert_close(a.logps, b.logps, rtol=0, atol=1e-4)
+    assert_logps_close(a.token_logps, b.token_logps, per_token=True)
+    assert_logps_close(a.logps, b.logps)
     assert torch.equal(a.mask, b.mask) and torch.equal(a.token_counts, b.token_counts)
     assert a.mask.sum(1).tolist() == [s.num_candidates for s in samples]
     assert bool((a.logps[~a.mask] == 0).all())
@@ -110,7 +112,7 @@ def test_prefix_embeds_hook_equals_tokens_in_the_prompt(tiny_model_dir):
         full = forward_packed(model, pack_samples(samples, 0))
         embeds = model.get_input_embeddings()(head)
         hooked = forward_packed(model, pack_samples(short, 0, prefix_len=L), prefix_embeds=embeds)
-    torch.testing.assert_close(hooked.token_logps, full.token_logps, rtol=0, atol=2e-5)
+    assert_logps_close(hooked.token_logps, full.token_logps, per_token=True)
     with pytest.raises(ValueError, match="prefix_embeds"):
         forward_packed(model, pack_samples(short, 0, prefix_len=L))
 

@@ -18,6 +18,7 @@ from pldpo.training.model import apply_lora, load_base_model, load_policy, refer
 from pldpo.training.packing import forward_logps, forward_naive, forward_packed, pack_samples, pad_samples
 from pldpo.training.vision import FEATURES_COLUMN, BevEncoder, load_encoder, prefix_embeds
 
+from ..logp_close import assert_logps_close
 from .test_packing import random_samples
 from .test_trainer import TINY_CONFIG, overrides
 
@@ -97,8 +98,8 @@ def test_packed_equals_naive_with_a_visual_prefix(tiny_model_dir):
         return out, grads
 
     (a, ga), (b, gb) = run(True), run(False)
-    torch.testing.assert_close(a.token_logps, b.token_logps, rtol=0, atol=2e-5)
-    torch.testing.assert_close(a.logps, b.logps, rtol=1e-6, atol=1e-4)
+    assert_logps_close(a.token_logps, b.token_logps, per_token=True)
+    assert_logps_close(a.logps, b.logps)
     assert any(n.startswith("vision.") for n in ga) and set(ga) == set(gb)
     scale = max(g.abs().max() for g in gb.values())
     for name in gb:
@@ -147,12 +148,10 @@ def test_sft_then_pldpo_save_load_and_frozen_reference_encoder(tiny_model_dir, b
     model, _ = load_policy(str(tiny_model_dir), str(sft / "adapter"), allow_vision=True)
     with pytest.raises(ValueError, match="visual encoder"):
         load_policy(str(tiny_model_dir), str(sft / "adapter"))
-    torch.testing.assert_close(_batch_logps(model, load_encoder(sft / "adapter"), samples, trainer.pad_id),
-                               trained, rtol=1e-6, atol=1e-5)
+    assert_logps_close(_batch_logps(model, load_encoder(sft / "adapter"), samples, trainer.pad_id), trained)
     merged, _ = load_policy(str(sft / "merged"), allow_vision=True)
     sft_encoder = load_encoder(sft / "merged")
-    torch.testing.assert_close(_batch_logps(merged, sft_encoder, samples, trainer.pad_id), trained,
-                               rtol=1e-6, atol=1e-4)
+    assert_logps_close(_batch_logps(merged, sft_encoder, samples, trainer.pad_id), trained)
 
     cfg = load_train_config(TINY_CONFIG, overrides(sft / "merged", bev_dataset, tmp_path / "pl", "train.max_steps=3",
                                                    "train.lr=5e-3", *vision))
@@ -167,7 +166,7 @@ def test_sft_then_pldpo_save_load_and_frozen_reference_encoder(tiny_model_dir, b
         ref = trainer._reference_logps(samples, batch)
     finally:
         trainer.close()
-    torch.testing.assert_close(ref, _batch_logps(merged, sft_encoder, samples, trainer.pad_id), rtol=1e-6, atol=1e-4)
+    assert_logps_close(ref, _batch_logps(merged, sft_encoder, samples, trainer.pad_id))
 
 
 def test_a_row_with_precomputed_features_trains(tiny_model_dir, pref_rows, tmp_path):

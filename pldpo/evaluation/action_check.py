@@ -52,7 +52,7 @@ from data_gen.schema.actions import NUM_WAYPOINTS, WAYPOINT_DT, format_action, p
 
 __all__ = ["generate_texts", "waypoint_errors", "action_metrics", "expert_stops", "stop_go_errors", "check_actions",
            "constant_action", "wilson_interval", "balanced_accuracy_interval", "metric_cell", "metric_cells",
-           "TABLE_COLUMNS",
+           "TABLE_COLUMNS", "DECODERS",
            "format_action_check", "load_check_rows", "compare_policies", "format_comparison",
            "TURN_LATERAL_M", "TURN_HIT_M", "STOP_SPEED", "MOVING_SPEED", "REASON_WORDS"]
 
@@ -95,9 +95,16 @@ def stop_go_errors(rows: Sequence[dict], texts: Sequence[str]) -> list[tuple[int
     return out
 
 
+#: decoders of :func:`generate_texts`: fast = ``pldpo.evaluation.greedy_decode`` (falls back to hf for a model it
+#: cannot run), hf = ``model.generate``
+DECODERS = ("fast", "hf")
+HF_BATCH = 32  # [prompts] default batch of the hf decoder
+FAST_BATCH = 512  # [prompts] default batch of the fast decoder (all prompts of a closed-loop query at once)
+
+
 def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: int = 96,
-                   max_prompt_tokens: int = 768, use_chat_template: bool = False, batch_size: int = 32,
-                   use_adapter: bool = True, prefix_embeds=None) -> list[str]:
+                   max_prompt_tokens: int = 768, use_chat_template: bool = False, batch_size: int | None = None,
+                   use_adapter: bool = True, prefix_embeds=None, decoder: str = "fast") -> list[str]:
     """Greedy completions of ``prompts`` (left-padded batches), stopping at EOS or ``max_new_tokens``.
 
     The prompt is tokenised exactly like training (``pldpo.training.data.tokenize_prompt``) and cut from the
@@ -105,12 +112,20 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
     the reference policy (adapter disabled). ``prefix_embeds`` (N, L, H), one per prompt, is a visual
     prefix placed before each prompt as in training (``pldpo.training.vision``): the model gets
     ``inputs_embeds`` = [pads | prefix | prompt], positions counted from the first real slot.
+    ``decoder``: fast (``pldpo.evaluation.greedy_decode``, the same tokens as ``model.generate`` without its
+    per-token overhead; a model it cannot run takes ``model.generate``) or hf (``model.generate``).
+    ``batch_size``: prompts per batch (default FAST_BATCH for fast, HF_BATCH for hf).
     """
     import torch
 
+    from pldpo.evaluation.greedy_decode import greedy_decode, unsupported
     from pldpo.training.data import tokenize_prompt
     from pldpo.training.model import reference_mode
 
+    if decoder not in DECODERS:
+        raise ValueError(f"decoder must be one of {DECODERS}, got {decoder!r}")
+    fast = decoder == "fast" and unsupported(model) is None
+    size = batch_size or (FAST_BATCH if fast else HF_BATCH)
     tok = tokenizer
     pad = tok.pad_token_id if tok.pad_token_id is not None else tok.eos_token_id
     device = next(model.parameters()).device
@@ -119,9 +134,9 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
     was_training = model.training
     model.eval()
     with torch.no_grad(), ctx:
-        for start in range(0, len(prompts), batch_size):
+        for start in range(0, len(prompts), size):
             ids = []
-            for p in prompts[start:start + batch_size]:
+            for p in prompts[start:start + size]:
                 x, _ = tokenize_prompt(tok, p, use_chat_template=use_chat_template, protect_from=None)
                 if len(x) > max_prompt_tokens:
                     head = x[:1] if tok.bos_token_id is not None and x[0] == tok.bos_token_id else []
@@ -133,15 +148,21 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
             for i, x in enumerate(ids):
                 input_ids[i, T - len(x):] = torch.tensor(x)
                 attn[i, T - len(x):] = 1
-            common = {"do_sample": False, "max_new_tokens": max_new_tokens, "pad_token_id": pad,
-                      "eos_token_id": tok.eos_token_id, "use_cache": True}  # training loads set use_cache=False
-            if prefix_embeds is None:
-                gen = model.generate(input_ids=input_ids.to(device), attention_mask=attn.to(device), **common)
-                texts += tok.batch_decode(gen[:, T:], skip_special_tokens=True)
-                continue
-            embeds, attn = _with_prefix(model, input_ids.to(device), attn.to(device),
-                                        prefix_embeds[start:start + len(ids)].to(device))
-            gen = model.generate(inputs_embeds=embeds, attention_mask=attn, **common)  # returns the new tokens only
+            input_ids, attn = input_ids.to(device), attn.to(device)
+            embeds = None
+            if prefix_embeds is not None:
+                embeds, attn = _with_prefix(model, input_ids, attn, prefix_embeds[start:start + len(ids)].to(device))
+            if fast:
+                gen = greedy_decode(model, attn, input_ids=None if embeds is not None else input_ids,
+                                    inputs_embeds=embeds, max_new_tokens=max_new_tokens,
+                                    eos_token_id=tok.eos_token_id, pad_token_id=pad)
+            else:
+                common = {"do_sample": False, "max_new_tokens": max_new_tokens, "pad_token_id": pad,
+                          "eos_token_id": tok.eos_token_id, "use_cache": True}  # training loads set use_cache=False
+                if embeds is None:
+                    gen = model.generate(input_ids=input_ids, attention_mask=attn, **common)[:, T:]
+                else:  # returns the new tokens only
+                    gen = model.generate(inputs_embeds=embeds, attention_mask=attn, **common)
             texts += tok.batch_decode(gen, skip_special_tokens=True)
     model.train(was_training)
     return [t.strip() for t in texts]

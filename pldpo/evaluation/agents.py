@@ -19,8 +19,9 @@ into waypoints + target speed, tracked by the same waypoint tracker; an unparsea
 counted and the run repeats its last valid action from where it stands (it brakes only when it has
 none yet), so a failed query meets the consequences of the plan it leaves in force instead of a
 free stop. The policy is queried every
-``policy_period_s`` (0.5 s = 10 physics steps, the waypoint spacing): one batched
-``generate`` per query for all runs.
+``policy_period_s`` (0.5 s = 10 physics steps, the waypoint spacing): one generator call per query for
+all runs (``pldpo.evaluation.closed_loop.run_lanes`` also joins the queries of every configuration that
+shares the generator: ``pending`` / ``feed``).
 
 **Text generators** (``list[str] -> list[str]``, one action text per prompt):
 :class:`LMGenerator` (greedy decoding of a causal LM, adapter on or off) and
@@ -141,23 +142,25 @@ class LMGenerator:
 
     The prompt is tokenised exactly like training and cut from the left to ``max_prompt_tokens``;
     generation stops at EOS or after ``max_new_tokens`` (a waypoint action is about 70 tokens with
-    the number-aware tokenizer). One implementation: ``pldpo.evaluation.action_check.generate_texts``.
+    the number-aware tokenizer). One implementation: ``pldpo.evaluation.action_check.generate_texts``
+    (``decoder`` fast | hf, ``batch_size`` None = its default for the decoder).
     """
 
     def __init__(self, model, tokenizer, *, use_adapter: bool = True, max_new_tokens: int = 96,
-                 max_prompt_tokens: int = 768, use_chat_template: bool = False, batch_size: int = 32):
+                 max_prompt_tokens: int = 768, use_chat_template: bool = False, batch_size: int | None = None,
+                 decoder: str = "fast"):
         self.model, self.tokenizer = model, tokenizer
         self.use_adapter = use_adapter
         self.max_new_tokens, self.max_prompt_tokens = max_new_tokens, max_prompt_tokens
         self.use_chat_template = use_chat_template
-        self.batch_size = batch_size
+        self.batch_size, self.decoder = batch_size, decoder
 
     def __call__(self, prompts: list[str]) -> list[str]:
         from pldpo.evaluation.action_check import generate_texts
 
         return generate_texts(self.model, self.tokenizer, prompts, max_new_tokens=self.max_new_tokens,
                               max_prompt_tokens=self.max_prompt_tokens, use_chat_template=self.use_chat_template,
-                              batch_size=self.batch_size, use_adapter=self.use_adapter)
+                              batch_size=self.batch_size, use_adapter=self.use_adapter, decoder=self.decoder)
 
 
 class PolicyAgent:
@@ -199,8 +202,10 @@ class PolicyAgent:
         self.last_action = np.zeros((world.B, 2 * NUM_WAYPOINTS + 1))  # the last action that parsed, per run
         self.waypoints = [[(0.0, 0.0)] * NUM_WAYPOINTS for _ in range(world.B)]  # ego frame at the query
         self._step = 0
+        self._asked = self._fed = None  # a query's prompts and texts fed from outside
 
-    def _query(self, world) -> None:
+    def _prompts(self, world):
+        """(active runs, prompts, scenes) of a query: each active run's observation rendered in the condition."""
         from data_gen.narration import render
         from pldpo.training.vision import VISION_ONLY_PROMPT
 
@@ -211,14 +216,37 @@ class PolicyAgent:
             key = f"{world.runs[b][0].name}/{world.runs[b][1]}/{self.queries}"
             prompts.append(VISION_ONLY_PROMPT if self.condition == VISION_ONLY
                            else render(scene, self.base_condition, noise=self.noise, seed=key).text)
-        if not prompts:
-            texts = []
-        elif getattr(self.generator, "wants_scenes", False):  # a vision policy also sees the scenes (BEV prefix)
-            texts = self.generator(prompts, scenes=scenes)
+        return active, prompts, scenes
+
+    def pending(self, world):
+        """(prompts, scenes) when this step queries the policy, else None; the caller generates the texts
+        (possibly batched with other agents') and hands them back with :meth:`feed` before :meth:`controls`."""
+        if self._step % self.period_steps:
+            return None
+        self._asked = self._prompts(world)
+        return self._asked[1], self._asked[2]
+
+    def feed(self, world, texts: list[str]) -> None:
+        """The texts of the prompts :meth:`pending` returned, in order."""
+        if self._asked is None or len(texts) != len(self._asked[1]):
+            raise ValueError(f"feed got {len(texts)} texts for {0 if self._asked is None else len(self._asked[1])} "
+                             f"pending prompts")
+        self._fed = texts
+
+    def _query(self, world) -> None:
+        if self._fed is None:  # driven alone: ask the generator here
+            active, prompts, scenes = self._prompts(world)
+            if not prompts:
+                texts = []
+            elif getattr(self.generator, "wants_scenes", False):  # a vision policy also sees the scenes (BEV prefix)
+                texts = self.generator(prompts, scenes=scenes)
+            else:
+                texts = self.generator(prompts)
+            if len(texts) != len(prompts):
+                raise ValueError(f"generator returned {len(texts)} texts for {len(prompts)} prompts")
         else:
-            texts = self.generator(prompts)
-        if len(texts) != len(prompts):
-            raise ValueError(f"generator returned {len(texts)} texts for {len(prompts)} prompts")
+            (active, _, _), texts = self._asked, self._fed
+        self._asked = self._fed = None
         self.last_texts = texts
         actions = np.zeros((world.B, 1, 2 * NUM_WAYPOINTS + 1))
         for b, text in zip(active, texts):

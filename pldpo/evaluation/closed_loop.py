@@ -39,7 +39,7 @@ from pldpo.evaluation.agents import ExpertAgent
 from pldpo.evaluation.leaderboard import Infraction, RouteResult, score_route
 from pldpo.safety import SimplexSwitch, SupervisorConfig, TTCMonitor
 
-__all__ = ["RouteConfig", "EvalSuite", "load_suite", "run_suite"]
+__all__ = ["RouteConfig", "EvalSuite", "Lane", "load_suite", "run_suite", "run_lanes"]
 
 
 # ---------------------------------------------------------------- configuration
@@ -146,6 +146,18 @@ def load_suite(path: str | None = None, overrides: Sequence[str] = ()) -> EvalSu
 
 
 # ---------------------------------------------------------------- runner
+@dataclass
+class Lane:
+    """One configuration of a joint closed-loop run (:func:`run_lanes`): an agent under a safety layer."""
+
+    # the agent (its own object: a lane's agent keeps per-run state)
+    agent: object
+    # none | semantic (Simplex, baseline = conservative expert) | ttc (emergency brake)
+    safety: str = "none"
+    # the Simplex supervisor's settings (safety=semantic; None = the defaults)
+    supervisor_config: SupervisorConfig | None = None
+
+
 def run_suite(
     suite: EvalSuite,
     agent,
@@ -166,8 +178,36 @@ def run_suite(
     receives one dict per run with its interventions (step, reason, duration); ``drives`` (a
     list) receives each batch's :class:`RouteDrive` with its record (``pldpo.evaluation.route_plot``).
     """
-    if safety not in ("none", "semantic", "ttc"):
-        raise ValueError(f"safety must be none, semantic or ttc, got {safety!r}")
+    return run_lanes(suite, [Lane(agent, safety, supervisor_config)], repetitions=repetitions, routes=routes,
+                     batch_size=batch_size, progress=progress, logs=None if log is None else [log],
+                     drives=None if drives is None else [drives])[0]
+
+
+def run_lanes(
+    suite: EvalSuite,
+    lanes: Sequence[Lane],
+    *,
+    repetitions: int | None = None,
+    routes: Sequence[str] | None = None,
+    batch_size: int | None = None,
+    progress: bool = False,
+    logs: list[list] | None = None,
+    drives: list[list] | None = None,
+) -> list[list[RouteResult]]:
+    """Drive several configurations over the same route × repetition runs, stepped in lockstep.
+
+    Every lane drives its own copy of the same runs (same routes and seeds, so the runs pair up); at each
+    policy query the prompts of all lanes whose text agents share one generator object go to it in one
+    call (``PolicyAgent.pending`` / ``feed``), so configurations that drive the same weights (e.g. the
+    five ``base*`` ones) decode in one batch. Each lane's results equal those of :func:`run_suite` on it
+    alone, up to the float rounding of a larger decode batch. ``logs`` / ``drives``: one list per lane,
+    as ``run_suite``'s ``log`` / ``drives``. Returns one result list per lane.
+    """
+    for lane in lanes:
+        if lane.safety not in ("none", "semantic", "ttc"):
+            raise ValueError(f"safety must be none, semantic or ttc, got {lane.safety!r}")
+    if len({id(lane.agent) for lane in lanes}) != len(lanes):
+        raise ValueError("each lane needs its own agent object (an agent keeps per-run state)")
     reps = suite.repetitions if repetitions is None else repetitions
     if reps < 1:
         raise ValueError(f"repetitions must be >= 1, got {reps}")
@@ -180,18 +220,27 @@ def run_suite(
         chosen = [known[n] for n in routes]
     runs = [(cfg, cfg.seed + 1000 * rep) for rep in range(reps) for cfg in chosen]
     size = batch_size or len(runs)
-    results: list[RouteResult] = []
+    results: list[list[RouteResult]] = [[] for _ in lanes]
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(runs), desc=f"{getattr(agent, 'name', 'agent')} routes", unit="route")
+        names = ", ".join(getattr(lane.agent, "name", "agent") for lane in lanes)
+        bar = tqdm(total=len(runs) * len(lanes), desc=f"{names} routes", unit="route")
     for start in range(0, len(runs), size):
         batch = runs[start:start + size]
-        world = make_drive(suite, batch, record=drives is not None)
-        results += _drive(world, agent, safety, supervisor_config, bar, log)
-        if drives is not None:
-            drives.append(world)
+        drivers = [_LaneDrive(make_drive(suite, batch, record=drives is not None), lane, bar) for lane in lanes]
+        while True:
+            running = [d for d in drivers if d.running]
+            if not running:
+                break
+            _feed_queries(running)
+            for d in running:
+                d.step()
+        for i, d in enumerate(drivers):
+            results[i] += d.finish(None if logs is None else logs[i])
+            if drives is not None:
+                drives[i].append(d.world)
     if bar is not None:
         bar.close()
     return results
@@ -218,56 +267,94 @@ def results_of(world: RouteDrive, interventions, unparseable) -> list[RouteResul
     return out
 
 
-def _drive(world: RouteDrive, agent, safety: str, supervisor_config, bar, log) -> list[RouteResult]:
-    agent.reset(world)
-    B = world.B
-    sups = [SimplexSwitch(supervisor_config) for _ in range(B)] if safety == "semantic" else None
-    ttcs = [TTCMonitor() for _ in range(B)] if safety == "ttc" else None
-    baseline = ExpertAgent(conservative=True) if safety == "semantic" else None
-    if sups is not None and not hasattr(agent, "waypoints"):
-        raise ValueError(f"safety=semantic needs an agent that predicts waypoints, not {type(agent).__name__}")
-    if baseline is not None:
-        baseline.reset(world)
-    finished = np.zeros(B, dtype=bool)
-    max_steps = int(np.ceil(world.timeout.max() / world.dt)) + 1
-    for _ in range(max_steps):
+def _feed_queries(drivers: list[_LaneDrive]) -> None:
+    """One generator call per shared generator for every lane whose agent queries at this step."""
+    groups: dict[int, list[tuple[_LaneDrive, list[str], list]]] = {}
+    for d in drivers:
+        pending = getattr(d.agent, "pending", None)
+        asked = pending(d.world) if pending is not None else None
+        if asked is not None:
+            groups.setdefault(id(d.agent.generator), []).append((d, *asked))
+    for group in groups.values():
+        generator = group[0][0].agent.generator
+        prompts = [p for _, ps, _ in group for p in ps]
+        if not prompts:
+            texts = []
+        elif getattr(generator, "wants_scenes", False):  # a vision policy also sees the scenes (BEV prefix)
+            texts = generator(prompts, scenes=[s for _, _, ss in group for s in ss])
+        else:
+            texts = generator(prompts)
+        if len(texts) != len(prompts):
+            raise ValueError(f"generator returned {len(texts)} texts for {len(prompts)} prompts")
+        at = 0
+        for d, ps, _ in group:
+            d.agent.feed(d.world, list(texts[at:at + len(ps)]))
+            at += len(ps)
+
+
+class _LaneDrive:
+    """One lane's drive of one batch of runs, stepped from outside (:func:`run_lanes`)."""
+
+    def __init__(self, world: RouteDrive, lane: Lane, bar):
+        self.world, self.agent, self.safety, self.bar = world, lane.agent, lane.safety, bar
+        self.agent.reset(world)
+        B = world.B
+        self.sups = [SimplexSwitch(lane.supervisor_config) for _ in range(B)] if lane.safety == "semantic" else None
+        self.ttcs = [TTCMonitor() for _ in range(B)] if lane.safety == "ttc" else None
+        self.baseline = ExpertAgent(conservative=True) if lane.safety == "semantic" else None
+        if self.sups is not None and not hasattr(self.agent, "waypoints"):
+            raise ValueError(f"safety=semantic needs an agent that predicts waypoints, not {type(self.agent).__name__}")
+        if self.baseline is not None:
+            self.baseline.reset(world)
+        self.finished = np.zeros(B, dtype=bool)
+        self.steps_left = int(np.ceil(world.timeout.max() / world.dt)) + 1
+
+    @property
+    def running(self) -> bool:
+        return self.steps_left > 0 and not self.world.done
+
+    def step(self) -> None:
+        world, agent = self.world, self.agent
         controls = agent.controls(world)
-        if sups is not None:
+        if self.sups is not None:
             waypoints = agent.waypoints
             command, in_j, dist = world.route_info()
-            base_ctrl = baseline.controls(world)  # the baseline follows the drive all along, ready to take over
+            base_ctrl = self.baseline.controls(world)  # the baseline follows the drive all along, ready to take over
             for b in np.nonzero(world.active)[0]:
                 ahead = float(dist[b]) if np.isfinite(dist[b]) else None
-                out = sups[b].select(controls[b], waypoints[b], COMMANDS[int(command[b])], bool(in_j[b]),
-                                     float(world.ev[b]), baseline=base_ctrl[b].tolist, junction_ahead_m=ahead)
+                out = self.sups[b].select(controls[b], waypoints[b], COMMANDS[int(command[b])], bool(in_j[b]),
+                                          float(world.ev[b]), baseline=base_ctrl[b].tolist, junction_ahead_m=ahead)
                 if out.new_intervention is not None:
                     world.mark(int(b), "takeover", out.reason)
                 controls[b] = out[:3]
-        elif ttcs is not None:
+        elif self.ttcs is not None:
             for b in np.nonzero(world.active)[0]:
-                before = len(ttcs[b].interventions)
-                if ttcs[b].step(float(world.ev[b]), world.actors_ego_frame(int(b))).takeover:
+                before = len(self.ttcs[b].interventions)
+                if self.ttcs[b].step(float(world.ev[b]), world.actors_ego_frame(int(b))).takeover:
                     controls[b, 1], controls[b, 2] = 0.0, 1.0
-                if len(ttcs[b].interventions) > before:
+                if len(self.ttcs[b].interventions) > before:
                     world.mark(int(b), "takeover", "ttc")
         world.step(controls)
         if hasattr(agent, "after_step"):
             agent.after_step(world)
-        if baseline is not None:
-            baseline.after_step(world)
-        if bar is not None:
-            newly = ~world.active & ~finished
-            bar.update(int(newly.sum()))
-        finished = ~world.active
-        if world.done:
-            break
-    for b in np.nonzero(world.active)[0]:
-        world.end(int(b), "timeout")
-    monitors = sups or ttcs
-    interventions = [len(m.interventions) for m in monitors] if monitors else [0] * B
-    unparseable = getattr(agent, "unparseable", np.zeros(B, dtype=np.int64))
-    if log is not None:
-        for b in range(B):
-            log.append({"route": world.runs[b][0].name, "seed": world.runs[b][1],
-                        "interventions": [iv.to_dict() for iv in monitors[b].interventions] if monitors else []})
-    return results_of(world, interventions, unparseable)
+        if self.baseline is not None:
+            self.baseline.after_step(world)
+        if self.bar is not None:
+            newly = ~world.active & ~self.finished
+            self.bar.update(int(newly.sum()))
+        self.finished = ~world.active
+        self.steps_left -= 1
+
+    def finish(self, log: list | None) -> list[RouteResult]:
+        world = self.world
+        for b in np.nonzero(world.active)[0]:
+            world.end(int(b), "timeout")
+        monitors = self.sups or self.ttcs
+        B = world.B
+        interventions = [len(m.interventions) for m in monitors] if monitors else [0] * B
+        unparseable = getattr(self.agent, "unparseable", np.zeros(B, dtype=np.int64))
+        if log is not None:
+            for b in range(B):
+                log.append({"route": world.runs[b][0].name, "seed": world.runs[b][1],
+                            "interventions": [iv.to_dict() for iv in monitors[b].interventions] if monitors else []})
+        return results_of(world, interventions, unparseable)

@@ -51,9 +51,15 @@ __all__ = [
     "decomposition",
     "PAIRED_COMPARISONS",
     "paired_differences",
+    "PAPER_EFFECTS",
+    "effect_power",
+    "paired_by_town",
+    "stability",
     "results_markdown",
     "plot_results",
     "plot_paired",
+    "paired_table",
+    "stability_table",
     "write_experiment_outputs",
     "run_configurations",
     "result_row",
@@ -112,6 +118,19 @@ PAIRED_COMPARISONS: tuple[tuple[str, str, str], ...] = (
 )
 
 
+#: effect sizes the paper reports: (name, comparisons it bears on (A, B), metric, size)
+PAPER_EFFECTS: tuple[tuple[str, tuple[tuple[str, str], ...], str, float], ...] = (
+    ("CSN on LMDrive, +10.1 DS", (("base+csn", "base"), ("pldpo+csn", "pldpo")), "ds", 10.1),
+    ("CSN on PL-DPO-NLL, +8.0 DS", (("pldpo+csn", "pldpo"), ("pldpo+csn", "pldpo+flat")), "ds", 8.0),
+    ("supervisor, +0.03 IS", (("pldpo+csn+semantic", "pldpo+csn"), ("pldpo+semantic", "pldpo"),
+                              ("base+semantic", "base")), "is", 0.03),
+    ("supervisor, +0.06 IS", (("pldpo+csn+semantic", "pldpo+csn"), ("pldpo+semantic", "pldpo"),
+                              ("base+semantic", "base")), "is", 0.06),
+)
+#: the town of the preference data (the paper's distribution-shift split: this town against the others)
+TRAINING_TOWN = "town01"
+
+
 def select_configurations(spec: str | None) -> list[TableRow]:
     """``None`` / ``"all"`` → all ten; otherwise a comma list of ids (order kept, unknown ids are an error)."""
     if spec is None or spec.strip() in ("", "all"):
@@ -133,7 +152,7 @@ def _bootstrap_settings(rows: list[dict], n_boot: int | None, seed: int | None) 
 
 
 def paired_differences(rows: list[dict], metric: str = "ds", n_boot: int | None = None,
-                       seed: int | None = None) -> list[dict]:
+                       seed: int | None = None, comparisons=PAIRED_COMPARISONS) -> list[dict]:
     """Paired bootstrap differences A − B of :data:`PAIRED_COMPARISONS` present in ``rows``.
 
     A comparison is reported when both configurations are in ``rows`` with their per-route
@@ -147,11 +166,58 @@ def paired_differences(rows: list[dict], metric: str = "ds", n_boot: int | None 
     n_boot, seed = _bootstrap_settings(rows, n_boot, seed)
     by_id = {r["config"]: r for r in rows if r.get("routes")}
     out = []
-    for a, b, label in PAIRED_COMPARISONS:
+    for a, b, label in comparisons:
         if a in by_id and b in by_id:
             d = paired_difference(by_id[a]["routes"], by_id[b]["routes"], metric, n_boot=n_boot, seed=seed,
                                   names=(a, b))
             out.append({"a": a, "b": b, "label": label, **d})
+    return out
+
+
+def effect_power(rows: list[dict], n_boot: int | None = None, seed: int | None = None) -> list[dict]:
+    """Could this run detect the paper's effects (:data:`PAPER_EFFECTS`)? One dict per (effect, comparison)
+    present in ``rows``: ``effect, size, metric, a, b, mean, ci_low, ci_high, n, mde, detectable`` with
+    ``detectable`` = size ≥ MDE at 80 % power (``pldpo.evaluation.paired_stats.minimum_detectable_effect``)."""
+    out = []
+    for name, pairs, metric, size in PAPER_EFFECTS:
+        comps = tuple((a, b, f"{a} − {b}") for a, b in pairs)
+        for d in paired_differences(rows, metric, n_boot, seed, comparisons=comps):
+            out.append({"effect": name, "size": size, **d,
+                        "detectable": d["mde"] is not None and size >= d["mde"]})
+    return out
+
+
+def _subset(rows: list[dict], keep) -> list[dict]:
+    """``rows`` with only the per-route runs ``keep(run)`` accepts (rows without runs dropped)."""
+    out = []
+    for r in rows:
+        runs = [x for x in r.get("routes") or [] if keep(x)]
+        if runs:
+            out.append({**r, "routes": runs})
+    return out
+
+
+def paired_by_town(rows: list[dict], town: str = TRAINING_TOWN, n_boot: int | None = None,
+                   seed: int | None = None) -> dict[str, list[dict]]:
+    """:func:`paired_differences` of DS on the runs in ``town`` (the preference data's) and on all other towns,
+    from each run's ``town`` (``result_row``): the distribution-shift question. Keys ``town`` and "other towns"."""
+    return {town: paired_differences(_subset(rows, lambda x: x.get("town") == town), "ds", n_boot, seed),
+            "other towns": paired_differences(_subset(rows, lambda x: x.get("town") != town), "ds", n_boot, seed)}
+
+
+def stability(first: list[dict], second: list[dict]) -> list[dict]:
+    """Verdicts of two runs of the same configurations on disjoint seed sets, side by side: for every paired
+    difference in either, ``label, first, second`` (mean, CI, verdict of each, None when absent) and
+    ``same_sign`` (both means of one sign) and ``same_verdict``."""
+    a = {p["label"]: p for p in first}
+    b = {p["label"]: p for p in second}
+    out = []
+    for label in [*a, *(k for k in b if k not in a)]:
+        x, y = a.get(label), b.get(label)
+        both = x is not None and y is not None
+        out.append({"label": label, "first": x, "second": y,
+                    "same_sign": both and (x["mean"] > 0) == (y["mean"] > 0) and x["mean"] != 0 and y["mean"] != 0,
+                    "same_verdict": both and x["verdict"] == y["verdict"]})
     return out
 
 
@@ -210,10 +276,24 @@ def results_markdown(rows: list[dict], title: str = "Closed-loop evaluation",
     paired = paired_differences(rows) if paired is None else paired
     if paired:
         lines += ["", "## Paired differences of DS (A − B on the same routes and seeds, 95 % bootstrap CI over pairs)",
-                  "", "| difference | A | B | ΔDS | 95 % CI | pairs | verdict |", "|---|---|---|---:|---:|---:|---|"]
-        for p in paired:
-            lines.append(f"| {p['label']} | {p['a']} | {p['b']} | {p['mean']:+.1f} | "
-                         f"[{p['ci_low']:+.1f}, {p['ci_high']:+.1f}] | {p['n']} | {p['verdict']} |")
+                  "", "MDE: the smallest difference this many pairs detect with 80 % power, from the observed "
+                  "spread of the pair differences (`pldpo.evaluation.paired_stats`).", ""]
+        lines += paired_table(paired)
+        power = effect_power(rows)
+        if power:
+            lines += ["", "## What this run could detect (the paper's effect sizes against the MDE)", "",
+                      "| paper effect | A − B | Δ | 95 % CI | pairs | MDE (80 %) | detectable |",
+                      "|---|---|---:|---:|---:|---:|---|"]
+            for q in power:
+                digits = 1 if q["metric"] == "ds" else 3
+                lines.append(f"| {q['effect']} | {q['a']} − {q['b']} ({q['metric'].upper()}) | {q['mean']:+.{digits}f} | "
+                             f"[{q['ci_low']:+.{digits}f}, {q['ci_high']:+.{digits}f}] | {q['n']} | "
+                             f"{_mde(q, digits)} | {'yes' if q['detectable'] else 'no'} |")
+        towns = paired_by_town(rows)
+        if all(towns.values()):
+            lines += ["", f"## By town: {TRAINING_TOWN} (the preference data's town) against the other towns", ""]
+            for town, part in towns.items():
+                lines += [f"**{town}**", ""] + paired_table(part) + [""]
     dec = decomposition(rows)
     if dec:
         lines += ["", "## Text decomposition of DS (info = flat − template, struct = csn − flat)", "",
@@ -226,6 +306,33 @@ def results_markdown(rows: list[dict], title: str = "Closed-loop evaluation",
             lines.append(f"| {model} | {d['template']:.1f} | {d['flat']:.1f} | {d['csn']:.1f} | "
                          f"{d['info']:+.1f} | {d['struct']:+.1f} | {d['total']:+.1f} | {ci} | {si} | {ss} |")
     return "\n".join(lines) + "\n"
+
+
+def _mde(p: dict, digits: int = 1) -> str:
+    return "–" if p.get("mde") is None else f"{p['mde']:.{digits}f}"
+
+
+def paired_table(paired: list[dict]) -> list[str]:
+    """Markdown rows of DS paired differences: Δ, 95 % CI, its half-width, MDE at 80 % power, pairs, verdict."""
+    lines = ["| difference | A | B | ΔDS | 95 % CI | half-width | MDE (80 %) | pairs | verdict |",
+             "|---|---|---|---:|---:|---:|---:|---:|---|"]
+    for p in paired:
+        lines.append(f"| {p['label']} | {p['a']} | {p['b']} | {p['mean']:+.1f} | "
+                     f"[{p['ci_low']:+.1f}, {p['ci_high']:+.1f}] | {p['half_width']:.1f} | {_mde(p)} | {p['n']} | "
+                     f"{p['verdict']} |")
+    return lines
+
+
+def stability_table(rows: list[dict]) -> list[str]:
+    """Markdown of :func:`stability`: each difference in both runs, and whether they agree."""
+    def cell(p):
+        return "–" if p is None else f"{p['mean']:+.1f} [{p['ci_low']:+.1f}, {p['ci_high']:+.1f}] {p['verdict']}"
+
+    lines = ["| difference | first seed set | second seed set | same sign | same verdict |", "|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['label']} | {cell(r['first'])} | {cell(r['second'])} | "
+                     f"{'yes' if r['same_sign'] else 'no'} | {'yes' if r['same_verdict'] else 'no'} |")
+    return lines
 
 
 def plot_paired(paired: list[dict], out_dir: str | Path) -> Path | None:
@@ -307,8 +414,9 @@ def plot_results(rows: list[dict], out_dir: str | Path) -> list[Path]:
 
 def write_experiment_outputs(rows: list[dict], out_dir: str | Path, title: str = "Closed-loop evaluation",
                              plots: bool = True) -> dict[str, Path]:
-    """Write ``results.json`` (list of rows), ``paired.json`` (:func:`paired_differences`), ``results.md``
-    and the PNG plots (``ds``, ``decomposition``, ``paired``) into ``out_dir``; returns the paths by name."""
+    """Write ``results.json`` (list of rows), ``paired.json`` (:func:`paired_differences`, with half-widths and
+    MDEs), ``power.json`` (:func:`effect_power`, :func:`paired_by_town`), ``results.md`` and the PNG plots
+    (``ds``, ``decomposition``, ``paired``) into ``out_dir``; returns the paths by name."""
     for i, r in enumerate(rows):
         missing = [k for k in RESULT_KEYS if k not in r]
         if missing:
@@ -320,6 +428,9 @@ def write_experiment_outputs(rows: list[dict], out_dir: str | Path, title: str =
     paths["json"].write_text(json.dumps(rows, indent=2) + "\n")
     paired = paired_differences(rows)
     paths["paired_json"].write_text(json.dumps(paired, indent=2) + "\n")
+    paths["power_json"] = out_dir / "power.json"
+    paths["power_json"].write_text(json.dumps({"effects": effect_power(rows), "by_town": paired_by_town(rows)},
+                                              indent=2) + "\n")
     paths["markdown"].write_text(results_markdown(rows, title, paired=paired))
     if plots:
         for p in plot_results(rows, out_dir):
@@ -342,31 +453,39 @@ def run_configurations(
     log: dict | None = None,
     drives: dict | None = None,
 ) -> list[dict]:
-    """Run each configuration on the suite; one result row per configuration.
+    """Run the configurations on the suite, stepped together; one result row per configuration.
 
     ``generator_factory(adapter: bool)`` returns the text generator of the base model
-    (False) or base + adapter (True), e.g. ``LMGenerator(model, tok, use_adapter=...)``;
-    ``noise`` is the perception noise of the ``csn+noise`` condition. ``log`` (a dict)
-    receives the per-run intervention logs under each configuration id; ``drives`` (a dict)
-    the recorded drives (for ``pldpo.evaluation.route_plot.write_route_plots``) under each id.
+    (False) or base + adapter (True), e.g. ``LMGenerator(model, tok, use_adapter=...)``; it is called once
+    per value, and the configurations of one value share that generator, so their queries decode in one
+    batch (``pldpo.evaluation.closed_loop.run_lanes``). ``noise`` is the perception noise of the
+    ``csn+noise`` condition. ``log`` (a dict) receives the per-run intervention logs under each
+    configuration id; ``drives`` (a dict) the recorded drives (for
+    ``pldpo.evaluation.route_plot.write_route_plots``) under each id.
     """
     from pldpo.evaluation.agents import PolicyAgent
-    from pldpo.evaluation.closed_loop import run_suite
+    from pldpo.evaluation.closed_loop import Lane, run_lanes
 
-    rows = []
+    generators: dict[bool, object] = {}
+    lanes = []
     for cfg in configurations:
-        agent = PolicyAgent(generator_factory(cfg.adapter), cfg.condition, noise=noise)
+        if cfg.adapter not in generators:
+            generators[cfg.adapter] = generator_factory(cfg.adapter)
+        agent = PolicyAgent(generators[cfg.adapter], cfg.condition, noise=noise)
         agent.name = cfg.id
-        run_log: list = []
-        recorded: list | None = [] if drives is not None else None
-        results = run_suite(suite, agent, repetitions=repetitions, safety=cfg.safety, routes=routes,
-                            progress=progress, log=run_log, drives=recorded)
+        lanes.append(Lane(agent, cfg.safety))
+    logs = [[] for _ in configurations]
+    recorded = [[] for _ in configurations] if drives is not None else None
+    results = run_lanes(suite, lanes, repetitions=repetitions, routes=routes, progress=progress, logs=logs,
+                        drives=recorded)
+    rows = []
+    for i, cfg in enumerate(configurations):
         if drives is not None:
-            drives[cfg.id] = recorded
-        rows.append(result_row(cfg.id, results, suite, label=cfg.label, adapter=cfg.adapter,
+            drives[cfg.id] = recorded[i]
+        rows.append(result_row(cfg.id, results[i], suite, label=cfg.label, adapter=cfg.adapter,
                                condition=cfg.condition, safety=cfg.safety))
         if log is not None:
-            log[cfg.id] = run_log
+            log[cfg.id] = logs[i]
     return rows
 
 
@@ -374,11 +493,13 @@ def result_row(config: str, results, suite, **extra) -> dict:
     """A results.json row: the summary of ``results`` (pldpo.evaluation.leaderboard.summarize) plus per-route rows.
 
     ``routes`` holds one run per (route, seed) (``RouteResult.to_dict``: route, seed, ds, rc,
-    is, ...), the keys the paired differences match on; ``bootstrap_resamples`` /
+    is, ..., plus the route's ``town``), the keys the paired differences match on; ``bootstrap_resamples`` /
     ``bootstrap_seed`` are the suite's bootstrap settings, reused for them.
     """
     from pldpo.evaluation.leaderboard import summarize
 
     s = summarize(results, n_resamples=suite.bootstrap_resamples, seed=suite.bootstrap_seed)
+    town = {r.name: r.town for r in suite.routes}
     return {"config": config, **extra, **s, "bootstrap_resamples": suite.bootstrap_resamples,
-            "bootstrap_seed": suite.bootstrap_seed, "routes": [r.to_dict() for r in results]}
+            "bootstrap_seed": suite.bootstrap_seed,
+            "routes": [{**r.to_dict(), "town": town.get(r.route)} for r in results]}

@@ -14,6 +14,14 @@ independently (which would add the route-to-route spread twice and hide real dif
     Δ*_b   = (1/n) Σ_j d_{I_bj},  I_bj ~ U{1..n}       b = 1..B (seeded numpy Generator, one (B, n) draw)
     CI     = [q_{(1−c)/2}(Δ*), q_{(1+c)/2}(Δ*)]        (percentile bootstrap, c = 0.95)
 
+Power: the minimum detectable effect at 80 % power (two-sided test at 1 − c) from the observed
+spread of the pair differences, s_d = √(Σ_i (d_i − Δ)² / (n − 1)):
+
+    MDE    = (z_{(1+c)/2} + z_{power}) · s_d / √n     (= 2.80 s_d / √n at c = 0.95, power 0.8)
+
+An effect at least MDE in size would give a CI excluding 0 in 80 % of runs of this size; a smaller one
+mostly would not, so a "not distinguishable" verdict says nothing about effects below MDE.
+
 Verdict: "A better" when the CI lies above 0, "B better" when below, otherwise "not
 distinguishable from 0" (a CI that touches 0 counts as spanning it); for a metric where
 lower is better the two names swap. One pair gives a zero-width CI at its difference.
@@ -26,11 +34,12 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 __all__ = ["NOT_DISTINGUISHABLE", "share_cells", "pair_key", "match_pairs", "bootstrap_difference", "verdict",
-           "paired_difference"]
+           "minimum_detectable_effect", "paired_difference"]
 
 NOT_DISTINGUISHABLE = "not distinguishable from 0"
 N_BOOT = 1000  # [-] default bootstrap resamples
 CONFIDENCE = 0.95  # [-] default CI level
+POWER = 0.8  # [-] power of the minimum detectable effect
 
 
 def pair_key(run) -> tuple[str, int]:
@@ -105,6 +114,23 @@ def bootstrap_difference(diffs: Sequence[float], n_boot: int = N_BOOT, confidenc
     return bootstrap_ci(d, n_resamples=n_boot, confidence=confidence, seed=seed)
 
 
+def minimum_detectable_effect(diffs: Sequence[float], power: float = POWER,
+                              confidence: float = CONFIDENCE) -> float | None:
+    """MDE = (z_{(1+c)/2} + z_power) · s_d / √n of paired differences (module docstring); None for n < 2.
+
+    Example: d = (1, 3) → s_d = √2, n = 2, MDE = 2.8016 · √2 / √2 = 2.8016 (c = 0.95, power 0.8).
+    """
+    from statistics import NormalDist
+
+    if not (0.0 < power < 1.0 and 0.0 < confidence < 1.0):
+        raise ValueError(f"power and confidence must be in (0, 1), got {power}, {confidence}")
+    d = np.asarray(diffs, dtype=np.float64).reshape(-1)
+    if d.size < 2:
+        return None
+    z = NormalDist().inv_cdf((1.0 + confidence) / 2.0) + NormalDist().inv_cdf(power)
+    return float(z * d.std(ddof=1) / np.sqrt(d.size))
+
+
 def verdict(ci_low: float, ci_high: float, names: tuple[str, str] = ("A", "B"),
             higher_is_better: bool = True) -> str:
     """The verdict of a CI of A − B: A better (CI > 0), B better (CI < 0), else not distinguishable from 0."""
@@ -123,13 +149,15 @@ def paired_difference(a_rows: Sequence, b_rows: Sequence, metric: str = "ds", n_
     ``a_rows`` / ``b_rows``: the per-run rows of two configurations (a results row's
     ``"routes"`` list, or RouteResults). Returns ``{"metric", "mean", "ci_low", "ci_high",
     "n", "verdict", "a_mean", "b_mean", "confidence"}`` with ``mean`` = Δ = mean(A) − mean(B)
-    and ``n`` the number of pairs.
+    and ``n`` the number of pairs, plus ``half_width`` = (high − low) / 2 and ``mde`` (80 % power, None for
+    one pair).
     """
     keys, a, b = match_pairs(a_rows, b_rows, metric, names)
     mean, low, high = bootstrap_difference(a - b, n_boot, confidence, seed)
     return {"metric": metric, "mean": mean, "ci_low": low, "ci_high": high, "n": len(keys),
             "verdict": verdict(low, high, names, higher_is_better), "a_mean": float(a.mean()),
-            "b_mean": float(b.mean()), "confidence": confidence}
+            "b_mean": float(b.mean()), "confidence": confidence, "half_width": (high - low) / 2.0,
+            "mde": minimum_detectable_effect(a - b, confidence=confidence)}
 
 
 def share_cells(d: dict) -> tuple[str, str]:

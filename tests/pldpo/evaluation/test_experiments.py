@@ -15,10 +15,12 @@ from pldpo.evaluation.experiments import (
     PAPER_CONFIGURATIONS,
     RESULT_KEYS,
     decomposition,
+    paired_by_town,
     paired_differences,
     results_markdown,
     run_configurations,
     select_configurations,
+    stability,
     write_experiment_outputs,
 )
 
@@ -91,16 +93,24 @@ def test_write_outputs_checks_rows_and_writes_plots(tmp_path):
 
 def test_run_configurations_with_a_scripted_model(tmp_path):
     suite = load_suite(tiny_suite_yaml(tmp_path))
-    made = []
+    made = {}
 
     def factory(adapter: bool):
-        made.append(adapter)
-        return ScriptedGenerator(STRAIGHT if adapter else "no idea")
+        made[adapter] = ScriptedGenerator(STRAIGHT if adapter else "no idea")
+        return made[adapter]
 
     configs = select_configurations("base,pldpo,pldpo+ttc,pldpo+csn+semantic")
     log: dict = {}
     rows = run_configurations(suite, configs, factory, log=log)
-    assert made == [False, True, True, True]
+    made_calls = made[True].calls
+    assert list(made) == [False, True]  # one generator per model, shared by its configurations
+    # the three adapter configurations query in lockstep: one call per query step of the longest, not one each
+    alone = []
+    for cfg, joint in zip(configs[1:], rows[1:]):
+        (row_alone,) = run_configurations(suite, [cfg], factory)
+        alone.append(made[True].calls)
+        assert row_alone["routes"] == joint["routes"]  # driving alongside others changes nothing
+    assert made_calls == max(alone) < sum(alone)
     assert [r["config"] for r in rows] == ["base", "pldpo", "pldpo+ttc", "pldpo+csn+semantic"]
     for r in rows:
         assert all(k in r for k in RESULT_KEYS) and r["n"] == 2 and len(r["routes"]) == 2
@@ -171,7 +181,11 @@ def test_paired_differences_only_for_configurations_present():
     assert second["mean"] == 0.0 and second["ci_low"] == pytest.approx(-20.0)
     assert second["ci_high"] == pytest.approx(20.0) and second["verdict"] == "not distinguishable from 0"
     md = results_markdown(rows)
-    assert "## Paired differences" in md and "| PL-DPO-NLL − base | pldpo | base | +10.0 | [+10.0, +10.0] | 4 |" in md
+    assert "## Paired differences" in md
+    assert "| PL-DPO-NLL − base | pldpo | base | +10.0 | [+10.0, +10.0] | 0.0 | 0.0 | 4 |" in md
+    # d = (20, −20, 20, −20): s_d = √(4 · 400 / 3) = 23.094, MDE = 2.8016 · 23.094 / √4 = 32.35
+    assert second["mde"] == pytest.approx(32.35, abs=0.01) and second["half_width"] == pytest.approx(20.0)
+    assert "| CSN on PL-DPO-NLL, +8.0 DS | pldpo+csn − pldpo (DS) | +0.0 | [-20.0, +20.0] | 4 | 32.3 | no |" in md
     assert {(a, b) for a, b, _ in PAIRED_COMPARISONS} >= {("pldpo+csn", "pldpo+flat"), ("pldpo+ttc", "pldpo"),
                                                           ("pldpo+csn+semantic", "pldpo+csn"),
                                                           ("pldpo+semantic", "pldpo")}
@@ -216,3 +230,23 @@ def test_write_outputs_paired_json_and_plot(tmp_path):
     assert [(p["a"], p["b"], p["mean"]) for p in paired] == [("pldpo", "base", 10.0), ("pldpo+ttc", "pldpo", -10.0)]
     assert paired[1]["verdict"] == "pldpo better"
     assert paths["paired"].read_bytes()[:4] == b"\x89PNG" and "Paired differences" in paths["markdown"].read_text()
+
+
+def test_by_town_split_and_stability_of_verdicts():
+    """Runs on r0 are in town01, r1 in town05: each side's difference uses its own runs only."""
+    def towned(config, ds):
+        r = routed(config, ds)
+        for x in r["routes"]:
+            x["town"] = "town01" if x["route"] == "r0" else "town05"
+        return r
+
+    rows = [towned("base", [50.0, 50.0, 50.0, 50.0]), towned("pldpo", [60.0, 62.0, 40.0, 44.0])]
+    split = paired_by_town(rows)
+    (home,), (away,) = split["town01"], split["other towns"]
+    assert (home["mean"], home["n"]) == (11.0, 2) and (away["mean"], away["n"]) == (-8.0, 2)
+    assert "## By town" in results_markdown(rows)
+    again = paired_differences([towned("base", [50.0] * 4), towned("pldpo", [40.0, 45.0, 41.0, 44.0])])
+    (row,) = stability(paired_differences(rows), again)
+    assert row["label"] == "PL-DPO-NLL − base" and not row["same_sign"] and not row["same_verdict"]
+    (same,) = stability(again, again)
+    assert same["same_sign"] and same["same_verdict"]

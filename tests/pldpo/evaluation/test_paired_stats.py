@@ -10,6 +10,7 @@ from pldpo.evaluation.paired_stats import (
     NOT_DISTINGUISHABLE,
     bootstrap_difference,
     match_pairs,
+    minimum_detectable_effect,
     paired_difference,
     verdict,
 )
@@ -101,3 +102,23 @@ def test_verdict_and_seeded_bootstrap():
     assert bootstrap_difference(d, 300, seed=4) == bootstrap_difference(d, 300, seed=4)
     mean, lo, hi = bootstrap_difference(d, 300, seed=4)
     assert mean == pytest.approx(11.0 / 6.0) and lo < mean < hi
+
+
+def test_minimum_detectable_effect_hand_computed():
+    """MDE = (z_0.975 + z_0.8) s_d / √n with z_0.975 + z_0.8 = 1.959964 + 0.841621 = 2.801585.
+
+    d = (1, 3): s_d = √2, n = 2 → 2.801585. d = (0, 1, 2, 3, 4): s_d = √(10 / 4) = 1.581139, √5 = 2.236068 →
+    2.801585 · 0.707107 = 1.981020. Four times the pairs halve it: d repeated 4 times (n = 20) has
+    s_d = √(40 / 19) = 1.450953, MDE = 2.801585 · 1.450953 / √20 = 0.908954. One pair: None.
+    """
+    assert minimum_detectable_effect([1.0, 3.0]) == pytest.approx(2.801585, abs=1e-6)
+    assert minimum_detectable_effect([0, 1, 2, 3, 4]) == pytest.approx(1.981020, abs=1e-6)
+    assert minimum_detectable_effect([0, 1, 2, 3, 4] * 4) == pytest.approx(0.908954, abs=1e-6)
+    assert minimum_detectable_effect([5.0]) is None
+    assert minimum_detectable_effect([2.0, 2.0, 2.0]) == 0.0
+    with pytest.raises(ValueError, match="power"):
+        minimum_detectable_effect([1.0, 2.0], power=1.0)
+    d = paired_difference(runs(dict(zip(KEYS, [10.0, 20.0, 30.0, 40.0]))), runs(dict(zip(KEYS, [10.0, 19.0, 29.0,
+                                                                                                   36.0]))))
+    assert d["mde"] == pytest.approx(minimum_detectable_effect([0.0, 1.0, 1.0, 4.0]))
+    assert d["half_width"] == pytest.approx((d["ci_high"] - d["ci_low"]) / 2)

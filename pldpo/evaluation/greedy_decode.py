@@ -1,0 +1,194 @@
+"""Greedy decoding of a Llama-family causal LM in plain tensor ops (the closed loop's and offline checks' decoder).
+
+    from pldpo.evaluation.greedy_decode import greedy_decode, unsupported
+    new_ids = greedy_decode(model, attention_mask, input_ids=input_ids, max_new_tokens=96, eos_token_id=2,
+                            pad_token_id=0)
+
+The same tokens as ``model.generate(do_sample=False)`` on a left-padded batch, without its per-token cost.
+On a 0.93 M-parameter model HF's generation loop spends about 4/5 of its time outside the linear layers
+(module wrappers, cache objects, logits processors, stopping criteria; DESIGN §10); here one decode step is
+about 25 tensor ops per layer:
+
+    weights    W_p = W_p + Σ_a s_a B_a A_a                   LoRA merged once per call (adapter off: W_p)
+               W_qkv = [W_q; W_k; W_v], W_gu = [W_gate; W_up]  (one matmul each)
+    prefill    positions p_t = Σ_{t' ≤ t} m_t' − 1 (left pads: 1, as HF); every prompt token at once
+    step       h = RMSNorm(x);  [q; k] = RoPE(h W_qk^T, p);  v = h W_v^T;  K, V cache at slot T + s
+               x += SDPA(q, K[:n], V[:n], mask = real keys) W_o^T;  x += (silu(h' W_g^T) ⊙ h' W_u^T) W_d^T
+    greedy     y = argmax(RMSNorm(x_last) W_head^T); finished rows emit the pad id; stop when all have ended
+
+The KV cache is one pre-allocated (layers, B, H_kv, T + max_new, D) tensor pair; RoPE's cos / sin come from
+the model's own rotary module (so its scaling variants hold). :func:`unsupported` names why a model cannot
+take this path (not Llama-family, a LoRA variant such as DoRA, a generation config with penalties or
+forced tokens); ``pldpo.evaluation.action_check.generate_texts`` then falls back to ``model.generate``.
+Sums are taken in another order than HF's, so logits agree to float rounding and the greedy tokens agree
+unless two logits tie to within it (tests/pldpo/evaluation/test_greedy_decode.py checks equality).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["unsupported", "greedy_decode"]
+
+#: architectures with the Llama block (pre-norm RMSNorm, RoPE, SwiGLU MLP, optional GQA and biases)
+LLAMA_FAMILY = ("llama",)
+#: generation-config fields whose non-default value changes greedy decoding
+_NEUTRAL_GENERATION = {"repetition_penalty": (None, 1.0), "no_repeat_ngram_size": (None, 0),
+                       "bad_words_ids": (None,), "min_length": (None, 0), "min_new_tokens": (None, 0),
+                       "forced_bos_token_id": (None,), "forced_eos_token_id": (None,), "suppress_tokens": (None,),
+                       "begin_suppress_tokens": (None,), "sequence_bias": (None,), "encoder_repetition_penalty":
+                       (None, 1.0), "exponential_decay_length_penalty": (None,)}
+_PROJECTIONS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+
+
+def _causal_lm(model):
+    """The ``*ForCausalLM`` inside a PEFT wrapper (or the model itself)."""
+    inner = model.get_base_model() if hasattr(model, "get_base_model") else model
+    return getattr(inner, "module", inner)
+
+
+def unsupported(model) -> str | None:
+    """Why ``model`` cannot use :func:`greedy_decode` (None when it can)."""
+    lm = _causal_lm(model)
+    cfg = getattr(lm, "config", None)
+    if cfg is None or getattr(cfg, "model_type", None) not in LLAMA_FAMILY:
+        return f"model type {getattr(cfg, 'model_type', None)!r} is not one of {LLAMA_FAMILY}"
+    if getattr(cfg, "hidden_act", "silu") != "silu":
+        return f"hidden_act {cfg.hidden_act!r} is not silu"
+    if getattr(cfg, "pretraining_tp", 1) != 1:
+        return "pretraining_tp > 1"
+    gen = getattr(lm, "generation_config", None)
+    for name, neutral in _NEUTRAL_GENERATION.items():
+        value = getattr(gen, name, None) if gen is not None else None
+        if value not in neutral:
+            return f"generation_config.{name} = {value!r} changes greedy decoding"
+    for layer in lm.model.layers:
+        for mod in (layer.self_attn, layer.mlp):
+            for name in _PROJECTIONS:
+                proj = getattr(mod, name, None)
+                if proj is not None and getattr(proj, "lora_variant", None):
+                    return f"{name} carries a LoRA variant ({', '.join(proj.lora_variant)}), e.g. DoRA"
+    return None
+
+
+def _weight(proj) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(W, b) of a linear projection as it computes now: a PEFT LoRA layer's active adapters merged in."""
+    base = getattr(proj, "base_layer", None)
+    if base is None:
+        return proj.weight, proj.bias
+    w = base.weight
+    if not proj.disable_adapters and not proj.merged:
+        for name in proj.active_adapters:
+            if name in proj.lora_A:
+                w = w + proj.get_delta_weight(name).to(w.dtype)
+    return w, base.bias
+
+
+def _cat(parts: list[tuple[torch.Tensor, torch.Tensor | None]]) -> tuple[torch.Tensor, torch.Tensor | None]:
+    w = torch.cat([p[0] for p in parts])
+    if all(p[1] is None for p in parts):
+        return w, None
+    return w, torch.cat([p[1] if p[1] is not None else w.new_zeros(p[0].shape[0]) for p in parts])
+
+
+class _Layer:
+    """The fused weights of one decoder block."""
+
+    def __init__(self, layer):
+        att, mlp = layer.self_attn, layer.mlp
+        self.qkv = _cat([_weight(att.q_proj), _weight(att.k_proj), _weight(att.v_proj)])
+        self.o = _weight(att.o_proj)
+        self.gu = _cat([_weight(mlp.gate_proj), _weight(mlp.up_proj)])
+        self.down = _weight(mlp.down_proj)
+        self.norm_in = (layer.input_layernorm.weight, layer.input_layernorm.variance_epsilon)
+        self.norm_post = (layer.post_attention_layernorm.weight, layer.post_attention_layernorm.variance_epsilon)
+
+
+def _rms(x: torch.Tensor, norm) -> torch.Tensor:
+    """RMSNorm as HF computes it: w · (x / √(mean(x²) + ε)), in float32."""
+    w, eps = norm
+    h = x.float()
+    return w * (h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + eps)).to(x.dtype)
+
+
+def _rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """x cos + rotate_half(x) sin, rotate_half([a, b]) = [−b, a]; x (B, heads, T, D), cos / sin (B, 1, T, D)."""
+    half = x.shape[-1] // 2
+    return x * cos + torch.cat((-x[..., half:], x[..., :half]), dim=-1) * sin
+
+
+@torch.no_grad()
+def greedy_decode(model, attention_mask: torch.Tensor, *, input_ids: torch.Tensor | None = None,
+                  inputs_embeds: torch.Tensor | None = None, max_new_tokens: int, eos_token_id,
+                  pad_token_id: int) -> torch.Tensor:
+    """(B, n ≤ max_new_tokens) greedy continuation of a left-padded batch (module doc), pads after each EOS.
+
+    ``attention_mask`` (B, T) (1 = real token); the prompt as ``input_ids`` (B, T) or as ``inputs_embeds``
+    (B, T, H) (e.g. with a visual prefix), exactly one of them.
+    ``eos_token_id``: an id or a list of ids. The model must pass :func:`unsupported`.
+    """
+    if (input_ids is None) == (inputs_embeds is None):
+        raise ValueError("greedy_decode takes exactly one of input_ids and inputs_embeds")
+    reason = unsupported(model)
+    if reason is not None:
+        raise ValueError(f"greedy_decode cannot run this model: {reason}")
+    lm = _causal_lm(model)
+    cfg, core = lm.config, lm.model
+    H, Hkv = cfg.num_attention_heads, getattr(cfg, "num_key_value_heads", None) or cfg.num_attention_heads
+    D = getattr(cfg, "head_dim", None) or cfg.hidden_size // H
+    layers = [_Layer(layer) for layer in core.layers]
+    head_w, head_b = _weight(lm.lm_head)
+    final_norm = (core.norm.weight, core.norm.variance_epsilon)
+    B, T = attention_mask.shape
+    mask = attention_mask.bool()
+    x = core.embed_tokens(input_ids) if inputs_embeds is None else inputs_embeds
+    dtype, device = x.dtype, x.device
+    eos = torch.tensor([eos_token_id] if isinstance(eos_token_id, int) else list(eos_token_id), device=device)
+    total = T + max_new_tokens
+    # positions as HF: count of real tokens before, pads at 1; a table of cos / sin for every position
+    pos = (attention_mask.long().cumsum(-1) - 1).masked_fill(~mask, 1)  # (B, T)
+    cos_t, sin_t = core.rotary_emb(x, torch.arange(total + 1, device=device)[None])  # (1, total + 1, D)
+    cos_t, sin_t = cos_t[0], sin_t[0]
+    keys = torch.zeros(len(layers), B, Hkv, total, D, dtype=dtype, device=device)
+    values = torch.zeros_like(keys)
+    real = torch.ones(B, total, dtype=torch.bool, device=device)  # keys a query may attend (pads: no)
+    real[:, :T] = mask
+    eye = torch.eye(T, dtype=torch.bool, device=device)
+    # prefill mask (B, 1, T, T): causal over real keys; a pad query sees itself so no row is empty
+    prefill_mask = (torch.ones(T, T, dtype=torch.bool, device=device).tril() & mask[:, None, :] | eye)[:, None]
+    gqa = Hkv != H
+
+    def block(x, cos, sin, start: int, n: int, attn_mask):
+        """One pass of every layer over n new positions written at cache slots [start, start + n)."""
+        b, t, _ = x.shape
+        for li, w in enumerate(layers):
+            h = F.linear(_rms(x, w.norm_in), *w.qkv)  # (B, t, (H + 2 Hkv) D)
+            qk = h[..., :(H + Hkv) * D].view(b, t, H + Hkv, D).transpose(1, 2)  # (B, H + Hkv, t, D)
+            qk = _rope(qk, cos, sin)
+            q = qk[:, :H]
+            keys[li, :, :, start:start + n] = qk[:, H:]
+            values[li, :, :, start:start + n] = h[..., (H + Hkv) * D:].view(b, t, Hkv, D).transpose(1, 2)
+            a = F.scaled_dot_product_attention(q, keys[li, :, :, :start + n], values[li, :, :, :start + n],
+                                               attn_mask=attn_mask, enable_gqa=gqa)  # (B, H, t, D)
+            x = x + F.linear(a.transpose(1, 2).reshape(b, t, H * D), *w.o)
+            g, u = F.linear(_rms(x, w.norm_post), *w.gu).chunk(2, dim=-1)
+            x = x + F.linear(F.silu(g) * u, *w.down)
+        return F.linear(_rms(x[:, -1], final_norm), head_w, head_b)  # (B, V) logits of the last position
+
+    logits = block(x, cos_t[pos][:, None], sin_t[pos][:, None], 0, T, prefill_mask)
+    next_pos = pos[:, -1] + 1  # (B,) position of the next token
+    unfinished = torch.ones(B, dtype=torch.bool, device=device)
+    out = []
+    for s in range(max_new_tokens):
+        tok = logits.argmax(-1)
+        tok = torch.where(unfinished, tok, torch.full_like(tok, pad_token_id))
+        out.append(tok)
+        unfinished &= ~torch.isin(tok, eos)
+        if s == max_new_tokens - 1 or not bool(unfinished.any()):
+            break
+        x = core.embed_tokens(tok)[:, None]  # (B, 1, H)
+        c, si = cos_t[next_pos][:, None, None], sin_t[next_pos][:, None, None]  # (B, 1, 1, D)
+        logits = block(x, c, si, T + s, 1, real[:, None, None, :T + s + 1])
+        next_pos = next_pos + 1
+    return torch.stack(out, dim=1) if out else torch.zeros((B, 0), dtype=torch.long, device=device)

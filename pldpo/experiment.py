@@ -68,7 +68,12 @@ from pldpo.demo import (
     use_threads,
 )
 from pldpo.evaluation.action_check import TABLE_COLUMNS, metric_cells
-from pldpo.evaluation.paired_stats import NOT_DISTINGUISHABLE, bootstrap_difference, verdict
+from pldpo.evaluation.paired_stats import (
+    NOT_DISTINGUISHABLE,
+    bootstrap_difference,
+    minimum_detectable_effect,
+    verdict,
+)
 from pldpo.training.config import PAPER_BETA_BY_SCENE
 from pldpo.training.tiny_model import TinyModelSpec
 
@@ -174,12 +179,15 @@ class ExpOffline:
     conditions: list[str] = field(default_factory=lambda: ["template", "flat", "csn"])
     # the condition of the objective comparisons (PL-DPO-NLL − SFT, PL − DPO, ...)
     compare_condition: str = "csn"
-    # test-dataset rows whose greedy action is generated per policy, condition and noise level
-    action_rows: int = 150
+    # test-dataset rows whose greedy action is generated per policy, condition and noise level (at most
+    # data.test_samples); 2,400 fresh rows hold about 75 where the expert stops (3 % of rows)
+    action_rows: int = 2400
+    # the check refuses to run on fewer rows where the expert stops: stop/go needs them to decide
+    min_stop_rows: int = 60
     # held-out training rows scored for the implicit-reward ranking metrics per condition (0 = skip them)
     ranking_rows: int = 100
-    # generation micro-batch
-    batch_size: int = 32
+    # generation batch (null = the decoder's default, pldpo.evaluation.action_check.generate_texts)
+    batch_size: int | None = None
     # bootstrap resamples and seed of the paired CIs over rows
     bootstrap_resamples: int = 1000
     bootstrap_seed: int = 0
@@ -189,6 +197,8 @@ class ExpOffline:
             f"compare_condition {self.compare_condition!r} must be one of conditions {self.conditions}"]
         if self.action_rows < 2:
             problems.append(f"action_rows must be >= 2, got {self.action_rows}")
+        if self.min_stop_rows < 0:
+            problems.append(f"min_stop_rows must be >= 0, got {self.min_stop_rows}")
         return problems
 
 
@@ -235,12 +245,15 @@ class ExpClosedLoop:
         "pldpo+csn+semantic", "pldpo+flat"])
     # also drive the expert (upper reference) and a do-nothing agent (lower reference)
     references: bool = True
-    # routes of configs/eval/paper16.yaml (names; empty = all 16)
-    routes: list[str] = field(default_factory=lambda: ["r00-town01", "r01-town01", "r02-town02", "r03-town02"])
+    # routes of configs/eval/paper16.yaml (names; empty = all 16, the paper's protocol)
+    routes: list[str] = field(default_factory=list)
     # route length [m]
     route_length_m: float = 100.0
-    # repetitions with distinct seeds
-    repetitions: int = 2
+    # repetitions with distinct seeds (the paper: 5, so 80 paired runs per configuration)
+    repetitions: int = 5
+    # a second run of the configurations on route seeds + this offset (disjoint from the first set for offsets
+    # in (0, 1000 − routes)), whose verdicts the report sets beside the first run's; 0 = no second run
+    stability_seed_offset: int = 500
     # policy query period [s]
     policy_period_s: float = 0.5
     # perception-noise level (ExpNoise.levels name) of the csn+noise condition
@@ -249,7 +262,11 @@ class ExpClosedLoop:
     enabled: bool = True
 
     def check(self) -> list[str]:
-        return [] if self.repetitions >= 1 else [f"repetitions must be >= 1, got {self.repetitions}"]
+        problems = [] if self.repetitions >= 1 else [f"repetitions must be >= 1, got {self.repetitions}"]
+        if not 0 <= self.stability_seed_offset < 1000 - 16:
+            problems.append(f"stability_seed_offset must be in [0, 984) so the two seed sets are disjoint, "
+                            f"got {self.stability_seed_offset}")
+        return problems
 
 
 @dataclass
@@ -269,7 +286,7 @@ PRETRAIN_SEED_OFFSET = 2000  # the driving data's seed = data.seed + this (the t
 
 @dataclass
 class ExperimentConfig:
-    data: ExpData = field(default_factory=lambda: ExpData(num_samples=2000, test_samples=200))
+    data: ExpData = field(default_factory=lambda: ExpData(num_samples=2000, test_samples=2400))
     model: TinyModelSpec = field(default_factory=lambda: replace(DEMO_MODEL))
     # the demo's pretraining (steps, lr, batch, stop rows repeated)
     pretrain: DemoStage = field(default_factory=lambda: replace(DemoConfig().pretrain))
@@ -296,7 +313,7 @@ QUICK = [
     "data.num_samples=120", "data.test_samples=30", "data.pretrain_samples=60", "model.hidden_size=32",
     "model.num_layers=1", "model.num_heads=2", "model.intermediate_size=64", "model.vocab_size=512", "pretrain.max_steps=6",
     "pretrain.batch_size=8", "objectives.names=[sft,pl_nll,pl_nll_negatives]", "objectives.max_steps=4",
-    "objectives.batch_size=4", "offline.action_rows=12", "offline.ranking_rows=8", "offline.conditions=[flat,csn]",
+    "objectives.batch_size=4", "offline.action_rows=12", "offline.min_stop_rows=0", "offline.ranking_rows=8", "offline.conditions=[flat,csn]",
     "noise.levels={clean: [0, 0, 0], extreme: [3.0, 30, 0.3]}", "noise.policies=[base,pl_nll]",
     "offline.bootstrap_resamples=200", "closed_loop.configurations=[base,pldpo]", "closed_loop.routes=[r00-town01]",
     "closed_loop.route_length_m=20", "closed_loop.repetitions=1", "closed_loop.policy_period_s=1.0",
@@ -355,7 +372,8 @@ def paired_rows(a: list[dict], b: list[dict], metric: str, *, higher_is_better: 
     """Paired A − B of a per-row ``metric`` over the rows where both have a value; bootstrap over rows.
 
     ``a`` / ``b``: per-row records of the same rows in the same order (``row_records``). Returns
-    ``{metric, mean, ci_low, ci_high, n, a_mean, b_mean, verdict}`` or None without a common row.
+    ``{metric, mean, ci_low, ci_high, half_width, mde, n, a_mean, b_mean, verdict}`` (``mde``: the minimum
+    detectable effect at 80 % power, ``pldpo.evaluation.paired_stats``) or None without a common row.
     """
     if len(a) != len(b):
         raise ValueError(f"paired rows need the same rows on both sides, got {len(a)} and {len(b)}")
@@ -364,7 +382,8 @@ def paired_rows(a: list[dict], b: list[dict], metric: str, *, higher_is_better: 
         return None
     va, vb = np.array(pairs, dtype=float).T
     mean, lo, hi = bootstrap_difference(va - vb, n_boot, seed=seed)
-    return {"metric": metric, "mean": mean, "ci_low": lo, "ci_high": hi, "n": len(pairs),
+    return {"metric": metric, "mean": mean, "ci_low": lo, "ci_high": hi, "half_width": (hi - lo) / 2,
+            "mde": minimum_detectable_effect(va - vb), "n": len(pairs),
             "a_mean": float(va.mean()), "b_mean": float(vb.mean()),
             "verdict": verdict(lo, hi, names, higher_is_better)}
 
@@ -467,7 +486,7 @@ def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path |
     """Generated actions (clean conditions + noise levels) and ranking metrics of one policy; a vision policy
     (``vision.json`` beside its adapter) gets each row's visual prefix and is checked under ``vision.conditions``."""
     from data_gen.generation.action_risk import BranchPointScorer
-    from pldpo.evaluation.action_check import CHECK_COLUMNS, action_metrics, generate_texts
+    from pldpo.evaluation.action_check import CHECK_COLUMNS, action_metrics, expert_stops, generate_texts
     from pldpo.training.data import load_rows
     from pldpo.training.vision import condition_prompts, load_vision_policy, row_prefix
 
@@ -476,6 +495,11 @@ def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path |
     rows = load_rows(test_dir, (*CHECK_COLUMNS, "town", "seed", "chosen_risk", "rejected_risk", "rejected_actions"),
                      why=" (the generated-action check rolls actions out at the rows' branch points)")
     rows = rows[:cfg.offline.action_rows]
+    stops = sum(expert_stops(r) for r in rows)
+    if stops < cfg.offline.min_stop_rows:
+        raise ValueError(f"the generated-action check reads {len(rows)} test rows of {test_dir} with {stops} rows "
+                         f"where the expert stops, fewer than offline.min_stop_rows={cfg.offline.min_stop_rows}: raise "
+                         f"data.test_samples and offline.action_rows (about 3 % of rows are stops)")
     scorer = BranchPointScorer(test_dir)
     try:
         scorer.branch_point(rows[0])
@@ -533,9 +557,12 @@ def _stage_closed_loop(cfg: ExperimentConfig, base: Path, adapter: Path, stage: 
     from pldpo.evaluation.agents import ExpertAgent, LMGenerator, NoopAgent
     from pldpo.evaluation.closed_loop import load_suite, run_suite
     from pldpo.evaluation.experiments import (
+        paired_differences,
         result_row,
         run_configurations,
         select_configurations,
+        stability,
+        stability_table,
         write_experiment_outputs,
     )
     from pldpo.training.model import load_policy
@@ -556,9 +583,18 @@ def _stage_closed_loop(cfg: ExperimentConfig, base: Path, adapter: Path, stage: 
         for name, agent in (("expert", ExpertAgent()), ("noop", NoopAgent())):
             results = run_suite(suite, agent, routes=routes, progress=True)
             rows.append(result_row(name, results, suite, label=f"{name} (reference)"))
-    write_experiment_outputs(rows, stage.dir, title=f"Closed loop ({suite.name}, {c.route_length_m:.0f} m routes, "
-                                                    f"{c.repetitions} repetitions)")
+    title = f"Closed loop ({suite.name}, {c.route_length_m:.0f} m routes, {c.repetitions} repetitions)"
+    write_experiment_outputs(rows, stage.dir, title=title)
     (stage.dir / "interventions.json").write_text(json.dumps(log, indent=1) + "\n")
+    if c.stability_seed_offset:  # the same configurations on a disjoint seed set: do the verdicts hold?
+        second = replace(suite, routes=[replace(r, seed=r.seed + c.stability_seed_offset) for r in suite.routes])
+        rows2 = run_configurations(second, configs, lambda use: LMGenerator(model, tok, use_adapter=use),
+                                   routes=routes, noise=cfg.noise.config(c.noise_level), progress=True)
+        write_experiment_outputs(rows2, stage.dir / "second_seeds",
+                                 title=f"{title}, route seeds + {c.stability_seed_offset}")
+        table = stability(paired_differences(rows), paired_differences(rows2))
+        (stage.dir / "stability.json").write_text(json.dumps(table, indent=1) + "\n")
+        (stage.dir / "stability.md").write_text("\n".join(stability_table(table)) + "\n")
     stage.finish()
 
 
@@ -705,11 +741,13 @@ def _pair_name(p: dict) -> str:
 
 
 def _paired_table(paired: list[dict]) -> list[str]:
-    lines = ["| difference | A − B | metric | mean A | mean B | Δ | 95 % CI | rows | verdict |",
-             "|---|---|---|---:|---:|---:|---:|---:|---|"]
+    lines = ["| difference | A − B | metric | mean A | mean B | Δ | 95 % CI | half-width | MDE (80 %) | rows | "
+             "verdict |", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     for p in paired:
+        mde = "–" if p.get("mde") is None else f"{p['mde']:.3f}"
         lines.append(f"| {p['label']} | {_pair_name(p)} | {p['metric']} | {p['a_mean']:.3f} | {p['b_mean']:.3f} | "
-                     f"{p['mean']:+.3f} | [{p['ci_low']:+.3f}, {p['ci_high']:+.3f}] | {p['n']} | {p['verdict']} |")
+                     f"{p['mean']:+.3f} | [{p['ci_low']:+.3f}, {p['ci_high']:+.3f}] | {p['half_width']:.3f} | {mde} | "
+                     f"{p['n']} | {p['verdict']} |")
     return lines
 
 
@@ -916,6 +954,14 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
                   .replace("# ", "### ", 1).replace("\n## ", "\n### ")]
         for png in sorted(loop.glob("*.png")):
             lines.append(f"![{png.stem}]({png.relative_to(out)})")
+        if (loop / "stability.md").exists():
+            table = json.loads((loop / "stability.json").read_text())
+            agree = sum(r["same_verdict"] for r in table)
+            lines += ["", f"### Stability: the same configurations on route seeds + {c.stability_seed_offset} "
+                          f"(disjoint), `{(loop / 'second_seeds').relative_to(out)}/results.md`", "",
+                      f"{agree} of {len(table)} verdicts agree; "
+                      f"{sum(r['same_sign'] for r in table)} of {len(table)} differences keep their sign.", "",
+                      (loop / "stability.md").read_text()]
     else:
         lines.append("closed loop disabled (`closed_loop.enabled=false`)")
 

@@ -157,6 +157,12 @@ def test_quick_experiment_runs_end_to_end_and_resumes(tmp_path):
     rows = json.loads((out / "closed_loop" / "results.json").read_text())
     assert [r["config"] for r in rows] == ["base", "pldpo"]
     assert (out / "actions.png").exists() and (out / "closed_loop" / "ds.png").exists()
+    # the second seed set: its own results, and every verdict of either run side by side in the report
+    second = json.loads((out / "closed_loop" / "second_seeds" / "results.json").read_text())
+    assert [r["seed"] for r in second[0]["routes"]] == [r["seed"] + 500 for r in rows[0]["routes"]]
+    stab = json.loads((out / "closed_loop" / "stability.json").read_text())
+    assert [r["label"] for r in stab] == ["PL-DPO-NLL − base"] and "### Stability" in text
+    assert "MDE (80 %)" in text
     # the vision policy: checked with its prefix under csn and vision_only, risk included, paired with SFT
     vision = json.loads((out / "check-vision" / "check.json").read_text())
     assert set(vision["actions"]) == set(vision["risk"]) == {"csn", "vision_only"}

@@ -7,7 +7,7 @@ data:
   num_samples: 2000        # town01 training samples (paper scene mix and K)
   seed: 0
   prompt_condition: mixed  # template / flat / csn per sample
-  test_samples: 200        # test dataset of seed + 1000 (fresh scenes for the generated-action checks)
+  test_samples: 2400       # test dataset of seed + 1000 (fresh scenes for the generated-action checks)
   pretrain_samples: 12000  # the base policy's driving data, seed + 2000 (pretraining and tokenizer; 0 = the above)
 model:                     # the demo's 0.93 M model, digit tokenizer
   vocab_size: 2048
@@ -40,9 +40,10 @@ objectives:
 offline:
   conditions: [template, flat, csn]
   compare_condition: csn   # text of the objective comparisons
-  action_rows: 150         # test rows generated per policy, condition and noise level
+  action_rows: 2400        # test rows generated per policy, condition and noise level (about 75 expert stops)
+  min_stop_rows: 60        # refuse a check with fewer rows where the expert stops
   ranking_rows: 100        # held-out training rows for the implicit-reward ranking metrics (per condition)
-  batch_size: 32
+  batch_size: null         # generation batch (null = the decoder's default)
   bootstrap_resamples: 1000
   bootstrap_seed: 0
 noise:                     # [distance σ m, speed ± %, actor miss rate]
@@ -54,9 +55,10 @@ closed_loop:               # the ten configurations: PL-DPO-NLL adapter (pldpo*)
   configurations: [base, base+csn, base+flat, base+semantic, pldpo, pldpo+ttc, pldpo+semantic, pldpo+csn,
                    pldpo+csn+semantic, pldpo+flat]
   references: true         # expert and do-nothing agents
-  routes: [r00-town01, r01-town01, r02-town02, r03-town02]
+  routes: []               # all 16 routes of paper16 (the paper's protocol)
   route_length_m: 100.0
-  repetitions: 2
+  repetitions: 5           # 16 x 5 = 80 paired runs per configuration, as the paper
+  stability_seed_offset: 500   # a second run on route seeds + 500 (disjoint); 0 = none
   policy_period_s: 0.5
   noise_level: moderate    # noise level of the csn+noise condition
   enabled: true

@@ -50,6 +50,7 @@ import numpy as np
 
 from data_gen.config_io import load_config, save_config, to_dict
 from data_gen.schema.vocab import TEXT_CONDITIONS, VISION_ONLY
+from data_gen.sim.towns import TOWNS
 from pldpo import CONFIGS
 from pldpo.demo import (
     DEMO_MODEL,
@@ -254,6 +255,11 @@ class ExpClosedLoop:
     # a second run of the configurations on route seeds + this offset (disjoint from the first set for offsets
     # in (0, 1000 − routes)), whose verdicts the report sets beside the first run's; 0 = no second run
     stability_seed_offset: int = 500
+    # configurations whose runs in plot_towns are drawn as route pictures under closed_loop/routes/ (driven again
+    # on those routes only, same seeds)
+    plot_routes: list[str] = field(default_factory=lambda: ["base+csn", "pldpo+csn"])
+    # the town families drawn (town05: where the base policy leaves the route on every drive)
+    plot_towns: list[str] = field(default_factory=lambda: ["town05"])
     # policy query period [s]
     policy_period_s: float = 0.5
     # perception-noise level (ExpNoise.levels name) of the csn+noise condition
@@ -266,6 +272,12 @@ class ExpClosedLoop:
         if not 0 <= self.stability_seed_offset < 1000 - 16:
             problems.append(f"stability_seed_offset must be in [0, 984) so the two seed sets are disjoint, "
                             f"got {self.stability_seed_offset}")
+        unknown = [n for n in self.plot_routes if n not in self.configurations]
+        if unknown:
+            problems.append(f"plot_routes {unknown} are not in configurations {self.configurations}")
+        towns = [t for t in self.plot_towns if t not in TOWNS]
+        if towns:
+            problems.append(f"plot_towns {towns} are not town families (known: {', '.join(TOWNS)})")
         return problems
 
 
@@ -317,7 +329,8 @@ QUICK = [
     "noise.levels={clean: [0, 0, 0], extreme: [3.0, 30, 0.3]}", "noise.policies=[base,pl_nll]",
     "offline.bootstrap_resamples=200", "closed_loop.configurations=[base,pldpo]", "closed_loop.routes=[r00-town01]",
     "closed_loop.route_length_m=20", "closed_loop.repetitions=1", "closed_loop.policy_period_s=1.0",
-    "closed_loop.references=false", "closed_loop.noise_level=extreme", "vision.max_steps=3", "vision.batch_size=4",
+    "closed_loop.references=false", "closed_loop.noise_level=extreme", "closed_loop.plot_routes=[pldpo]",
+    "closed_loop.plot_towns=[town01]", "vision.max_steps=3", "vision.batch_size=4",
 ]
 
 
@@ -595,6 +608,16 @@ def _stage_closed_loop(cfg: ExperimentConfig, base: Path, adapter: Path, stage: 
         table = stability(paired_differences(rows), paired_differences(rows2))
         (stage.dir / "stability.json").write_text(json.dumps(table, indent=1) + "\n")
         (stage.dir / "stability.md").write_text("\n".join(stability_table(table)) + "\n")
+    drawn = [r.name for r in suite.routes if r.town in c.plot_towns and (routes is None or r.name in routes)]
+    plotted = [x for x in configs if x.id in c.plot_routes]
+    if drawn and plotted:  # route pictures: the same runs driven again with their record kept
+        from pldpo.evaluation.route_plot import write_route_plots
+
+        drives: dict = {}
+        run_configurations(suite, plotted, lambda use: LMGenerator(model, tok, use_adapter=use), routes=drawn,
+                           noise=cfg.noise.config(c.noise_level), drives=drives)
+        for name, recorded in drives.items():
+            write_route_plots(recorded, stage.dir / "routes", prefix=name)
     stage.finish()
 
 
@@ -954,6 +977,16 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
                   .replace("# ", "### ", 1).replace("\n## ", "\n### ")]
         for png in sorted(loop.glob("*.png")):
             lines.append(f"![{png.stem}]({png.relative_to(out)})")
+        pictures = sorted((loop / "routes").glob("*.png"))
+        if pictures:
+            runs = {(r["config"], x["route"], x["seed"]): x for r in rows for x in r["routes"]}
+            lines += ["", f"### Route pictures ({', '.join(c.plot_towns)}): `{(loop / 'routes').relative_to(out)}/`", "",
+                      "| configuration | route | seed | DS | RC | termination | picture |", "|---|---|---:|---:|---:|---|---|"]
+            for (config, route, seed), run in sorted(runs.items()):
+                png = loop / "routes" / f"{config}-{route}-s{seed}.png"
+                if png.exists():
+                    lines.append(f"| {config} | {route} | {seed} | {run['ds']:.1f} | {run['rc']:.1f} | "
+                                 f"{run.get('termination', '')} | [png]({png.relative_to(out)}) |")
         if (loop / "stability.md").exists():
             table = json.loads((loop / "stability.json").read_text())
             agree = sum(r["same_verdict"] for r in table)

@@ -106,7 +106,7 @@ class _Layer:
 
 
 def _rms(x: torch.Tensor, norm) -> torch.Tensor:
-    """RMSNorm as HF computes it: w · (x / √(mean(x²) + ε)), in float32."""
+    """RMSNorm as HF computes it: w · (x / √(mean(x²) + ε)), in float32 (F.rms_norm is slower on CPU)."""
     w, eps = norm
     h = x.float()
     return w * (h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + eps)).to(x.dtype)

@@ -163,6 +163,8 @@ def test_quick_experiment_runs_end_to_end_and_resumes(tmp_path):
     stab = json.loads((out / "closed_loop" / "stability.json").read_text())
     assert [r["label"] for r in stab] == ["PL-DPO-NLL − base"] and "### Stability" in text
     assert "MDE (80 %)" in text
+    assert (out / "closed_loop" / "routes" / "pldpo-r00-town01-s1000.png").exists()
+    assert "| pldpo | r00-town01 | 1000 |" in text and "### Route pictures (town01)" in text
     # the vision policy: checked with its prefix under csn and vision_only, risk included, paired with SFT
     vision = json.loads((out / "check-vision" / "check.json").read_text())
     assert set(vision["actions"]) == set(vision["risk"]) == {"csn", "vision_only"}

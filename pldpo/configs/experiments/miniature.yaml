@@ -59,6 +59,8 @@ closed_loop:               # the ten configurations: PL-DPO-NLL adapter (pldpo*)
   route_length_m: 100.0
   repetitions: 5           # 16 x 5 = 80 paired runs per configuration, as the paper
   stability_seed_offset: 500   # a second run on route seeds + 500 (disjoint); 0 = none
+  plot_routes: [base+csn, pldpo+csn]   # their runs in plot_towns drawn under closed_loop/routes/
+  plot_towns: [town05]
   policy_period_s: 0.5
   noise_level: moderate    # noise level of the csn+noise condition
   enabled: true

@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 
 from pldpo.evaluation.agents import LMGenerator, PolicyAgent
-from pldpo.evaluation.closed_loop import load_suite, run_suite
+from pldpo.evaluation.closed_loop import cut_routes, load_suite, run_suite
 from pldpo.evaluation.experiments import run_configurations, select_configurations
 from pldpo.training.model import load_policy
 
@@ -65,8 +65,7 @@ def main(argv=None) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     suite = load_suite(str(SUITE), [f"repetitions={args.repetitions}"])
-    for route in suite.routes:
-        route.length_m = min(route.length_m, args.length)
+    suite = cut_routes(suite, args.length)
     model, tok = load_policy(args.model, adapter_dir=args.adapter, dtype="float32")
     print(f"{suite.name}: {len(suite.routes)} routes x {args.repetitions} repetitions, {args.length:.0f} m, "
           f"condition {args.condition}, {torch.get_num_threads()} threads")

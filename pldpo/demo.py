@@ -401,7 +401,7 @@ def _vision_markdown(cfg: DemoConfig, stages: dict[str, Stage]) -> str:
 
 def _stage_closed_loop(cfg: DemoConfig, base: Path, adapter: Path, stage: Stage) -> list[dict]:
     from pldpo.evaluation.agents import ExpertAgent, LMGenerator, NoopAgent
-    from pldpo.evaluation.closed_loop import load_suite, run_suite
+    from pldpo.evaluation.closed_loop import cut_routes, load_suite, run_suite
     from pldpo.evaluation.experiments import (
         result_row,
         run_configurations,
@@ -413,8 +413,7 @@ def _stage_closed_loop(cfg: DemoConfig, base: Path, adapter: Path, stage: Stage)
     c = cfg.closed_loop
     overrides = [f"policy_period_s={c.policy_period_s}", f"repetitions={c.repetitions}"]
     suite = load_suite(str(CONFIGS / "eval" / "paper16.yaml"), overrides)
-    for route in suite.routes:
-        route.length_m = min(route.length_m, c.route_length_m)
+    suite = cut_routes(suite, c.route_length_m)
     save_config(suite, stage.dir / "suite.yaml")
     configs = select_configurations(",".join(c.configurations))
     model, tok = load_policy(str(base), adapter_dir=str(adapter), dtype="float32")

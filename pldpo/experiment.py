@@ -21,13 +21,14 @@ reads; ``pldpo.demo.Stage``) matches:
                          (``loss.type=dpo_pairs``, λ = 0); PL-DPO (λ = 0); PL-DPO + λ·NLL with the
                          scene-adaptive β table; PL-DPO + λ·NLL with one fixed β for every scene type;
                          the preference objectives share one reference log-prob cache (``OUT/ref_cache``)
-5. ``check-<name>``    — per policy (``base`` = the pretrained model, and every objective): greedy
+5. ``closed_loop``     — the ten configurations of ``pldpo.evaluation.experiments`` for the PL-DPO-NLL adapter
+                         vs the base policy on the same routes, seeds and repetitions (the paper's protocol),
+                         a second run on disjoint seeds, route pictures; run before the checks
+6. ``check-<name>``    — per policy (``base`` = the pretrained model, and every objective): greedy
                          generated actions on the test rows under each text condition and each
                          perception-noise level (``pldpo.evaluation.action_check``; per-row records kept for
                          the paired statistics), and the implicit-reward ranking metrics on the
                          training data's held-out split (``pldpo.evaluation.offline_eval``)
-6. ``closed_loop``     — the ten configurations of ``pldpo.evaluation.experiments`` for the PL-DPO-NLL adapter
-                         vs the base policy on the same routes, seeds and repetitions
 7. ``report.md``       — tables, paired differences with 95 % CIs, plots (rebuilt every run)
 
 Generated-action *risk*: every generated action is rolled out in the world from its test row's
@@ -568,7 +569,7 @@ def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path |
 
 def _stage_closed_loop(cfg: ExperimentConfig, base: Path, adapter: Path, stage: Stage) -> None:
     from pldpo.evaluation.agents import ExpertAgent, LMGenerator, NoopAgent
-    from pldpo.evaluation.closed_loop import load_suite, run_suite
+    from pldpo.evaluation.closed_loop import cut_routes, load_suite, run_suite
     from pldpo.evaluation.experiments import (
         paired_differences,
         result_row,
@@ -583,8 +584,7 @@ def _stage_closed_loop(cfg: ExperimentConfig, base: Path, adapter: Path, stage: 
     c = cfg.closed_loop
     suite = load_suite(str(CONFIGS / "eval" / "paper16.yaml"),
                        [f"policy_period_s={c.policy_period_s}", f"repetitions={c.repetitions}"])
-    for route in suite.routes:
-        route.length_m = min(route.length_m, c.route_length_m)
+    suite = cut_routes(suite, c.route_length_m)
     save_config(suite, stage.dir / "suite.yaml")
     configs = select_configurations(",".join(c.configurations))
     model, tok = load_policy(str(base), adapter_dir=str(adapter), dtype="float32")
@@ -1070,13 +1070,7 @@ def run_experiment(out: str | Path, config: str | Path | None = None, overrides=
         obj_stages[VISION], adapters[VISION] = vis, vis.dir / "train" / "adapter"
         steps.append((vis, f"LoRA SFT + BEV encoder (the vision policy), {cfg.vision.max_steps} steps",
                       lambda: _stage_vision(cfg, base, data_dir, vis, threads)))
-    check_settings = (to_dict(cfg.offline), to_dict(cfg.noise), to_dict(cfg.vision), CHECK_VERSION)
-    checks = {BASE: Stage(out, f"check-{BASE}", _key(check_settings, pre.key, data.key))}
-    checks.update({n: Stage(out, f"check-{n}", _key(check_settings, s.key, data.key)) for n, s in obj_stages.items()})
-    for name, st in checks.items():
-        adapter = adapters.get(name)
-        steps.append((st, f"offline checks of {_label(name)}",
-                      lambda n=name, s=st, a=adapter: _stage_check(n, cfg, base, a, data_dir, test_dir, s)))
+    # the closed loop right after training: its paired verdicts are the run's instrument, the checks follow
     if cfg.closed_loop.enabled:
         if CLOSED_LOOP_OBJECTIVE not in obj_stages:
             raise ValueError(f"the closed loop drives the {CLOSED_LOOP_OBJECTIVE} adapter: add it to objectives.names "
@@ -1086,6 +1080,13 @@ def run_experiment(out: str | Path, config: str | Path | None = None, overrides=
                                               cfg.noise.seed, cl_obj.key))
         steps.append((loop, "closed loop: " + ", ".join(cfg.closed_loop.configurations),
                       lambda: _stage_closed_loop(cfg, base, cl_obj.dir / "adapter", loop)))
+    check_settings = (to_dict(cfg.offline), to_dict(cfg.noise), to_dict(cfg.vision), CHECK_VERSION)
+    checks = {BASE: Stage(out, f"check-{BASE}", _key(check_settings, pre.key, data.key))}
+    checks.update({n: Stage(out, f"check-{n}", _key(check_settings, s.key, data.key)) for n, s in obj_stages.items()})
+    for name, st in checks.items():
+        adapter = adapters.get(name)
+        steps.append((st, f"offline checks of {_label(name)}",
+                      lambda n=name, s=st, a=adapter: _stage_check(n, cfg, base, a, data_dir, test_dir, s)))
     for i, (stage, what, fn) in enumerate(steps, 1):
         skipped = stage.done()
         print(f"\n[{i}/{len(steps)}] {stage.name}: {what} ({'up to date, skipped' if skipped else 'running'})",

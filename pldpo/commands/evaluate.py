@@ -81,6 +81,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                          "pldpo+csn, pldpo+csn+semantic, pldpo+flat)")
     cl.add_argument("--repetitions", type=int, default=None, help="repetitions with distinct seeds (default: suite)")
     cl.add_argument("--routes", default=None, help="comma list of route names (default: all)")
+    cl.add_argument("--route-length", type=float, default=None,
+                    help="cut every route to at most this many metres (default: the suite's lengths)")
     cl.add_argument("--max-new-tokens", type=int, default=96, help="generation budget of one action")
     cl.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     cl.add_argument("--plot", action="store_true",
@@ -247,7 +249,7 @@ def _run_closed_loop(args) -> int:
         PolicyAgent,
         StraightAgent,
     )
-    from pldpo.evaluation.closed_loop import load_suite, run_suite
+    from pldpo.evaluation.closed_loop import cut_routes, load_suite, run_suite
     from pldpo.evaluation.experiments import (
         result_row,
         run_configurations,
@@ -256,7 +258,7 @@ def _run_closed_loop(args) -> int:
     )
     from pldpo.safety import SupervisorConfig
 
-    suite = load_suite(args.suite, override_args(args, "pldpo evaluate closed-loop"))
+    suite = cut_routes(load_suite(args.suite, override_args(args, "pldpo evaluate closed-loop")), args.route_length)
     if args.repetitions is not None and args.repetitions < 1:
         raise ValueError(f"--repetitions must be >= 1, got {args.repetitions}")
     routes = [r.strip() for r in args.routes.split(",")] if args.routes else None

@@ -26,7 +26,7 @@ limits; the CARLA agent drives through the same switch), ``"ttc"`` in the TTC mo
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -39,7 +39,7 @@ from pldpo.evaluation.agents import ExpertAgent
 from pldpo.evaluation.leaderboard import Infraction, RouteResult, score_route
 from pldpo.safety import SimplexSwitch, SupervisorConfig, TTCMonitor
 
-__all__ = ["RouteConfig", "EvalSuite", "Lane", "load_suite", "run_suite", "run_lanes"]
+__all__ = ["RouteConfig", "EvalSuite", "Lane", "load_suite", "cut_routes", "run_suite", "run_lanes"]
 
 
 # ---------------------------------------------------------------- configuration
@@ -143,6 +143,15 @@ class EvalSuite:
 def load_suite(path: str | None = None, overrides: Sequence[str] = ()) -> EvalSuite:
     """Load and validate a suite YAML (every problem reported at once)."""
     return load_config(EvalSuite, path, overrides)
+
+
+def cut_routes(suite: EvalSuite, length_m: float | None) -> EvalSuite:
+    """``suite`` with every route cut to at most ``length_m`` metres (None: unchanged); the routes are copies."""
+    if length_m is None:
+        return suite
+    if not 20.0 <= length_m <= 2000.0:
+        raise ValueError(f"route length must be in [20, 2000] m, got {length_m}")
+    return replace(suite, routes=[replace(r, length_m=min(r.length_m, length_m)) for r in suite.routes])
 
 
 # ---------------------------------------------------------------- runner

@@ -20,7 +20,7 @@ from pldpo.evaluation.agents import (
     ScriptedGenerator,
     StraightAgent,
 )
-from pldpo.evaluation.closed_loop import EvalSuite, RouteConfig, load_suite, make_drive, run_suite
+from pldpo.evaluation.closed_loop import EvalSuite, RouteConfig, cut_routes, load_suite, make_drive, run_suite
 from pldpo.evaluation.leaderboard import PENALTIES, summarize
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -331,3 +331,13 @@ def test_a_vision_generator_receives_the_scene_of_every_prompt():
     res = run_suite(suite, PolicyAgent(SceneGenerator(), "csn"), repetitions=1, routes=[suite.routes[0].name])
     assert res[0].unparseable_actions == 0 and calls
     assert all(n == len(speeds) for n, speeds in calls)
+
+
+def test_cut_routes_copies_and_caps_every_route():
+    suite = load_suite(PAPER16)
+    cut = cut_routes(suite, 100.0)
+    assert [r.length_m for r in cut.routes] == [min(r.length_m, 100.0) for r in suite.routes]
+    assert max(r.length_m for r in suite.routes) > 100.0  # the original suite is left as it was
+    assert cut_routes(suite, None) is suite
+    with pytest.raises(ValueError, match="route length"):
+        cut_routes(suite, 5.0)

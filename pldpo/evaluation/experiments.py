@@ -120,8 +120,8 @@ PAIRED_COMPARISONS: tuple[tuple[str, str, str], ...] = (
 
 #: effect sizes the paper reports: (name, comparisons it bears on (A, B), metric, size)
 PAPER_EFFECTS: tuple[tuple[str, tuple[tuple[str, str], ...], str, float], ...] = (
-    ("CSN on LMDrive, +10.1 DS", (("base+csn", "base"), ("pldpo+csn", "pldpo")), "ds", 10.1),
-    ("CSN on PL-DPO-NLL, +8.0 DS", (("pldpo+csn", "pldpo"), ("pldpo+csn", "pldpo+flat")), "ds", 8.0),
+    ("CSN on LMDrive (the base policy), +10.1 DS", (("base+csn", "base"),), "ds", 10.1),
+    ("CSN on PL-DPO-NLL, +8.0 DS", (("pldpo+csn", "pldpo"),), "ds", 8.0),
     ("supervisor, +0.03 IS", (("pldpo+csn+semantic", "pldpo+csn"), ("pldpo+semantic", "pldpo"),
                               ("base+semantic", "base")), "is", 0.03),
     ("supervisor, +0.06 IS", (("pldpo+csn+semantic", "pldpo+csn"), ("pldpo+semantic", "pldpo"),
@@ -177,13 +177,14 @@ def paired_differences(rows: list[dict], metric: str = "ds", n_boot: int | None 
 def effect_power(rows: list[dict], n_boot: int | None = None, seed: int | None = None) -> list[dict]:
     """Could this run detect the paper's effects (:data:`PAPER_EFFECTS`)? One dict per (effect, comparison)
     present in ``rows``: ``effect, size, metric, a, b, mean, ci_low, ci_high, n, mde, detectable`` with
-    ``detectable`` = size ≥ MDE at 80 % power (``pldpo.evaluation.paired_stats.minimum_detectable_effect``)."""
+    ``detectable`` = size ≥ MDE at 80 % power (``pldpo.evaluation.paired_stats.minimum_detectable_effect``); pairs
+    that do not differ at all (MDE 0, e.g. a supervisor that never took over) make no power statement."""
     out = []
     for name, pairs, metric, size in PAPER_EFFECTS:
         comps = tuple((a, b, f"{a} − {b}") for a, b in pairs)
         for d in paired_differences(rows, metric, n_boot, seed, comparisons=comps):
             out.append({"effect": name, "size": size, **d,
-                        "detectable": d["mde"] is not None and size >= d["mde"]})
+                        "detectable": d["mde"] is not None and 0.0 < d["mde"] <= size})
     return out
 
 

@@ -15,6 +15,7 @@ from pldpo.evaluation.experiments import (
     PAPER_CONFIGURATIONS,
     RESULT_KEYS,
     decomposition,
+    effect_power,
     paired_by_town,
     paired_differences,
     results_markdown,
@@ -250,3 +251,14 @@ def test_by_town_split_and_stability_of_verdicts():
     assert row["label"] == "PL-DPO-NLL − base" and not row["same_sign"] and not row["same_verdict"]
     (same,) = stability(again, again)
     assert same["same_sign"] and same["same_verdict"]
+
+
+def test_effect_power_against_the_paper_effects():
+    """base+csn − base per pair d = (12, 14, 10, 12): s_d = √(8 / 3) = 1.633, MDE = 2.8016 · 1.633 / 2 = 2.287 ≤ 10.1,
+    so the run could detect the paper's CSN effect on LMDrive; identical pairs (MDE 0) claim nothing."""
+    rows = [routed("base", [50.0] * 4), routed("base+csn", [62.0, 64.0, 60.0, 62.0])]
+    (q,) = effect_power(rows)
+    assert q["effect"].startswith("CSN on LMDrive") and (q["a"], q["b"]) == ("base+csn", "base")
+    assert q["mde"] == pytest.approx(2.287, abs=1e-3) and q["detectable"]
+    (same,) = effect_power([routed("base", [50.0] * 4), routed("base+csn", [50.0] * 4)])
+    assert same["mde"] == 0.0 and not same["detectable"]

@@ -41,7 +41,7 @@ from data_gen.sim.simulator import Tracker, controls_of
 from data_gen.sim.world import ExpertDriver
 
 __all__ = ["ExpertAgent", "IgnoreHazardsAgent", "StraightAgent", "NoopAgent", "PolicyAgent", "ScriptedGenerator",
-           "LMGenerator"]
+           "LMGenerator", "call_generator"]
 
 # ---------------------------------------------------------------- constants
 CONSERVATIVE_SPEED = 0.6  # [-] baseline controller's speed factor (40 % lower, DESIGN §9)
@@ -123,6 +123,17 @@ class NoopAgent:
 
 
 TextGenerator = Callable[[list[str]], list[str]]
+
+
+def call_generator(generator: TextGenerator, prompts: list[str], scenes: list) -> list[str]:
+    """One text per prompt from ``generator``; a vision policy's generator (``wants_scenes``) also gets the scenes
+    the prompts were rendered from (its BEV prefix). A wrong number of texts is a ValueError."""
+    if not prompts:
+        return []
+    texts = generator(prompts, scenes=scenes) if getattr(generator, "wants_scenes", False) else generator(prompts)
+    if len(texts) != len(prompts):
+        raise ValueError(f"generator returned {len(texts)} texts for {len(prompts)} prompts")
+    return list(texts)
 
 
 class ScriptedGenerator:
@@ -236,14 +247,7 @@ class PolicyAgent:
     def _query(self, world) -> None:
         if self._fed is None:  # driven alone: ask the generator here
             active, prompts, scenes = self._prompts(world)
-            if not prompts:
-                texts = []
-            elif getattr(self.generator, "wants_scenes", False):  # a vision policy also sees the scenes (BEV prefix)
-                texts = self.generator(prompts, scenes=scenes)
-            else:
-                texts = self.generator(prompts)
-            if len(texts) != len(prompts):
-                raise ValueError(f"generator returned {len(texts)} texts for {len(prompts)} prompts")
+            texts = call_generator(self.generator, prompts, scenes)
         else:
             (active, _, _), texts = self._asked, self._fed
         self._asked = self._fed = None

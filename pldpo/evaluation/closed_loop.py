@@ -1,6 +1,6 @@
 """Closed-loop route evaluation in the built-in simulator (DESIGN §8-§9): suite config and runner.
 
-    from pldpo.evaluation.agents import ExpertAgent
+    from pldpo.evaluation.agents import ExpertAgent, call_generator
     from pldpo.evaluation.closed_loop import load_suite, run_suite
     suite = load_suite("configs/eval/paper16.yaml")
     results = run_suite(suite, ExpertAgent(), repetitions=1)     # list[leaderboard.RouteResult]
@@ -35,7 +35,7 @@ from data_gen.sim.route_drive import WEATHER_PRESETS, RouteDrive
 from data_gen.sim.scene_batch import COMMANDS
 from data_gen.sim.simulator import DT
 from data_gen.sim.towns import TOWNS
-from pldpo.evaluation.agents import ExpertAgent
+from pldpo.evaluation.agents import ExpertAgent, call_generator
 from pldpo.evaluation.leaderboard import Infraction, RouteResult, score_route
 from pldpo.safety import SimplexSwitch, SupervisorConfig, TTCMonitor
 
@@ -285,16 +285,8 @@ def _feed_queries(drivers: list[_LaneDrive]) -> None:
         if asked is not None:
             groups.setdefault(id(d.agent.generator), []).append((d, *asked))
     for group in groups.values():
-        generator = group[0][0].agent.generator
-        prompts = [p for _, ps, _ in group for p in ps]
-        if not prompts:
-            texts = []
-        elif getattr(generator, "wants_scenes", False):  # a vision policy also sees the scenes (BEV prefix)
-            texts = generator(prompts, scenes=[s for _, _, ss in group for s in ss])
-        else:
-            texts = generator(prompts)
-        if len(texts) != len(prompts):
-            raise ValueError(f"generator returned {len(texts)} texts for {len(prompts)} prompts")
+        texts = call_generator(group[0][0].agent.generator, [p for _, ps, _ in group for p in ps],
+                               [s for _, _, ss in group for s in ss])
         at = 0
         for d, ps, _ in group:
             d.agent.feed(d.world, list(texts[at:at + len(ps)]))

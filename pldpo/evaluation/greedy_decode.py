@@ -4,10 +4,11 @@
     new_ids = greedy_decode(model, attention_mask, input_ids=input_ids, max_new_tokens=96, eos_token_id=2,
                             pad_token_id=0)
 
-The same tokens as ``model.generate(do_sample=False)`` on a left-padded batch, without its per-token cost.
-On a 0.93 M-parameter model HF's generation loop spends about 4/5 of its time outside the linear layers
-(module wrappers, cache objects, logits processors, stopping criteria; DESIGN §10); here one decode step is
-about 25 tensor ops per layer:
+The same tokens as ``model.generate(do_sample=False)`` on a left-padded batch, without its per-token cost
+(module wrappers, cache objects, logits processors, stopping criteria): 1.57× faster in the closed loop of
+the demo's 0.93 M-parameter model (``benchmarks/bench_closed_loop.py``). One decode step is about 25 tensor
+ops per layer; with 32 rows on a 2-core CPU it spends 44 % in attention and 24 % in the linear layers, so
+what is left is arithmetic and memory, not loop overhead:
 
     weights    W_p = W_p + Σ_a s_a B_a A_a                   LoRA merged once per call (adapter off: W_p)
                W_qkv = [W_q; W_k; W_v], W_gu = [W_gate; W_up]  (one matmul each)

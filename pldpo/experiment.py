@@ -70,12 +70,7 @@ from pldpo.demo import (
     use_threads,
 )
 from pldpo.evaluation.action_check import TABLE_COLUMNS, metric_cells
-from pldpo.evaluation.paired_stats import (
-    NOT_DISTINGUISHABLE,
-    bootstrap_difference,
-    minimum_detectable_effect,
-    verdict,
-)
+from pldpo.evaluation.paired_stats import NOT_DISTINGUISHABLE, paired_summary
 from pldpo.training.config import PAPER_BETA_BY_SCENE
 from pldpo.training.tiny_model import TinyModelSpec
 
@@ -386,8 +381,8 @@ def paired_rows(a: list[dict], b: list[dict], metric: str, *, higher_is_better: 
     """Paired A − B of a per-row ``metric`` over the rows where both have a value; bootstrap over rows.
 
     ``a`` / ``b``: per-row records of the same rows in the same order (``row_records``). Returns
-    ``{metric, mean, ci_low, ci_high, half_width, mde, n, a_mean, b_mean, verdict}`` (``mde``: the minimum
-    detectable effect at 80 % power, ``pldpo.evaluation.paired_stats``) or None without a common row.
+    ``pldpo.evaluation.paired_stats.paired_summary`` (mean, CI, half-width, MDE at 80 % power, verdict, means,
+    n) or None without a common row.
     """
     if len(a) != len(b):
         raise ValueError(f"paired rows need the same rows on both sides, got {len(a)} and {len(b)}")
@@ -395,11 +390,7 @@ def paired_rows(a: list[dict], b: list[dict], metric: str, *, higher_is_better: 
     if not pairs:
         return None
     va, vb = np.array(pairs, dtype=float).T
-    mean, lo, hi = bootstrap_difference(va - vb, n_boot, seed=seed)
-    return {"metric": metric, "mean": mean, "ci_low": lo, "ci_high": hi, "half_width": (hi - lo) / 2,
-            "mde": minimum_detectable_effect(va - vb), "n": len(pairs),
-            "a_mean": float(va.mean()), "b_mean": float(vb.mean()),
-            "verdict": verdict(lo, hi, names, higher_is_better)}
+    return paired_summary(va, vb, metric, n_boot, seed, names=names, higher_is_better=higher_is_better)
 
 
 def offline_paired(records: dict[str, dict[str, list[dict]]], compare_condition: str, n_boot: int = 1000,
@@ -571,7 +562,6 @@ def _stage_closed_loop(cfg: ExperimentConfig, base: Path, adapter: Path, stage: 
     from pldpo.evaluation.agents import ExpertAgent, LMGenerator, NoopAgent
     from pldpo.evaluation.closed_loop import cut_routes, load_suite, run_suite
     from pldpo.evaluation.experiments import (
-        paired_differences,
         result_row,
         run_configurations,
         select_configurations,
@@ -590,22 +580,25 @@ def _stage_closed_loop(cfg: ExperimentConfig, base: Path, adapter: Path, stage: 
     model, tok = load_policy(str(base), adapter_dir=str(adapter), dtype="float32")
     log: dict = {}
     routes = list(c.routes) or None
-    rows = run_configurations(suite, configs, lambda use: LMGenerator(model, tok, use_adapter=use), routes=routes,
-                              noise=cfg.noise.config(c.noise_level), progress=True, log=log)
+    def factory(use: bool):
+        return LMGenerator(model, tok, use_adapter=use)
+
+    rows = run_configurations(suite, configs, factory, routes=routes, noise=cfg.noise.config(c.noise_level),
+                              progress=True, log=log)
     if c.references:
         for name, agent in (("expert", ExpertAgent()), ("noop", NoopAgent())):
             results = run_suite(suite, agent, routes=routes, progress=True)
             rows.append(result_row(name, results, suite, label=f"{name} (reference)"))
     title = f"Closed loop ({suite.name}, {c.route_length_m:.0f} m routes, {c.repetitions} repetitions)"
-    write_experiment_outputs(rows, stage.dir, title=title)
+    first = write_experiment_outputs(rows, stage.dir, title=title)
     (stage.dir / "interventions.json").write_text(json.dumps(log, indent=1) + "\n")
     if c.stability_seed_offset:  # the same configurations on a disjoint seed set: do the verdicts hold?
         second = replace(suite, routes=[replace(r, seed=r.seed + c.stability_seed_offset) for r in suite.routes])
-        rows2 = run_configurations(second, configs, lambda use: LMGenerator(model, tok, use_adapter=use),
-                                   routes=routes, noise=cfg.noise.config(c.noise_level), progress=True)
-        write_experiment_outputs(rows2, stage.dir / "second_seeds",
-                                 title=f"{title}, route seeds + {c.stability_seed_offset}")
-        table = stability(paired_differences(rows), paired_differences(rows2))
+        rows2 = run_configurations(second, configs, factory, routes=routes, noise=cfg.noise.config(c.noise_level),
+                                   progress=True)
+        again = write_experiment_outputs(rows2, stage.dir / "second_seeds",
+                                         title=f"{title}, route seeds + {c.stability_seed_offset}")
+        table = stability(*(json.loads(paths["paired_json"].read_text()) for paths in (first, again)))
         (stage.dir / "stability.json").write_text(json.dumps(table, indent=1) + "\n")
         (stage.dir / "stability.md").write_text("\n".join(stability_table(table)) + "\n")
     drawn = [r.name for r in suite.routes if r.town in c.plot_towns and (routes is None or r.name in routes)]
@@ -614,10 +607,12 @@ def _stage_closed_loop(cfg: ExperimentConfig, base: Path, adapter: Path, stage: 
         from pldpo.evaluation.route_plot import write_route_plots
 
         drives: dict = {}
-        run_configurations(suite, plotted, lambda use: LMGenerator(model, tok, use_adapter=use), routes=drawn,
-                           noise=cfg.noise.config(c.noise_level), drives=drives)
+        drawn_rows = run_configurations(suite, plotted, factory, routes=drawn, noise=cfg.noise.config(c.noise_level),
+                                        drives=drives)
         for name, recorded in drives.items():
             write_route_plots(recorded, stage.dir / "routes", prefix=name)
+        # the drawn runs' own scores (driven in a smaller batch, they may differ from the main run's by rounding)
+        (stage.dir / "routes" / "results.json").write_text(json.dumps(drawn_rows, indent=1) + "\n")
     stage.finish()
 
 
@@ -977,9 +972,9 @@ def _report(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage], checks: 
                   .replace("# ", "### ", 1).replace("\n## ", "\n### ")]
         for png in sorted(loop.glob("*.png")):
             lines.append(f"![{png.stem}]({png.relative_to(out)})")
-        pictures = sorted((loop / "routes").glob("*.png"))
-        if pictures:
-            runs = {(r["config"], x["route"], x["seed"]): x for r in rows for x in r["routes"]}
+        if (loop / "routes" / "results.json").exists():  # the drawn runs, with their own scores
+            drawn = json.loads((loop / "routes" / "results.json").read_text())
+            runs = {(r["config"], x["route"], x["seed"]): x for r in drawn for x in r["routes"]}
             lines += ["", f"### Route pictures ({', '.join(c.plot_towns)}): `{(loop / 'routes').relative_to(out)}/`", "",
                       "| configuration | route | seed | DS | RC | termination | picture |", "|---|---|---:|---:|---:|---|---|"]
             for (config, route, seed), run in sorted(runs.items()):

@@ -118,14 +118,13 @@ PAIRED_COMPARISONS: tuple[tuple[str, str, str], ...] = (
 )
 
 
+_SUPERVISOR_PAIRS = (("pldpo+csn+semantic", "pldpo+csn"), ("pldpo+semantic", "pldpo"), ("base+semantic", "base"))
 #: effect sizes the paper reports: (name, comparisons it bears on (A, B), metric, size)
 PAPER_EFFECTS: tuple[tuple[str, tuple[tuple[str, str], ...], str, float], ...] = (
     ("CSN on LMDrive (the base policy), +10.1 DS", (("base+csn", "base"),), "ds", 10.1),
     ("CSN on PL-DPO-NLL, +8.0 DS", (("pldpo+csn", "pldpo"),), "ds", 8.0),
-    ("supervisor, +0.03 IS", (("pldpo+csn+semantic", "pldpo+csn"), ("pldpo+semantic", "pldpo"),
-                              ("base+semantic", "base")), "is", 0.03),
-    ("supervisor, +0.06 IS", (("pldpo+csn+semantic", "pldpo+csn"), ("pldpo+semantic", "pldpo"),
-                              ("base+semantic", "base")), "is", 0.06),
+    ("supervisor, +0.03 IS", _SUPERVISOR_PAIRS, "is", 0.03),
+    ("supervisor, +0.06 IS", _SUPERVISOR_PAIRS, "is", 0.06),
 )
 #: the town of the preference data (the paper's distribution-shift split: this town against the others)
 TRAINING_TOWN = "town01"

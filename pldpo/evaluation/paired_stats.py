@@ -34,7 +34,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 __all__ = ["NOT_DISTINGUISHABLE", "share_cells", "pair_key", "match_pairs", "bootstrap_difference", "verdict",
-           "minimum_detectable_effect", "paired_difference"]
+           "minimum_detectable_effect", "paired_difference", "paired_summary"]
 
 NOT_DISTINGUISHABLE = "not distinguishable from 0"
 N_BOOT = 1000  # [-] default bootstrap resamples
@@ -152,9 +152,17 @@ def paired_difference(a_rows: Sequence, b_rows: Sequence, metric: str = "ds", n_
     and ``n`` the number of pairs, plus ``half_width`` = (high − low) / 2 and ``mde`` (80 % power, None for
     one pair).
     """
-    keys, a, b = match_pairs(a_rows, b_rows, metric, names)
+    _, a, b = match_pairs(a_rows, b_rows, metric, names)
+    return paired_summary(a, b, metric, n_boot, seed, confidence, names, higher_is_better)
+
+
+def paired_summary(a: np.ndarray, b: np.ndarray, metric: str, n_boot: int = N_BOOT, seed: int = 0,
+                   confidence: float = CONFIDENCE, names: tuple[str, str] = ("A", "B"),
+                   higher_is_better: bool = True) -> dict:
+    """The summary of matched values ``a`` / ``b`` (one per pair) that :func:`paired_difference` returns:
+    Δ with its bootstrap CI and half-width, the MDE, the verdict, both means and ``n``."""
     mean, low, high = bootstrap_difference(a - b, n_boot, confidence, seed)
-    return {"metric": metric, "mean": mean, "ci_low": low, "ci_high": high, "n": len(keys),
+    return {"metric": metric, "mean": mean, "ci_low": low, "ci_high": high, "n": int(a.size),
             "verdict": verdict(low, high, names, higher_is_better), "a_mean": float(a.mean()),
             "b_mean": float(b.mean()), "confidence": confidence, "half_width": (high - low) / 2.0,
             "mde": minimum_detectable_effect(a - b, confidence=confidence)}

@@ -25,7 +25,7 @@ test: setup
 	$(PY) -m pytest -q
 
 lint: setup
-	$(VENV)/bin/ruff check pldpo data_gen scripts benchmarks tests
+	$(VENV)/bin/ruff check pldpo pldpo_core data_gen scripts benchmarks tests
 
 demo: setup
 	$(VENV)/bin/pldpo demo --out $(DEMO_OUT)

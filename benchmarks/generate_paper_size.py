@@ -16,9 +16,9 @@ import resource
 import shutil
 import time
 
-from data_gen.config_io import load_config
 from data_gen.generation.generate import format_summary, generate_dataset
 from data_gen.generation.generation_config import GenerateConfig
+from pldpo_core.config import load_config
 
 CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "data", "town01.yaml")
 

@@ -49,10 +49,10 @@ from typing import Any, NamedTuple
 
 from data_gen.carla_bridge.frames import ego_to_lmdrive_local, world_to_ego
 from data_gen.carla_bridge.scene_extract import ExtractConfig, command_from_road_option, extract_scene
-from data_gen.config_io import load_config, save_config, validate
 from data_gen.narration import CONDITIONS, NoiseConfig, render
 from data_gen.schema.actions import parse_action
 from pldpo.safety import SimplexSwitch, SupervisorConfig, TTCConfig, TTCMonitor
+from pldpo_core.config import load_config, save_config, validate
 
 __all__ = [
     "BaselineConfig",

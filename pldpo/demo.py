@@ -36,10 +36,10 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from data_gen.config_io import load_config, save_config, to_dict
 from data_gen.schema.vocab import VISION_ONLY
 from pldpo import CONFIGS
 from pldpo.training.tiny_model import TinyModelSpec
+from pldpo_core.config import load_config, save_config, to_dict
 
 TEST_SEED_OFFSET = 1000  # the test dataset's seed = data.seed + this
 #: the demo's model and pretraining budget, chosen by the measured sweeps in the README

@@ -49,7 +49,6 @@ from pathlib import Path
 
 import numpy as np
 
-from data_gen.config_io import load_config, save_config, to_dict
 from data_gen.schema.vocab import TEXT_CONDITIONS, VISION_ONLY
 from data_gen.sim.towns import TOWNS
 from pldpo import CONFIGS
@@ -73,6 +72,8 @@ from pldpo.evaluation.action_check import TABLE_COLUMNS, metric_cells
 from pldpo.evaluation.paired_stats import NOT_DISTINGUISHABLE, paired_summary
 from pldpo.training.config import PAPER_BETA_BY_SCENE
 from pldpo.training.tiny_model import TinyModelSpec
+from pldpo_core.config import load_config, save_config, to_dict
+from pldpo_core.plots import pyplot, save_figure
 
 __all__ = ["ExperimentConfig", "OBJECTIVES", "QUICK", "run_experiment", "row_records", "paired_rows",
            "offline_paired"]
@@ -646,10 +647,7 @@ def _label(policy: str) -> str:
 
 
 def _plot_actions(checks: dict, conditions: list[str], out: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
     width = 0.8 / max(len(conditions), 1)
@@ -664,18 +662,12 @@ def _plot_actions(checks: dict, conditions: list[str], out: Path) -> Path:
         ax.set_xticks(x, list(checks), rotation=30, ha="right", fontsize=8)
         ax.legend(fontsize=8)
     fig.suptitle("Generated actions on fresh scenes, per objective and text condition")
-    fig.tight_layout()
-    path = out / "actions.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    path = save_figure(fig, out / "actions.png", dpi=110, tight_layout=True)
     return path
 
 
 def _plot_scene_types(checks: dict, cond: str, out: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     groups = sorted({g for c in checks.values() for g in c["actions"].get(cond, {}) if g != "all"})
     fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(groups) + 2), 3.6))
@@ -687,10 +679,7 @@ def _plot_scene_types(checks: dict, cond: str, out: Path) -> Path:
     ax.set_ylabel("ADE [m]")
     ax.legend(fontsize=7)
     ax.set_title(f"Generated-action ADE per scene type ({cond} text)")
-    fig.tight_layout()
-    path = out / "actions_by_scene_type.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    path = save_figure(fig, out / "actions_by_scene_type.png", dpi=110, tight_layout=True)
     return path
 
 
@@ -698,10 +687,7 @@ def _plot_paired(paired: list[dict], metric: str, out: Path) -> Path | None:
     sel = [p for p in paired if p["metric"] == metric]
     if not sel:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     higher = ROW_METRICS[metric]
     y = np.arange(len(sel))[::-1]
@@ -715,10 +701,7 @@ def _plot_paired(paired: list[dict], metric: str, out: Path) -> Path | None:
                     fmt="o", color=col, capsize=3)
     ax.set_yticks(y, [f"{p['label']} ({_pair_name(p)})" for p in sel], fontsize=7)
     ax.set_xlabel(f"Δ {metric} (A − B), 95 % paired bootstrap CI over test rows; green = A better")
-    fig.tight_layout()
-    path = out / f"paired_{metric}.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    path = save_figure(fig, out / f"paired_{metric}.png", dpi=110, tight_layout=True)
     return path
 
 
@@ -728,10 +711,7 @@ def _plot_noise(checks: dict, cfg: ExperimentConfig, out: Path) -> Path | None:
     policies = [p for p in checks if p in cfg.noise.policies]
     if cond is None or not policies or len(levels) < 2:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for policy in policies:
@@ -745,10 +725,7 @@ def _plot_noise(checks: dict, cfg: ExperimentConfig, out: Path) -> Path | None:
         ax.set_xlabel("perception noise")
         ax.legend(fontsize=7)
     fig.suptitle(f"Noise ablation ({cond} text)")
-    fig.tight_layout()
-    path = out / "noise.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    path = save_figure(fig, out / "noise.png", dpi=110, tight_layout=True)
     return path
 
 
@@ -819,10 +796,7 @@ def _plot_risk(checks: dict, conditions: list[str], out: Path) -> Path | None:
     conds = [c for c in conditions if any(c in ch.get("risk", {}) for ch in checks.values())]
     if not conds:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     groups = ["all"] + sorted({g for ch in checks.values() for r in ch.get("risk", {}).values() for g in r
                                if g != "all"})
@@ -844,10 +818,7 @@ def _plot_risk(checks: dict, conditions: list[str], out: Path) -> Path | None:
     axes[0, 0].legend(fontsize=7, ncol=min(len(series), 4))
     fig.suptitle("Generated-action risk per scene type (rolled out at the test rows' branch points; lower is safer)",
                  fontsize=10)
-    fig.tight_layout()
-    path = out / "risk.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    path = save_figure(fig, out / "risk.png", dpi=110, tight_layout=True)
     return path
 
 

@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from data_gen.config_io import ConfigError, load_config, save_config, to_dict
 from pldpo.training.config import PAPER_BETA_BY_SCENE, RunConfig, load_train_config
+from pldpo_core.config import ConfigError, load_config, save_config, to_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -51,8 +51,8 @@ def test_a_demo_stage_names_a_bad_nll_reduction():
 
 
 def test_demo_threads_must_be_positive():
-    from data_gen.config_io import ConfigError, load_config
     from pldpo.demo import DemoConfig
+    from pldpo_core.config import ConfigError, load_config
 
     assert load_config(DemoConfig, None, ["threads=2"]).threads == 2
     with pytest.raises(ConfigError, match="threads must be > 0 or null, got 0"):

@@ -69,10 +69,6 @@ import numpy as np
 
 from data_gen.carla_bridge.frames import lmdrive_gps_to_ego, vector_to_ego, world_to_ego
 from data_gen.carla_bridge.scene_extract import ROAD_OPTION_VALUES, light_state_name
-from data_gen.config_io import (
-    save_config,
-    validate,
-)
 from data_gen.generation.batches import DATASET_SCHEMA_VERSION
 from data_gen.generation.generation_config import (
     PAPER_BETA,
@@ -91,6 +87,10 @@ from data_gen.schema.scene import (
 )
 from data_gen.schema.vocab import TEXT_CONDITIONS
 from data_gen.sim.scene_batch import SCENE_TYPES
+from pldpo_core.config import (
+    save_config,
+    validate,
+)
 
 __all__ = [
     "LMDriveImportConfig",

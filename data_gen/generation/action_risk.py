@@ -41,11 +41,11 @@ from pathlib import Path
 
 import numpy as np
 
-from data_gen.config_io import load_config
 from data_gen.generation import batches, risk
 from data_gen.generation.generation_config import GenerateConfig
 from data_gen.schema.actions import ACTION_SIZE, parse_action, round_action
 from data_gen.sim import road
+from pldpo_core.config import load_config
 
 __all__ = ["BranchPointError", "BranchPointScorer", "score_actions", "infer_turns", "batch_of", "TURN_MARGIN_M",
            "OFF_ROAD_M"]

@@ -20,7 +20,6 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
-from data_gen.config_io import ConfigError, save_config, to_dict
 from data_gen.generation.batches import generate_batch
 from data_gen.generation.generation_config import GenerateConfig
 from data_gen.generation.label_checks import (
@@ -35,6 +34,7 @@ from data_gen.generation.risk import LEVELS
 from data_gen.output_dir import check_writable_dir, mark_output_dir, remove_output_dir
 from data_gen.schema import dataset_io
 from data_gen.sim.scene_batch import SCENE_TYPES
+from pldpo_core.config import ConfigError, save_config, to_dict
 
 NOT_CONTENT = ("workers",)  # config fields that do not change the dataset
 

@@ -36,6 +36,7 @@ from data_gen.generation.label_checks import (
     label_check_rows,
     target_met,
 )
+from pldpo_core.plots import pyplot, save_figure
 
 __all__ = ["load_dataset_rows", "load_run_config", "risk_contributions", "dataset_card", "card_markdown",
            "write_report", "DEFAULT_WEIGHTS"]
@@ -215,19 +216,14 @@ def card_markdown(card: dict, title: str = "dataset", figures: str | None = "rep
 
 
 def _figures(card: dict, folder: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
 
     def save(fig, name):
         p = folder / f"{name}.png"
-        fig.tight_layout()
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
+        save_figure(fig, p, dpi=110, tight_layout=True)
         paths.append(p)
 
     st = card["scene_types"]

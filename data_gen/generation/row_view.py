@@ -27,6 +27,7 @@ from data_gen.generation.label_checks import row_scene
 from data_gen.generation.report import DEFAULT_WEIGHTS, load_run_config, main_component
 from data_gen.schema.actions import parse_action
 from data_gen.schema.vocab import ACTOR_SIZE
+from pldpo_core.plots import pyplot, save_figure
 
 __all__ = ["ROLLOUT_FIELD", "candidate_paths", "draw_row", "draw_bev", "find_row"]
 
@@ -77,10 +78,7 @@ def _arc(k: float, s: float, lat: float) -> tuple[float, float]:
 
 def draw_row(row: dict, out: str | Path, weights: dict | None = None) -> Path:
     """Draw ``row`` (module doc) into the PNG ``out``; returns its path."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from matplotlib.patches import Polygon, Rectangle
 
     weights = weights or DEFAULT_WEIGHTS
@@ -171,10 +169,7 @@ def draw_row(row: dict, out: str | Path, weights: dict | None = None) -> Path:
     _bev_inset(fig, scene)
     wrapped = "\n".join(textwrap.wrap(row.get("prompt", ""), 110))
     fig.text(0.04, 0.16, wrapped, fontsize=7.5, va="top", family="monospace")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    out = save_figure(fig, Path(out), dpi=110)
     return out
 
 
@@ -191,10 +186,7 @@ def _bev_inset(fig, scene: dict) -> None:
 
 def draw_bev(scene: dict | str, out: str | Path, title: str = "") -> Path:
     """Every channel of the scene's BEV raster (``data_gen.bev``) and their composite, one PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from data_gen.bev import CHANNELS, DX, DY, bev_rgb, render_bev
 
@@ -210,10 +202,7 @@ def draw_bev(scene: dict | str, out: str | Path, title: str = "") -> Path:
         ax.set_yticks([])
     fig.suptitle(title or "BEV raster, ego frame: x forward up (52 m … -12 m), y left to the left (16 m … -16 m)",
                  fontsize=8)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100, bbox_inches="tight")
-    plt.close(fig)
+    out = save_figure(fig, Path(out), dpi=100, tight_bbox=True)
     return out
 
 

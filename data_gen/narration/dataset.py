@@ -21,10 +21,10 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from data_gen.config_io import replace_dir
 from data_gen.narration.core import CONDITIONS, render
 from data_gen.narration.noise import NoiseConfig
 from data_gen.schema.scene import SceneError
+from pldpo_core.config import replace_dir
 
 __all__ = ["rerender_prompts", "rerender_dataset", "save_dataset_atomic"]
 

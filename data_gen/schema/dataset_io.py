@@ -60,7 +60,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from data_gen.config_io import (  # the one atomic writer, re-exported here
+from pldpo_core.config import (  # the one atomic writer, re-exported here
     atomic_write,
     atomic_write_text,
     replace_dir,

@@ -41,9 +41,9 @@ import argparse
 import json
 from pathlib import Path
 
-from data_gen.config_io import add_override_arguments, atomic_write_text, override_args
 from data_gen.schema.vocab import PROMPT_CONDITIONS, VISION_ONLY
 from pldpo import CONFIGS
+from pldpo_core.config import add_override_arguments, atomic_write_text, override_args
 
 __all__ = ["add_arguments", "run"]
 
@@ -241,7 +241,6 @@ def _noise_config(args):
 
 
 def _run_closed_loop(args) -> int:
-    from data_gen.config_io import save_config
     from pldpo.evaluation.agents import (
         ExpertAgent,
         IgnoreHazardsAgent,
@@ -257,6 +256,7 @@ def _run_closed_loop(args) -> int:
         write_experiment_outputs,
     )
     from pldpo.safety import SupervisorConfig
+    from pldpo_core.config import save_config
 
     suite = cut_routes(load_suite(args.suite, override_args(args, "pldpo evaluate closed-loop")), args.route_length)
     if args.repetitions is not None and args.repetitions < 1:

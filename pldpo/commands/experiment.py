@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from data_gen.config_io import add_override_arguments, override_args
 from pldpo import CONFIGS, experiment
+from pldpo_core.config import add_override_arguments, override_args
 
 HELP = experiment.__doc__
 

@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import argparse
 
-from data_gen.config_io import add_override_arguments, load_config, override_args
 from data_gen.generation.generate import format_summary, generate_dataset, parse_shard
 from data_gen.generation.generation_config import GenerateConfig
+from pldpo_core.config import add_override_arguments, load_config, override_args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -17,10 +17,10 @@ import argparse
 import json
 from pathlib import Path
 
-from data_gen.config_io import read_text_file
 from data_gen.narration import CONDITIONS, NoiseConfig, render, rerender_dataset, save_dataset_atomic
 from data_gen.output_dir import MARKER, check_removable, overlapping_input
 from data_gen.schema.scene import Scene
+from pldpo_core.config import read_text_file
 
 __all__ = ["add_arguments", "run"]
 

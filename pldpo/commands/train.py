@@ -20,7 +20,7 @@ import argparse
 import os
 import sys
 
-from data_gen.config_io import add_override_arguments, override_args
+from pldpo_core.config import add_override_arguments, override_args
 
 __all__ = ["add_arguments", "run"]
 

@@ -30,7 +30,6 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from data_gen.config_io import load_config
 from data_gen.sim.route_drive import WEATHER_PRESETS, RouteDrive
 from data_gen.sim.scene_batch import COMMANDS
 from data_gen.sim.simulator import DT
@@ -38,6 +37,7 @@ from data_gen.sim.towns import TOWNS
 from pldpo.evaluation.agents import ExpertAgent, call_generator
 from pldpo.evaluation.leaderboard import Infraction, RouteResult, score_route
 from pldpo.safety import SimplexSwitch, SupervisorConfig, TTCMonitor
+from pldpo_core.config import load_config
 
 __all__ = ["RouteConfig", "EvalSuite", "Lane", "load_suite", "cut_routes", "run_suite", "run_lanes"]
 

@@ -39,8 +39,11 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from data_gen.schema.vocab import PROMPT_CONDITIONS
 from pldpo.evaluation.paired_stats import N_BOOT, NOT_DISTINGUISHABLE, paired_difference, share_cells
+from pldpo_core.plots import pyplot, save_figure
 
 __all__ = [
     "TableRow",
@@ -339,11 +342,7 @@ def plot_paired(paired: list[dict], out_dir: str | Path) -> Path | None:
     """``paired.png``: each paired difference A − B with its 95 % CI and a zero line (None when there are none)."""
     if not paired:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
+    plt = pyplot()
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -359,20 +358,13 @@ def plot_paired(paired: list[dict], out_dir: str | Path) -> Path | None:
     ax.set_yticks(y, [f"{p['label']}  ({p['a']} − {p['b']})" for p in paired], fontsize=8)
     ax.set_xlabel(f"Δ{paired[0]['metric'].upper()} [points], 95 % paired bootstrap CI")
     ax.set_title("Paired differences (same routes and seeds)")
-    fig.tight_layout()
-    path = out_dir / "paired.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    path = save_figure(fig, out_dir / "paired.png", dpi=120, tight_layout=True)
     return path
 
 
 def plot_results(rows: list[dict], out_dir: str | Path) -> list[Path]:
     """``ds.png`` (DS per configuration with CI whiskers) and, when possible, ``decomposition.png``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
+    plt = pyplot()
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -387,10 +379,7 @@ def plot_results(rows: list[dict], out_dir: str | Path) -> list[Path]:
     ax.set_ylabel("Driving score DS [%]")
     ax.set_ylim(0, 105)
     ax.set_title("Closed-loop DS (mean, 95 % bootstrap CI)")
-    fig.tight_layout()
-    path = out_dir / "ds.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    path = save_figure(fig, out_dir / "ds.png", dpi=120, tight_layout=True)
     written.append(path)
     dec = decomposition(rows)
     if dec:
@@ -404,10 +393,7 @@ def plot_results(rows: list[dict], out_dir: str | Path) -> list[Path]:
         ax.set_ylabel("ΔDS [points]")
         ax.legend(fontsize=8)
         ax.set_title("What the text brings")
-        fig.tight_layout()
-        path = out_dir / "decomposition.png"
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
+        path = save_figure(fig, out_dir / "decomposition.png", dpi=120, tight_layout=True)
         written.append(path)
     return written
 

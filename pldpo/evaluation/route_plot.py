@@ -21,6 +21,7 @@ import numpy as np
 
 from data_gen.sim import road
 from data_gen.sim.scene_batch import BICYCLE, PEDESTRIAN, STATIC, VEHICLE
+from pldpo_core.plots import pyplot, save_figure
 
 __all__ = ["plot_drive", "write_route_plots"]
 
@@ -64,10 +65,7 @@ def _junctions(ax, drive, b: int) -> None:
 
 def plot_drive(drive, b: int, path: str | Path, title: str | None = None) -> Path:
     """Write the picture of run ``b`` of a recorded drive (``RouteDrive(record=True)``) to ``path``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from matplotlib.collections import LineCollection
 
     rec = drive.record[b]
@@ -129,10 +127,7 @@ def plot_drive(drive, b: int, path: str | Path, title: str | None = None) -> Pat
     cfg, seed = drive.runs[b]
     ax.set_title(title or f"{cfg.name} ({cfg.town}, {cfg.weather}), seed {seed}: {drive.termination[b]}")
     ax.legend(loc="upper left", fontsize=8)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    path = save_figure(fig, Path(path), dpi=110, tight_bbox=True)
     return path
 
 

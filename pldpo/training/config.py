@@ -16,8 +16,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-from data_gen.config_io import load_config
 from data_gen.schema.vocab import PAPER_BETA, TEXT_CONDITIONS
+from pldpo_core.config import load_config
 
 #: Paper β per scene type (DESIGN §3), ``data_gen.schema.vocab.PAPER_BETA`` under the trainer's name.
 PAPER_BETA_BY_SCENE: dict[str, float] = PAPER_BETA

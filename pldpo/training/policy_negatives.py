@@ -127,10 +127,10 @@ def write_negatives(data_dir: str | Path, out_dir: str | Path, rows: Sequence[di
     ``out_dir/policy_negatives.json`` (and returned) holds the counts, ``info`` and the timings.
     ``out_dir`` must not be ``data_dir``; an existing one is replaced only once the new dataset is complete.
     """
-    from data_gen.config_io import load_config, replace_dir
     from data_gen.generation.action_risk import BranchPointScorer
     from data_gen.generation.generation_config import GenerateConfig
     from data_gen.schema.dataset_io import rows_to_dataset, save_dataset
+    from pldpo_core.config import load_config, replace_dir
 
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     _check_output(data_dir, out_dir)

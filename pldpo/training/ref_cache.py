@@ -26,10 +26,10 @@ from pathlib import Path
 
 import torch
 
-from data_gen.config_io import atomic_write
 from pldpo.training.data import samples_fingerprint
 from pldpo.training.model import reference_mode
 from pldpo.training.packing import collate, forward_logps
+from pldpo_core.config import atomic_write
 
 __all__ = ["model_fingerprint", "cache_key", "RefCache"]
 

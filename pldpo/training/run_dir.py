@@ -24,8 +24,8 @@ import json
 import os
 from pathlib import Path
 
-from data_gen.config_io import atomic_write_text, replace_dir, to_dict
 from data_gen.output_dir import check_removable, check_writable_dir
+from pldpo_core.config import atomic_write_text, replace_dir, to_dict
 
 __all__ = ["RESUMABLE_FIELDS", "RunDirError", "run_state", "flatten", "config_differences", "check_run_dir",
            "replace_dir", "save_scheduler", "load_scheduler", "check_checkpoint_files", "absolute_base_model"]

@@ -52,7 +52,6 @@ from pathlib import Path
 
 import torch
 
-from data_gen.config_io import atomic_write_text, save_config
 from data_gen.output_dir import mark_output_dir
 from pldpo.training.config import RunConfig
 from pldpo.training.data import REQUIRED_COLUMNS, SkipCounter, load_rows, prepare_samples, split_train_eval
@@ -78,6 +77,7 @@ from pldpo.training.vision import (
     prefix_embeds,
     save_encoder,
 )
+from pldpo_core.config import atomic_write_text, save_config
 
 __all__ = ["NonFiniteLossError", "Trainer", "train", "latest_checkpoint", "lr_factor"]
 

@@ -20,7 +20,6 @@ import pytest
 
 carla = pytest.importorskip("carla")
 
-from data_gen.config_io import ConfigError  # noqa: E402
 from data_gen.narration import render  # noqa: E402
 from pldpo import carla_agent  # noqa: E402
 from pldpo.carla_agent import (  # noqa: E402
@@ -33,6 +32,7 @@ from pldpo.carla_agent import (  # noqa: E402
     action_to_plan,
 )
 from pldpo.safety import SupervisorConfig  # noqa: E402
+from pldpo_core.config import ConfigError  # noqa: E402
 
 _spec = importlib.util.spec_from_file_location(
     "carla_standins", Path(__file__).parents[1] / "data" / "carla_standins.py")

@@ -11,7 +11,6 @@ from pathlib import Path
 import pytest
 import yaml
 
-from data_gen.config_io import ConfigError, load_config
 from pldpo.evaluation.paired_stats import NOT_DISTINGUISHABLE
 from pldpo.experiment import (
     OBJECTIVES,
@@ -25,6 +24,7 @@ from pldpo.experiment import (
     row_records,
     run_experiment,
 )
+from pldpo_core.config import ConfigError, load_config
 
 REPO = Path(__file__).resolve().parents[2]
 YAML = REPO / "configs" / "experiments" / "miniature.yaml"

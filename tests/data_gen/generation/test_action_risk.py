@@ -9,10 +9,10 @@ from pathlib import Path
 import datasets
 import pytest
 
-from data_gen.config_io import load_config
 from data_gen.generation.action_risk import BranchPointError, BranchPointScorer, batch_of, score_actions
 from data_gen.generation.generate import generate_dataset
 from data_gen.generation.generation_config import GenerateConfig
+from pldpo_core.config import load_config
 
 TOWN01 = Path(__file__).resolve().parents[3] / "configs" / "data" / "town01.yaml"
 

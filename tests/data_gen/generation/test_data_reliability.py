@@ -15,12 +15,12 @@ from pathlib import Path
 import pytest
 from datasets import Dataset, load_from_disk
 
-from data_gen.config_io import load_config, save_config
 from data_gen.generation.generate import generate_dataset
 from data_gen.generation.generation_config import GenerateConfig
 from data_gen.output_dir import MARKER, OutputDirError, check_removable, remove_output_dir
 from data_gen.schema import dataset_io
 from pldpo.cli import main
+from pldpo_core.config import load_config, save_config
 
 REPO = Path(__file__).resolve().parents[3]
 TINY = ["num_samples=12", "batch_size=6", "workers=1"]

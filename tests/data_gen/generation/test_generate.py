@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 from datasets import concatenate_datasets, load_from_disk
 
-from data_gen.config_io import ConfigError, load_config
 from data_gen.generation.batches import draw_matching_scenes, scene_types_for
 from data_gen.generation.generate import generate_dataset, parse_shard
 from data_gen.generation.generation_config import GenerateConfig
@@ -15,6 +14,7 @@ from data_gen.schema.actions import parse_action
 from data_gen.sim.scenario import classify
 from data_gen.sim.scene_batch import SCENE_TYPES
 from pldpo.cli import main
+from pldpo_core.config import ConfigError, load_config
 
 SMALL = ["num_samples=150", "batch_size=40", "workers=1"]
 

@@ -4,13 +4,13 @@ from pathlib import Path
 
 import pytest
 
-from data_gen.config_io import ConfigError, load_config, save_config
 from data_gen.generation.generation_config import (
     PAPER_BETA,
     PAPER_REJECTED_K,
     PAPER_SCENE_MIX,
     GenerateConfig,
 )
+from pldpo_core.config import ConfigError, load_config, save_config
 
 CONFIGS = Path(__file__).resolve().parents[3] / "configs" / "data"
 

@@ -44,7 +44,7 @@ def test_one_override_syntax():
 
     import pytest
 
-    from data_gen.config_io import (
+    from pldpo_core.config import (
         ConfigError,
         add_override_arguments,
         override_args,

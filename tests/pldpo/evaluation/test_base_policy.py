@@ -11,7 +11,6 @@ from pathlib import Path
 
 import pytest
 
-from data_gen.config_io import load_config
 from data_gen.generation.generate import generate_dataset
 from data_gen.generation.generation_config import GenerateConfig
 from pldpo.evaluation.action_check import compare_policies
@@ -19,6 +18,7 @@ from pldpo.training.config import load_train_config
 from pldpo.training.model import load_policy
 from pldpo.training.tiny_model import TinyModelSpec, build_tiny_model
 from pldpo.training.trainer import train
+from pldpo_core.config import load_config
 
 REPO = Path(__file__).resolve().parents[3]
 

@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from data_gen.config_io import ConfigError
 from data_gen.schema.scene import validate_scene
 from data_gen.sim import road
 from data_gen.sim.scene_batch import STATIC
@@ -22,6 +21,7 @@ from pldpo.evaluation.agents import (
 )
 from pldpo.evaluation.closed_loop import EvalSuite, RouteConfig, cut_routes, load_suite, make_drive, run_suite
 from pldpo.evaluation.leaderboard import PENALTIES, summarize
+from pldpo_core.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[3]
 PAPER16 = ROOT / "configs" / "eval" / "paper16.yaml"

@@ -204,9 +204,9 @@ def test_cli_offline_reads_the_run_config(eval_setup, tmp_path, capsys):
     """--run DIR: data, conditions and the held-out share come from DIR/config.yaml (eval.*, data.*)."""
     import shutil
 
-    from data_gen.config_io import save_config
     from pldpo.cli import main
     from pldpo.training.config import load_train_config
+    from pldpo_core.config import save_config
 
     root, rows, _, _ = eval_setup
     run = tmp_path / "run"

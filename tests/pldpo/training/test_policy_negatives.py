@@ -64,9 +64,9 @@ def test_lengths_must_match():
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory):
     """40 town01 rows in one batch, generated here (the scorer re-generates their world)."""
-    from data_gen.config_io import load_config
     from data_gen.generation.generate import generate_dataset
     from data_gen.generation.generation_config import GenerateConfig
+    from pldpo_core.config import load_config
 
     out = tmp_path_factory.mktemp("negatives") / "data"
     cfg = load_config(GenerateConfig, str(TOWN01), ["num_samples=40", "seed=5", "batch_size=40", "workers=1"])

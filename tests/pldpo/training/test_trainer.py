@@ -13,7 +13,6 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from data_gen.config_io import ConfigError
 from pldpo.training.config import load_train_config
 from pldpo.training.trainer import (
     NonFiniteLossError,
@@ -24,6 +23,7 @@ from pldpo.training.trainer import (
     rerender_rows,
     train,
 )
+from pldpo_core.config import ConfigError
 
 REPO = Path(__file__).resolve().parents[3]
 TINY_CONFIG = REPO / "configs" / "train" / "tiny_cpu.yaml"
@@ -240,7 +240,7 @@ def test_non_finite_loss_stops_and_keeps_last_checkpoint(tiny_model_dir, pref_da
 
 KILL_SCRIPT = """
 import os, signal, sys
-from data_gen.config_io import ConfigError
+from pldpo_core.config import ConfigError
 from pldpo.training.config import load_train_config
 from pldpo.training import trainer as T
 kill_at, resume, args = int(sys.argv[1]), sys.argv[2] == "1", sys.argv[3:]

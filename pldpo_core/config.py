@@ -17,9 +17,9 @@ evaluation):
   prefixes the field path and reports every problem at once in one
   ``ConfigError`` (never a traceback from deep inside a run).
 
-This module lives in ``data_gen`` because ``data_gen`` must not import
-``pldpo`` while ``pldpo`` may import ``data_gen``; it depends on nothing but
-the standard library and PyYAML.
+It lives in ``pldpo_core``, the small package both ``data_gen`` and ``pldpo``
+import (``data_gen`` must not import ``pldpo``); it depends on nothing but the
+standard library and PyYAML.
 """
 
 from __future__ import annotations

@@ -24,8 +24,8 @@ import torch
 
 from pldpo.evaluation.agents import LMGenerator, PolicyAgent
 from pldpo.evaluation.closed_loop import cut_routes, load_suite, run_suite
-from pldpo.evaluation.experiments import run_configurations, select_configurations
-from pldpo.training.model import load_policy
+from pldpo.evaluation.comparisons import run_configurations, select_configurations
+from pldpo.policy import load_policy
 
 SUITE = Path(__file__).resolve().parents[1] / "pldpo" / "configs" / "eval" / "paper16.yaml"
 

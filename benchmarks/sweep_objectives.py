@@ -77,7 +77,8 @@ def _variant_mean(pairs: list[tuple[list[dict], list[dict]]], metric: str) -> tu
 
 def main() -> int:
     from pldpo.evaluation.paired_stats import verdict
-    from pldpo.experiment import paired_rows, run_experiment
+    from pldpo.pipelines.experiment import run_experiment
+    from pldpo.pipelines.experiment_config import paired_rows
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--base", type=Path, required=True, help="a finished `pldpo experiment --out` folder")

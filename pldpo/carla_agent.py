@@ -731,7 +731,7 @@ def pldpo_text_policy(config: CarlaAgentConfig) -> Callable[[str], str]:
     if not config.model_path:
         raise ValueError("pldpo_text_policy needs model_path in the agent config (a model directory)")
     from pldpo.evaluation.agents import LMGenerator
-    from pldpo.training.model import load_policy
+    from pldpo.policy import load_policy
 
     model, tokenizer = load_policy(config.model_path, config.adapter_dir or None)
     generate = LMGenerator(model, tokenizer, max_new_tokens=config.max_new_tokens, batch_size=1)

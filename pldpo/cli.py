@@ -25,7 +25,7 @@ import importlib
 import sys
 
 from pldpo import __version__
-from pldpo_core.config import parse_args_with_overrides
+from pldpo_core.config import ConfigError, parse_args_with_overrides
 
 #: subcommand -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -75,7 +75,6 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # user-facing errors print one clear line, not a traceback
-        from pldpo_core.config import ConfigError
 
         if isinstance(exc, (ConfigError, OSError, ValueError)) and not _debug():
             print(f"pldpo {name}: error: {error_line(exc)}", file=sys.stderr)

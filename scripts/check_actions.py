@@ -27,7 +27,7 @@ from pathlib import Path
 
 from data_gen.schema.vocab import TEXT_CONDITIONS
 from pldpo.evaluation.action_check import compare_policies, format_comparison
-from pldpo.training.model import load_policy
+from pldpo.policy import load_policy
 
 
 def main() -> None:

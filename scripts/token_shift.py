@@ -22,7 +22,7 @@ import argparse
 import collections
 import contextlib
 
-from pldpo.evaluation.action_check import STOP_SPEED  # [m/s] the action check's stop threshold
+from data_gen.schema.actions import STOP_SPEED  # [m/s] the action check's stop threshold
 
 
 def _selected(row: dict, select: str) -> bool:
@@ -46,8 +46,9 @@ def main() -> None:
     a = p.parse_args()
     import torch
 
+    from pldpo.policy import load_policy
     from pldpo.training.data import load_rows, tokenize_prompt
-    from pldpo.training.model import load_policy, reference_mode
+    from pldpo.training.model import reference_mode
 
     torch.set_num_threads(1)
     model, tok = load_policy(a.model, adapter_dir=a.adapter)

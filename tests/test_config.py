@@ -16,7 +16,7 @@ CONFIG_CLASSES = {
     "train": "pldpo.training.config:RunConfig",
     "data": "data_gen.generation.generation_config:GenerateConfig",
     "eval": "pldpo.evaluation.closed_loop:EvalSuite",
-    "experiments": "pldpo.experiment:ExperimentConfig",
+    "experiments": "pldpo.pipelines.experiment_config:ExperimentConfig",
 }
 
 

@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from pldpo.demo import QUICK, run_demo
+from pldpo.pipelines.demo import QUICK, run_demo
 
 
 @pytest.mark.slow
@@ -42,7 +42,7 @@ def test_quick_demo_runs_end_to_end_and_skips_finished_stages(tmp_path):
 
 
 def test_a_demo_stage_names_a_bad_nll_reduction():
-    from pldpo.demo import DemoStage
+    from pldpo.pipelines.demo import DemoStage
 
     assert DemoStage().check() == [] and DemoStage(nll_reduction="sum").check() == []
     assert DemoStage(nll_reduction="max").check() == ["nll_reduction must be mean or sum, got 'max'"]
@@ -51,7 +51,7 @@ def test_a_demo_stage_names_a_bad_nll_reduction():
 
 
 def test_demo_threads_must_be_positive():
-    from pldpo.demo import DemoConfig
+    from pldpo.pipelines.demo import DemoConfig
     from pldpo_core.config import ConfigError, load_config
 
     assert load_config(DemoConfig, None, ["threads=2"]).threads == 2

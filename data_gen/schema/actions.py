@@ -18,6 +18,7 @@ so ``parse_action(format_action(a)) == round_action(a)`` exactly.
 
 from __future__ import annotations
 
+import json
 import re
 
 import numpy as np
@@ -28,6 +29,8 @@ WAYPOINT_DECIMALS = 1  # printed decimals of waypoint coordinates [m] and target
 CONTROL_DECIMALS = 2  # printed decimals of steering / throttle / brake
 ACTION_FORMATS = ("waypoints", "controls")
 ACTION_SIZE = {"waypoints": 2 * NUM_WAYPOINTS + 1, "controls": 3}
+STOP_SPEED = 0.5  # [m/s] target speed at or below which an action is a stop
+MOVING_SPEED = 1.0  # [m/s] ego speed above which stop vs go is scored
 
 _NUM = r"(-?\d+(?:\.\d+)?)"
 _WAYPOINTS_RE = re.compile(
@@ -72,3 +75,13 @@ def parse_action(text: str, fmt: str = "waypoints") -> np.ndarray:
                    else "steering: s throttle: t brake: b")
         raise ValueError(f"cannot parse {fmt} action {text!r}; expected '{example}'")
     return np.array([float(g) for g in match.groups()])
+
+
+def expert_stops(row: dict) -> bool:
+    """Whether ``row`` is a *stop row* of the stop-vs-go check: its expert's target speed (``chosen_action[-1]``)
+    is at most ``STOP_SPEED`` while the ego (``scene`` JSON, ``ego.speed``) moves faster than ``MOVING_SPEED``."""
+    try:
+        return float(row["chosen_action"][-1]) <= STOP_SPEED and json.loads(row["scene"])["ego"]["speed"] > MOVING_SPEED
+    except (KeyError, TypeError, IndexError, ValueError) as exc:
+        raise ValueError(f"row {row.get('id')!r}: cannot tell whether its expert stops (needs chosen_action numbers "
+                         f"and a scene with ego.speed): {type(exc).__name__}: {exc}") from None

@@ -15,6 +15,10 @@ from __future__ import annotations
 
 import argparse
 
+from data_gen.generation.label_checks import format_checks
+from data_gen.generation.report import write_report
+from data_gen.generation.row_view import show
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("data", help="dataset directory (pldpo generate / pldpo narrate output)")
@@ -27,12 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.show is not None:
-        from data_gen.generation.row_view import show
 
         print(f"row picture: {show(args.data, args.show, args.out)}")
         return 0
-    from data_gen.generation.label_checks import format_checks
-    from data_gen.generation.report import write_report
 
     out, card = write_report(args.data, args.out, figures=not args.no_figures)
     print(format_checks(card["checks"], card["checks_rows"]))

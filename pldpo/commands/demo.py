@@ -1,10 +1,10 @@
-"""``pldpo demo``: its options. The pipeline and its stages: :mod:`pldpo.demo` (its docstring is this command's help)."""
+"""``pldpo demo``: its options. The pipeline and its stages: :mod:`pldpo.pipelines.demo` (its docstring is this command's help)."""
 
 from __future__ import annotations
 
 import argparse
 
-from pldpo import demo
+from pldpo.pipelines import demo
 from pldpo_core.config import add_override_arguments, override_args
 
 HELP = demo.__doc__

@@ -17,12 +17,12 @@ A trained policy (base + adapter), or the paper's ten configurations (or a subse
 Offline (the run's held-out split, re-rendered per condition). The settings come from the
 training run's resolved config (``RUN/config.yaml``): ``data.path``, ``data.eval_fraction``,
 ``data.max_length``, ``loss.beta_by_scene``, ``model.use_chat_template`` and ``eval.*``
-(``conditions``, ``batch_size``, ``noise_*``, ``seed``, ``max_samples``); KEY=VALUE pairs
+(``conditions``, ``batch_size``, ``noise``, ``max_samples``); KEY=VALUE pairs
 override them:
 
     pldpo evaluate offline --run runs/demo/pldpo --out runs/eval/offline
     pldpo evaluate offline --run runs/demo/pldpo --out runs/eval/noisy eval.conditions=[csn] \\
-        eval.noise_distance_sigma=1.0 eval.noise_speed=0.1 eval.noise_miss_rate=0.1
+        eval.noise.distance_sigma_m=1.0 eval.noise.speed_noise_pct=10 eval.noise.miss_rate=0.1
 
 ``--adapter DIR`` instead of ``--run`` reads the config of the run the adapter sits in (its
 parent folder), or the defaults when there is none.
@@ -41,9 +41,22 @@ import argparse
 import json
 from pathlib import Path
 
+from data_gen.narration import NoiseConfig
 from data_gen.schema.vocab import PROMPT_CONDITIONS, VISION_ONLY
 from pldpo import CONFIGS
-from pldpo_core.config import add_override_arguments, atomic_write_text, override_args
+from pldpo.evaluation.route_plot import write_route_plots
+from pldpo.safety import SupervisorConfig
+from pldpo.training.config import load_train_config
+from pldpo.training.inputs import (
+    adapter_base_model,
+    check_model_dir,
+)
+from pldpo_core.config import (
+    add_override_arguments,
+    atomic_write_text,
+    override_args,
+    save_config,
+)
 
 __all__ = ["add_arguments", "run"]
 
@@ -98,8 +111,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 _OFFLINE_FLAGS: dict[str, str] = {
     "--data": "data.path", "--conditions": "eval.conditions", "--eval-fraction": "data.eval_fraction",
     "--max-samples": "eval.max_samples", "--max-length": "data.max_length", "--batch-size": "eval.batch_size",
-    "--noise-distance": "eval.noise_distance_sigma", "--noise-speed": "eval.noise_speed",
-    "--noise-miss": "eval.noise_miss_rate", "--noise-seed": "eval.seed",
+    "--noise-distance": "eval.noise.distance_sigma_m", "--noise-speed": "eval.noise.speed_noise_pct",
+    "--noise-miss": "eval.noise.miss_rate", "--noise-seed": "eval.noise.seed",
 }
 
 
@@ -119,7 +132,6 @@ def _noise_args(p: argparse.ArgumentParser) -> None:
 
 def _base_model(args) -> str:
     """--model, else the adapter's base model; each checked to be loadable from here (pldpo.training.inputs)."""
-    from pldpo.training.inputs import adapter_base_model, check_model_dir
 
     base = adapter_base_model(args.adapter) if args.adapter else None
     if args.model:
@@ -134,7 +146,7 @@ def _base_model(args) -> str:
 def _load(args, need_adapter: bool):
     """(model, tokenizer, encoder, ref_encoder) of the evaluated policy (``pldpo.training.vision.load_vision_policy``);
     the encoders are None for a text-only policy."""
-    from pldpo.training.vision import load_vision_policy
+    from pldpo.policy import load_vision_policy  # start-up time (torch)
 
     if need_adapter and not args.adapter:
         raise ValueError("this evaluation needs the trained adapter: give --adapter DIR")
@@ -143,8 +155,8 @@ def _load(args, need_adapter: bool):
 
 def _generator(model, tok, encoder, use_adapter: bool, max_new_tokens: int):
     """Greedy action texts from prompts (text policy) or prompts + scenes (vision policy: BEV prefix)."""
-    from pldpo.evaluation.agents import LMGenerator
-    from pldpo.training.vision import VisionLMGenerator
+    from pldpo.evaluation.agents import LMGenerator  # start-up time (torch)
+    from pldpo.policy import VisionLMGenerator  # start-up time (torch)
 
     if encoder is None:
         return LMGenerator(model, tok, use_adapter=use_adapter, max_new_tokens=max_new_tokens)
@@ -168,8 +180,6 @@ def _legacy_offline_overrides(args) -> list[str]:
             continue
         if flag == "--conditions":
             value = "[" + value + "]"
-        elif flag == "--noise-speed":  # a percentage on the old flag, a share in eval.noise_speed
-            value = str(float(value) / 100.0)
         print(f"pldpo evaluate offline: {flag} is deprecated: the settings are the run's config; "
               f"give {key}={value} instead", file=sys.stderr)
         out.append(f"{key}={value}")
@@ -179,7 +189,6 @@ def _legacy_offline_overrides(args) -> list[str]:
 def offline_run_config(args):
     """(RunConfig, adapter dir or None) of ``evaluate offline``: ``--run``'s resolved config (else the config
     of the run ``--adapter`` sits in, else the defaults) with the command's KEY=VALUE overrides."""
-    from pldpo.training.config import load_train_config
 
     run = Path(args.run) if args.run else (Path(args.adapter).parent if args.adapter else None)
     if args.run and not (run / "config.yaml").is_file():
@@ -196,18 +205,21 @@ def offline_run_config(args):
 
 def offline_spec(cfg):
     """The ``OfflineEvalSpec`` of a run config: the trainer's β, length budget and chat template, ``eval.*``."""
-    from pldpo.evaluation.offline_eval import OfflineEvalSpec
+    from pldpo.evaluation.offline_eval import OfflineEvalSpec  # start-up time (torch)
 
     e = cfg.eval
     return OfflineEvalSpec(conditions=list(e.conditions), beta_by_scene=dict(cfg.loss.beta_by_scene),
                            max_length=cfg.data.max_length, batch_size=e.batch_size,
-                           noise_distance_sigma=e.noise_distance_sigma, noise_speed_pct=100.0 * e.noise_speed,
-                           noise_miss_rate=e.noise_miss_rate, noise_seed=e.seed, packed=cfg.train.packed,
+                           noise=e.noise, packed=cfg.train.packed,
                            use_chat_template=cfg.model.use_chat_template)
 
 
 def _run_offline(args) -> int:
-    from pldpo.evaluation.offline_eval import evaluate_offline, format_offline_markdown, load_eval_rows
+    from pldpo.evaluation.offline_eval import (  # start-up time (torch)
+        evaluate_offline,
+        format_offline_markdown,
+        load_eval_rows,
+    )
 
     cfg, args.adapter = offline_run_config(args)
     _base_model(args)  # model and adapter paths are checked before the data is read
@@ -227,7 +239,6 @@ def _run_offline(args) -> int:
 
 
 def _noise_config(args):
-    from data_gen.narration import NoiseConfig
 
     given = any(v is not None for v in (args.noise_distance, args.noise_speed, args.noise_miss))
     if not given:
@@ -240,75 +251,77 @@ def _noise_config(args):
     return cfg
 
 
-def _run_closed_loop(args) -> int:
-    from pldpo.evaluation.agents import (
+_REFERENCE_AGENTS = ("expert", "noop", "straight", "ignore_hazards")
+
+
+def _named_agent(args, noise):
+    """(agent, safety, name) of ``--agent``: a reference agent, or the policy under ``--condition``."""
+    from pldpo.evaluation.agents import (  # start-up time (torch)
         ExpertAgent,
         IgnoreHazardsAgent,
         NoopAgent,
         PolicyAgent,
         StraightAgent,
     )
-    from pldpo.evaluation.closed_loop import cut_routes, load_suite, run_suite
-    from pldpo.evaluation.experiments import (
-        result_row,
+
+    references = dict(zip(_REFERENCE_AGENTS, (ExpertAgent, NoopAgent, StraightAgent, IgnoreHazardsAgent)))
+    if args.agent in references:
+        return references[args.agent](), "none", args.agent
+    model, tok, encoder, _ = _load(args, need_adapter=False)
+    gen = _generator(model, tok, encoder, args.adapter is not None, args.max_new_tokens)
+    agent, safety = PolicyAgent(gen, args.condition, noise=noise), args.safety
+    name = ("pldpo" if args.adapter else "base") + ("" if args.condition == "template" else f"+{args.condition}")
+    agent.name = name = name + ("" if safety == "none" else f"+{safety}")
+    return agent, safety, name
+
+
+def _configuration_rows(args, suite, routes, noise, log: dict) -> tuple[list[dict], str]:
+    """(results rows, title) of ``--configurations``: the table's rows stepped together."""
+    from pldpo.evaluation.comparisons import (  # start-up time (torch)
         run_configurations,
         select_configurations,
-        write_experiment_outputs,
     )
-    from pldpo.safety import SupervisorConfig
-    from pldpo_core.config import save_config
+
+    configs = select_configurations(args.configurations)
+    model, tok, encoder, _ = _load(args, need_adapter=any(c.adapter for c in configs))
+
+    def factory(adapter: bool):
+        return _generator(model, tok, encoder, adapter, args.max_new_tokens)
+
+    rows = run_configurations(suite, configs, factory, repetitions=args.repetitions, noise=noise, routes=routes,
+                              progress=not args.no_progress, log=log)
+    return rows, f"Closed-loop evaluation: {suite.name}, {len(configs)} configurations"
+
+
+def _run_closed_loop(args) -> int:
+    from pldpo.evaluation.closed_loop import cut_routes, load_suite, run_suite  # start-up time (torch)
+    from pldpo.evaluation.comparisons import result_row, write_experiment_outputs  # start-up time (torch)
 
     suite = cut_routes(load_suite(args.suite, override_args(args, "pldpo evaluate closed-loop")), args.route_length)
     if args.repetitions is not None and args.repetitions < 1:
         raise ValueError(f"--repetitions must be >= 1, got {args.repetitions}")
+    if args.configurations is not None and args.plot:
+        raise ValueError("--plot draws the routes of one agent; run it without --configurations "
+                         "(e.g. --agent policy --adapter DIR --condition csn --plot)")
     routes = [r.strip() for r in args.routes.split(",")] if args.routes else None
     noise = _noise_config(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     save_config(suite, out / "suite.yaml")
-    progress = not args.no_progress
     log: dict = {}
-    if args.configurations is not None and args.plot:
-        raise ValueError("--plot draws the routes of one agent; run it without --configurations "
-                         "(e.g. --agent policy --adapter DIR --condition csn --plot)")
     drives: list | None = [] if args.plot else None
     if args.configurations is not None:
-        configs = select_configurations(args.configurations)
-        model, tok, encoder, _ = _load(args, need_adapter=any(c.adapter for c in configs))
-
-        def factory(adapter: bool):
-            return _generator(model, tok, encoder, adapter, args.max_new_tokens)
-
-        rows = run_configurations(suite, configs, factory, repetitions=args.repetitions, noise=noise, routes=routes,
-                                  progress=progress, log=log)
-        title = f"Closed-loop evaluation: {suite.name}, {len(configs)} configurations"
+        rows, title = _configuration_rows(args, suite, routes, noise, log)
     else:
-        sup_cfg = SupervisorConfig(passive_clamp=args.passive_clamp)
-        if args.agent == "expert":
-            agent, safety, name = ExpertAgent(), "none", "expert"
-        elif args.agent == "noop":
-            agent, safety, name = NoopAgent(), "none", "noop"
-        elif args.agent == "straight":
-            agent, safety, name = StraightAgent(), "none", "straight"
-        elif args.agent == "ignore_hazards":
-            agent, safety, name = IgnoreHazardsAgent(), "none", "ignore_hazards"
-        else:
-            model, tok, encoder, _ = _load(args, need_adapter=False)
-            gen = _generator(model, tok, encoder, args.adapter is not None, args.max_new_tokens)
-            agent, safety = PolicyAgent(gen, args.condition, noise=noise), args.safety
-            name = ("pldpo" if args.adapter else "base") + ("" if args.condition == "template" else f"+{args.condition}")
-            name += "" if safety == "none" else f"+{safety}"
-            agent.name = name
-        run_log: list = []
+        agent, safety, name = _named_agent(args, noise)
+        log[name] = []
         results = run_suite(suite, agent, repetitions=args.repetitions, safety=safety, routes=routes,
-                            supervisor_config=sup_cfg, progress=progress, log=run_log, drives=drives)
-        log[name] = run_log
+                            supervisor_config=SupervisorConfig(passive_clamp=args.passive_clamp),
+                            progress=not args.no_progress, log=log[name], drives=drives)
         rows = [result_row(name, results, suite, label=args.agent)]
         title = f"Closed-loop evaluation: {suite.name}, agent {name}"
     paths = write_experiment_outputs(rows, out, title=title, plots=not args.no_plots)
     if drives:
-        from pldpo.evaluation.route_plot import write_route_plots
-
         pictures = write_route_plots(drives, out / "routes", prefix=name)
         paths["routes"] = out / "routes"
         print(f"wrote {len(pictures)} route pictures to {out / 'routes'}")

@@ -1,10 +1,11 @@
-"""``pldpo experiment``: its options. The experiment and its stages: :mod:`pldpo.experiment` (its docstring is this command's help)."""
+"""``pldpo experiment``: its options. The experiment and its stages: :mod:`pldpo.pipelines.experiment` (its docstring is this command's help)."""
 
 from __future__ import annotations
 
 import argparse
 
-from pldpo import CONFIGS, experiment
+from pldpo import CONFIGS
+from pldpo.pipelines import experiment, experiment_config
 from pldpo_core.config import add_override_arguments, override_args
 
 HELP = experiment.__doc__
@@ -19,5 +20,5 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    experiment.run_experiment(args.out, args.config, (experiment.QUICK if args.quick else []) + override_args(args, "pldpo experiment"))
+    experiment.run_experiment(args.out, args.config, (experiment_config.QUICK if args.quick else []) + override_args(args, "pldpo experiment"))
     return 0

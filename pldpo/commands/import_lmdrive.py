@@ -8,7 +8,7 @@ import json
 from data_gen.carla_bridge import lmdrive_import
 from data_gen.carla_bridge.lmdrive_import import LMDriveImportConfig, import_lmdrive
 from data_gen.schema.vocab import TEXT_CONDITIONS
-from pldpo_core.config import add_override_arguments, override_args
+from pldpo_core.config import add_override_arguments, load_config, override_args
 
 HELP = lmdrive_import.__doc__
 
@@ -26,7 +26,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pldpo_core.config import load_config
 
     overrides = override_args(args, "pldpo import-lmdrive")
     for flag, name in (("condition", "condition"), ("frame_stride", "frame_stride"), ("max_routes", "max_routes")):

@@ -20,6 +20,8 @@ import argparse
 import os
 import sys
 
+from pldpo.training.config import load_train_config
+from pldpo.training.inputs import check_model_dir
 from pldpo_core.config import add_override_arguments, override_args
 
 __all__ = ["add_arguments", "run"]
@@ -36,10 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pldpo.training.config import load_train_config
 
     cfg = load_train_config(args.config, override_args(args, "pldpo train"))
-    from pldpo.training.inputs import check_model_dir
 
     # one line naming the field for a missing model or tokenizer, before accelerate and the data load
     if cfg.model.tokenizer:
@@ -47,10 +47,11 @@ def run(args: argparse.Namespace) -> int:
         check_model_dir(cfg.model.tokenizer, "model.tokenizer", need_tokenizer=True)
     else:
         check_model_dir(cfg.model.name_or_path, "model.name_or_path", need_tokenizer=True)
-    from pldpo.training.trainer import NonFiniteLossError, train
+    from pldpo.evaluation.action_check import check_actions  # start-up time: torch only once a run starts
+    from pldpo.training.trainer import NonFiniteLossError, train  # start-up time, as above
 
     try:
-        summary = train(cfg, resume=args.resume, overwrite=args.overwrite)
+        summary = train(cfg, resume=args.resume, overwrite=args.overwrite, action_check=check_actions)
     except NonFiniteLossError as exc:
         print(f"pldpo train: {exc}", file=sys.stderr)
         return 1

@@ -40,7 +40,6 @@ baseline such as :func:`constant_action` ("straight ahead at cruise speed").
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 from collections.abc import Sequence
@@ -48,18 +47,27 @@ from pathlib import Path
 
 import numpy as np
 
-from data_gen.schema.actions import NUM_WAYPOINTS, WAYPOINT_DT, format_action, parse_action
+from data_gen.schema.actions import (
+    MOVING_SPEED,
+    NUM_WAYPOINTS,
+    STOP_SPEED,
+    WAYPOINT_DT,
+    expert_stops,
+    format_action,
+    parse_action,
+)
+from pldpo.policy import generate_texts
+from pldpo.training.data import load_rows
+from pldpo.training.vision import VISION_ONLY, check_conditions, condition_prompts, row_prefix
 
-__all__ = ["generate_texts", "waypoint_errors", "action_metrics", "expert_stops", "stop_go_errors", "check_actions",
+__all__ = ["waypoint_errors", "action_metrics", "expert_stops", "stop_go_errors", "check_actions",
            "constant_action", "wilson_interval", "balanced_accuracy_interval", "metric_cell", "metric_cells",
-           "TABLE_COLUMNS", "DECODERS",
+           "TABLE_COLUMNS",
            "format_action_check", "load_check_rows", "compare_policies", "format_comparison",
            "TURN_LATERAL_M", "TURN_HIT_M", "STOP_SPEED", "MOVING_SPEED", "REASON_WORDS"]
 
 TURN_LATERAL_M = 1.0  # [m] |y| of the expert's last waypoint that makes a row a turn row
 TURN_HIT_M = 0.5  # [m] |y| the generated last waypoint needs, on the expert's side, to count as turning
-STOP_SPEED = 0.5  # [m/s] target speed at or below which an action is a stop
-MOVING_SPEED = 1.0  # [m/s] ego speed above which stop vs go is scored
 REASON_WORDS = ("YIELD", "BUT", "stop", "red", "wait", "Stop", "Red", "Wait", "yield")
 CHECK_COLUMNS = ("id", "scene", "prompt", "scene_type", "chosen_action")
 Z95 = 1.959964  # two-sided 95 % normal quantile
@@ -68,14 +76,6 @@ TABLE_COLUMNS = ("n", "parse_rate", "ade", "fde", "speed_mae", "turn_acc", "turn
                  "stop_go_bal_acc_reasoned")
 
 
-def expert_stops(row: dict) -> bool:
-    """Whether ``row`` is a *stop row* of the stop-vs-go check: its expert's target speed (``chosen_action[-1]``)
-    is at most ``STOP_SPEED`` while the ego (``scene`` JSON, ``ego.speed``) moves faster than ``MOVING_SPEED``."""
-    try:
-        return float(row["chosen_action"][-1]) <= STOP_SPEED and json.loads(row["scene"])["ego"]["speed"] > MOVING_SPEED
-    except (KeyError, TypeError, IndexError, ValueError) as exc:
-        raise ValueError(f"row {row.get('id')!r}: cannot tell whether its expert stops (needs chosen_action numbers "
-                         f"and a scene with ego.speed): {type(exc).__name__}: {exc}") from None
 
 
 def stop_go_errors(rows: Sequence[dict], texts: Sequence[str]) -> list[tuple[int, bool]]:
@@ -95,95 +95,10 @@ def stop_go_errors(rows: Sequence[dict], texts: Sequence[str]) -> list[tuple[int
     return out
 
 
-#: decoders of :func:`generate_texts`: fast = ``pldpo.evaluation.greedy_decode`` (falls back to hf for a model it
-#: cannot run), hf = ``model.generate``
-DECODERS = ("fast", "hf")
-HF_BATCH = 32  # [prompts] default batch of the hf decoder
-FAST_BATCH = 512  # [prompts] default batch of the fast decoder (all prompts of a closed-loop query at once)
 
 
-def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: int = 96,
-                   max_prompt_tokens: int = 768, use_chat_template: bool = False, batch_size: int | None = None,
-                   use_adapter: bool = True, prefix_embeds=None, decoder: str = "fast") -> list[str]:
-    """Greedy completions of ``prompts`` (left-padded batches), stopping at EOS or ``max_new_tokens``.
-
-    The prompt is tokenised exactly like training (``pldpo.training.data.tokenize_prompt``) and cut from the
-    left to ``max_prompt_tokens`` (a leading BOS is kept). ``use_adapter=False`` generates with
-    the reference policy (adapter disabled). ``prefix_embeds`` (N, L, H), one per prompt, is a visual
-    prefix placed before each prompt as in training (``pldpo.training.vision``): the model gets
-    ``inputs_embeds`` = [pads | prefix | prompt], positions counted from the first real slot.
-    ``decoder``: fast (``pldpo.evaluation.greedy_decode``, the same tokens as ``model.generate`` without its
-    per-token overhead; a model it cannot run takes ``model.generate``) or hf (``model.generate``).
-    ``batch_size``: prompts per batch (default FAST_BATCH for fast, HF_BATCH for hf).
-    """
-    import torch
-
-    from pldpo.evaluation.greedy_decode import greedy_decode, unsupported
-    from pldpo.training.data import tokenize_prompt
-    from pldpo.training.model import reference_mode
-
-    if decoder not in DECODERS:
-        raise ValueError(f"decoder must be one of {DECODERS}, got {decoder!r}")
-    fast = decoder == "fast" and unsupported(model) is None
-    size = batch_size or (FAST_BATCH if fast else HF_BATCH)
-    tok = tokenizer
-    pad = tok.pad_token_id if tok.pad_token_id is not None else tok.eos_token_id
-    device = next(model.parameters()).device
-    texts: list[str] = []
-    ctx = contextlib.nullcontext() if use_adapter else reference_mode(model)
-    was_training = model.training
-    model.eval()
-    with torch.no_grad(), ctx:
-        for start in range(0, len(prompts), size):
-            ids = []
-            for p in prompts[start:start + size]:
-                x, _ = tokenize_prompt(tok, p, use_chat_template=use_chat_template, protect_from=None)
-                if len(x) > max_prompt_tokens:
-                    head = x[:1] if tok.bos_token_id is not None and x[0] == tok.bos_token_id else []
-                    x = head + x[len(x) - (max_prompt_tokens - len(head)):]
-                ids.append(x)
-            T = max(len(x) for x in ids)
-            input_ids = torch.full((len(ids), T), pad, dtype=torch.long)
-            attn = torch.zeros((len(ids), T), dtype=torch.long)
-            for i, x in enumerate(ids):
-                input_ids[i, T - len(x):] = torch.tensor(x)
-                attn[i, T - len(x):] = 1
-            input_ids, attn = input_ids.to(device), attn.to(device)
-            embeds = None
-            if prefix_embeds is not None:
-                embeds, attn = _with_prefix(model, input_ids, attn, prefix_embeds[start:start + len(ids)].to(device))
-            if fast:
-                gen = greedy_decode(model, attn, input_ids=None if embeds is not None else input_ids,
-                                    inputs_embeds=embeds, max_new_tokens=max_new_tokens,
-                                    eos_token_id=tok.eos_token_id, pad_token_id=pad)
-            else:
-                common = {"do_sample": False, "max_new_tokens": max_new_tokens, "pad_token_id": pad,
-                          "eos_token_id": tok.eos_token_id, "use_cache": True}  # training loads set use_cache=False
-                if embeds is None:
-                    gen = model.generate(input_ids=input_ids, attention_mask=attn, **common)[:, T:]
-                else:  # returns the new tokens only
-                    gen = model.generate(inputs_embeds=embeds, attention_mask=attn, **common)
-            texts += tok.batch_decode(gen, skip_special_tokens=True)
-    model.train(was_training)
-    return [t.strip() for t in texts]
 
 
-def _with_prefix(model, input_ids, attn, prefix):
-    """Left-padded (b, T) ids -> (b, L + T, H) embeddings [pads | prefix | prompt] and their (b, L + T) mask."""
-    import torch
-
-    emb = model.get_input_embeddings()(input_ids)  # (b, T, H)
-    b, T, _ = emb.shape
-    L = prefix.shape[1]
-    lengths = attn.sum(1).tolist()
-    embeds = torch.cat([emb[:, :1].expand(b, L, -1), emb], dim=1).clone()  # pad embeddings in front
-    mask = torch.zeros(b, L + T, dtype=attn.dtype, device=attn.device)
-    for i, n in enumerate(lengths):
-        first = T - n  # slots [T - n, T - n + L) hold the prefix, right before the prompt's n tokens
-        embeds[i, first:first + L] = prefix[i].to(emb.dtype)
-        embeds[i, first + L:] = emb[i, T - n:]
-        mask[i, first:] = 1
-    return embeds, mask
 
 
 def constant_action(speed: float = 8.3) -> str:
@@ -295,7 +210,6 @@ def check_actions(model, tokenizer, rows: list[dict], *, conditions: Sequence[st
     from the encoder when omitted) every generation gets the row's visual prefix, encoded once per row and
     shared by all conditions; without one the policy is text-only, as before.
     """
-    from pldpo.training.vision import check_conditions, condition_prompts, row_prefix
 
     check_conditions(conditions, encoder, extra=("prompt",))
     scenes = [r["scene"] for r in rows]
@@ -351,7 +265,6 @@ def format_action_check(report: dict[str, dict], title: str = "Generated actions
 
 def load_check_rows(data_dir, max_rows: int | None = None) -> list[dict]:
     """The first ``max_rows`` rows of a dataset directory with the columns the check reads."""
-    from pldpo.training.data import load_rows
 
     rows = load_rows(data_dir, CHECK_COLUMNS, why=" (the generated-action check needs the scene and the "
                                                   "expert's action numbers)")
@@ -374,7 +287,6 @@ def compare_policies(model, tokenizer, data_dir, *, conditions: Sequence[str] = 
     rows = load_check_rows(data_dir, max_rows)
     policies = {}
     if hasattr(model, "disable_adapter"):
-        from pldpo.training.vision import VISION_ONLY
 
         base_conditions = [c for c in conditions if ref_encoder is not None or c != VISION_ONLY]
         if base_conditions:

@@ -34,11 +34,14 @@ from collections.abc import Callable
 
 import numpy as np
 
+from data_gen.narration import NoiseConfig, render
 from data_gen.schema.actions import NUM_WAYPOINTS, parse_action
 from data_gen.schema.vocab import PROMPT_CONDITIONS, VISION_ONLY
 from data_gen.sim.expert import expert_modifiers
 from data_gen.sim.simulator import Tracker, controls_of
 from data_gen.sim.world import ExpertDriver
+from pldpo.policy import generate_texts
+from pldpo.training.vision import VISION_ONLY_PROMPT
 
 __all__ = ["ExpertAgent", "IgnoreHazardsAgent", "StraightAgent", "NoopAgent", "PolicyAgent", "ScriptedGenerator",
            "LMGenerator", "call_generator"]
@@ -48,7 +51,7 @@ CONSERVATIVE_SPEED = 0.6  # [-] baseline controller's speed factor (40 % lower, 
 STRAIGHT_SPEED = 0.9  # [-] the straight agent's speed as a share of the speed limit
 STRAIGHT_GAIN = 1.0  # [1/s] its speed controller: a = gain (v_target − v)
 #: perception noise of the csn+noise condition unless given: σ 1 m, speed ±10 %, 10 % of actors missed
-DEFAULT_NOISE = {"distance_sigma_m": 1.0, "speed_noise_pct": 10.0, "miss_rate": 0.1}
+DEFAULT_NOISE = NoiseConfig(distance_sigma_m=1.0, speed_noise_pct=10.0, miss_rate=0.1)
 
 
 # ---------------------------------------------------------------- agents
@@ -167,7 +170,6 @@ class LMGenerator:
         self.batch_size, self.decoder = batch_size, decoder
 
     def __call__(self, prompts: list[str]) -> list[str]:
-        from pldpo.evaluation.action_check import generate_texts
 
         return generate_texts(self.model, self.tokenizer, prompts, max_new_tokens=self.max_new_tokens,
                               max_prompt_tokens=self.max_prompt_tokens, use_chat_template=self.use_chat_template,
@@ -196,9 +198,8 @@ class PolicyAgent:
             raise ValueError(f"unknown text condition {condition!r} ({', '.join(PROMPT_CONDITIONS)}, {VISION_ONLY})")
         base = condition.removesuffix("+noise")
         if condition.endswith("+noise") and noise is None:
-            from data_gen.narration import NoiseConfig
 
-            noise = NoiseConfig(**DEFAULT_NOISE)
+            noise = DEFAULT_NOISE
         self.generator, self.condition, self.base_condition = generator, condition, base
         self.noise = noise if condition.endswith("+noise") else None
         self.period = period
@@ -217,8 +218,6 @@ class PolicyAgent:
 
     def _prompts(self, world):
         """(active runs, prompts, scenes) of a query: each active run's observation rendered in the condition."""
-        from data_gen.narration import render
-        from pldpo.training.vision import VISION_ONLY_PROMPT
 
         active = np.nonzero(world.active)[0]
         prompts = []

@@ -29,6 +29,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from tqdm import tqdm
 
 from data_gen.sim.route_drive import WEATHER_PRESETS, RouteDrive
 from data_gen.sim.scene_batch import COMMANDS
@@ -192,6 +193,29 @@ def run_suite(
                      drives=None if drives is None else [drives])[0]
 
 
+def _check_lanes(lanes: Sequence[Lane]) -> None:
+    for lane in lanes:
+        if lane.safety not in ("none", "semantic", "ttc"):
+            raise ValueError(f"safety must be none, semantic or ttc, got {lane.safety!r}")
+    if len({id(lane.agent) for lane in lanes}) != len(lanes):
+        raise ValueError("each lane needs its own agent object (an agent keeps per-run state)")
+
+
+def _runs(suite: EvalSuite, repetitions: int | None, routes: Sequence[str] | None) -> list[tuple]:
+    """(route, seed) of every run: the chosen routes (all when None) × repetitions, seed = route seed + 1000·rep."""
+    reps = suite.repetitions if repetitions is None else repetitions
+    if reps < 1:
+        raise ValueError(f"repetitions must be >= 1, got {reps}")
+    chosen = suite.routes
+    if routes is not None:
+        known = {r.name: r for r in suite.routes}
+        missing = [n for n in routes if n not in known]
+        if missing:
+            raise ValueError(f"unknown route(s) {missing} in suite {suite.name}")
+        chosen = [known[n] for n in routes]
+    return [(cfg, cfg.seed + 1000 * rep) for rep in range(reps) for cfg in chosen]
+
+
 def run_lanes(
     suite: EvalSuite,
     lanes: Sequence[Lane],
@@ -212,28 +236,12 @@ def run_lanes(
     alone, up to the float rounding of a larger decode batch. ``logs`` / ``drives``: one list per lane,
     as ``run_suite``'s ``log`` / ``drives``. Returns one result list per lane.
     """
-    for lane in lanes:
-        if lane.safety not in ("none", "semantic", "ttc"):
-            raise ValueError(f"safety must be none, semantic or ttc, got {lane.safety!r}")
-    if len({id(lane.agent) for lane in lanes}) != len(lanes):
-        raise ValueError("each lane needs its own agent object (an agent keeps per-run state)")
-    reps = suite.repetitions if repetitions is None else repetitions
-    if reps < 1:
-        raise ValueError(f"repetitions must be >= 1, got {reps}")
-    chosen = suite.routes
-    if routes is not None:
-        known = {r.name: r for r in suite.routes}
-        missing = [n for n in routes if n not in known]
-        if missing:
-            raise ValueError(f"unknown route(s) {missing} in suite {suite.name}")
-        chosen = [known[n] for n in routes]
-    runs = [(cfg, cfg.seed + 1000 * rep) for rep in range(reps) for cfg in chosen]
+    _check_lanes(lanes)
+    runs = _runs(suite, repetitions, routes)
     size = batch_size or len(runs)
     results: list[list[RouteResult]] = [[] for _ in lanes]
     bar = None
     if progress:
-        from tqdm import tqdm
-
         names = ", ".join(getattr(lane.agent, "name", "agent") for lane in lanes)
         bar = tqdm(total=len(runs) * len(lanes), desc=f"{names} routes", unit="route")
     for start in range(0, len(runs), size):

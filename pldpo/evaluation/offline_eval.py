@@ -38,7 +38,16 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import torch
+from tqdm import tqdm
+
+from data_gen.narration import NoiseConfig
+from pldpo.evaluation.paired_stats import NOT_DISTINGUISHABLE, bootstrap_difference, share_cells, verdict
+from pldpo.evaluation.scoring import candidate_logps
 from pldpo.training.config import PAPER_BETA_BY_SCENE
+from pldpo.training.data import beta_for_scene, load_rows, split_train_eval
+from pldpo.training.metrics import aggregate, ranking_metrics
+from pldpo.training.vision import check_conditions, condition_prompts, row_prefix
 
 __all__ = ["OfflineEvalSpec", "check_eval_fraction", "load_eval_rows", "evaluate_offline",
            "decompose", "format_offline_markdown"]
@@ -61,21 +70,16 @@ class OfflineEvalSpec:
     max_length: int = 1024
     # scoring micro-batch size
     batch_size: int = 8
-    # perception noise: distance σ [m], speed ± [%], miss rate, seed (all 0 = no noise)
-    noise_distance_sigma: float = 0.0
-    noise_speed_pct: float = 0.0
-    noise_miss_rate: float = 0.0
-    noise_seed: int = 0
+    # perception noise on the re-rendered prompts (all zeros = none)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
     # prompt-shared packed scoring (the trainer's default)
     packed: bool = True
     # apply the tokenizer's chat template (must match training)
     use_chat_template: bool = False
 
-    def noise(self):
-        from data_gen.narration import NoiseConfig
-
-        cfg = NoiseConfig(distance_sigma_m=self.noise_distance_sigma, speed_noise_pct=self.noise_speed_pct,
-                          miss_rate=self.noise_miss_rate, seed=self.noise_seed)
+    def perception_noise(self):
+        """The perception noise, None when there is none; invalid settings are a ValueError."""
+        cfg = self.noise
         problems = cfg.check()
         if problems:
             raise ValueError("invalid perception noise: " + "; ".join(problems))
@@ -97,7 +101,6 @@ def load_eval_rows(path: str | Path, *, eval_fraction: float | None = None,
     every row. A dataset without a ``scene`` column cannot be re-rendered and is an error
     naming the column.
     """
-    from pldpo.training.data import load_rows, split_train_eval
 
     check_eval_fraction(eval_fraction)
     rows = load_rows(path, EVAL_COLUMNS, why="; offline evaluation re-renders prompts from the scene column",
@@ -137,18 +140,13 @@ def evaluate_offline(model, tokenizer, rows: list[dict], spec: OfflineEvalSpec |
     (the encoder saved with the base model: for PL-DPO on SFT, the SFT encoder the trainer's reference
     used) or, without one, the policy's prefix. ``report["vision"]`` records the encoder specs.
     """
-    import torch
 
-    from pldpo.evaluation.scoring import candidate_logps
-    from pldpo.training.data import beta_for_scene
-    from pldpo.training.metrics import aggregate, ranking_metrics
-    from pldpo.training.vision import check_conditions, condition_prompts, row_prefix
 
     spec = spec or OfflineEvalSpec()
     check_conditions(spec.conditions, encoder)
     if not rows:
         raise ValueError("evaluate_offline needs at least one row")
-    noise = spec.noise()
+    noise = spec.perception_noise()
     candidates = [_candidates(r, i) for i, r in enumerate(rows)]
     beta = torch.tensor([beta_for_scene(r["scene_type"], spec.beta_by_scene) for r in rows])  # (B,)
     groups = [r["scene_type"] for r in rows]
@@ -162,7 +160,6 @@ def evaluate_offline(model, tokenizer, rows: list[dict], spec: OfflineEvalSpec |
     samples: dict[str, dict[str, list[float]]] = {}  # per-row metrics per condition, for the paired CIs
     conditions = spec.conditions
     if progress:
-        from tqdm import tqdm
 
         conditions = tqdm(conditions, desc="conditions", unit="cond")
     for cond in conditions:
@@ -196,7 +193,6 @@ def decompose(per_condition: dict[str, dict[str, dict[str, float]]],
     total_verdict``; a CI that spans 0 gives ``share_* = None`` and ``total_verdict`` =
     "not distinguishable from 0". Without samples the CI keys are None.
     """
-    from pldpo.evaluation.paired_stats import NOT_DISTINGUISHABLE, bootstrap_difference, verdict
 
     if not all(c in per_condition for c in ("template", "flat", "csn")):
         return {}
@@ -253,7 +249,6 @@ def format_offline_markdown(report: dict) -> str:
                          f"{m['kendall_tau']:.3f} | {m['margin']:.3f} | {m['expert_nll']:.3f} |")
     dec = report.get("decomposition") or {}
     if dec:
-        from pldpo.evaluation.paired_stats import share_cells
 
         lines += ["", "## Decomposition (Utility_info = flat − template, Utility_struct = csn − flat)", "",
                   "Shares of the total csn − template are shown only when its paired 95 % CI over rows excludes 0.",

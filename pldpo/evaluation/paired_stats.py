@@ -30,8 +30,11 @@ lower is better the two names swap. One pair gives a zero-width CI at its differ
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from statistics import NormalDist
 
 import numpy as np
+
+from pldpo.evaluation.leaderboard import bootstrap_ci
 
 __all__ = ["NOT_DISTINGUISHABLE", "share_cells", "pair_key", "match_pairs", "bootstrap_difference", "verdict",
            "minimum_detectable_effect", "paired_difference", "paired_summary"]
@@ -103,7 +106,6 @@ def bootstrap_difference(diffs: Sequence[float], n_boot: int = N_BOOT, confidenc
     Δ = 0 and, since a resample is all +10 (or all −10) with probability 1/16 > 2.5 %,
     CI = [−10, 10].
     """
-    from pldpo.evaluation.leaderboard import bootstrap_ci
 
     if n_boot < 1:  # named as the caller passed it (bootstrap_ci calls it n_resamples)
         raise ValueError(f"n_boot must be >= 1, got {n_boot}")
@@ -120,7 +122,6 @@ def minimum_detectable_effect(diffs: Sequence[float], power: float = POWER,
 
     Example: d = (1, 3) → s_d = √2, n = 2, MDE = 2.8016 · √2 / √2 = 2.8016 (c = 0.95, power 0.8).
     """
-    from statistics import NormalDist
 
     if not (0.0 < power < 1.0 and 0.0 < confidence < 1.0):
         raise ValueError(f"power and confidence must be in (0, 1), got {power}, {confidence}")

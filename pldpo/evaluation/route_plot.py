@@ -63,22 +63,8 @@ def _junctions(ax, drive, b: int) -> None:
             ax.annotate(mark, (ex, ey), xytext=(-8, -12), textcoords="offset points", fontsize=7, color="0.35")
 
 
-def plot_drive(drive, b: int, path: str | Path, title: str | None = None) -> Path:
-    """Write the picture of run ``b`` of a recorded drive (``RouteDrive(record=True)``) to ``path``."""
-    plt = pyplot()
-    from matplotlib.collections import LineCollection
-
-    rec = drive.record[b]
-    if not rec.ego:
-        raise ValueError("this drive has no record: run it with record=True (run_suite(..., drives=[]))")
-    line, right, divider, left = _edges(drive, b)
-    fig, ax = plt.subplots(figsize=(8, 8))
-    _junctions(ax, drive, b)
-    for edge in (right, left):
-        ax.plot(edge[:, 0], edge[:, 1], color="0.2", lw=1.0)
-    ax.plot(divider[:, 0], divider[:, 1], color="0.6", lw=0.8, ls="--")
-    ax.plot(line[:, 0], line[:, 1], color="tab:orange", lw=1.2, alpha=0.6, label="route")
-    # actors' tracks
+def _actor_tracks(ax, rec) -> None:
+    """Every actor's track (a static one as a square); a slot reused by a new actor jumps, and the line breaks."""
     tracks: dict[int, list] = {}
     kinds: dict[int, int] = {}
     for _step, kind, slot, x, y in rec.actors:
@@ -93,28 +79,39 @@ def plot_drive(drive, b: int, path: str | Path, title: str | None = None) -> Pat
         shown.add(label)
         if kinds[key] == STATIC:
             ax.scatter(pts[:1, 0], pts[:1, 1], marker="s", s=30, color=colour, label=lab, zorder=3)
-        else:
-            # a slot reused by a new actor jumps: break the line there
-            jump = np.hypot(*np.diff(pts, axis=0).T) > 8.0
-            for seg in np.split(pts, np.flatnonzero(jump) + 1):
-                ax.plot(seg[:, 0], seg[:, 1], color=colour, lw=0.8, alpha=0.7, label=lab)
-                lab = None
-    # the ego, coloured by speed
-    ego = np.array(rec.ego)
+            continue
+        jump = np.hypot(*np.diff(pts, axis=0).T) > 8.0
+        for seg in np.split(pts, np.flatnonzero(jump) + 1):
+            ax.plot(seg[:, 0], seg[:, 1], color=colour, lw=0.8, alpha=0.7, label=lab)
+            lab = None
+
+
+def _ego_track(fig, ax, ego: np.ndarray) -> None:
+    """The ego's path coloured by its speed [km/h], with a colour bar and its start."""
+    from matplotlib.collections import LineCollection  # start-up time: matplotlib loads only to draw
+
     pts = ego[:, :2].reshape(-1, 1, 2)
     lc = LineCollection(np.concatenate([pts[:-1], pts[1:]], axis=1), cmap="viridis", linewidths=3.0, zorder=4)
     lc.set_array(ego[:-1, 2] * 3.6)
     ax.add_collection(lc)
     fig.colorbar(lc, ax=ax, shrink=0.7, label="ego speed [km/h]")
     ax.scatter(ego[:1, 0], ego[:1, 1], marker="o", color="k", zorder=5, label="start")
-    # infractions and takeovers
-    for n, e in enumerate(sorted(list(drive.events[b]) + list(rec.events), key=lambda ev: ev.step)):
+
+
+def _events(ax, events) -> None:
+    """Infractions (red crosses) and supervisor takeovers (orange triangles), labels staggered so that events
+    close together stay readable."""
+    for n, e in enumerate(sorted(events, key=lambda ev: ev.step)):
         colour = "tab:orange" if e.kind == "takeover" else "tab:red"
         marker = "^" if e.kind == "takeover" else "X"
         ax.scatter([e.x], [e.y], marker=marker, s=120, color=colour, edgecolor="k", zorder=6)
         text = e.kind.replace("collision_", "hit ") + (f" ({e.detail})" if e.kind == "takeover" and e.detail else "")
         ax.annotate(text, (e.x, e.y), xytext=(8, 6 + 11 * (n % 3)), textcoords="offset points", fontsize=8,
-                    color=colour, zorder=7)  # staggered: events close together stay readable
+                    color=colour, zorder=7)
+
+
+def _square_view(ax, line: np.ndarray, ego: np.ndarray) -> None:
+    """Equal axes [m] on the square that holds the route and the ego's path, plus a margin."""
     lo = np.minimum(line[:, :2].min(0), ego[:, :2].min(0)) - _MARGIN
     hi = np.maximum(line[:, :2].max(0), ego[:, :2].max(0)) + _MARGIN
     span = float((hi - lo).max())
@@ -124,11 +121,29 @@ def plot_drive(drive, b: int, path: str | Path, title: str | None = None) -> Pat
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
+
+
+def plot_drive(drive, b: int, path: str | Path, title: str | None = None) -> Path:
+    """Write the picture of run ``b`` of a recorded drive (``RouteDrive(record=True)``) to ``path``."""
+    rec = drive.record[b]
+    if not rec.ego:
+        raise ValueError("this drive has no record: run it with record=True (run_suite(..., drives=[]))")
+    line, right, divider, left = _edges(drive, b)
+    fig, ax = pyplot().subplots(figsize=(8, 8))
+    _junctions(ax, drive, b)
+    for edge in (right, left):
+        ax.plot(edge[:, 0], edge[:, 1], color="0.2", lw=1.0)
+    ax.plot(divider[:, 0], divider[:, 1], color="0.6", lw=0.8, ls="--")
+    ax.plot(line[:, 0], line[:, 1], color="tab:orange", lw=1.2, alpha=0.6, label="route")
+    _actor_tracks(ax, rec)
+    ego = np.array(rec.ego)
+    _ego_track(fig, ax, ego)
+    _events(ax, list(drive.events[b]) + list(rec.events))
+    _square_view(ax, line, ego)
     cfg, seed = drive.runs[b]
     ax.set_title(title or f"{cfg.name} ({cfg.town}, {cfg.weather}), seed {seed}: {drive.termination[b]}")
     ax.legend(loc="upper left", fontsize=8)
-    path = save_figure(fig, Path(path), dpi=110, tight_bbox=True)
-    return path
+    return save_figure(fig, Path(path), dpi=110, tight_bbox=True)
 
 
 def write_route_plots(drives, out_dir: str | Path, prefix: str = "") -> list[Path]:

@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+from data_gen.narration import NoiseConfig
 from data_gen.schema.vocab import PAPER_BETA, TEXT_CONDITIONS
 from pldpo_core.config import load_config
 
@@ -241,14 +242,9 @@ class EvalConfig:
     conditions: list[str] = field(default_factory=lambda: list(TEXT_CONDITIONS))
     # evaluation micro-batch size
     batch_size: int = 8
-    # perception noise for robustness checks: distance σ [m]
-    noise_distance_sigma: float = 0.0
-    # perception noise: multiplicative speed noise ± share (0.1 = ±10 %)
-    noise_speed: float = 0.0
-    # perception noise: probability an actor is missed
-    noise_miss_rate: float = 0.0
-    # seed of the perception noise
-    seed: int = 0
+    # perception noise on the evaluated prompts (data_gen.narration.NoiseConfig: distance_sigma_m [m],
+    # speed_noise_pct [%], miss_rate, seed); all zeros = none
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
     # held-out rows scored, the first N of the held-out split (null = all): by the trainer's evaluations and by
     # `pldpo evaluate offline`
     max_samples: int | None = None
@@ -260,22 +256,13 @@ class EvalConfig:
         problems = _positive("batch_size", self.batch_size) + _unknown_conditions("conditions", self.conditions)
         if self.action_check_samples < 0:
             problems.append(f"action_check_samples must be >= 0, got {self.action_check_samples}")
-        for name in ("noise_distance_sigma", "noise_speed"):
-            if getattr(self, name) < 0:
-                problems.append(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not 0.0 <= self.noise_miss_rate <= 1.0:
-            problems.append(f"noise_miss_rate must be in [0, 1], got {self.noise_miss_rate}")
         if self.max_samples is not None and self.max_samples <= 0:
             problems.append(f"max_samples must be > 0 or null, got {self.max_samples}")
         return problems
 
-    def noise_config(self):
-        """The perception noise of the evaluated prompts as a ``NoiseConfig``, None when there is none."""
-        from data_gen.narration import NoiseConfig
-
-        noise = NoiseConfig(distance_sigma_m=self.noise_distance_sigma, speed_noise_pct=100.0 * self.noise_speed,
-                            miss_rate=self.noise_miss_rate, seed=self.seed)
-        return None if noise.is_identity else noise
+    def perception_noise(self):
+        """The perception noise of the evaluated prompts, None when there is none."""
+        return None if self.noise.is_identity else self.noise
 
 
 @dataclass

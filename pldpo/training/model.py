@@ -22,9 +22,10 @@ from __future__ import annotations
 
 import contextlib
 import warnings
-from pathlib import Path
 
+import peft
 import torch
+from transformers import AutoModelForCausalLM, AutoTokenizer, BitsAndBytesConfig
 
 from pldpo.training.config import LoraConfig, ModelConfig, TrainConfig
 
@@ -33,7 +34,6 @@ __all__ = [
     "load_tokenizer",
     "load_base_model",
     "apply_lora",
-    "load_policy",
     "reference_mode",
     "build_optimizer",
     "require_gpu_for_4bit",
@@ -44,7 +44,6 @@ DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch
 
 def load_tokenizer(path: str, *, trust_remote_code: bool = False):
     """Tokenizer by local path or hub id; a missing pad token becomes EOS."""
-    from transformers import AutoTokenizer
 
     tokenizer = AutoTokenizer.from_pretrained(path, trust_remote_code=trust_remote_code)
     if tokenizer.eos_token_id is None:
@@ -66,13 +65,11 @@ def require_gpu_for_4bit() -> None:
 
 def load_base_model(cfg: ModelConfig, *, gradient_checkpointing: bool = False):
     """Causal LM by local path or hub id with the configured dtype, attention and optional 4-bit base."""
-    from transformers import AutoModelForCausalLM
 
     kwargs = {"dtype": DTYPES[cfg.dtype], "attn_implementation": cfg.attn_implementation,
               "trust_remote_code": cfg.trust_remote_code}
     if cfg.load_in_4bit:
         require_gpu_for_4bit()
-        from transformers import BitsAndBytesConfig
 
         compute = torch.bfloat16 if cfg.dtype == "float32" else DTYPES[cfg.dtype]
         kwargs["quantization_config"] = BitsAndBytesConfig(
@@ -100,7 +97,6 @@ def enable_checkpointing(model) -> None:
 
 def apply_lora(model, lora: LoraConfig, *, gradient_checkpointing: bool = False, quantized: bool = False):
     """Wrap ``model`` with fresh LoRA adapters (r, α, dropout, target modules from ``lora``)."""
-    import peft
 
     present = {name.rsplit(".", 1)[-1] for name, _ in model.named_modules()}
     missing = [m for m in lora.target_modules if m not in present]
@@ -116,37 +112,6 @@ def apply_lora(model, lora: LoraConfig, *, gradient_checkpointing: bool = False,
     return peft.get_peft_model(model, config)
 
 
-def load_policy(model_path: str, adapter_dir: str | None = None, *, dtype: str = "float32",
-                attn_implementation: str = "sdpa", device: str | torch.device | None = None,
-                allow_vision: bool = False):
-    """(model, tokenizer) for scoring: base model + trained adapter, in eval mode.
-
-    ``model_path`` is the base the adapter was trained on (for a PL-DPO run on
-    top of SFT: the SFT stage's ``merged`` directory). With ``adapter_dir`` the
-    model is a ``PeftModel`` and :func:`reference_mode` gives the reference.
-
-    A policy trained with a visual prefix (``vision.json`` beside the adapter or model) needs its
-    prefix in every forward: a caller that feeds it (``pldpo.training.vision.load_policy_encoder``, then
-    ``prefix_embeds=``) passes ``allow_vision=True``; any other caller gets a clear error instead of
-    text-only scores of a vision policy.
-    """
-    from pldpo.training.vision import VISION_FILE
-
-    where = [d for d in (adapter_dir, model_path) if d is not None and (Path(d) / VISION_FILE).exists()]
-    if where and not allow_vision:
-        raise ValueError(f"{where[0]} holds a visual encoder ({VISION_FILE}: trained with model.vision): this "
-                         f"evaluation path feeds text only. Load it with load_policy(..., allow_vision=True) and "
-                         f"pldpo.training.vision.load_policy_encoder, and pass the visual prefix (prefix_embeds=)")
-    cfg = ModelConfig(name_or_path=model_path, dtype=dtype, attn_implementation=attn_implementation)
-    model = load_base_model(cfg)
-    if adapter_dir is not None:
-        from peft import PeftModel
-
-        model = PeftModel.from_pretrained(model, adapter_dir)
-    if device is not None:
-        model = model.to(device)
-    model.eval()
-    return model, load_tokenizer(model_path)
 
 
 def reference_mode(model):

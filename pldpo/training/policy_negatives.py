@@ -40,7 +40,15 @@ from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 
+import datasets
 import numpy as np
+
+from data_gen.generation.action_risk import BranchPointScorer
+from data_gen.generation.generation_config import GenerateConfig
+from data_gen.schema.actions import format_action, parse_action
+from data_gen.schema.dataset_io import rows_to_dataset, save_dataset
+from pldpo.policy import generate_texts, load_policy
+from pldpo_core.config import load_config, replace_dir
 
 __all__ = ["POLICY_FAMILY", "insert_negatives", "load_dataset_rows", "write_negatives", "add_policy_negatives"]
 
@@ -59,7 +67,6 @@ def insert_negatives(rows: Sequence[dict], texts: Sequence[str], scores: Sequenc
     ``BranchPointScorer.score`` record (``ok``, ``risk``, ``level``, ``components``). Returns the new
     rows (copies; an unchanged row is returned as it was) and, per row, whether one was added.
     """
-    from data_gen.schema.actions import format_action, parse_action
 
     if not len(rows) == len(texts) == len(scores):
         raise ValueError(f"insert_negatives needs one text and one score per row, got {len(rows)} rows, "
@@ -99,7 +106,6 @@ def load_dataset_rows(data_dir: str | Path, max_rows: int | None = None) -> list
     if not (data_dir / "state.json").is_file():
         raise ValueError(f"policy negatives: {data_dir} is not a saved dataset (no state.json; make one with "
                          "`pldpo generate`)")
-    import datasets
 
     ds = datasets.load_from_disk(str(data_dir))
     missing = [c for c in NEEDED_COLUMNS if c not in ds.column_names]
@@ -127,10 +133,6 @@ def write_negatives(data_dir: str | Path, out_dir: str | Path, rows: Sequence[di
     ``out_dir/policy_negatives.json`` (and returned) holds the counts, ``info`` and the timings.
     ``out_dir`` must not be ``data_dir``; an existing one is replaced only once the new dataset is complete.
     """
-    from data_gen.generation.action_risk import BranchPointScorer
-    from data_gen.generation.generation_config import GenerateConfig
-    from data_gen.schema.dataset_io import rows_to_dataset, save_dataset
-    from pldpo_core.config import load_config, replace_dir
 
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     _check_output(data_dir, out_dir)
@@ -176,8 +178,6 @@ def add_policy_negatives(model_path: str | Path, data_dir: str | Path, out_dir: 
     (no distances, no states), so a policy's mistake on it may not be learnable from its text. ``max_rows``
     keeps only the first rows (a quick run). Returns :func:`write_negatives`'s summary.
     """
-    from pldpo.evaluation.action_check import generate_texts
-    from pldpo.training.model import load_policy
 
     _check_output(Path(data_dir), Path(out_dir))  # before minutes of generation
     rows = load_dataset_rows(data_dir, max_rows)

@@ -21,6 +21,12 @@ import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import torch
+from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
+from transformers import LlamaConfig, LlamaForCausalLM, PreTrainedTokenizerFast
+
+from pldpo.training.data import load_rows
+
 __all__ = ["TinyModelSpec", "train_tokenizer", "build_tiny_model"]
 
 #: embedding init std = EMBED_STD_SCALE / √hidden (unit-norm rows; see build_tiny_model)
@@ -68,8 +74,6 @@ def train_tokenizer(texts, vocab_size: int, numbers: str = "digits"):
     brackets, comma) into its own pre-token before BPE, so no merge can span them:
     ``(13.1,-0.4)`` -> ``( 1 3 . 1 , - 0 . 4 )``. ``"bpe"`` is plain byte-level BPE.
     """
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
-    from transformers import PreTrainedTokenizerFast
 
     if numbers not in NUMBER_MODES:
         raise ValueError(f"numbers must be one of {list(NUMBER_MODES)}, got {numbers!r}")
@@ -89,10 +93,7 @@ def train_tokenizer(texts, vocab_size: int, numbers: str = "digits"):
 
 def build_tiny_model(data_dir: str | Path, out_dir: str | Path, spec: TinyModelSpec | None = None) -> Path:
     """Train the tokenizer on ``data_dir``'s texts, build the Llama, save both to ``out_dir``."""
-    import torch
-    from transformers import LlamaConfig, LlamaForCausalLM
 
-    from pldpo.training.data import load_rows
 
     spec = spec or TinyModelSpec()
     problems = spec.check()

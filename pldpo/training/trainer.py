@@ -48,11 +48,19 @@ import os
 import shutil
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from accelerate import Accelerator
+from accelerate.state import AcceleratorState, GradientState
+from accelerate.utils import gather_object, set_seed
+from torch.utils.tensorboard import SummaryWriter
+from tqdm.auto import tqdm
 
+from data_gen.narration import rerender_prompts
 from data_gen.output_dir import mark_output_dir
+from data_gen.schema.actions import expert_stops
 from pldpo.training.config import RunConfig
 from pldpo.training.data import REQUIRED_COLUMNS, SkipCounter, load_rows, prepare_samples, split_train_eval
 from pldpo.training.loss import dpo_pairs_loss, pl_dpo_loss
@@ -78,6 +86,10 @@ from pldpo.training.vision import (
     save_encoder,
 )
 from pldpo_core.config import atomic_write_text, save_config
+
+#: the generated-action check a caller passes in: (model, tokenizer, rows, **settings) -> report by condition, as
+#: ``pldpo.evaluation.action_check.check_actions``
+ActionCheck = Callable[..., dict]
 
 __all__ = ["NonFiniteLossError", "Trainer", "train", "latest_checkpoint", "lr_factor"]
 
@@ -151,7 +163,6 @@ def rerender_rows(rows: list[dict], indices: list[int], conditions: list[str], s
 
     ``share[c]`` < 1 keeps condition c's copy of a row only when ``u(id, c) < share[c]``, u uniform in [0, 1)
     from the SHA-256 of ``"<id>/<c>"``: the same rows on every run and resume, independent of the order."""
-    from data_gen.narration import rerender_prompts
 
     share = share or {}
     picked = [rows[i] for i in indices]
@@ -171,9 +182,7 @@ def rerender_rows(rows: list[dict], indices: list[int], conditions: list[str], s
 
 def repeat_stop_samples(samples: list, rows: list[dict], repeat: int) -> list:
     """``samples`` followed by ``repeat − 1`` more copies of those whose row's expert stops while the ego moves
-    (``pldpo.evaluation.action_check.expert_stops``): each stop sample is seen ``repeat`` times per epoch."""
-    from pldpo.evaluation.action_check import expert_stops
-
+    (``data_gen.schema.actions.expert_stops``): each stop sample is seen ``repeat`` times per epoch."""
     stops = {r["id"] for r in rows if expert_stops(r)}
     return samples + [s for s in samples if s.id in stops] * (repeat - 1)
 
@@ -192,11 +201,13 @@ def _chosen_nll(out, reduction: str) -> torch.Tensor:
 class Trainer:
     """Sets up data, model and optimiser from a :class:`RunConfig`; :meth:`train` runs the loop."""
 
-    def __init__(self, cfg: RunConfig, *, resume: bool = False, overwrite: bool = False):
-        from accelerate import Accelerator
-        from accelerate.utils import set_seed
-
-        self.cfg, self.resume = cfg, resume
+    def __init__(self, cfg: RunConfig, *, resume: bool = False, overwrite: bool = False,
+                 action_check: ActionCheck | None = None):
+        if cfg.eval.action_check_samples and action_check is None:
+            raise ValueError(f"eval.action_check_samples={cfg.eval.action_check_samples} needs the generated-action "
+                             "check: pass action_check=pldpo.evaluation.action_check.check_actions (as `pldpo train` "
+                             "does), or set eval.action_check_samples=0")
+        self.cfg, self.resume, self.action_check = cfg, resume, action_check
         t = cfg.train
         if t.cpu_threads:
             torch.set_num_threads(t.cpu_threads)
@@ -204,12 +215,24 @@ class Trainer:
         self.accelerator = Accelerator(cpu=not torch.cuda.is_available(),
                                        mixed_precision="bf16" if t.bf16 else "no",
                                        gradient_accumulation_steps=t.gradient_accumulation_steps)
-        acc = self.accelerator
         set_seed(t.seed)
         self.start_time = time.time()
         self._claim_output_dir(overwrite)  # before anything is loaded or written: never mix two runs
+        self._setup_data()
+        self._setup_schedule()
+        base, model = self._setup_model()
+        encoder = self._setup_vision(base)
+        self._setup_optimizer(model, encoder)
+        self.loss_fn = pl_dpo_loss if cfg.loss.type == "pl" else dpo_pairs_loss
+        self.step = 0
+        self.samples_seen = 0
+        self.tokens_seen = 0
+        self.resumed_from: str | None = None
+        self.ref_cache: RefCache | None = None
 
-        # ---- data ------------------------------------------------------------------------------- #
+    def _setup_data(self) -> None:
+        """Tokenizer, rows (re-rendered under ``data.prompt_conditions``), train / eval samples, action-check rows."""
+        cfg = self.cfg
         self.tokenizer = load_tokenizer(cfg.model.tokenizer or cfg.model.name_or_path,
                                         trust_remote_code=cfg.model.trust_remote_code)
         self.pad_id = self.tokenizer.pad_token_id
@@ -239,7 +262,11 @@ class Trainer:
         self.eval_samples, _ = prepare_samples(rows, self.tokenizer, cfg.data, cfg.loss.beta_by_scene,
                                                indices=eval_idx, chosen_only=cfg.stage == "pretrain",
                                                skipped=self.skipped["eval"], **common)
-        B, W = t.per_device_batch_size, acc.num_processes
+
+    def _setup_schedule(self) -> None:
+        """Steps per epoch, total and warm-up steps, and the logged term names (identical on every process)."""
+        cfg, t = self.cfg, self.cfg.train
+        B, W = t.per_device_batch_size, self.accelerator.num_processes
         self.micro_per_epoch = len(self.train_samples) // (B * W)
         self._order = None  # (epoch, order) of the last epoch asked for (_epoch_order)
         self.steps_per_epoch = self.micro_per_epoch // t.gradient_accumulation_steps
@@ -248,7 +275,6 @@ class Trainer:
                 f"the training split has {len(self.train_samples)} usable samples, fewer than one optimiser "
                 f"step needs (per_device_batch_size {B} × gradient_accumulation_steps "
                 f"{t.gradient_accumulation_steps} × {W} processes); skipped: {self.skipped['train'].as_dict()}")
-        # logged term names, identical on every process (the reduced vectors must match)
         max_m = max(s.num_candidates for s in self.train_samples + self.eval_samples)
         self.term_names = ["loss", "nll_loss"] if cfg.stage in NLL_STAGES else (
             ["loss", "pl_loss", "nll_loss", "top1_acc", "full_order_acc", "kendall_tau", "margin"]
@@ -256,8 +282,10 @@ class Trainer:
         self.total_steps = t.max_steps or max(1, math.ceil(t.epochs * self.steps_per_epoch))
         self.warmup_steps = int(t.warmup_ratio * self.total_steps)
 
-        # ---- model, optimiser, schedule --------------------------------------------------------- #
-        gc = t.gradient_checkpointing
+    def _setup_model(self):
+        """(base, trainable model): every parameter in pretraining, else LoRA on the base; the model's
+        fingerprint when the reference log-probs are precomputed (the cache key)."""
+        cfg, gc = self.cfg, self.cfg.train.gradient_checkpointing
         base = load_base_model(cfg.model, gradient_checkpointing=gc)
         if cfg.stage == "pretrain":  # every parameter trains; no adapter, so no reference either
             if cfg.model.load_in_4bit:
@@ -266,9 +294,14 @@ class Trainer:
             model.requires_grad_(True)
         else:
             model = apply_lora(base, cfg.lora, gradient_checkpointing=gc, quantized=cfg.model.load_in_4bit)
-        self.model_fp = model_fingerprint(model) if (cfg.stage == "pldpo" and t.precompute_ref) else None
-        # visual prefix (model.vision): the encoder trains in every stage; the reference (stages sft, pldpo)
-        # uses a frozen copy of the state it started from (the SFT encoder, saved with SFT's merged/)
+        self.model_fp = model_fingerprint(model) if (cfg.stage == "pldpo" and cfg.train.precompute_ref) else None
+        return base, model
+
+    def _setup_vision(self, base):
+        """The visual prefix encoder (``model.vision``; None without one): it trains in every stage; the reference
+        (stages sft, pldpo) uses a frozen copy of the state it started from (the SFT encoder, saved with SFT's
+        merged/)."""
+        cfg = self.cfg
         encoder = encoder_for(cfg.model, base.get_input_embeddings().embedding_dim, cfg.model.name_or_path)
         self.vision_info = None
         if encoder is not None:
@@ -277,11 +310,17 @@ class Trainer:
             self.vision_info = {**encoder.spec, "prefix_len": self.prefix_len,
                                 "start": str(Path(cfg.model.name_or_path) / VISION_FILE) if saved else "fresh"}
             if not saved and cfg.stage == "pldpo":
-                acc.print(f"model.vision={cfg.model.vision}: no {VISION_FILE} in {cfg.model.name_or_path}; the "
-                          f"encoder starts fresh and the reference uses that fresh state")
+                self.accelerator.print(f"model.vision={cfg.model.vision}: no {VISION_FILE} in {cfg.model.name_or_path}; "
+                                       f"the encoder starts fresh and the reference uses that fresh state")
         self.ref_encoder = frozen_copy(encoder) if cfg.stage != "pretrain" else None
+        return encoder
+
+    def _setup_optimizer(self, model, encoder) -> None:
+        """Optimiser and LR schedule over the model's (and encoder's) trainable tensors, prepared by accelerate;
+        checkpoints hold those tensors only, not a copy of the frozen base."""
+        acc = self.accelerator
         params = list(model.parameters()) + (list(encoder.parameters()) if encoder is not None else [])
-        optimizer = build_optimizer(params, t)
+        optimizer = build_optimizer(params, self.cfg.train)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             optimizer, lambda s: lr_factor(s, self.total_steps, self.warmup_steps))
         if encoder is not None and any(True for _ in encoder.parameters()):
@@ -292,18 +331,10 @@ class Trainer:
         if self.ref_encoder is not None:
             self.ref_encoder.to(acc.device)
         # the scheduler is checkpointed as JSON by save_checkpoint (never registered: accelerate would pickle it)
-        # checkpoints hold the trainable (adapter) tensors only, not a copy of the frozen base
         self._trainable = {n for n, p in self.model.named_parameters() if p.requires_grad}
         if self.encoder is not None:  # its tensors are accelerate's second model in a checkpoint
             self._trainable |= set(acc.unwrap_model(self.encoder).state_dict())
         acc.register_save_state_pre_hook(self._keep_trainable_weights)
-        self.loss_fn = pl_dpo_loss if cfg.loss.type == "pl" else dpo_pairs_loss
-
-        self.step = 0
-        self.samples_seen = 0
-        self.tokens_seen = 0
-        self.resumed_from: str | None = None
-        self.ref_cache: RefCache | None = None
 
     # ------------------------------------------------------------------------------------------- #
     def _claim_output_dir(self, overwrite: bool) -> None:
@@ -419,72 +450,81 @@ class Trainer:
         if self.cfg.stage == "pldpo" and t.precompute_ref:
             self._prepare_ref_cache()
         logger = _MetricsLogger(self.out, acc.is_main_process, resume_step=self.step if self.resume else None)
-        status = "completed"
-        window = _Window()
         try:
-            from tqdm.auto import tqdm
-
-            bar = tqdm(total=self.total_steps, initial=self.step, disable=not acc.is_main_process,
-                       desc=f"{self.cfg.stage}", dynamic_ncols=True)
-            self.model.train()
-            micro = self.step * t.gradient_accumulation_steps
-            t_window = time.time()
-            while self.step < self.total_steps:
-                for _ in range(t.gradient_accumulation_steps):
-                    samples = self._micro_batch(micro)
-                    batch = collate(samples, self.pad_id, packed=t.packed, prefix_len=self.prefix_len).to(acc.device)
-                    with acc.accumulate(self.model):
-                        loss, terms = self._loss(samples, batch)
-                        acc.backward(loss.mean())
-                    window.add(terms, len(samples), batch.num_tokens)
-                    micro += 1
-                grad_norm = acc.clip_grad_norm_(self._params(), t.max_grad_norm)
-                grad_norm = float(grad_norm) if grad_norm is not None else float("nan")
-                bad = torch.tensor([0.0 if (window.last_finite and math.isfinite(grad_norm)) else 1.0],
-                                   device=acc.device)
-                if float(acc.reduce(bad, reduction="sum")) > 0:
-                    status = "stopped: non-finite loss"
-                    raise NonFiniteLossError(
-                        f"non-finite loss or gradient at optimiser step {self.step + 1} (grad norm {grad_norm}); "
-                        f"stopped before the update. Last good checkpoint: {latest_checkpoint(self.out)}. "
-                        f"Try a lower train.lr or train.max_grad_norm.")
-                lr = self.scheduler.get_last_lr()[0]
-                self.optimizer.step()
-                self.scheduler.step()
-                self.optimizer.zero_grad(set_to_none=True)
-                self.step += 1
-                bar.update(1)
-
-                if self.step % t.log_every == 0 or self.step == self.total_steps:
-                    elapsed = time.time() - t_window
-                    stats = window.reduce(acc, self.term_names)
-                    self._count(window)
-                    del stats["_samples"], stats["_tokens"]
-                    record = {f"train/{k}": v for k, v in stats.items()}
-                    record.update({"train/lr": lr, "train/grad_norm": grad_norm,
-                                   "train/samples_per_s": window.samples_global / max(elapsed, 1e-9),
-                                   "train/tokens_per_s": window.tokens_global / max(elapsed, 1e-9)})
-                    logger.log(self.step, self._epoch(micro), self.samples_seen, record)
-                    bar.set_postfix(loss=f"{record.get('train/loss', float('nan')):.4f}")
-                    window = _Window()
-                    t_window = time.time()
-                if t.eval_every and self.step % t.eval_every == 0 and self.step < self.total_steps:
-                    logger.log(self.step, self._epoch(micro), self.samples_seen, self.evaluate())
-                if t.save_every and self.step % t.save_every == 0 and self.step < self.total_steps:
-                    self._count(window)  # the checkpoint's counters include the steps since the last log
-                    self.save_checkpoint()
-            bar.close()
+            micro = self._loop(logger)
             final_eval = self.evaluate(action_report=self.out / "action_check.json")
             logger.log(self.step, self._epoch(micro), self.samples_seen, final_eval)
             self.save_checkpoint()
             paths = self._save_final()
         except NonFiniteLossError:
-            self._write_summary(status, logger, {}, {})
+            self._write_summary("stopped: non-finite loss", logger, {}, {})
             raise
         finally:
             logger.close()
-        summary = self._write_summary(status, logger, final_eval, paths)
-        return summary
+        return self._write_summary("completed", logger, final_eval, paths)
+
+    def _loop(self, logger: _MetricsLogger) -> int:
+        """Optimiser steps up to ``total_steps`` with their logs, evaluations and checkpoints; returns the
+        micro-batches done."""
+        acc, t = self.accelerator, self.cfg.train
+        bar = tqdm(total=self.total_steps, initial=self.step, disable=not acc.is_main_process,
+                   desc=f"{self.cfg.stage}", dynamic_ncols=True)
+        self.model.train()
+        micro = self.step * t.gradient_accumulation_steps
+        window, t_window = _Window(), time.time()
+        while self.step < self.total_steps:
+            micro, lr, grad_norm = self._optimizer_step(micro, window)
+            bar.update(1)
+            if self.step % t.log_every == 0 or self.step == self.total_steps:
+                record = self._window_record(window, time.time() - t_window, lr, grad_norm)
+                logger.log(self.step, self._epoch(micro), self.samples_seen, record)
+                bar.set_postfix(loss=f"{record.get('train/loss', float('nan')):.4f}")
+                window, t_window = _Window(), time.time()
+            if t.eval_every and self.step % t.eval_every == 0 and self.step < self.total_steps:
+                logger.log(self.step, self._epoch(micro), self.samples_seen, self.evaluate())
+            if t.save_every and self.step % t.save_every == 0 and self.step < self.total_steps:
+                self._count(window)  # the checkpoint's counters include the steps since the last log
+                self.save_checkpoint()
+        bar.close()
+        return micro
+
+    def _optimizer_step(self, micro: int, window: _Window) -> tuple[int, float, float]:
+        """One optimiser step over ``gradient_accumulation_steps`` micro-batches, refused before the update when
+        the loss or gradient is not finite on any process; returns (micro-batches done, lr, grad norm)."""
+        acc, t = self.accelerator, self.cfg.train
+        for _ in range(t.gradient_accumulation_steps):
+            samples = self._micro_batch(micro)
+            batch = collate(samples, self.pad_id, packed=t.packed, prefix_len=self.prefix_len).to(acc.device)
+            with acc.accumulate(self.model):
+                loss, terms = self._loss(samples, batch)
+                acc.backward(loss.mean())
+            window.add(terms, len(samples), batch.num_tokens)
+            micro += 1
+        grad_norm = acc.clip_grad_norm_(self._params(), t.max_grad_norm)
+        grad_norm = float(grad_norm) if grad_norm is not None else float("nan")
+        bad = torch.tensor([0.0 if (window.last_finite and math.isfinite(grad_norm)) else 1.0], device=acc.device)
+        if float(acc.reduce(bad, reduction="sum")) > 0:
+            raise NonFiniteLossError(
+                f"non-finite loss or gradient at optimiser step {self.step + 1} (grad norm {grad_norm}); "
+                f"stopped before the update. Last good checkpoint: {latest_checkpoint(self.out)}. "
+                f"Try a lower train.lr or train.max_grad_norm.")
+        lr = self.scheduler.get_last_lr()[0]
+        self.optimizer.step()
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.step += 1
+        return micro, lr, grad_norm
+
+    def _window_record(self, window: _Window, elapsed: float, lr: float, grad_norm: float) -> dict:
+        """The ``train/...`` log record of the steps since the last log (collective: every process calls it)."""
+        stats = window.reduce(self.accelerator, self.term_names)
+        self._count(window)
+        del stats["_samples"], stats["_tokens"]
+        record = {f"train/{k}": v for k, v in stats.items()}
+        record.update({"train/lr": lr, "train/grad_norm": grad_norm,
+                       "train/samples_per_s": window.samples_global / max(elapsed, 1e-9),
+                       "train/tokens_per_s": window.tokens_global / max(elapsed, 1e-9)})
+        return record
 
     def _epoch(self, micro: int) -> float:
         return micro / self.micro_per_epoch
@@ -528,18 +568,23 @@ class Trainer:
                              "nll_loss": float(out.nll_loss[b]),
                              **{name: float(v[b]) for name, v in m.items()}})
         self.model.train(was_training)
-        from accelerate.utils import gather_object
 
-        rows = gather_object(rows) if W > 1 else rows
+        record = self._eval_record(gather_object(rows) if W > 1 else rows)
+        record.update(actions)
+        return record
+
+    def _eval_record(self, rows: list[dict]) -> dict:
+        """``eval/...`` metrics from the per-sample rows of every process: overall, and per scene type for the
+        ranking metrics and the chosen NLL."""
+        cfg = self.cfg
         rows = list({row["id"]: row for row in rows}.values())
         names = {"loss": "loss", "pl_loss": "pl_loss", "nll_loss": "nll_loss", "top1": "top1_acc",
                  "full_order": "full_order_acc", "kendall_tau": "kendall_tau", "margin": "margin"}
         if cfg.stage == "pretrain":
             names = {"nll_loss": "nll_loss"}
         per = {k: torch.tensor([row[k] for row in rows], dtype=torch.float64) for k in names}
-        groups = aggregate(per, [row["scene_type"] for row in rows])
         record = {}
-        for group, vals in groups.items():
+        for group, vals in aggregate(per, [row["scene_type"] for row in rows]).items():
             prefix = "eval/" if group == "all" else f"eval/{group}/"
             for k, name in names.items():
                 if group == "all" or k in ("top1", "full_order", "kendall_tau", "margin", "nll_loss"):
@@ -549,21 +594,19 @@ class Trainer:
             for key in [k for k in record if k.endswith("/loss") or k.endswith("/pl_loss")]:
                 record.pop(key)
             record["eval/loss"] = record["eval/nll_loss"]
-        record.update(actions)
         return record
 
     def _action_check(self, report_path: Path | None) -> dict:
-        """Greedy actions of the held-out rows per ``eval.conditions`` (main process only; pldpo.evaluation.action_check)."""
-        from pldpo.evaluation.action_check import check_actions
-
+        """Greedy actions of the held-out rows per ``eval.conditions`` (main process only; the ``action_check``
+        callback, e.g. ``pldpo.evaluation.action_check.check_actions``)."""
         acc, cfg = self.accelerator, self.cfg
         if not acc.is_main_process:
             return {}
-        report = check_actions(acc.unwrap_model(self.model), self.tokenizer, self.action_rows,
-                               conditions=cfg.eval.conditions, batch_size=cfg.eval.batch_size,
-                               use_chat_template=cfg.model.use_chat_template, noise=cfg.eval.noise_config(),
-                               **({} if self.encoder is None else {"encoder": acc.unwrap_model(self.encoder),
-                                                                   "vision": cfg.model.vision}))
+        report = self.action_check(acc.unwrap_model(self.model), self.tokenizer, self.action_rows,
+                                   conditions=cfg.eval.conditions, batch_size=cfg.eval.batch_size,
+                                   use_chat_template=cfg.model.use_chat_template, noise=cfg.eval.perception_noise(),
+                                   **({} if self.encoder is None else {"encoder": acc.unwrap_model(self.encoder),
+                                                                       "vision": cfg.model.vision}))
         if report_path is not None:
             report_path.write_text(json.dumps(report, indent=2) + "\n")
         keys = ("parse_rate", "ade", "fde", "turn_acc", "stop_go_bal_acc")
@@ -709,7 +752,6 @@ class Trainer:
 
     def close(self) -> None:
         """End the accelerate run (destroys the process group: avoids aborts at exit) and reset its state."""
-        from accelerate.state import AcceleratorState, GradientState
 
         self.accelerator.end_training()
         if torch.distributed.is_available() and torch.distributed.is_initialized():
@@ -773,7 +815,6 @@ class _MetricsLogger:
         elif resume_step is None and self.path.exists():
             self.path.unlink()
         try:
-            from torch.utils.tensorboard import SummaryWriter
 
             # a resumed run drops the killed run's points after its checkpoint, as metrics.jsonl does
             purge = resume_step + 1 if resume_step else None
@@ -799,13 +840,17 @@ class _MetricsLogger:
             self.tb.close()
 
 
-def train(cfg: RunConfig, *, resume: bool = False, overwrite: bool = False) -> dict:
+def train(cfg: RunConfig, *, resume: bool = False, overwrite: bool = False,
+          action_check: ActionCheck | None = None) -> dict:
     """Run one training stage end to end; returns the run summary (also written to ``summary.json``).
+
+    ``action_check`` is the generated-action check run at each evaluation when ``eval.action_check_samples`` > 0
+    (its caller passes ``pldpo.evaluation.action_check.check_actions``: training does not import evaluation).
 
     A ``train.output_dir`` that holds a run needs ``resume`` (continue it, same config) or
     ``overwrite`` (delete it first; only a folder pldpo made), see :mod:`pldpo.training.run_dir`.
     """
-    trainer = Trainer(cfg, resume=resume, overwrite=overwrite)
+    trainer = Trainer(cfg, resume=resume, overwrite=overwrite, action_check=action_check)
     try:
         return trainer.train()
     finally:

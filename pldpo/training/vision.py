@@ -46,13 +46,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors.torch import load_file, save_file
 from torch import nn
 
+from data_gen.bev import CHANNELS, render_bev
+from data_gen.narration import CONDITIONS, rerender_prompts
+from data_gen.schema.scene import SceneError, validate_scene
 from data_gen.schema.vocab import VISION_ONLY
 
 __all__ = ["VISION_ONLY", "VISION_ONLY_PROMPT", "condition_prompts", "check_conditions", "VISION_FILE", "WEIGHTS_FILE", "FEATURES_COLUMN", "BevEncoder", "FeatureProjector", "build_encoder",
            "save_encoder", "load_encoder", "encoder_for", "frozen_copy", "row_visual", "visual_inputs",
-           "prefix_embeds", "scene_prefix", "row_prefix", "load_policy_encoder", "load_vision_policy", "VisionLMGenerator",
+           "prefix_embeds", "scene_prefix", "row_prefix", "load_policy_encoder",
            "VisualInputError"]
 
 VISION_FILE = "vision.json"
@@ -134,7 +138,6 @@ def build_encoder(model_cfg, hidden: int) -> nn.Module | None:
     if model_cfg.vision == "none":
         return None
     if model_cfg.vision == "bev":
-        from data_gen.bev import CHANNELS
 
         return BevEncoder(hidden, model_cfg.vision_tokens, len(CHANNELS))
     return FeatureProjector(hidden, model_cfg.vision_feature_dim, model_cfg.vision_projector)
@@ -142,7 +145,6 @@ def build_encoder(model_cfg, hidden: int) -> nn.Module | None:
 
 def save_encoder(encoder: nn.Module, directory: str | Path) -> None:
     """``vision.safetensors`` + ``vision.json`` in ``directory``."""
-    from safetensors.torch import save_file
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -153,7 +155,6 @@ def save_encoder(encoder: nn.Module, directory: str | Path) -> None:
 
 def load_encoder(directory: str | Path) -> nn.Module | None:
     """The encoder saved in ``directory``, or None when it holds no ``vision.json``."""
-    from safetensors.torch import load_file
 
     directory = Path(directory)
     if not (directory / VISION_FILE).exists():
@@ -192,7 +193,6 @@ def row_visual(row: dict, kind: str, index: int = 0) -> str | np.ndarray:
     ``visual_features`` (``features``); :class:`VisualInputError` names the row and the field."""
     where = f"row {index} (id {row.get('id')!r})"
     if kind == "bev":
-        from data_gen.schema.scene import SceneError, validate_scene
 
         scene = row.get("scene")
         if scene is None:
@@ -223,7 +223,6 @@ def visual_inputs(visuals: list, device: torch.device | str | None = None) -> to
     """Stack per-sample inputs to (B, C, H, W) uint8 or (B, L, F) float16; they must share one shape. A scene
     (JSON text or dict) is rendered to its BEV raster here (``data_gen.bev.render_bev``, < 1 ms each)."""
     if any(isinstance(v, (str, dict)) for v in visuals):
-        from data_gen.bev import render_bev
 
         visuals = [render_bev(v) if isinstance(v, (str, dict)) else v for v in visuals]
     shapes = {v.shape for v in visuals}
@@ -253,7 +252,6 @@ def load_policy_encoder(model_path: str | Path, adapter_dir: str | Path | None =
 def check_conditions(conditions, encoder, extra: tuple[str, ...] = ()) -> None:
     """Raise a clear error unless every evaluation condition is known (a text condition, :data:`VISION_ONLY`, or one of
     ``extra``) and :data:`VISION_ONLY` comes with a visual ``encoder`` (it gives the policy no scene text)."""
-    from data_gen.narration import CONDITIONS
 
     valid = (*CONDITIONS, VISION_ONLY, *extra)
     unknown = [c for c in conditions if c not in valid]
@@ -274,32 +272,10 @@ def condition_prompts(rows: list[dict], condition: str, noise=None) -> list[str]
         return [VISION_ONLY_PROMPT] * len(rows)
     if condition == "prompt":
         return [r["prompt"] for r in rows]
-    from data_gen.narration import rerender_prompts
 
     return rerender_prompts([r["scene"] for r in rows], condition, noise, [r["id"] for r in rows])
 
 
-def load_vision_policy(model_path: str | Path, adapter_dir: str | Path | None = None, *, dtype: str = "float32",
-                       device=None):
-    """(model, tokenizer, encoder, ref_encoder) of a policy for evaluation, vision or not.
-
-    ``encoder`` is the trained one (:func:`load_policy_encoder`: beside the adapter, else beside the model),
-    None for a text-only policy (which then evaluates exactly as through ``pldpo.training.model.load_policy``).
-    ``ref_encoder`` is the encoder saved with the base ``model_path`` when an adapter is given (PL-DPO on SFT's
-    ``merged/``: the SFT encoder, which is what the trainer's reference used); None when the base has none (a
-    vision SFT run from a text-only base: its reference started from a fresh encoder that is not saved) or
-    without an adapter, and the reference (adapter disabled) then shares the policy's prefix
-    (:func:`pldpo.evaluation.offline_eval.evaluate_offline`).
-    """
-    from pldpo.training.model import load_policy
-
-    model, tok = load_policy(str(model_path), None if adapter_dir is None else str(adapter_dir), dtype=dtype,
-                             device=device, allow_vision=True)
-    encoder = load_policy_encoder(model_path, adapter_dir)
-    ref = load_encoder(model_path) if adapter_dir is not None else None
-    device = next(model.parameters()).device
-    return (model, tok, None if encoder is None else encoder.to(device),
-            None if ref is None else ref.eval().to(device))
 
 
 @torch.no_grad()
@@ -329,28 +305,3 @@ def scene_prefix(encoder: nn.Module, scenes: list, device=None) -> torch.Tensor:
     return encoder(visual_inputs(list(scenes), device))
 
 
-class VisionLMGenerator:
-    """Greedy action texts of a vision policy from prompts and the scenes they were rendered from (closed loop).
-
-    Like ``pldpo.evaluation.agents.LMGenerator`` (one implementation: ``pldpo.evaluation.action_check.generate_texts``), plus each
-    scene's BEV prefix (:func:`scene_prefix`). ``scenes`` is a keyword because the closed-loop agent passes
-    prompts only today: the one change it needs is ``generator(prompts, scenes=scenes)``.
-    """
-
-    wants_scenes = True
-
-    def __init__(self, model, tokenizer, encoder: nn.Module, *, use_adapter: bool = True, max_new_tokens: int = 96,
-                 max_prompt_tokens: int = 768, use_chat_template: bool = False, batch_size: int = 32):
-        self.model, self.tokenizer, self.encoder = model, tokenizer, encoder.eval()
-        self.kwargs = {"use_adapter": use_adapter, "max_new_tokens": max_new_tokens,
-                       "max_prompt_tokens": max_prompt_tokens, "use_chat_template": use_chat_template,
-                       "batch_size": batch_size}
-
-    def __call__(self, prompts: list[str], *, scenes: list | None = None) -> list[str]:
-        from pldpo.evaluation.action_check import generate_texts
-
-        if scenes is None or len(scenes) != len(prompts):
-            raise ValueError("VisionLMGenerator needs one scene per prompt: generator(prompts, scenes=scenes)")
-        device = next(self.model.parameters()).device
-        prefix = scene_prefix(self.encoder.to(device), scenes, device)
-        return generate_texts(self.model, self.tokenizer, prompts, prefix_embeds=prefix, **self.kwargs)

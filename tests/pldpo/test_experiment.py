@@ -12,7 +12,8 @@ import pytest
 import yaml
 
 from pldpo.evaluation.paired_stats import NOT_DISTINGUISHABLE
-from pldpo.experiment import (
+from pldpo.pipelines.experiment import run_experiment
+from pldpo.pipelines.experiment_config import (
     OBJECTIVES,
     QUICK,
     ExperimentConfig,
@@ -22,7 +23,6 @@ from pldpo.experiment import (
     paired_rows,
     risk_metrics,
     row_records,
-    run_experiment,
 )
 from pldpo_core.config import ConfigError, load_config
 
@@ -185,11 +185,10 @@ def test_quick_experiment_runs_end_to_end_and_resumes(tmp_path):
     assert json.loads((out / "check-sft" / "check.json").read_text())["rows"] == 10
 
 
-def test_trainer_action_check_reads_eval_noise(monkeypatch, tmp_path):
-    """eval.noise_* reach the trainer's generated-action check as a NoiseConfig (speed as a share → %)."""
+def test_trainer_action_check_reads_eval_noise(tmp_path):
+    """eval.noise reaches the trainer's generated-action check (the callback its caller passes) whole."""
     from types import SimpleNamespace
 
-    import pldpo.evaluation.action_check
     from pldpo.training.config import load_train_config
     from pldpo.training.trainer import Trainer
 
@@ -199,12 +198,12 @@ def test_trainer_action_check_reads_eval_noise(monkeypatch, tmp_path):
         seen.update(kw)
         return {"csn": {"all": {"parse_rate": 1.0, "ade": 0.5, "fde": 1.0, "turn_acc": None, "stop_go_bal_acc": None}}}
 
-    monkeypatch.setattr(pldpo.evaluation.action_check, "check_actions", fake_check)
     acc = SimpleNamespace(is_main_process=True, unwrap_model=lambda m: m)
-    for overrides, expect in (([], None), (["eval.noise_distance_sigma=1.5", "eval.noise_speed=0.2",
-                                            "eval.noise_miss_rate=0.1", "eval.seed=7"], (1.5, 20.0, 0.1, 7))):
+    for overrides, expect in (([], None), (["eval.noise.distance_sigma_m=1.5", "eval.noise.speed_noise_pct=20",
+                                            "eval.noise.miss_rate=0.1", "eval.noise.seed=7"], (1.5, 20.0, 0.1, 7))):
         cfg = load_train_config(str(REPO / "configs" / "train" / "tiny_cpu.yaml"), overrides)
-        fake = SimpleNamespace(accelerator=acc, cfg=cfg, model=None, tokenizer=None, action_rows=[{}], encoder=None)
+        fake = SimpleNamespace(accelerator=acc, cfg=cfg, model=None, tokenizer=None, action_rows=[{}], encoder=None,
+                               action_check=fake_check)
         out = Trainer._action_check(fake, None)
         noise = seen["noise"]
         got = None if noise is None else (noise.distance_sigma_m, noise.speed_noise_pct, noise.miss_rate, noise.seed)

@@ -1,4 +1,4 @@
-# The paper's experiment in miniature (pldpo/experiment.py; mirrors ExperimentConfig). Stage times and numbers
+# The paper's experiment in miniature (pldpo/pipelines/experiment.py; mirrors ExperimentConfig). Stage times and numbers
 # in docs/experiment.md.
 #   pldpo experiment --config configs/experiments/miniature.yaml --out runs/experiment
 #   pldpo experiment --config configs/experiments/miniature.yaml --out runs/exp-quick --quick

@@ -64,8 +64,5 @@ train:
 eval:
   conditions: [template, flat, csn]
   batch_size: 16
-  noise_distance_sigma: 0.0
-  noise_speed: 0.0
-  noise_miss_rate: 0.0
-  seed: 0
+  noise: {distance_sigma_m: 0.0, speed_noise_pct: 0.0, miss_rate: 0.0, seed: 0}  # perception noise (none)
   action_check_samples: 100

@@ -241,7 +241,7 @@ def test_dotted_override_of_a_table_keeps_the_other_keys(tmp_path):
 
 
 def test_demo_stage_never_deletes_a_folder_it_did_not_make(tmp_path):
-    from pldpo.demo import Stage
+    from pldpo.pipelines.runner import Stage
 
     user = _user_folder(tmp_path / "data")  # `pldpo demo --out .` next to someone's data/ folder
     with pytest.raises(OutputDirError, match="refusing to delete"):

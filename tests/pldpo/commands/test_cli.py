@@ -27,11 +27,12 @@ def test_every_subcommand_has_help():
 
 
 def test_data_gen_never_imports_torch_or_pldpo():
+    """data_gen stands on pldpo_core only: no torch, nothing of pldpo."""
     code = ("import sys, importlib, pkgutil, data_gen\n"
             "for m in pkgutil.walk_packages(data_gen.__path__, 'data_gen.'):\n"
             "    if 'carla' in m.name: continue\n"
             "    importlib.import_module(m.name)\n"
-            "bad = [k for k in sys.modules if k == 'torch' or k.startswith('pldpo')]\n"
+            "bad = [k for k in sys.modules if k == 'torch' or k == 'pldpo' or k.startswith('pldpo.')]\n"
             "print(bad); sys.exit(1 if bad else 0)\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr

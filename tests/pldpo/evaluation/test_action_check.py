@@ -126,9 +126,10 @@ def vision_policy(tiny_model_dir, tmp_path_factory):
     check rows with scenes from test_offline_eval (chosen_action = the chosen text's numbers)."""
     import torch
 
+    from pldpo.policy import load_vision_policy
     from pldpo.training.config import LoraConfig, ModelConfig
     from pldpo.training.model import apply_lora, load_base_model
-    from pldpo.training.vision import BevEncoder, load_vision_policy, save_encoder
+    from pldpo.training.vision import BevEncoder, save_encoder
 
     from .test_offline_eval import eval_rows
 

@@ -14,8 +14,8 @@ import pytest
 from data_gen.generation.generate import generate_dataset
 from data_gen.generation.generation_config import GenerateConfig
 from pldpo.evaluation.action_check import compare_policies
+from pldpo.policy import load_policy
 from pldpo.training.config import load_train_config
-from pldpo.training.model import load_policy
 from pldpo.training.tiny_model import TinyModelSpec, build_tiny_model
 from pldpo.training.trainer import train
 from pldpo_core.config import load_config

@@ -258,7 +258,7 @@ def test_ttc_monitor_in_the_loop_logs_interventions():
 def test_policy_with_a_real_tiny_model(tiny_model_dir):
     """The LM path end to end: greedy generation, parsing (or braking), scoring; a few queries only."""
     from pldpo.evaluation.agents import LMGenerator
-    from pldpo.training.model import load_policy
+    from pldpo.policy import load_policy
 
     model, tok = load_policy(str(tiny_model_dir))
     gen = LMGenerator(model, tok, use_adapter=False, max_new_tokens=48)

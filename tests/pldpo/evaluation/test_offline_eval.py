@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import pytest
 
+from data_gen.narration import NoiseConfig
 from pldpo.evaluation.offline_eval import (
     OfflineEvalSpec,
     decompose,
@@ -61,8 +62,9 @@ def eval_setup(tmp_path_factory):
     import datasets
     import torch
 
+    from pldpo.policy import load_policy
     from pldpo.training.config import LoraConfig
-    from pldpo.training.model import apply_lora, load_policy
+    from pldpo.training.model import apply_lora
     from pldpo.training.tiny_model import build_tiny_model
 
     root = tmp_path_factory.mktemp("offline")
@@ -155,7 +157,7 @@ def test_evaluate_offline_per_condition_and_scene_type(eval_setup):
 
 def test_evaluate_offline_base_model_has_zero_rewards(eval_setup):
     """Without an adapter the policy is its own reference: r = 0 for all, so top-1 (strict) is 0 and τ = 0."""
-    from pldpo.training.model import load_policy
+    from pldpo.policy import load_policy
 
     root, rows, _, _ = eval_setup
     base, tok = load_policy(str(root / "model"))
@@ -169,11 +171,11 @@ def test_evaluate_offline_noise_changes_prompts_and_is_validated(eval_setup):
     _, rows, model, tok = eval_setup
     clean = evaluate_offline(model, tok, rows, OfflineEvalSpec(conditions=["csn"], max_length=512))
     noisy = evaluate_offline(model, tok, rows, OfflineEvalSpec(conditions=["csn"], max_length=512,
-                                                               noise_distance_sigma=3.0, noise_miss_rate=0.5))
+                                                               noise=NoiseConfig(distance_sigma_m=3.0, miss_rate=0.5)))
     assert noisy["noise"]["miss_rate"] == 0.5
     assert clean["conditions"]["csn"]["pedestrian"]["expert_nll"] != noisy["conditions"]["csn"]["pedestrian"]["expert_nll"]
     with pytest.raises(ValueError, match="miss_rate"):
-        evaluate_offline(model, tok, rows, OfflineEvalSpec(noise_miss_rate=2.0))
+        evaluate_offline(model, tok, rows, OfflineEvalSpec(noise=NoiseConfig(miss_rate=2.0)))
     with pytest.raises(ValueError, match="conditions"):
         evaluate_offline(model, tok, rows, OfflineEvalSpec(conditions=["fancy"]))
 
@@ -190,8 +192,8 @@ def test_cli_offline_writes_report(eval_setup, capsys):
     assert set(report["conditions"]) == {"template", "csn"} and report["n"] == len(rows)
     assert "| csn | all |" in (out / "offline.md").read_text()
     rc = main(["evaluate", "offline", "--adapter", str(root / "adapter"), "--out", str(out), f"data.path={root / 'data'}",
-               "eval.conditions=[csn]", "eval.noise_miss_rate=3"])
-    assert rc == 2 and "noise_miss_rate" in capsys.readouterr().err
+               "eval.conditions=[csn]", "eval.noise.miss_rate=3"])
+    assert rc == 2 and "noise.miss_rate" in capsys.readouterr().err
     # the old flags still work, each with a deprecation message naming its config field
     rc = main(["evaluate", "offline", "--adapter", str(root / "adapter"), "--data", str(root / "data"),
                "--eval-fraction", "0", "--conditions", "csn", "--max-samples", "2", "--out", str(out)])
@@ -230,7 +232,8 @@ def vision_setup(eval_setup):
 
     import torch
 
-    from pldpo.training.vision import BevEncoder, load_vision_policy, save_encoder
+    from pldpo.policy import load_vision_policy
+    from pldpo.training.vision import BevEncoder, save_encoder
 
     root, rows, _, _ = eval_setup
     shutil.copytree(root / "adapter", root / "vision_adapter", dirs_exist_ok=True)
@@ -243,8 +246,7 @@ def vision_setup(eval_setup):
 
 
 def test_a_vision_policy_needs_the_vision_loader(vision_setup):
-    from pldpo.training.model import load_policy
-    from pldpo.training.vision import load_vision_policy
+    from pldpo.policy import load_policy, load_vision_policy
 
     root, _, _, _, encoder, ref_encoder = vision_setup
     with pytest.raises(ValueError, match="visual encoder"):

@@ -7,8 +7,9 @@ import sys
 import pytest
 import torch
 
+from pldpo.policy import load_policy
 from pldpo.training.config import LoraConfig, ModelConfig, TrainConfig
-from pldpo.training.model import apply_lora, build_optimizer, load_base_model, load_policy, reference_mode
+from pldpo.training.model import apply_lora, build_optimizer, load_base_model, reference_mode
 
 from ..logp_close import REAL_ERROR, assert_logps_close
 

@@ -120,8 +120,7 @@ def test_stop_repeat_adds_the_stop_samples_of_the_training_split(tiny_model_dir,
     """The trainer wiring: with stop_repeat 3 the training split has 2 more copies of each of its stop rows."""
     import datasets
 
-    from data_gen.schema.actions import parse_action
-    from pldpo.evaluation.action_check import expert_stops
+    from data_gen.schema.actions import expert_stops, parse_action
     from pldpo.training.data import split_train_eval
 
     rows = [{**r, "scene": json.dumps({"ego": {"speed": 6.0}}),

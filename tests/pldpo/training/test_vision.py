@@ -11,10 +11,11 @@ import pytest
 import torch
 
 from data_gen.bev import CHANNELS, render_bev, world_to_pixel
+from pldpo.policy import load_policy
 from pldpo.training.config import LoraConfig, ModelConfig, load_train_config
 from pldpo.training.data import Sample
 from pldpo.training.loss import pl_dpo_loss
-from pldpo.training.model import apply_lora, load_base_model, load_policy, reference_mode
+from pldpo.training.model import apply_lora, load_base_model, reference_mode
 from pldpo.training.packing import forward_logps, forward_naive, forward_packed, pack_samples, pad_samples
 from pldpo.training.vision import FEATURES_COLUMN, BevEncoder, load_encoder, prefix_embeds
 
@@ -196,7 +197,7 @@ def test_a_row_with_precomputed_features_trains(tiny_model_dir, pref_rows, tmp_p
 def test_generation_with_a_prefix_equals_the_tokens_it_replaces(tiny_model_dir, tiny_tokenizer):
     """Greedy generation with prefix embeddings = the embeddings of 3 tokens q gives the text that the ids
     q + prompt give without a prefix (a left-padded batch of prompts of different lengths)."""
-    from pldpo.evaluation.action_check import generate_texts
+    from pldpo.policy import generate_texts
     from pldpo.training.data import tokenize_prompt
 
     tok = tiny_tokenizer
@@ -214,7 +215,8 @@ def test_generation_with_a_prefix_equals_the_tokens_it_replaces(tiny_model_dir, 
         prefix = model.get_input_embeddings()(q)  # (2, 3, H)
     assert generate_texts(model, tok, prompts, max_new_tokens=8, prefix_embeds=prefix) == expected
 
-    from pldpo.training.vision import VisionLMGenerator, scene_prefix
+    from pldpo.policy import VisionLMGenerator
+    from pldpo.training.vision import scene_prefix
 
     torch.manual_seed(2)
     encoder = BevEncoder(model.config.hidden_size, tokens=4)
@@ -234,8 +236,9 @@ def test_closed_loop_drives_a_vision_policy_under_vision_only(tiny_model_dir, be
     from pldpo.commands.evaluate import _generator
     from pldpo.evaluation.agents import LMGenerator, PolicyAgent
     from pldpo.evaluation.closed_loop import load_suite, run_suite
+    from pldpo.policy import VisionLMGenerator, load_vision_policy
     from pldpo.training.trainer import train
-    from pldpo.training.vision import VISION_ONLY_PROMPT, VisionLMGenerator, load_vision_policy
+    from pldpo.training.vision import VISION_ONLY_PROMPT
 
     sft = tmp_path / "sft"
     train(load_train_config(TINY_CONFIG, overrides(tiny_model_dir, bev_dataset, sft, "stage=sft", "train.max_steps=2",

@@ -10,7 +10,7 @@ import pytest
 from pldpo.cli import main
 from pldpo.evaluation.agents import ScriptedGenerator
 from pldpo.evaluation.closed_loop import load_suite
-from pldpo.evaluation.experiments import (
+from pldpo.evaluation.comparisons import (
     PAIRED_COMPARISONS,
     PAPER_CONFIGURATIONS,
     RESULT_KEYS,

@@ -30,25 +30,56 @@ what depends on it:
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from data_gen.schema.vocab import VISION_ONLY
-from pldpo import CONFIGS
+from pldpo.evaluation.action_check import (
+    TABLE_COLUMNS,
+    check_actions,
+    compare_policies,
+    format_comparison,
+    load_check_rows,
+    metric_cells,
+)
+from pldpo.evaluation.comparisons import (
+    results_markdown,
+    run_configurations,
+    select_configurations,
+    write_experiment_outputs,
+)
+from pldpo.evaluation.offline_eval import (
+    OfflineEvalSpec,
+    evaluate_offline,
+    format_offline_markdown,
+    load_eval_rows,
+)
+from pldpo.evaluation.route_plot import write_route_plots
+from pldpo.pipelines.common_stages import (
+    TEST_SEED_OFFSET,
+    TRAIN_EVAL_ROWS,
+    build_tiny_model_stage,
+    closed_loop_suite,
+    drive_references,
+    final_metrics,
+    generate_datasets,
+    policy_generators,
+    run_training,
+    train_vision_policy,
+)
+from pldpo.pipelines.runner import Stage, Step, run_stages, stage_key, threads_problems, use_threads
+from pldpo.policy import load_policy, load_vision_policy
 from pldpo.training.tiny_model import TinyModelSpec
 from pldpo_core.config import load_config, save_config, to_dict
 
-TEST_SEED_OFFSET = 1000  # the test dataset's seed = data.seed + this
 #: the demo's model and pretraining budget, chosen by the measured sweeps in the README
 #: ("The base policy"): 0.93 M parameters, 2,400 steps of 16 samples at lr 1.2e-3 on all CPU cores (what fits
 #: the 15 min beside the other stages on 2 cores: the turn target needs the samples, 1,200 steps turn the right
 #: way on 0.83–0.86 of the fresh turn rows, 2,400 on 0.96; `pldpo demo pretrain.max_steps=4000` gives a longer run)
 DEMO_MODEL = TinyModelSpec(hidden_size=128, num_layers=4, num_heads=4, intermediate_size=384)
 PRETRAIN_STEPS = 2400
-TRAIN_EVAL_ROWS = 300  # held-out rows scored by a training stage's evaluations (the offline stage checks fresh rows)
 
 
 @dataclass
@@ -108,7 +139,7 @@ class DemoOffline:
 
 @dataclass
 class DemoClosedLoop:
-    # configurations (pldpo.evaluation.experiments ids) driven in closed loop: base = the pretrained (SFT) policy
+    # configurations (pldpo.evaluation.comparisons ids) driven in closed loop: base = the pretrained (SFT) policy
     # under template text, pldpo* = + the PL-DPO-NLL adapter (the experiment also drives base+csn, base+flat, ...)
     configurations: list[str] = field(
         default_factory=lambda: ["base", "pldpo", "pldpo+flat", "pldpo+csn", "pldpo+csn+semantic"])
@@ -178,11 +209,6 @@ class DemoConfig:
         return threads_problems(self.threads)
 
 
-def threads_problems(threads: int | None) -> list[str]:
-    """The config check of a ``threads`` knob (the demo's and the experiment's): null or a positive count."""
-    return [] if threads is None or threads > 0 else [f"threads must be > 0 or null, got {threads}"]
-
-
 #: the reduced sizes of ``--quick`` (and of the test that runs the demo)
 QUICK = [
     "data.num_samples=400", "model.hidden_size=64", "model.num_layers=2", "model.intermediate_size=128",
@@ -194,82 +220,13 @@ QUICK = [
 
 
 # --------------------------------------------------------------------------- #
-# stage bookkeeping
-# --------------------------------------------------------------------------- #
-def _key(*parts) -> str:
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-class Stage:
-    """An output folder that is rebuilt only when its key changes."""
-
-    def __init__(self, root: Path, name: str, key: str):
-        self.dir, self.name, self.key = root / name, name, key
-        self.stamp = self.dir / "stage.json"
-
-    def done(self) -> bool:
-        if not self.stamp.exists():
-            return False
-        return json.loads(self.stamp.read_text()).get("key") == self.key
-
-    def start(self) -> None:
-        from data_gen.output_dir import is_marked, mark_output_dir, remove_output_dir
-
-        if self.dir.exists() and self.stamp.exists() and not is_marked(self.dir):
-            mark_output_dir(self.dir, "demo-stage")  # a stage folder of an earlier demo version
-        if self.dir.exists():  # stale output of another config: never mixed with the new one
-            remove_output_dir(self.dir, flag="pldpo demo")  # only a folder pldpo made (data_gen.output_dir)
-        mark_output_dir(self.dir, "demo-stage")
-        self.t0 = time.perf_counter()
-
-    def finish(self, **info) -> None:
-        info = {"key": self.key, "seconds": round(time.perf_counter() - self.t0, 1), **info}
-        tmp = self.stamp.with_suffix(".tmp")
-        tmp.write_text(json.dumps(info, indent=2))
-        tmp.replace(self.stamp)
-
-    def info(self) -> dict:
-        return json.loads(self.stamp.read_text())
-
-
-def _banner(i: int, stage: Stage, what: str, skipped: bool, total: int = 6) -> None:
-    state = "up to date, skipped" if skipped else "running"
-    print(f"\n[{i}/{total}] {stage.name}: {what} ({state})", flush=True)
-
-
-# --------------------------------------------------------------------------- #
 # the stages
 # --------------------------------------------------------------------------- #
 def _stage_data(cfg: DemoConfig, stage: Stage) -> None:
-    from data_gen.generation.generate import format_summary, generate_dataset
-    from data_gen.generation.generation_config import GenerateConfig
-
-    gen = load_config(GenerateConfig, CONFIGS / "data" / "town01.yaml",
-                      [f"num_samples={cfg.data.num_samples}", f"seed={cfg.data.seed}", "batch_size=128",
-                       f"prompt_condition={cfg.data.prompt_condition}"])
-    summary = generate_dataset(gen, stage.dir / "dataset", overwrite=True)
-    print(format_summary(summary))
-    test = load_config(GenerateConfig, CONFIGS / "data" / "town01.yaml",
-                       [f"num_samples={cfg.data.test_samples}", f"seed={cfg.data.seed + TEST_SEED_OFFSET}",
-                        "batch_size=128", f"prompt_condition={cfg.data.prompt_condition}"])
-    generate_dataset(test, stage.dir / "test", overwrite=True, progress=False)
-    stage.finish(samples=summary.get("samples", cfg.data.num_samples))
-
-
-def _stage_tiny_model(cfg: DemoConfig, data_dir: Path, stage: Stage) -> None:
-    from pldpo.training.tiny_model import build_tiny_model
-
-    build_tiny_model(data_dir, stage.dir / "model", cfg.model)
-    meta = json.loads((stage.dir / "model" / "tiny_model.json").read_text())
-    print(f"tiny Llama: {meta['parameters']:,} parameters, vocabulary {meta['vocab_size']}")
-    stage.finish(parameters=meta["parameters"])
-
-
-def _train(config_file: str, overrides: list[str]) -> dict:
-    from pldpo.training.config import load_train_config
-    from pldpo.training.trainer import train
-
-    return train(load_train_config(str(CONFIGS / "train" / config_file), overrides))
+    d = cfg.data
+    summaries = generate_datasets(stage.dir, [("dataset", d.num_samples, d.seed),
+                                              ("test", d.test_samples, d.seed + TEST_SEED_OFFSET)], d.prompt_condition)
+    stage.finish(samples=summaries["dataset"].get("samples", d.num_samples))
 
 
 def _stage_train(name: str, st: DemoStage, model_dir: Path, data_dir: Path, stage: Stage, threads: int) -> dict:
@@ -279,28 +236,12 @@ def _stage_train(name: str, st: DemoStage, model_dir: Path, data_dir: Path, stag
                  f"eval.max_samples={TRAIN_EVAL_ROWS}", f"train.cpu_threads={threads}"]
     if name == "pretrain":  # one held-out check at the end; the offline stage checks fresh scenes
         overrides += ["train.eval_every=0", "eval.action_check_samples=60"]
-    summary = _train(config_file, overrides)
-    stage.finish(summary=_final_metrics(summary))
+    summary = run_training(config_file, overrides)
+    stage.finish(summary=final_metrics(summary))
     return summary
 
 
-def _final_metrics(summary: dict) -> dict:
-    """The numbers of a training summary worth keeping in ``stage.json``: final eval metrics, steps, wall time."""
-    keep = {k: v for k, v in (summary.get("final_eval") or {}).items() if isinstance(v, (int, float))}
-    keep.update({k: summary[k] for k in ("steps", "wall_time_s", "status") if k in summary})
-    return keep
-
-
 def _stage_offline(cfg: DemoConfig, base: Path, adapter: Path, data_dir: Path, test_dir: Path, stage: Stage) -> dict:
-    from pldpo.evaluation.action_check import compare_policies, format_comparison
-    from pldpo.evaluation.offline_eval import (
-        OfflineEvalSpec,
-        evaluate_offline,
-        format_offline_markdown,
-        load_eval_rows,
-    )
-    from pldpo.training.model import load_policy
-
     model, tok = load_policy(str(base), adapter_dir=str(adapter), dtype="float32")
     actions = compare_policies(model, tok, test_dir, conditions=cfg.offline.conditions,
                                max_rows=cfg.offline.action_rows)
@@ -316,52 +257,8 @@ def _stage_offline(cfg: DemoConfig, base: Path, adapter: Path, data_dir: Path, t
     return report
 
 
-def _vision_rows_dataset(data_dir: Path, out: Path, share: float) -> int:
-    """A copy of the training dataset in which a ``share`` of the rows (by a hash of the id) carry the fixed
-    ``vision_only`` prompt (no scene text), the rest their stored (mixed) prompt; returns how many changed.
-    The trainer splits by prompt: every vision_only row is on the training side (checked)."""
-    import datasets
-
-    from pldpo.training.data import split_train_eval
-    from pldpo.training.vision import VISION_ONLY_PROMPT
-
-    if split_train_eval([{"prompt": VISION_ONLY_PROMPT}], 0.1)[1]:
-        raise AssertionError("the vision_only prompt falls in the held-out split")
-    ds = datasets.load_from_disk(str(data_dir))
-
-    def picked(row_id: str) -> bool:
-        digest = hashlib.sha256(f"pldpo-vision-only:{row_id}".encode()).digest()
-        return int.from_bytes(digest[:8], "big") / 2**64 < share
-
-    flags = [picked(i) for i in ds["id"]]
-    prompts = [VISION_ONLY_PROMPT if f else p for f, p in zip(flags, ds["prompt"])]
-    ds = ds.remove_columns("prompt").add_column("prompt", prompts)
-    ds.save_to_disk(str(out))
-    return sum(flags)
-
-
-def train_vision_policy(v: DemoVision, base: Path, data_dir: Path, out: Path,
-                        threads: int | None = None) -> tuple[dict, int, float]:
-    """LoRA SFT + a fresh BEV encoder from ``base`` on ``data_dir`` with a ``v.vision_only_share`` of its rows
-    given the vision_only prompt; the adapter and encoder go to ``out/train/adapter``. Returns (training summary,
-    rows given the vision_only prompt, seconds). Used by the demo's and the experiment's vision stages;
-    ``threads`` = torch CPU threads of the training (None: the config's)."""
-    t0 = time.perf_counter()
-    changed = _vision_rows_dataset(data_dir, out / "data", v.vision_only_share)
-    overrides = [f"model.name_or_path={base}", f"data.path={out / 'data'}", f"train.output_dir={out / 'train'}",
-                 f"train.max_steps={v.max_steps}", f"train.lr={v.lr}", f"train.per_device_batch_size={v.batch_size}",
-                 "train.save_every=0", "train.eval_every=0", "train.merge_adapter=false", "data.prompt_conditions=[]",
-                 "eval.action_check_samples=0", f"eval.max_samples={TRAIN_EVAL_ROWS}", "model.vision=bev",
-                 f"model.vision_tokens={v.tokens}", *([f"train.cpu_threads={threads}"] if threads else [])]
-    summary = _train("sft_tiny_cpu.yaml", overrides)
-    return summary, changed, time.perf_counter() - t0
-
-
 def _stage_vision(cfg: DemoConfig, base: Path, data_dir: Path, test_dir: Path, stage: Stage, threads: int) -> None:
     """The vision row: LoRA SFT with a BEV prefix from the pretrained model, then its generated actions."""
-    from pldpo.evaluation.action_check import check_actions, load_check_rows
-    from pldpo.training.vision import load_vision_policy
-
     v = cfg.vision
     summary, changed, train_s = train_vision_policy(v, base, data_dir, stage.dir, threads=threads)
     t1 = time.perf_counter()
@@ -369,14 +266,34 @@ def _stage_vision(cfg: DemoConfig, base: Path, data_dir: Path, test_dir: Path, s
     rows = load_check_rows(test_dir, cfg.offline.action_rows)
     report = check_actions(model, tok, rows, conditions=list(v.conditions), encoder=encoder)
     (stage.dir / "actions.json").write_text(json.dumps(report, indent=2) + "\n")
-    stage.finish(summary=_final_metrics(summary), vision_only_rows=changed, train_seconds=round(train_s, 1),
+    stage.finish(summary=final_metrics(summary), vision_only_rows=changed, train_seconds=round(train_s, 1),
                  check_seconds=round(time.perf_counter() - t1, 1))
 
 
+def _stage_closed_loop(cfg: DemoConfig, base: Path, adapter: Path, stage: Stage) -> list[dict]:
+    c = cfg.closed_loop
+    suite = closed_loop_suite(c.policy_period_s, c.repetitions, c.route_length_m, stage)
+    configs = select_configurations(",".join(c.configurations))
+    log: dict = {}
+    drives: dict = {}
+    routes = list(c.routes) or None
+    rows = run_configurations(suite, configs, policy_generators(base, adapter), routes=routes, progress=True,
+                              log=log, drives=drives)
+    if c.references:
+        rows += drive_references(suite, routes, drives)
+    for name in [n for n in c.plot_routes if n in drives]:  # one picture per route and configuration
+        write_route_plots(drives[name], stage.dir / "routes", prefix=name)
+    write_experiment_outputs(rows, stage.dir, title=f"Closed loop ({suite.name}, {c.route_length_m:.0f} m routes)")
+    (stage.dir / "interventions.json").write_text(json.dumps(log, indent=1) + "\n")
+    stage.finish()
+    return rows
+
+
+# --------------------------------------------------------------------------- #
+# report
+# --------------------------------------------------------------------------- #
 def _vision_markdown(cfg: DemoConfig, stages: dict[str, Stage]) -> str:
     """The vision row's generated actions next to the text-only policies' (the offline stage's, same rows)."""
-    from pldpo.evaluation.action_check import TABLE_COLUMNS, metric_cells
-
     text = json.loads((stages["offline"].dir / "actions.json").read_text())["policies"]
     vision = json.loads((stages["vision"].dir / "actions.json").read_text())
     info = stages["vision"].info()
@@ -388,75 +305,22 @@ def _vision_markdown(cfg: DemoConfig, stages: dict[str, Stage]) -> str:
              "|---|---|---|" + "---|" * len(TABLE_COLUMNS)]
     for name, label in (("base", "pretrained (text only)"), ("policy", "PL-DPO (text only)")):
         for cond in [c for c in cfg.vision.conditions if c in text.get(name, {})]:
-            m = text[name][cond]["all"]
-            lines.append(f"| {label} | – | {cond} | {metric_cells(m)} |")
+            lines.append(f"| {label} | – | {cond} | {metric_cells(text[name][cond]['all'])} |")
     for cond, groups in vision.items():
-        m = groups["all"]
-        lines.append(f"| vision SFT | bev | {cond} | {metric_cells(m)} |")
+        lines.append(f"| vision SFT | bev | {cond} | {metric_cells(groups['all'])} |")
     if "constant" in text:  # the prompt-blind baseline: what vision_only must beat
-        m = text["constant"]["any"]["all"]
-        lines.append(f"| constant (straight at cruise) | – | any | {metric_cells(m)} |")
+        lines.append(f"| constant (straight at cruise) | – | any | {metric_cells(text['constant']['any']['all'])} |")
     return "\n".join(lines) + "\n"
 
 
-def _stage_closed_loop(cfg: DemoConfig, base: Path, adapter: Path, stage: Stage) -> list[dict]:
-    from pldpo.evaluation.agents import ExpertAgent, LMGenerator, NoopAgent
-    from pldpo.evaluation.closed_loop import cut_routes, load_suite, run_suite
-    from pldpo.evaluation.experiments import (
-        result_row,
-        run_configurations,
-        select_configurations,
-        write_experiment_outputs,
-    )
-    from pldpo.training.model import load_policy
-
-    c = cfg.closed_loop
-    overrides = [f"policy_period_s={c.policy_period_s}", f"repetitions={c.repetitions}"]
-    suite = load_suite(str(CONFIGS / "eval" / "paper16.yaml"), overrides)
-    suite = cut_routes(suite, c.route_length_m)
-    save_config(suite, stage.dir / "suite.yaml")
-    configs = select_configurations(",".join(c.configurations))
-    model, tok = load_policy(str(base), adapter_dir=str(adapter), dtype="float32")
-
-    def factory(use_adapter: bool):
-        return LMGenerator(model, tok, use_adapter=use_adapter)
-
-    log: dict = {}
-    drives: dict = {}
-    routes = list(c.routes) or None
-    rows = run_configurations(suite, configs, factory, routes=routes, progress=True, log=log, drives=drives)
-    if c.references:
-        for name, agent in (("expert", ExpertAgent()), ("noop", NoopAgent())):
-            drives[name] = []
-            results = run_suite(suite, agent, routes=routes, progress=True, drives=drives[name])
-            rows.append(result_row(name, results, suite, label=f"{name} (reference)"))
-    if c.plot_routes:  # one top-down picture per route and configuration: stage dir routes/<config>-<route>.png
-        from pldpo.evaluation.route_plot import write_route_plots
-
-        for name in [n for n in c.plot_routes if n in drives]:
-            write_route_plots(drives[name], stage.dir / "routes", prefix=name)
-    write_experiment_outputs(rows, stage.dir, title=f"Closed loop ({suite.name}, {c.route_length_m:.0f} m routes)")
-    (stage.dir / "interventions.json").write_text(json.dumps(log, indent=1) + "\n")
-    stage.finish()
-    return rows
-
-
-# --------------------------------------------------------------------------- #
-# report
-# --------------------------------------------------------------------------- #
-def _report(out: Path, stages: dict[str, Stage], cfg: DemoConfig | None = None) -> Path:
-    from pldpo.evaluation.experiments import results_markdown
-
-    lines = ["# pldpo demo report", "",
-             "Embedded default: town01 preference data from the built-in simulator, the tiny Llama, LoRA SFT "
-             "then PL-DPO-NLL, offline ranking checks per text condition, and a short closed-loop suite.", ""]
+def _data_and_training_lines(stages: dict[str, Stage]) -> list[str]:
     ds = json.loads((stages["data"].dir / "dataset" / "summary.json").read_text())
     shares = ", ".join(f"{t} {v:.1%}" for t, v in ds["scene_type_share"].items())
-    lines += ["## Data", "",
-              f"- {ds['samples']} samples; scene types: {shares}",
-              f"- rejected per sample (K): {ds['k_distribution']}; short of K: {ds['short_of_k_share']:.2%}; "
-              f"perturbations discarded as no riskier than the expert: {ds['discarded_candidates']}",
-              f"- mean chosen risk {ds['chosen_risk_mean']:.3f}", ""]
+    lines = ["## Data", "",
+             f"- {ds['samples']} samples; scene types: {shares}",
+             f"- rejected per sample (K): {ds['k_distribution']}; short of K: {ds['short_of_k_share']:.2%}; "
+             f"perturbations discarded as no riskier than the expert: {ds['discarded_candidates']}",
+             f"- mean chosen risk {ds['chosen_risk_mean']:.3f}", ""]
     lines += ["## Training", "", "| stage | steps | seconds | final held-out metrics |", "|---|---|---|---|"]
     for name in [n for n in ("pretrain", "pldpo", "vision") if n in stages]:
         info = stages[name].info()
@@ -464,22 +328,34 @@ def _report(out: Path, stages: dict[str, Stage], cfg: DemoConfig | None = None) 
         metrics = ", ".join(f"{k.split('/')[1]}={v:.3g}" for k, v in summary.items()
                             if k.count("/") == 1 and not k.endswith("/n"))
         lines.append(f"| {name} | {summary.get('steps', '?')} | {info.get('seconds')} | {metrics} |")
+    return lines
+
+
+def _closed_loop_lines(out: Path, loop_dir: Path) -> list[str]:
+    rows = json.loads((loop_dir / "results.json").read_text())
+    lines = ["## Closed loop", "", results_markdown(rows, "Driving score per configuration"), ""]
+    lines += [f"![{png.stem}]({png.relative_to(out)})" for png in sorted(loop_dir.glob("*.png"))]
+    pictures = sorted((loop_dir / "routes").glob("*.png"))
+    if pictures:  # the first run of each drawn configuration on the first route; the rest are linked
+        first = pictures[0].stem.split("-", 1)[1]
+        route = first[: first.rfind("-s")]
+        lines += ["", "### Route drives", "", f"All pictures: `{(loop_dir / 'routes').relative_to(out)}/`", ""]
+        lines += [f"![{p.stem}]({p.relative_to(out)})" for p in pictures if f"-{route}-s" in p.name][:6]
+    return lines
+
+
+def _report(out: Path, stages: dict[str, Stage], cfg: DemoConfig | None = None) -> Path:
+    lines = ["# pldpo demo report", "",
+             "Embedded default: town01 preference data from the built-in simulator, the tiny Llama, LoRA SFT "
+             "then PL-DPO-NLL, offline ranking checks per text condition, and a short closed-loop suite.", ""]
+    lines += _data_and_training_lines(stages)
     lines += ["", "## Generated actions on fresh scenes (test dataset, greedy)", "",
               (stages["offline"].dir / "actions.md").read_text(), ""]
     if "vision" in stages:
         lines += ["## Vision row (BEV prefix, generated actions on the test dataset)", "",
                   _vision_markdown(cfg, stages), ""]
     lines += ["## Offline ranking checks (held-out)", "", (stages["offline"].dir / "offline.md").read_text(), ""]
-    rows = json.loads((stages["closed_loop"].dir / "results.json").read_text())
-    lines += ["## Closed loop", "", results_markdown(rows, "Driving score per configuration"), ""]
-    for png in sorted(stages["closed_loop"].dir.glob("*.png")):
-        lines.append(f"![{png.stem}]({png.relative_to(out)})")
-    pictures = sorted((stages["closed_loop"].dir / "routes").glob("*.png"))
-    if pictures:  # the first run of each drawn configuration on the first route; the rest are linked
-        first = pictures[0].stem.split("-", 1)[1]
-        route = first[: first.rfind("-s")]
-        lines += ["", "### Route drives", "", f"All pictures: `{(stages['closed_loop'].dir / 'routes').relative_to(out)}/`", ""]
-        lines += [f"![{p.stem}]({p.relative_to(out)})" for p in pictures if f"-{route}-s" in p.name][:6]
+    lines += _closed_loop_lines(out, stages["closed_loop"].dir)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -488,17 +364,6 @@ def _report(out: Path, stages: dict[str, Stage], cfg: DemoConfig | None = None) 
 # --------------------------------------------------------------------------- #
 # entry point
 # --------------------------------------------------------------------------- #
-def use_threads(threads: int | None) -> int:
-    """Set torch's CPU threads for this process (None: keep torch's default, all cores) and return the number;
-    the check stages run on it, the training stages are given it as ``train.cpu_threads``."""
-    import torch
-
-    n = threads or torch.get_num_threads()
-    torch.set_num_threads(n)
-    print(f"torch CPU threads: {n}")
-    return n
-
-
 def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
     """Run (or resume) every stage into ``out``; returns the report path."""
     cfg = load_config(DemoConfig, None, overrides)
@@ -508,38 +373,33 @@ def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
     t0 = time.perf_counter()
     threads = use_threads(cfg.threads)
 
-    data = Stage(out, "data", _key(to_dict(cfg.data)))
-    tiny = Stage(out, "tiny_model", _key(to_dict(cfg.model), data.key))
-    pre = Stage(out, "pretrain", _key(to_dict(cfg.pretrain), tiny.key))
-    pl = Stage(out, "pldpo", _key(to_dict(cfg.pldpo), pre.key))
-    offline = Stage(out, "offline", _key(to_dict(cfg.offline), pl.key))
-    loop = Stage(out, "closed_loop", _key(to_dict(cfg.closed_loop), pl.key))
-    vision = Stage(out, "vision", _key(to_dict(cfg.vision), cfg.offline.action_rows, pre.key))
+    data = Stage(out, "data", stage_key(to_dict(cfg.data)))
+    tiny = Stage(out, "tiny_model", stage_key(to_dict(cfg.model), data.key))
+    pre = Stage(out, "pretrain", stage_key(to_dict(cfg.pretrain), tiny.key))
+    pl = Stage(out, "pldpo", stage_key(to_dict(cfg.pldpo), pre.key))
+    offline = Stage(out, "offline", stage_key(to_dict(cfg.offline), pl.key))
+    loop = Stage(out, "closed_loop", stage_key(to_dict(cfg.closed_loop), pl.key))
+    vision = Stage(out, "vision", stage_key(to_dict(cfg.vision), cfg.offline.action_rows, pre.key))
     data_dir, test_dir = data.dir / "dataset", data.dir / "test"
     base_model = pre.dir / "model"
     adapter = pl.dir / "adapter"
 
     steps = [
-        (data, f"generate {cfg.data.num_samples} town01 samples", lambda: _stage_data(cfg, data)),
-        (tiny, "build the tiny Llama and its tokenizer", lambda: _stage_tiny_model(cfg, data_dir, tiny)),
-        (pre, f"full-parameter pretraining, {cfg.pretrain.max_steps} steps",
-         lambda: _stage_train("pretrain", cfg.pretrain, tiny.dir / "model", data_dir, pre, threads)),
-        (pl, f"LoRA PL-DPO-NLL, {cfg.pldpo.max_steps} steps",
-         lambda: _stage_train("pldpo", cfg.pldpo, base_model, data_dir, pl, threads)),
-        *([(vision, f"vision row: LoRA SFT + BEV encoder, {cfg.vision.max_steps} steps",
-            lambda: _stage_vision(cfg, base_model, data_dir, test_dir, vision, threads))] if cfg.vision.max_steps else []),
-        (offline, "offline checks: " + ", ".join(cfg.offline.conditions),
-         lambda: _stage_offline(cfg, base_model, adapter, data_dir, test_dir, offline)),
-        (loop, "closed loop: " + ", ".join(cfg.closed_loop.configurations),
-         lambda: _stage_closed_loop(cfg, base_model, adapter, loop)),
+        Step(data, f"generate {cfg.data.num_samples} town01 samples", lambda: _stage_data(cfg, data)),
+        Step(tiny, "build the tiny Llama and its tokenizer", lambda: build_tiny_model_stage(cfg.model, data_dir, tiny)),
+        Step(pre, f"full-parameter pretraining, {cfg.pretrain.max_steps} steps",
+             lambda: _stage_train("pretrain", cfg.pretrain, tiny.dir / "model", data_dir, pre, threads)),
+        Step(pl, f"LoRA PL-DPO-NLL, {cfg.pldpo.max_steps} steps",
+             lambda: _stage_train("pldpo", cfg.pldpo, base_model, data_dir, pl, threads)),
+        *([Step(vision, f"vision row: LoRA SFT + BEV encoder, {cfg.vision.max_steps} steps",
+                lambda: _stage_vision(cfg, base_model, data_dir, test_dir, vision, threads))]
+          if cfg.vision.max_steps else []),
+        Step(offline, "offline checks: " + ", ".join(cfg.offline.conditions),
+             lambda: _stage_offline(cfg, base_model, adapter, data_dir, test_dir, offline)),
+        Step(loop, "closed loop: " + ", ".join(cfg.closed_loop.configurations),
+             lambda: _stage_closed_loop(cfg, base_model, adapter, loop)),
     ]
-    for i, (stage, what, fn) in enumerate(steps, 1):
-        skipped = stage.done()
-        _banner(i, stage, what, skipped, len(steps))
-        if not skipped:
-            stage.start()
-            fn()
-    stages = {s.name: s for s, _, _ in steps}
+    stages = run_stages(steps)
     report = _report(out, stages, cfg)
     print("\n" + (loop.dir / "results.md").read_text())
     print(f"demo finished in {time.perf_counter() - t0:.0f} s; report: {report}")

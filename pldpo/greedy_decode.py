@@ -1,6 +1,6 @@
 """Greedy decoding of a Llama-family causal LM in plain tensor ops (the closed loop's and offline checks' decoder).
 
-    from pldpo.evaluation.greedy_decode import greedy_decode, unsupported
+    from pldpo.greedy_decode import greedy_decode, unsupported
     new_ids = greedy_decode(model, attention_mask, input_ids=input_ids, max_new_tokens=96, eos_token_id=2,
                             pad_token_id=0)
 

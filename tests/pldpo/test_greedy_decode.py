@@ -8,8 +8,8 @@ import contextlib
 import pytest
 import torch
 
-from pldpo.evaluation.action_check import generate_texts
-from pldpo.evaluation.greedy_decode import greedy_decode, unsupported
+from pldpo.greedy_decode import greedy_decode, unsupported
+from pldpo.policy import generate_texts
 
 PROJECTIONS = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
 
@@ -40,7 +40,7 @@ def _left_padded(B: int = 6, T: int = 18, vocab: int = 300, seed: int = 0):
 
 @pytest.fixture(scope="module")
 def tiny_lora(tiny_model_dir):
-    from pldpo.training.model import load_policy
+    from pldpo.policy import load_policy
 
     model, tok = load_policy(str(tiny_model_dir))
     return _lora(model), tok
@@ -90,7 +90,7 @@ def test_visual_prefix_texts_equal_hf(tiny_lora, pref_rows):
 
 
 def test_unsupported_models_are_named_and_fall_back_to_hf(tiny_model_dir, pref_rows):
-    from pldpo.training.model import load_policy
+    from pldpo.policy import load_policy
 
     model, tok = load_policy(str(tiny_model_dir))
     assert unsupported(model) is None

@@ -1,6 +1,6 @@
 """The paper's experiment table: ten closed-loop configurations, results.json, markdown, plots.
 
-    from pldpo.evaluation.experiments import PAPER_CONFIGURATIONS, select_configurations, write_experiment_outputs
+    from pldpo.evaluation.comparisons import PAPER_CONFIGURATIONS, select_configurations, write_experiment_outputs
 
 A configuration fixes three things (DESIGN §7-§9): whether the trained adapter is used
 (``adapter``: off = the base model, on = base + PL-DPO-NLL adapter), the text condition of
@@ -42,6 +42,9 @@ from pathlib import Path
 import numpy as np
 
 from data_gen.schema.vocab import PROMPT_CONDITIONS
+from pldpo.evaluation.agents import PolicyAgent
+from pldpo.evaluation.closed_loop import Lane, run_lanes
+from pldpo.evaluation.leaderboard import summarize
 from pldpo.evaluation.paired_stats import N_BOOT, NOT_DISTINGUISHABLE, paired_difference, share_cells
 from pldpo_core.plots import pyplot, save_figure
 
@@ -449,8 +452,6 @@ def run_configurations(
     configuration id; ``drives`` (a dict) the recorded drives (for
     ``pldpo.evaluation.route_plot.write_route_plots``) under each id.
     """
-    from pldpo.evaluation.agents import PolicyAgent
-    from pldpo.evaluation.closed_loop import Lane, run_lanes
 
     generators: dict[bool, object] = {}
     lanes = []
@@ -482,7 +483,6 @@ def result_row(config: str, results, suite, **extra) -> dict:
     is, ..., plus the route's ``town``), the keys the paired differences match on; ``bootstrap_resamples`` /
     ``bootstrap_seed`` are the suite's bootstrap settings, reused for them.
     """
-    from pldpo.evaluation.leaderboard import summarize
 
     s = summarize(results, n_resamples=suite.bootstrap_resamples, seed=suite.bootstrap_seed)
     town = {r.name: r.town for r in suite.routes}

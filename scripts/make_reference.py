@@ -7,6 +7,7 @@ Three parts, each read from the code:
 
 * **Commands**: every subcommand of ``pldpo.cli.SUBCOMMANDS``, its ``add_arguments`` on an
   argparse parser built as ``pldpo.cli`` builds it, shown as its ``--help`` usage and options.
+* **Scripts**: the first docstring paragraph of every ``scripts/*.py`` and ``benchmarks/*.py``.
 * **Config knobs**: every config dataclass in ``CONFIG_CLASSES`` below, walked field by field
   (nested dataclasses as dotted keys), with the type, the default and the ``# ...`` comment lines
   written above the field in its source.
@@ -60,6 +61,9 @@ CONFIG_CLASSES: list[dict] = [
     {"cls": "pldpo.carla_agent:CarlaAgentConfig", "files": [], "commands": {}},
 ]
 
+#: Folders of the scripts listed with their docstrings' first paragraph (read from the source, not imported).
+SCRIPT_DIRS = ["scripts", "benchmarks"]
+
 #: Where the dataset schema is documented (module docstrings), in the order shown.
 SCHEMA_MODULES = ["data_gen.schema.dataset_io", "data_gen.schema.scene", "data_gen.schema.actions"]
 
@@ -72,6 +76,7 @@ Generated from the code by `{regenerate}`; do not edit by hand (`tests/test_docs
 when this page differs from what the script writes). The [README](../README.md) has the user jobs.
 
 - [Commands](#commands)
+- [Scripts](#scripts)
 - [Config knobs](#config-knobs)
 - [Dataset schema](#dataset-schema)
 """
@@ -250,6 +255,18 @@ def command_section(name: str) -> str:
     return "\n".join(out)
 
 
+def scripts_section() -> str:
+    out = ["## Scripts", "", "Run as `python DIR/NAME.py --help` for their options; the first paragraph of each docstring:", ""]
+    for folder in SCRIPT_DIRS:
+        out += [f"| `{folder}/` | what it does |", "|---|---|"]
+        for path in sorted((ROOT / folder).glob("*.py")):
+            doc = ast.get_docstring(ast.parse(path.read_text(encoding="utf-8"))) or ""
+            first = " ".join(doc.split("\n\n")[0].split())
+            out.append(f"| `{path.name}` | {cell(first)} |")
+        out.append("")
+    return "\n".join(out)
+
+
 # --------------------------------------------------------------------------- #
 # the dataset schema
 # --------------------------------------------------------------------------- #
@@ -279,8 +296,10 @@ def render() -> str:
     parts = [INTRO.format(regenerate=REGENERATE), "## Commands\n",
              "Every subcommand's `--help` prints the same. Errors in a config, a file or a row are one line "
              "naming the file, field or value, with exit code 2 (`PLDPO_DEBUG=1` shows the traceback; "
-             "[bad_inputs.md](bad_inputs.md) lists the bad inputs tried).\n",
-             *commands, CONFIG_INTRO.format(accelerate=accelerate),
+             "[bad_inputs.md](bad_inputs.md) lists the bad inputs tried). Every command that reads a config "
+             "takes its overrides the same way, as dotted `KEY=VALUE` pairs after the options; the older "
+             "`--set KEY=VALUE` still works and prints a deprecation message.\n",
+             *commands, scripts_section(), CONFIG_INTRO.format(accelerate=accelerate),
              *(config_section(entry) for entry in CONFIG_CLASSES), schema_section()]
     return "\n".join(parts).rstrip() + "\n"
 

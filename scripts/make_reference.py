@@ -101,7 +101,10 @@ configs ({accelerate}).
 def config_class(entry: dict) -> type:
     """The dataclass an entry of ``CONFIG_CLASSES`` names (``module:Class``)."""
     module, _, name = entry["cls"].partition(":")
-    return getattr(importlib.import_module(module), name)
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise ImportError(f"{entry['cls']} ({exc}): update CONFIG_CLASSES at the top of {Path(__file__).name}") from exc
 
 
 def command_config(command: str) -> tuple[type, str | None] | None:
@@ -256,7 +259,7 @@ def command_section(name: str) -> str:
 
 
 def scripts_section() -> str:
-    out = ["## Scripts", "", "Run as `python DIR/NAME.py --help` for their options; the first paragraph of each docstring:", ""]
+    out = ["## Scripts", "", "The first paragraph of each one's docstring (the scripts that take options print them with `--help`):", ""]
     for folder in SCRIPT_DIRS:
         out += [f"| `{folder}/` | what it does |", "|---|---|"]
         for path in sorted((ROOT / folder).glob("*.py")):
@@ -294,7 +297,7 @@ def render() -> str:
             os.environ["COLUMNS"] = old
     accelerate = ", ".join(f"`{p.name}`" for p in sorted((ROOT / "configs" / "accelerate").glob("*.yaml")))
     parts = [INTRO.format(regenerate=REGENERATE), "## Commands\n",
-             "Every subcommand's `--help` prints the same. Errors in a config, a file or a row are one line "
+             "Each block is the subcommand's `--help`, with the defaults added. Errors in a config, a file or a row are one line "
              "naming the file, field or value, with exit code 2 (`PLDPO_DEBUG=1` shows the traceback; "
              "[bad_inputs.md](bad_inputs.md) lists the bad inputs tried). Every command that reads a config "
              "takes its overrides the same way, as dotted `KEY=VALUE` pairs after the options; the older "

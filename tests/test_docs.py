@@ -70,7 +70,7 @@ def test_every_config_class_of_a_command_is_listed():
         parser = make_reference.command_parser(name)
         parsers = {name: parser} | {f"{name} {m}": p for m, p in make_reference.subparsers(parser).items()}
         for command, p in parsers.items():
-            takes_overrides = any(a.dest == "overrides" for a in p._actions)
+            takes_overrides = p.get_default("overrides") is not None  # add_override_arguments: default []
             assert not takes_overrides or make_reference.command_config(command) is not None, (
                 f"pldpo {command} takes KEY=VALUE overrides but CONFIG_CLASSES in scripts/make_reference.py "
                 "does not name its config class")
@@ -142,9 +142,9 @@ def check_pldpo(argv: list[str]) -> None:
         return
     cls, file_option = config
     path = getattr(args, file_option, None) if file_option else None
-    path = Path(path) / "config.yaml" if path and Path(path).is_dir() else path
-    in_repo = path is not None and (ROOT / path).is_file()
-    load_config(cls, ROOT / path if in_repo else None, override_args(args, f"pldpo {command}"))
+    file = ROOT / path if path else None
+    file = file / "config.yaml" if file is not None and file.is_dir() else file
+    load_config(cls, file if file is not None and file.is_file() else None, override_args(args, f"pldpo {command}"))
 
 
 def makefile_targets() -> set[str]:

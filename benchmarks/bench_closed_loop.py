@@ -5,7 +5,7 @@
         [--configurations base,base+csn,base+flat,base+semantic]
 
 Drives one policy over ``configs/eval/paper16.yaml`` (every route cut to ``--length`` m, ``--repetitions``
-seeds each) once per decoder (``pldpo.evaluation.action_check.generate_texts(decoder=...)``) in one process, and
+seeds each) once per decoder (``pldpo.policy.generate_texts(decoder=...)``) in one process, and
 prints for each: wall seconds, queries, prompts, ms per prompt, drive-metres per second, the share of the
 wall time spent in the generator, and the ratio to the first decoder; then whether both decoders drove the
 same runs (same route results). ``--configurations`` also times the experiment's way (the listed

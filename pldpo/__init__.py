@@ -1,8 +1,10 @@
 """pldpo: listwise Plackett-Luce DPO for driving language models.
 
 Subpackages: ``training`` (config, data, log-probs, loss, model, the loop), ``evaluation``
-(offline checks, closed loop, scores), ``commands`` (the ``pldpo`` subcommands); beside them
-``safety``, ``carla_agent``, ``demo``, ``experiment`` and ``cli``.
+(offline checks, closed loop, scores), ``pipelines`` (``demo`` and ``experiment``, apart from the library),
+``commands`` (the ``pldpo`` subcommands); beside them ``policy`` (loading and greedy generation, below
+training and evaluation), ``greedy_decode``, ``safety``, ``carla_agent`` and ``cli``. The config system and the
+figure helper are in ``pldpo_core``, the package ``data_gen`` and ``pldpo`` both import.
 """
 
 from pathlib import Path

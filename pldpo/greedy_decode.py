@@ -20,7 +20,7 @@ what is left is arithmetic and memory, not loop overhead:
 The KV cache is one pre-allocated (layers, B, H_kv, T + max_new, D) tensor pair; RoPE's cos / sin come from
 the model's own rotary module (so its scaling variants hold). :func:`unsupported` names why a model cannot
 take this path (not Llama-family, a LoRA variant such as DoRA, a generation config with penalties or
-forced tokens); ``pldpo.evaluation.action_check.generate_texts`` then falls back to ``model.generate``.
+forced tokens); ``pldpo.policy.generate_texts`` then falls back to ``model.generate``.
 Sums are taken in another order than HF's, so logits agree to float rounding and the greedy tokens agree
 unless two logits tie to within it (tests/pldpo/evaluation/test_greedy_decode.py checks equality).
 """

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import pytest
 
-from data_gen.config_io import load_config, override_args, parse_args_with_overrides
+from pldpo_core.config import load_config, override_args, parse_args_with_overrides
 from pldpo import cli
 
 ROOT = Path(__file__).resolve().parents[1]

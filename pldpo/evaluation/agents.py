@@ -156,7 +156,7 @@ class LMGenerator:
 
     The prompt is tokenised exactly like training and cut from the left to ``max_prompt_tokens``;
     generation stops at EOS or after ``max_new_tokens`` (a waypoint action is about 70 tokens with
-    the number-aware tokenizer). One implementation: ``pldpo.evaluation.action_check.generate_texts``
+    the number-aware tokenizer). One implementation: ``pldpo.policy.generate_texts``
     (``decoder`` fast | hf, ``batch_size`` None = its default for the decoder).
     """
 

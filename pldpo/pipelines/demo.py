@@ -74,7 +74,7 @@ from pldpo.policy import load_policy, load_vision_policy
 from pldpo.training.tiny_model import TinyModelSpec
 from pldpo_core.config import load_config, save_config, to_dict
 
-#: the demo's model and pretraining budget, chosen by the measured sweeps in the README
+#: the demo's model and pretraining budget, chosen by the measured sweeps in docs/base_policy.md
 #: ("The base policy"): 0.93 M parameters, 2,400 steps of 16 samples at lr 1.2e-3 on all CPU cores (what fits
 #: the 15 min beside the other stages on 2 cores: the turn target needs the samples, 1,200 steps turn the right
 #: way on 0.83–0.86 of the fresh turn rows, 2,400 on 0.96; `pldpo demo pretrain.max_steps=4000` gives a longer run)
@@ -85,7 +85,7 @@ PRETRAIN_STEPS = 2400
 @dataclass
 class DemoData:
     # samples generated in town01 (scene mix and K as in the paper). 12,000 rather than 6,000: at 1,300 pretraining
-    # steps, 2 runs of each on the same fresh rows gave csn turn 0.86 / 0.88 against 0.80 / 0.74 (README, "The base
+    # steps, 2 runs of each on the same fresh rows gave csn turn 0.86 / 0.88 against 0.80 / 0.74 (docs/base_policy.md, "The base
     # policy"); generating them takes about 30 s
     num_samples: int = 12000
     # generation seed
@@ -193,9 +193,9 @@ class DemoConfig:
     pretrain: DemoStage = field(default_factory=lambda: DemoStage(max_steps=PRETRAIN_STEPS, lr=1.2e-3, batch_size=16,
                                                                   stop_repeat=3))
     # lr 5e-4: at 1e-3 the PL-DPO-NLL adapter on this base wrote unparsable actions on 10 % of fresh rows
-    # ("speed: (3.9"), at 5e-4 on 2 % (README, demo results). NLL summed over the chosen action's ~60 tokens: the
+    # ("speed: (3.9"), at 5e-4 on 2 % (docs/results.md, demo). NLL summed over the chosen action's ~60 tokens: the
     # token mean gives each token λ/60 against the PL term's β-scale push, and the closed loop's flat / csn queries
-    # came out unparseable 66 / 38 times against 14 / 3 (README, Known limits)
+    # came out unparseable 66 / 38 times against 14 / 3 (docs/limits.md)
     pldpo: DemoStage = field(default_factory=lambda: DemoStage(max_steps=100, lr=5.0e-4, nll_reduction="sum"))
     vision: DemoVision = field(default_factory=DemoVision)
     offline: DemoOffline = field(default_factory=DemoOffline)

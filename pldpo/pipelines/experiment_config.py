@@ -130,7 +130,7 @@ class ExpOffline:
     min_stop_rows: int = 60
     # held-out training rows scored for the implicit-reward ranking metrics per condition (0 = skip them)
     ranking_rows: int = 100
-    # generation batch (null = the decoder's default, pldpo.evaluation.action_check.generate_texts)
+    # generation batch (null = the decoder's default, pldpo.policy.generate_texts)
     batch_size: int | None = None
     # bootstrap resamples and seed of the paired CIs over rows
     bootstrap_resamples: int = 1000
@@ -227,7 +227,7 @@ class ExpClosedLoop:
 class ExpData(DemoData):
     # rows of the base policy's own driving data (seed + PRETRAIN_SEED_OFFSET), which the pretrain stage and the
     # tokenizer learn from, apart from the preference data (num_samples rows) the objectives train on; 0 = pretrain
-    # on the preference data. 12,000 as in the demo: its base policy meets the targets of "The base policy" (README)
+    # on the preference data. 12,000 as in the demo: its base policy meets the targets of docs/base_policy.md
     pretrain_samples: int = 12000
 
     def check(self) -> list[str]:

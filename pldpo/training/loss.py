@@ -28,7 +28,7 @@ finite input, including :math:`|\beta r|` in the thousands. Padded candidates
 replaced by a value so far below every real reward that ``exp`` of the gap is
 exactly zero in float32 and float64.
 
-Example (worked by hand in the README and ``tests/pldpo/training/test_loss.py``)::
+Example (worked by hand in docs/loss.md and ``tests/pldpo/training/test_loss.py``)::
 
     >>> import torch
     >>> from pldpo.training.loss import pl_dpo_loss

@@ -8,7 +8,7 @@ its own, so ``13.1`` is ``1 3 . 1`` and numbers are compositional (``--numbers b
 plain BPE, which merges digit runs into number tokens). Builds a randomly initialised
 ``LlamaForCausalLM`` from a config (defaults: hidden 256, 4 layers, 4 heads, intermediate
 512, vocabulary ≤ 2048: about 2.8 M parameters; the demo uses hidden 128 / intermediate
-384, 0.93 M, chosen by the budget sweep in the README) with unit-norm embedding rows, and
+384, 0.93 M, chosen by the budget sweep in docs/base_policy.md) with unit-norm embedding rows, and
 saves both with ``save_pretrained`` plus ``tiny_model.json`` (sizes, parameter count,
 source dataset). Load it afterwards by path like any
 model: ``model.name_or_path=runs/tiny``. Runs in seconds on CPU.

@@ -298,7 +298,7 @@ def row_prefix(encoder: nn.Module, rows: list[dict], device=None, batch_size: in
 @torch.no_grad()
 def scene_prefix(encoder: nn.Module, scenes: list, device=None) -> torch.Tensor:
     """(N, L, H) visual prefix of perceived scene dicts (closed loop: the policy observes scenes): each scene's
-    BEV raster through a ``bev`` encoder; pass it to ``pldpo.evaluation.action_check.generate_texts(prefix_embeds=)``."""
+    BEV raster through a ``bev`` encoder; pass it to ``pldpo.policy.generate_texts(prefix_embeds=)``."""
     if encoder.spec["kind"] != "bev":
         raise ValueError(f"scene_prefix needs a bev encoder; a {encoder.spec['kind']} encoder reads precomputed "
                          f"features, which closed loop does not have")

@@ -37,8 +37,8 @@ from pathlib import Path
 
 import pytest
 
-from pldpo_core.config import load_config, override_args, parse_args_with_overrides
 from pldpo import cli
+from pldpo_core.config import load_config, override_args, parse_args_with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"

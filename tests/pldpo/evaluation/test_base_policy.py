@@ -13,7 +13,7 @@ import pytest
 
 from data_gen.generation.generate import generate_dataset
 from data_gen.generation.generation_config import GenerateConfig
-from pldpo.evaluation.action_check import compare_policies
+from pldpo.evaluation.action_check import check_actions, compare_policies
 from pldpo.policy import load_policy
 from pldpo.training.config import load_train_config
 from pldpo.training.tiny_model import TinyModelSpec, build_tiny_model
@@ -42,7 +42,7 @@ def test_pretrained_tiny_model_beats_the_prompt_blind_baseline(tmp_path):
         "data.prompt_condition_share={}",
         "train.max_steps=350", "train.per_device_batch_size=16", "train.lr=3e-3", "train.eval_every=0",
         "train.save_every=0", "train.log_every=50", "eval.action_check_samples=16", "eval.conditions=[csn]"])
-    summary = train(cfg)
+    summary = train(cfg, action_check=check_actions)
     assert summary["status"] == "completed" and (out / "model" / "config.json").exists()
     assert "eval/action/csn/parse_rate" in summary["final_eval"]
 

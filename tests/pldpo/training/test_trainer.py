@@ -302,3 +302,15 @@ def test_accelerate_configs_parse():
         assert str(cfg.distributed_type).endswith(kind), (name, cfg.distributed_type)
     assert load_config_from_file(str(found["deepspeed_zero3"])).deepspeed_config["zero_stage"] == 3
     assert load_config_from_file(str(found["cpu_ddp"])).num_processes == 2
+
+
+def test_action_check_needs_its_callback(tmp_path):
+    """eval.action_check_samples > 0 without the check passed in is refused before anything is loaded."""
+    from pldpo.training.config import load_train_config
+    from pldpo.training.trainer import Trainer
+
+    cfg = load_train_config(str(REPO / "configs" / "train" / "tiny_cpu.yaml"),
+                            [f"train.output_dir={tmp_path / 'run'}", "eval.action_check_samples=4"])
+    with pytest.raises(ValueError, match="action_check=pldpo.evaluation.action_check.check_actions"):
+        Trainer(cfg)
+    assert not (tmp_path / "run").exists()

@@ -47,8 +47,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from data_gen.carla_bridge.carla_client import advance_route
 from data_gen.carla_bridge.frames import ego_to_lmdrive_local, world_to_ego
 from data_gen.carla_bridge.scene_extract import ExtractConfig, command_from_road_option, extract_scene
+from data_gen.carla_bridge.snapshot import route_command
 from data_gen.narration import CONDITIONS, NoiseConfig, render
 from data_gen.schema.actions import parse_action
 from pldpo.safety import SimplexSwitch, SupervisorConfig, TTCConfig, TTCMonitor
@@ -60,6 +62,7 @@ __all__ = [
     "CarlaAgentConfig",
     "PIDConfig",
     "PLDPOAgent",
+    "PlanFollower",
     "PolicyPrompt",
     "RouteCommands",
     "WaypointPID",
@@ -67,6 +70,7 @@ __all__ = [
     "get_entry_point",
     "make_basic_agent",
     "pldpo_text_policy",
+    "prompt_for",
 ]
 
 # LMDrive's controller settings (leaderboard/team_code/lmdriver_config.py)
@@ -84,7 +88,6 @@ COMMAND_LOOKAHEAD = 30.0  # [m] a manoeuvre this far ahead on the route is the n
 NEAR_COMMAND_LOOKAHEAD = 10.0  # [m] ... and this far ahead the command the direction check φ1 reads
 ROUTE_MIN_DISTANCE = 4.0  # [m] route points closer than this are passed
 TARGET_MIN_DISTANCE = 5.0  # [m] LMDrive's agent: RoutePlanner(min_distance=5, max_distance=50)
-ROUTE_SEARCH_WINDOW = 100  # [points] how far ahead on the plan the nearest point is searched
 
 
 # --------------------------------------------------------------------------- #
@@ -257,7 +260,7 @@ def build_prompt(narration, scene: dict, input_data: Any = None, step: int = 0,
 class RouteCommands:
     """Route command lookup on the global plan (world points with CARLA RoadOptions).
 
-    Points before the nearest of the next ``ROUTE_SEARCH_WINDOW`` points, and points closer
+    Points before the nearest of the next ``carla_client.ROUTE_SEARCH_WINDOW`` points, and points closer
     than ``min_distance`` to the ego, are passed (dropped from the front, like LMDrive's
     RoutePlanner; searching a window, not the whole plan, keeps a route that loops back
     near itself from skipping ahead). The command is the first manoeuvre (anything but lane follow)
@@ -289,33 +292,14 @@ class RouteCommands:
         advancing again).
         """
         pts = self.points
-        # drop the points before the nearest one of the next SEARCH_WINDOW (the ego passed them)
-        nearest, best = 0, math.inf
-        for i, (qx, qy, _) in enumerate(pts):
-            if i >= ROUTE_SEARCH_WINDOW:
-                break
-            d = math.hypot(qx - x, qy - y)
-            if d < best:
-                nearest, best = i, d
-        for _ in range(nearest):
-            pts.popleft()
-        while len(pts) > 1 and math.hypot(pts[0][0] - x, pts[0][1] - y) < self.min_distance:
-            pts.popleft()
+        advance_route(pts, x, y, self.min_distance)  # the one rule, shared with the served client
         if not pts:
             return "follow", None
         return self.command_within(x, y, self.lookahead if lookahead is None else lookahead), (pts[0][0], pts[0][1])
 
     def command_within(self, x: float, y: float, lookahead: float) -> str:
         """First manoeuvre among the remaining points within ``lookahead`` m of route length, else follow."""
-        travelled, px, py = 0.0, x, y
-        for qx, qy, cmd in self.points:
-            travelled += math.hypot(qx - px, qy - py)
-            if travelled > lookahead:
-                break
-            if cmd != "follow":
-                return cmd
-            px, py = qx, qy
-        return "follow"
+        return route_command(self.points, x, y, lookahead)
 
 
 class _PID:
@@ -389,6 +373,80 @@ def action_to_plan(action, fmt: str) -> tuple[list[tuple[float, float]] | None, 
     if len(pts) < 4:
         raise ValueError(f"a waypoints action needs at least 2 points, got {len(pts) // 2}")
     return [(pts[i], pts[i + 1]) for i in range(0, len(pts), 2)], speed, None
+
+
+def prompt_for(scene: dict, cfg: CarlaAgentConfig, step: int, input_data: Any = None,
+               target_point: tuple[float, float] | None = None) -> PolicyPrompt:
+    """The scene rendered in ``cfg.condition`` (noise seeded with the step when on) as the policy's prompt."""
+    noise = None if cfg.noise.is_identity else cfg.noise
+    narration = render(scene, cfg.condition, noise=noise, seed=step if noise else None)
+    return build_prompt(narration, scene, input_data, step, target_point)
+
+
+class StepControl(NamedTuple):
+    """One step's commands and where they came from (``reasons``: new interventions to log)."""
+
+    steer: float
+    throttle: float
+    brake: float
+    source: str  # policy | baseline | ttc
+    reasons: list  # [(monitor, reason, value), ...]
+    takeover: bool  # the supervisor's baseline drives this step
+    reason: str | None  # the takeover's reason
+
+
+class PlanFollower:
+    """The policy's plan -> one vehicle's commands: LMDrive's PID, the Simplex switch, the TTC monitor.
+
+    Shared by :class:`PLDPOAgent` and ``pldpo serve`` (one object per served vehicle). ``accept``
+    keeps the last valid plan when a policy output does not parse.
+    """
+
+    def __init__(self, cfg: CarlaAgentConfig):
+        self.config = cfg
+        self.switch = SimplexSwitch(cfg.supervisor) if cfg.use_supervisor else None
+        self.supervisor = self.switch.supervisor if self.switch is not None else None
+        self.ttc_monitor = TTCMonitor(cfg.ttc) if cfg.use_ttc_monitor else None
+        self.pid = WaypointPID(cfg.pid)
+        self.plan: tuple | None = None
+        self.unparseable = 0  # policy outputs that did not parse
+
+    def accept(self, output) -> str | None:
+        """Take a policy output as the plan; the error text when it does not parse (the last plan stays)."""
+        try:
+            self.plan = action_to_plan(output, self.config.action_format)
+        except ValueError as exc:
+            self.unparseable += 1
+            return str(exc)
+        return None
+
+    def control(self, scene: dict, near_command: str, baseline: Callable[[], Sequence[float]]) -> StepControl:
+        """The commands of this step for the held plan (``baseline()`` is asked only on a takeover)."""
+        waypoints, target_speed, controls = self.plan
+        speed = scene["ego"]["speed"]
+        if controls is not None:
+            steer, throttle, brake = -controls[0], controls[1], controls[2]
+            # φ1 reads waypoints: a controls policy is checked on a 5 m probe along its steering
+            probe = [(5.0 * math.cos(math.radians(30 * steer)), -5.0 * math.sin(math.radians(30 * steer)))]
+        else:
+            steer, throttle, brake = self.pid.step(waypoints, speed, target_speed)
+            probe = waypoints
+        source, reasons, reason = "policy", [], None
+        if self.switch is not None:
+            out = self.switch.select((steer, throttle, brake), probe, near_command, scene["road"]["in_junction"],
+                                     speed, baseline=baseline, junction_ahead_m=scene["road"]["junction_ahead_m"])
+            steer, throttle, brake, source, reason = out.steer, out.throttle, out.brake, out.source, out.reason
+            if out.new_intervention is not None:  # a new takeover episode
+                reasons.append(("supervisor", out.reason, out.new_intervention.value))
+        takeover = source == "baseline"
+        if self.ttc_monitor is not None:
+            d = self.ttc_monitor.step(speed, scene["actors"])
+            if d.takeover:
+                throttle, brake, source = 0.0, 1.0, "ttc"
+                if d.triggered:
+                    reasons.append(("ttc", "ttc", self.ttc_monitor.last_ttc))
+        return StepControl(max(-1.0, min(1.0, float(steer))), max(0.0, min(1.0, float(throttle))),
+                           max(0.0, min(1.0, float(brake))), source, reasons, takeover, reason)
 
 
 # --------------------------------------------------------------------------- #
@@ -500,16 +558,12 @@ class _AgentLogic:
         self._policy = policy if policy is not None else _resolve_factory(cfg.policy)(cfg)
         self._baseline_factory = baseline_factory or make_basic_agent
         self._baseline = None
-        self.switch = SimplexSwitch(cfg.supervisor) if cfg.use_supervisor else None
-        self.supervisor = self.switch.supervisor if self.switch is not None else None
-        self.ttc_monitor = TTCMonitor(cfg.ttc) if cfg.use_ttc_monitor else None
-        self.pid = WaypointPID(cfg.pid)
-        self.noise = None if cfg.noise.is_identity else cfg.noise
+        self.follower = PlanFollower(cfg)
+        self.switch, self.supervisor = self.follower.switch, self.follower.supervisor
+        self.ttc_monitor, self.pid = self.follower.ttc_monitor, self.follower.pid
         self.step = -1
-        self.unparseable = 0  # policy outputs that did not parse (the last valid plan was kept)
         self.world = self.vehicle = self.carla_map = None
         self.route: RouteCommands | None = None
-        self._plan: tuple | None = None
         self._log_fh = None
         self.log_path = self._resolve_log_path(cfg.log_path)
         self.last: dict = {}
@@ -585,7 +639,7 @@ class _AgentLogic:
     def destroy(self):
         """Write the run summary and close the log."""
         if self._log_fh is not None or self.step >= 0:
-            self._log({"event": "summary", "steps": self.step + 1, "unparseable_actions": self.unparseable,
+            self._log({"event": "summary", "steps": self.step + 1, "unparseable_actions": self.follower.unparseable,
                        "supervisor": self.supervisor.summary() if self.supervisor else None,
                        "ttc": self.ttc_monitor.summary() if self.ttc_monitor else None})
         if self._log_fh is not None:
@@ -602,76 +656,57 @@ class _AgentLogic:
         self._log_fh.flush()
 
     # ---------------------------------------------------------------- the step
-    def _query_policy(self, prompt: PolicyPrompt):
-        cfg = self.config
-        out = self._policy(prompt.text if cfg.policy_input == "text" else prompt)
-        return action_to_plan(out, cfg.action_format)
-
-    def run_step(self, input_data, timestamp):
-        import carla
-
-        if self.vehicle is None:
-            self._attach_from_data_provider()
-        self.step += 1
-        cfg, vehicle = self.config, self.vehicle
-        tf = vehicle.get_transform()
+    def _observe(self, input_data) -> tuple[PolicyPrompt, str, str, tuple[float, float]]:
+        """(prompt, command, near command, ego location) of this step (scene extracted, rendered)."""
+        cfg, tf = self.config, self.vehicle.get_transform()
         ex, ey, yaw = tf.location.x, tf.location.y, tf.rotation.yaw
         command, _ = self.route.step(ex, ey)
         near_command = self.route.command_within(ex, ey, cfg.supervisor_command_lookahead_m)
         _, target_world = self.target_route.step(ex, ey)
-        scene = extract_scene(self.world, vehicle, command, carla_map=self.carla_map, config=cfg.extract)
-        speed = scene["ego"]["speed"]
-        narration = render(scene, cfg.condition, noise=self.noise, seed=self.step if self.noise else None)
+        scene = extract_scene(self.world, self.vehicle, command, carla_map=self.carla_map, config=cfg.extract)
         target = world_to_ego(ex, ey, yaw, *target_world) if target_world is not None else None
-        prompt = build_prompt(narration, scene, input_data, self.step, target)
+        return prompt_for(scene, cfg, self.step, input_data, target), command, near_command, (ex, ey)
 
+    def _query_policy(self, prompt: PolicyPrompt, timestamp) -> None:
+        """Ask the policy; an unparseable output is logged and the last valid plan stays in force."""
+        try:
+            out = self._policy(prompt.text if self.config.policy_input == "text" else prompt)
+        except ValueError as exc:  # a policy that rejects its own output counts as unparseable too
+            self.follower.unparseable += 1
+            error = str(exc)
+        else:
+            error = self.follower.accept(out)
+        if error is not None:
+            self._log({"event": "unparseable_action", "step": self.step, "timestamp": float(timestamp),
+                       "error": error, "held_last_plan": self.follower.plan is not None})
+
+    def run_step(self, input_data, timestamp):
+        import carla  # optional dependency: present under CARLA, absent where the module is only imported
+
+        if self.vehicle is None:
+            self._attach_from_data_provider()
+        self.step += 1
+        cfg = self.config
+        prompt, command, near_command, location = self._observe(input_data)
         if self.step < cfg.warmup_steps:
             self.last = {"source": "warmup", "prompt": prompt}
             return carla.VehicleControl(steer=0.0, throttle=0.0, brake=1.0)
-
-        if self._plan is None or self.step % cfg.policy_every == 0:
-            try:
-                self._plan = self._query_policy(prompt)
-            except ValueError as exc:  # unparseable (logged): the last valid plan stays in force, or brake
-                self.unparseable += 1
-                self._log({"event": "unparseable_action", "step": self.step, "timestamp": float(timestamp),
-                           "error": str(exc), "held_last_plan": self._plan is not None})
-                if self._plan is None:
-                    self.last = {"source": "unparseable", "prompt": prompt, "command": command, "waypoints": None}
-                    return carla.VehicleControl(steer=0.0, throttle=0.0, brake=1.0)
-        waypoints, target_speed, controls = self._plan
-        if controls is not None:
-            steer, throttle, brake = -controls[0], controls[1], controls[2]
-            # φ1 reads waypoints: a controls policy is checked on a 5 m probe along its steering
-            probe = [(5.0 * math.cos(math.radians(30 * steer)), -5.0 * math.sin(math.radians(30 * steer)))]
-        else:
-            steer, throttle, brake = self.pid.step(waypoints, speed, target_speed)
-            probe = waypoints
-        source, reasons = "policy", []
-        if self.switch is not None:
-            out = self.switch.select((steer, throttle, brake), probe, near_command, scene["road"]["in_junction"],
-                                     speed, baseline=lambda: self._baseline_control(scene),
-                                     junction_ahead_m=scene["road"]["junction_ahead_m"])
-            steer, throttle, brake, source = out.steer, out.throttle, out.brake, out.source
-            if out.new_intervention is not None:  # a new takeover episode
-                reasons.append(("supervisor", out.reason, out.new_intervention.value))
-        if self.ttc_monitor is not None:
-            d = self.ttc_monitor.step(speed, scene["actors"])
-            if d.takeover:
-                throttle, brake, source = 0.0, 1.0, "ttc"
-                if d.triggered:
-                    reasons.append(("ttc", "ttc", self.ttc_monitor.last_ttc))
-        for monitor, reason, value in reasons:
+        if self.follower.plan is None or self.step % cfg.policy_every == 0:
+            self._query_policy(prompt, timestamp)
+        if self.follower.plan is None:  # nothing has parsed yet: brake
+            self.last = {"source": "unparseable", "prompt": prompt, "command": command, "waypoints": None}
+            return carla.VehicleControl(steer=0.0, throttle=0.0, brake=1.0)
+        scene = prompt.scene
+        out = self.follower.control(scene, near_command, baseline=lambda: self._baseline_control(scene))
+        waypoints = self.follower.plan[0]
+        for monitor, reason, value in out.reasons:
             self._log({"event": "intervention", "step": self.step, "timestamp": float(timestamp),
                        "monitor": monitor, "reason": reason, "value": round(float(value), 3),
-                       "command": command, "near_command": near_command, "speed": speed,
-                       "condition": cfg.condition,
-                       "location": [round(ex, 2), round(ey, 2)],
+                       "command": command, "near_command": near_command, "speed": scene["ego"]["speed"],
+                       "condition": cfg.condition, "location": [round(v, 2) for v in location],
                        "waypoints": [list(p) for p in (waypoints or [])], "instruction": prompt.instruction})
-        control = carla.VehicleControl(steer=float(max(-1.0, min(1.0, steer))),
-                                       throttle=float(max(0.0, min(1.0, throttle))),
-                                       brake=float(max(0.0, min(1.0, brake))))
-        self.last = {"source": source, "prompt": prompt, "command": command, "near_command": near_command,
+        control = carla.VehicleControl(steer=out.steer, throttle=out.throttle, brake=out.brake)
+        self.last = {"source": out.source, "prompt": prompt, "command": command, "near_command": near_command,
                      "waypoints": waypoints, "steer": control.steer, "throttle": control.throttle,
                      "brake": control.brake}
         return control

@@ -18,7 +18,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --disable-pip-version-check "$(TORCH_SPEC)"
-	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev,tensorboard,carla,bench]"
+	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev,tensorboard,carla,bench,serve]"
 	@touch $(STAMP)
 
 test: setup

@@ -54,6 +54,7 @@ from data_gen.carla_bridge.snapshot import route_command
 from data_gen.narration import CONDITIONS, NoiseConfig, render
 from data_gen.schema.actions import parse_action
 from pldpo.safety import SimplexSwitch, SupervisorConfig, TTCConfig, TTCMonitor
+from pldpo.serve.settings import ServeSettings
 from pldpo_core.config import load_config, save_config, validate
 
 __all__ = [
@@ -69,8 +70,10 @@ __all__ = [
     "build_prompt",
     "get_entry_point",
     "make_basic_agent",
+    "pldpo_text_generator",
     "pldpo_text_policy",
     "prompt_for",
+    "resolve_factory",
 ]
 
 # LMDrive's controller settings (leaderboard/team_code/lmdriver_config.py)
@@ -86,6 +89,7 @@ BASELINE_SPEED_FACTOR = 0.6  # [-] baseline drives 40 % below the speed limit (D
 BASELINE_GAP = 5.0  # [m] baseline vehicle-detection base distance (DESIGN §9)
 COMMAND_LOOKAHEAD = 30.0  # [m] a manoeuvre this far ahead on the route is the narrated command
 NEAR_COMMAND_LOOKAHEAD = 10.0  # [m] ... and this far ahead the command the direction check φ1 reads
+DEFAULT_POLICY = "pldpo.carla_agent:pldpo_text_policy"  # the policy factory of a pldpo checkpoint
 ROUTE_MIN_DISTANCE = 4.0  # [m] route points closer than this are passed
 TARGET_MIN_DISTANCE = 5.0  # [m] LMDrive's agent: RoutePlanner(min_distance=5, max_distance=50)
 
@@ -157,7 +161,7 @@ class CarlaAgentConfig:
     # perception noise on the narrated scene (all zero = off)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     # policy factory "package.module:function"; called with this config, returns the policy callable
-    policy: str = "pldpo.carla_agent:pldpo_text_policy"
+    policy: str = DEFAULT_POLICY
     # how the policy is called: text (policy(prompt.text) -> str) | lmdrive (policy(PolicyPrompt))
     policy_input: str = "text"
     # model directory for pldpo_text_policy (base model or merged checkpoint)
@@ -197,6 +201,8 @@ class CarlaAgentConfig:
     extract: ExtractConfig = field(default_factory=ExtractConfig)
     # JSONL log of interventions (relative paths resolve against PLDPO_CARLA_LOG_DIR or the cwd)
     log_path: str = "carla_interventions.jsonl"
+    # pldpo serve: micro-batching, sessions, latency log (unused by the in-process agent)
+    serve: ServeSettings = field(default_factory=ServeSettings)
 
     def check(self) -> list[str]:
         problems = []
@@ -529,7 +535,7 @@ class MinimalAutonomousAgent:
         self._global_plan_world_coord = global_plan_world_coord
 
 
-def _resolve_factory(spec: str) -> Callable:
+def resolve_factory(spec: str) -> Callable:
     module_name, _, attr = spec.partition(":")
     try:
         module = importlib.import_module(module_name)
@@ -555,7 +561,7 @@ class _AgentLogic:
         validate(cfg)
         self.config = cfg
         # the policy is built at setup (a model loads once; its sensor suite is known before the route)
-        self._policy = policy if policy is not None else _resolve_factory(cfg.policy)(cfg)
+        self._policy = policy if policy is not None else resolve_factory(cfg.policy)(cfg)
         self._baseline_factory = baseline_factory or make_basic_agent
         self._baseline = None
         self.follower = PlanFollower(cfg)
@@ -757,19 +763,25 @@ def __getattr__(name: str):
 # --------------------------------------------------------------------------- #
 # a policy factory for pldpo checkpoints
 # --------------------------------------------------------------------------- #
-def pldpo_text_policy(config: CarlaAgentConfig) -> Callable[[str], str]:
-    """Greedy-decoding text policy of a pldpo checkpoint (``model_path`` + optional ``adapter_dir``).
+def pldpo_text_generator(config: CarlaAgentConfig, batch_size: int = 1) -> Callable[[list[str]], list[str]]:
+    """Batched greedy decoding of a pldpo checkpoint (``model_path`` + optional ``adapter_dir``).
 
     Generation is ``pldpo.evaluation.agents.LMGenerator`` (prompt tokenised exactly as in
-    training); returns ``policy(prompt) -> action text``.
+    training); returns ``generate(prompts) -> action texts``.
     """
     if not config.model_path:
         raise ValueError("pldpo_text_policy needs model_path in the agent config (a model directory)")
-    from pldpo.evaluation.agents import LMGenerator
-    from pldpo.policy import load_policy
+    from pldpo.evaluation.agents import LMGenerator  # start-up time: torch loads only when a model does
+    from pldpo.policy import load_policy  # start-up time: as above
 
     model, tokenizer = load_policy(config.model_path, config.adapter_dir or None)
-    generate = LMGenerator(model, tokenizer, max_new_tokens=config.max_new_tokens, batch_size=1)
+    return LMGenerator(model, tokenizer, max_new_tokens=config.max_new_tokens, batch_size=batch_size)
+
+
+def pldpo_text_policy(config: CarlaAgentConfig) -> Callable[[str], str]:
+    """Greedy-decoding text policy of a pldpo checkpoint: ``policy(prompt) -> action text``
+    (:func:`pldpo_text_generator` one prompt at a time)."""
+    generate = pldpo_text_generator(config)
 
     def policy(prompt: str) -> str:
         return generate([prompt])[0]

@@ -38,6 +38,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
                          "add a policy's own riskier actions to a dataset as rejected candidates (rolled out in the world)"),
     "evaluate": ("pldpo.commands.evaluate", "offline ranking checks per text condition and closed-loop driving"),
     "import-lmdrive": ("pldpo.commands.import_lmdrive", "import LMDrive logs as scenes and Plackett-Luce preference samples"),
+    "serve": ("pldpo.commands.serve", "CSN text and the supervised policy as a local HTTP service (for CARLA's own Python)"),
     "demo": ("pldpo.commands.demo", "the whole pipeline end to end on the embedded default (CPU, minutes)"),
     "experiment": ("pldpo.commands.experiment", "the paper's experiment in miniature: objectives, text conditions, noise"),
 }

@@ -415,10 +415,11 @@ class PLDPOServedAgent(LeaderboardAgent or _MinimalAgent):
         c = answer["control"]
         steer, throttle, brake = c["steer"], c["throttle"], c["brake"]
         sup = answer.get("supervisor") or {}
-        if sup.get("takeover") and self.baseline is not None:
+        if answer.get("source") == "baseline" and self.baseline is not None:  # not when the TTC monitor brakes
             b = self.baseline.run_step()
             steer = max(-sup["max_steer"], min(sup["max_steer"], b.steer))
-            throttle, brake = min(sup["max_throttle"], b.throttle), b.brake
+            throttle = max(0.0, min(sup["max_throttle"], b.throttle))
+            brake = max(0.0, min(1.0, b.brake))
         return carla.VehicleControl(steer=float(steer), throttle=float(throttle), brake=float(brake))
 
     def destroy(self):

@@ -45,7 +45,7 @@ __all__ = ["ServerThread", "bind_socket", "build_app", "run_server"]
 def bind_socket(host: str, port: int) -> socket.socket:
     """A listening socket on host:port, or a ValueError of one line when the port is in use."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)  # asyncio sets TCP_NODELAY only then
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT only; a listener still blocks it
     try:
         sock.bind((host, port))

@@ -129,7 +129,7 @@ class ActRequest(Strict):
 class NarrateRequest(ActRequest):
     conditions: list[Literal[CONDITIONS]] | None = None  # default: the config's condition
     noise: Noise | None = None  # default: the config's noise
-    seed: int = 0  # noise / paraphrase seed
+    seed: int | None = None  # noise / paraphrase seed (None: as the in-process agent, fixed by the scene)
 
 
 # ---------------------------------------------------------------- answers

@@ -120,7 +120,10 @@ def _server(app: FastAPI) -> uvicorn.Server:
 
 def run_server(service: PolicyService, latency: LatencyLog, sock: socket.socket) -> None:
     """Serve until interrupted (Ctrl-C / SIGTERM: graceful shutdown with the latency summary)."""
-    _server(build_app(service, latency)).run(sockets=[sock])
+    try:
+        _server(build_app(service, latency)).run(sockets=[sock])
+    except KeyboardInterrupt:  # uvicorn re-raises Ctrl-C after its graceful shutdown (summary printed)
+        pass
 
 
 class ServerThread:

@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from data_gen.carla_bridge.carla_client import advance_route
+from data_gen.carla_bridge.carla_client import ROUTE_MIN_DISTANCE, advance_route
 from data_gen.carla_bridge.frames import ego_to_lmdrive_local, world_to_ego
 from data_gen.carla_bridge.scene_extract import ExtractConfig, command_from_road_option, extract_scene
 from data_gen.carla_bridge.snapshot import route_command
@@ -90,7 +90,6 @@ BASELINE_GAP = 5.0  # [m] baseline vehicle-detection base distance (DESIGN §9)
 COMMAND_LOOKAHEAD = 30.0  # [m] a manoeuvre this far ahead on the route is the narrated command
 NEAR_COMMAND_LOOKAHEAD = 10.0  # [m] ... and this far ahead the command the direction check φ1 reads
 DEFAULT_POLICY = "pldpo.carla_agent:pldpo_text_policy"  # the policy factory of a pldpo checkpoint
-ROUTE_MIN_DISTANCE = 4.0  # [m] route points closer than this are passed
 TARGET_MIN_DISTANCE = 5.0  # [m] LMDrive's agent: RoutePlanner(min_distance=5, max_distance=50)
 
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+# the sampling defaults are the client's (it reads the lane that far; the config must agree)
+from data_gen.carla_bridge.carla_client import CURVATURE_DS, JUNCTION_LOOKAHEAD, JUNCTION_STEP
 from data_gen.carla_bridge.frames import vector_to_ego, world_to_ego, yaw_rate_to_ego
 from data_gen.schema.scene import (
     PERCEPTION_FORWARD_M,
@@ -34,9 +36,6 @@ __all__ = [
 
 KMH_PER_MPS = 3.6  # [km/h per m/s]
 DEFAULT_SPEED_LIMIT = 30.0 / KMH_PER_MPS  # [m/s] CARLA's town default (30 km/h)
-JUNCTION_LOOKAHEAD = 50.0  # [m] how far along the lane a junction is searched
-JUNCTION_STEP = 1.0  # [m] waypoint step of that search
-CURVATURE_DS = 5.0  # [m] arc length over which the lane curvature is measured
 STOP_SIGN_RANGE = 30.0  # [m] a stop sign this far ahead (in the corridor) counts
 STOP_SIGN_HALF_WIDTH = 6.0  # [m] |y| of a stop sign actor (at the kerb) that still counts
 

@@ -16,8 +16,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from data_gen.config_io import add_override_arguments, load_config, override_args, save_config
 from pldpo.carla_agent import CarlaAgentConfig
+from pldpo_core.config import add_override_arguments, load_config, override_args, save_config
 
 __all__ = ["add_arguments", "run"]
 
@@ -32,9 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg = load_config(CarlaAgentConfig, args.config, override_args(args, "pldpo serve"))
     try:  # the serve extra is optional: a missing one is one line, not a traceback
-        from pldpo.serve.app import bind_socket, run_server
-        from pldpo.serve.latency import LatencyLog
-        from pldpo.serve.service import PolicyService, policy_generator
+        from pldpo.serve.app import bind_socket, run_server  # optional dependency: fastapi, uvicorn
+        from pldpo.serve.latency import LatencyLog  # optional dependency: as above
+        from pldpo.serve.service import PolicyService, policy_generator  # optional dependency: pydantic
     except ImportError as exc:
         raise ValueError(f"pldpo serve needs the serve extra (pip install -e '.[serve]'): {exc}") from None
     if not 0 <= args.port <= 65535:

@@ -17,7 +17,6 @@ from collections.abc import Callable
 import yaml
 
 from data_gen.carla_bridge.snapshot import route_command, route_points, scene_from_snapshot
-from data_gen.config_io import to_dict
 from data_gen.narration import NoiseConfig, render
 from pldpo import __version__
 from pldpo.carla_agent import (
@@ -37,6 +36,7 @@ from pldpo.serve.schemas import (
     NarrateRequest,
     RequestError,
 )
+from pldpo_core.config import to_dict
 
 __all__ = ["PolicyService", "config_hash", "policy_generator"]
 

@@ -58,7 +58,7 @@ CONFIG_CLASSES: list[dict] = [
      "commands": {"experiment": "config"}},
     {"cls": "data_gen.carla_bridge.lmdrive_import:LMDriveImportConfig", "files": [],
      "commands": {"import-lmdrive": "config"}},
-    {"cls": "pldpo.carla_agent:CarlaAgentConfig", "files": [], "commands": {}},
+    {"cls": "pldpo.carla_agent:CarlaAgentConfig", "files": [], "commands": {"serve": "config"}},
 ]
 
 #: Folders of the scripts listed with their docstrings' first paragraph (read from the source, not imported).

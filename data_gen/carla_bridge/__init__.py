@@ -2,8 +2,12 @@
 
 * :mod:`~data_gen.carla_bridge.frames` — CARLA (left-handed, y right) and LMDrive frames ->
   the pldpo ego frame (x forward, y left).
-* :mod:`~data_gen.carla_bridge.scene_extract` — a live world snapshot -> scene JSON (DESIGN §6),
-  which the narration hook renders as template / flat / csn.
+* :mod:`~data_gen.carla_bridge.scene_extract` — a live world -> scene JSON (DESIGN §6),
+  which the narration hook renders as template / flat / csn: CARLA objects -> JSON snapshot
+  (:mod:`~data_gen.carla_bridge.carla_client`) -> scene (:mod:`~data_gen.carla_bridge.snapshot`,
+  the one conversion, also ``pldpo serve``'s).
+* :mod:`~data_gen.carla_bridge.carla_client` — one standard-library file for CARLA's own Python
+  (3.7+): the snapshot, the HTTP client of ``pldpo serve`` and a Leaderboard agent on it.
 * :mod:`~data_gen.carla_bridge.lmdrive_import` — LMDrive's released dataset layout -> scenes
   and Plackett-Luce preference samples (``pldpo import-lmdrive``).
 * :func:`connect` — a ``carla.Client`` with a clear error when no server answers.

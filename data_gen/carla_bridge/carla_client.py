@@ -388,11 +388,16 @@ class PLDPOServedAgent(LeaderboardAgent or _MinimalAgent):
     def sensors(self):
         return [{"type": "sensor.speedometer", "reading_frequency": 20, "id": "speed"}]
 
+    def set_global_plan(self, global_plan_gps, global_plan_world_coord):
+        """Leaderboard hook; the full-resolution plan is kept too (the leaderboard's base downsamples it)."""
+        self._route_full = list(global_plan_world_coord)
+        super().set_global_plan(global_plan_gps, global_plan_world_coord)
+
     def attach(self, world, vehicle, carla_map=None):
         """Bind to a world and its ego (done from CarlaDataProvider on the first step when omitted)."""
         self.world, self.vehicle = world, vehicle
         self.carla_map = carla_map if carla_map is not None else world.get_map()
-        self.route = RoutePlan(self._global_plan_world_coord or [])
+        self.route = RoutePlan(getattr(self, "_route_full", None) or self._global_plan_world_coord or [])
 
     def snapshot(self):
         loc = self.vehicle.get_transform().location

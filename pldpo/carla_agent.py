@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from data_gen.carla_bridge.carla_client import ROUTE_MIN_DISTANCE, advance_route
+from data_gen.carla_bridge.carla_client import ROUTE_MIN_DISTANCE, advance_route, hero_world
 from data_gen.carla_bridge.frames import ego_to_lmdrive_local, world_to_ego
 from data_gen.carla_bridge.scene_extract import ExtractConfig, command_from_road_option, extract_scene
 from data_gen.carla_bridge.snapshot import route_command
@@ -612,21 +612,13 @@ class _AgentLogic:
 
     def _attach_from_data_provider(self):
         try:
-            from srunner.scenariomanager.carla_data_provider import CarlaDataProvider
+            world, hero, carla_map = hero_world()  # the client's lookup: CarlaDataProvider, role_name hero
         except ImportError as exc:
             raise RuntimeError(
                 "run under the CARLA leaderboard (scenario_runner's CarlaDataProvider is not importable), "
                 "or call agent.attach(world, vehicle) first"
             ) from exc
-        world = CarlaDataProvider.get_world()
-        hero = None
-        for actor in world.get_actors():
-            if actor.type_id.startswith("vehicle.") and actor.attributes.get("role_name") == "hero":
-                hero = actor
-                break
-        if hero is None:
-            raise RuntimeError("no ego vehicle with role_name 'hero' in the CARLA world")
-        self.attach(world, hero, CarlaDataProvider.get_map())
+        self.attach(world, hero, carla_map)
 
     def sensors(self):
         """A policy may declare its sensor suite (``policy.sensors()``); else speed, GNSS and IMU."""

@@ -77,10 +77,19 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # user-facing errors print one clear line, not a traceback
         from data_gen.config_io import ConfigError
 
-        if isinstance(exc, (ConfigError, OSError, ValueError)) and not _debug():
+        if (isinstance(exc, (ConfigError, OSError, ValueError)) or disk_full(exc)) and not _debug():
             print(f"pldpo {name}: error: {error_line(exc)}", file=sys.stderr)
             return 2
         raise
+
+
+#: how a failed write (a full disk) reads in the errors of writers that do not raise OSError (torch.save, safetensors)
+WRITE_FAILED_MARKS = ("No space left on device", "StorageFull", "os error 28", "file write failed")
+
+
+def disk_full(exc: BaseException) -> bool:
+    """Whether ``exc`` (any type) reports a failed write such as a full disk."""
+    return any(mark in str(exc) for mark in WRITE_FAILED_MARKS)
 
 
 def error_line(exc: BaseException) -> str:
@@ -90,6 +99,9 @@ def error_line(exc: BaseException) -> str:
         where = exc.filename if exc.filename is not None else "writing output"
         also = f" -> {exc.filename2}" if getattr(exc, "filename2", None) else ""
         return f"{where}{also}: {exc.strerror}"
+    if disk_full(exc) and not isinstance(exc, (OSError, ValueError)):
+        first = str(exc).strip().splitlines()[0]
+        return f"writing output failed ({type(exc).__name__}: {first[:200]}); is the disk full?"
     return str(exc)
 
 

@@ -73,7 +73,8 @@ from data_gen.config_io import (
     save_config,
     validate,
 )
-from data_gen.generation.batches import DATASET_SCHEMA_VERSION
+from data_gen.generation import risk
+from data_gen.generation.batches import DATASET_SCHEMA_VERSION, Accepted, accept_riskier
 from data_gen.generation.generation_config import (
     PAPER_BETA,
     PAPER_REJECTED_K,
@@ -81,6 +82,10 @@ from data_gen.generation.generation_config import (
     RiskWeights,
     SimulationConfig,
 )
+from data_gen.generation.perturbations import FAMILIES, draw_families, draw_modifiers
+from data_gen.generation.rollout import rollout
+from data_gen.narration import render
+from data_gen.schema import dataset_io
 from data_gen.schema.actions import format_action, round_action
 from data_gen.schema.scene import (
     PERCEPTION_FORWARD_M,
@@ -90,7 +95,10 @@ from data_gen.schema.scene import (
     validate_scene,
 )
 from data_gen.schema.vocab import TEXT_CONDITIONS
-from data_gen.sim.scene_batch import SCENE_TYPES
+from data_gen.sim import road
+from data_gen.sim.expert import plan
+from data_gen.sim.scene_batch import ACTOR_KINDS, COMMANDS, LIGHT_STATES, NONE, SCENE_TYPES, SceneBatch
+from data_gen.sim.simulator import initial_state
 
 __all__ = [
     "LMDriveImportConfig",
@@ -241,6 +249,38 @@ def _check_frame(m, where: str) -> dict:
     return m
 
 
+def _frame_files(folder: Path) -> list[Path]:
+    """``measurements/NNNN.json`` in frame order; a gap (a missing frame) is an error naming it, since every later
+    frame would shift by one and its waypoints be read from the wrong time."""
+    try:
+        files = sorted(folder.glob("*.json"), key=lambda p: int(p.stem))
+    except ValueError:
+        bad = next(p for p in folder.glob("*.json") if not p.stem.isdigit())
+        raise ValueError(f"{bad}: a measurement file must be named by its frame number (0000.json …)") from None
+    for expected, f in enumerate(files):
+        if int(f.stem) != expected:
+            raise ValueError(f"{folder}: frame {expected:04d}.json is missing (the next one is {f.name}); a route "
+                             "with a missing frame would shift every later frame")
+    return files
+
+
+def _check_actors(data, path: Path) -> dict:
+    """An ``actors_data`` frame: every actor's ``loc`` (and ``vel`` when given) finite numbers, never dropped
+    silently (a NaN location fails every range test and would vanish from the scene)."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object keyed by actor id, got {type(data).__name__}")
+    for aid, a in data.items():
+        for name in ("loc", "vel"):
+            values = a.get(name) if isinstance(a, dict) else None
+            if values is None and name == "vel":
+                continue
+            if not (isinstance(values, list) and len(values) >= 2
+                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                            for v in values[:2])):
+                raise ValueError(f"{path}: actor {aid}: field {name!r} must hold finite numbers, got {values!r}")
+    return data
+
+
 def read_route(path: Path, root: Path | None = None, instructions: dict | None = None,
                notices: dict | None = None) -> RouteLog:
     """Load one route folder (see the module docstring for the files)."""
@@ -249,7 +289,7 @@ def read_route(path: Path, root: Path | None = None, instructions: dict | None =
     merged = path / "measurements_all.json"
     frames: list[dict] = []
     if (path / "measurements").is_dir():
-        files = sorted((path / "measurements").glob("*.json"), key=lambda p: int(p.stem))
+        files = _frame_files(path / "measurements")
         frames = [_check_frame(_load_json(f), str(f)) for f in files]
     elif merged.is_file():
         data = _load_json(merged)
@@ -264,7 +304,7 @@ def read_route(path: Path, root: Path | None = None, instructions: dict | None =
         for i in range(len(frames)):
             f = adir / f"{i:04d}.json"
             if f.is_file():
-                actors[i] = _load_json(f)
+                actors[i] = _check_actors(_load_json(f), f)
     # theta may be NaN for a few frames (LMDrive's compass): hold the last finite value
     last = None
     for m in frames:
@@ -534,62 +574,56 @@ def scenes_to_batch(scenes: list[dict], town: str = "lmdrive", route: int = 0):
     speed (vehicles and bicycles under IDM with their current speed as desired speed, and
     stopping for the ego's light), standing actors face +x; sizes from ``ACTOR_SIZE``.
     """
-    from data_gen.sim import road
-    from data_gen.sim.scene_batch import ACTOR_KINDS, COMMANDS, LIGHT_STATES, NONE, SceneBatch
-
     s = len(scenes)
     a = max(1, max(len(sc["actors"]) for sc in scenes))
-    kind = np.full((s, a), NONE)
-    ax, ay, ayaw, av, alen, awid = (np.zeros((s, a)) for _ in range(6))
-    idm, obeys = np.zeros((s, a), bool), np.zeros((s, a), bool)
     cols = {k: np.zeros(s) for k in ("ego_v", "speed_limit", "k_a", "l_a", "lanes_left", "lanes_right",
                                       "light_elapsed", "precipitation", "fog", "wetness", "sun_altitude")}
-    command, light = np.zeros(s, int), np.zeros(s, int)
-    branches = np.zeros((s, 3), bool)
+    cols.update(command=np.zeros(s, int), light=np.zeros(s, int), branches=np.zeros((s, 3), bool))
+    act = {k: np.zeros((s, a)) for k in ("ax", "ay", "ayaw", "av", "alength", "awidth")}
+    act.update(kind=np.full((s, a), NONE), idm=np.zeros((s, a), bool), obeys_light=np.zeros((s, a), bool))
     for i, sc in enumerate(scenes):
-        rd, sig, w = sc["road"], sc["signal"], sc["weather"]
-        cols["ego_v"][i] = sc["ego"]["speed"]
-        cols["speed_limit"][i] = sc["ego"]["speed_limit"]
-        cols["k_a"][i] = rd["curvature"]
-        junction = rd["junction_ahead_m"] if not rd["in_junction"] else None
-        cols["l_a"][i] = junction if junction is not None else road.NO_JUNCTION
-        cmd = sc["command"] if junction is not None or sc["command"] not in ("left", "right", "straight") else "follow"
-        command[i] = COMMANDS.index(cmd)
-        branches[i] = (True, True, True) if junction is not None else (True, False, False)
-        cols["lanes_left"][i] = 1 if rd["lanes_left_open"] else 0
-        cols["lanes_right"][i] = 1 if rd["lanes_right_open"] else 0
-        light[i] = LIGHT_STATES.index(sig["state"])
-        cols["light_elapsed"][i] = sig["elapsed_s"] or 0.0
-        if sig["state"] != "none" and sig["distance_m"] is not None and junction is None and not rd["in_junction"]:
-            cols["l_a"][i] = sig["distance_m"]  # the stop line is where the junction starts
-            branches[i] = (True, True, True)
-        cols["precipitation"][i], cols["fog"][i] = w["precipitation"], w["fog_density"]
-        cols["wetness"][i], cols["sun_altitude"][i] = w["wetness"], w["sun_altitude_deg"]
-        for j, act in enumerate(sc["actors"]):
-            k = ACTOR_KINDS.index(act["kind"])
-            speed = math.hypot(act["vx"], act["vy"])
-            kind[i, j], ax[i, j], ay[i, j] = k, act["x"], act["y"]
-            ayaw[i, j] = math.atan2(act["vy"], act["vx"]) if speed > 0.2 else 0.0
-            av[i, j] = speed if speed > 0.2 else 0.0
-            alen[i, j], awid[i, j] = ACTOR_SIZE[act["kind"]]
-            idm[i, j] = obeys[i, j] = act["kind"] in ("vehicle", "bicycle")
+        _fill_scene(cols, i, sc)
+        _fill_actors(act, i, sc["actors"])
     return SceneBatch(
-        town=town, route=np.full(s, route), ego_v=cols["ego_v"], speed_limit=cols["speed_limit"], command=command,
-        k_a=cols["k_a"], l_a=cols["l_a"], branches=branches, lanes_left=cols["lanes_left"],
-        lanes_right=cols["lanes_right"], oncoming_lanes=np.ones(s), light=light, light_elapsed=cols["light_elapsed"],
-        precipitation=cols["precipitation"], fog=cols["fog"], wetness=cols["wetness"],
-        sun_altitude=cols["sun_altitude"], kind=kind, ax=ax, ay=ay, ayaw=ayaw, av=av, alength=alen, awidth=awid,
-        idm=idm, av_des=av.copy(), akappa=np.zeros((s, a)), obeys_light=obeys)
+        town=town, route=np.full(s, route), oncoming_lanes=np.ones(s), av_des=act["av"].copy(),
+        akappa=np.zeros((s, a)), **cols, **act)
+
+
+def _fill_scene(cols: dict, i: int, sc: dict) -> None:
+    """Row ``i`` of the scene-level columns of :func:`scenes_to_batch`."""
+    rd, sig, w = sc["road"], sc["signal"], sc["weather"]
+    cols["ego_v"][i] = sc["ego"]["speed"]
+    cols["speed_limit"][i] = sc["ego"]["speed_limit"]
+    cols["k_a"][i] = rd["curvature"]
+    junction = rd["junction_ahead_m"] if not rd["in_junction"] else None
+    cols["l_a"][i] = junction if junction is not None else road.NO_JUNCTION
+    cmd = sc["command"] if junction is not None or sc["command"] not in ("left", "right", "straight") else "follow"
+    cols["command"][i] = COMMANDS.index(cmd)
+    cols["branches"][i] = (True, True, True) if junction is not None else (True, False, False)
+    cols["lanes_left"][i] = 1 if rd["lanes_left_open"] else 0
+    cols["lanes_right"][i] = 1 if rd["lanes_right_open"] else 0
+    cols["light"][i] = LIGHT_STATES.index(sig["state"])
+    cols["light_elapsed"][i] = sig["elapsed_s"] or 0.0
+    if sig["state"] != "none" and sig["distance_m"] is not None and junction is None and not rd["in_junction"]:
+        cols["l_a"][i] = sig["distance_m"]  # the stop line is where the junction starts
+        cols["branches"][i] = (True, True, True)
+    cols["precipitation"][i], cols["fog"][i] = w["precipitation"], w["fog_density"]
+    cols["wetness"][i], cols["sun_altitude"][i] = w["wetness"], w["sun_altitude_deg"]
+
+
+def _fill_actors(act: dict, i: int, actors: list[dict]) -> None:
+    """Row ``i`` of the actor columns of :func:`scenes_to_batch`."""
+    for j, a in enumerate(actors):
+        speed = math.hypot(a["vx"], a["vy"])
+        act["kind"][i, j], act["ax"][i, j], act["ay"][i, j] = ACTOR_KINDS.index(a["kind"]), a["x"], a["y"]
+        act["ayaw"][i, j] = math.atan2(a["vy"], a["vx"]) if speed > 0.2 else 0.0
+        act["av"][i, j] = speed if speed > 0.2 else 0.0
+        act["alength"][i, j], act["awidth"][i, j] = ACTOR_SIZE[a["kind"]]
+        act["idm"][i, j] = act["obeys_light"][i, j] = a["kind"] in ("vehicle", "bicycle")
 
 
 def _candidates(rng, batch, chosen: np.ndarray, cfg: LMDriveImportConfig, round_index: int):
     """Roll out the logged expert (column 0) and D perturbations of data_gen's expert plan."""
-    from data_gen.generation import risk
-    from data_gen.generation.perturbations import draw_families, draw_modifiers
-    from data_gen.generation.rollout import rollout
-    from data_gen.sim.expert import plan
-    from data_gen.sim.simulator import initial_state
-
     n, d = len(batch), cfg.candidates.draws_per_round
     families = draw_families(rng, n, d, start=round_index * d)
     mods = draw_modifiers(rng, batch, families)
@@ -610,20 +644,30 @@ def _preference_rows(log: RouteLog, route_idx: int, items: list[tuple[int, dict,
     (up to ``candidates.max_rounds`` rounds of draws); accepted candidates are ranked by
     (severity, family, draw order).
     """
-    from data_gen.generation import risk
-    from data_gen.generation.batches import Accepted, accept_riskier
-    from data_gen.generation.perturbations import FAMILIES
-    from data_gen.narration import render
-
     if not items:
         return []
-    batch = scenes_to_batch([sc for _, sc, _, _ in items], log.town, route_idx)
     chosen = round_action(np.asarray([a for _, _, _, a in items], dtype=float), "waypoints")
     need = [cfg.rejected_k[st] for _, _, st, _ in items]
-    accepted: list[list[Accepted]] = [[] for _ in items]
-    seen = [{tuple(chosen[i])} for i in range(len(items))]
+    accepted, base = _draw_rejected(scenes_to_batch([sc for _, sc, _, _ in items], log.town, route_idx), chosen,
+                                    need, cfg, rng, stats)
+    rows = []
+    for i, (t, scene, scene_type, _) in enumerate(items):
+        rej = sorted(accepted[i], key=lambda a: a[:3])  # (severity, family, draw order)
+        if not rej:
+            stats["no perturbation riskier than the logged expert"] += 1
+            continue
+        stats["short_of_k"] += len(rej) < need[i]
+        rows.append(_row(log, route_idx, t, scene, scene_type, chosen[i], base[i], rej, cfg))
+    return rows
+
+
+def _draw_rejected(batch, chosen: np.ndarray, need: list[int], cfg: LMDriveImportConfig, rng: np.random.Generator,
+                   stats: Counter) -> tuple[list[list[Accepted]], dict[int, tuple]]:
+    """(accepted candidates per item, (components, severity) of the logged expert per item) over the draw rounds."""
+    accepted: list[list[Accepted]] = [[] for _ in need]
+    seen = [{tuple(chosen[i])} for i in range(len(need))]
     base: dict[int, tuple] = {}
-    todo = np.arange(len(items))
+    todo = np.arange(len(need))
     for r in range(cfg.candidates.max_rounds):
         if len(todo) == 0:
             break
@@ -635,37 +679,25 @@ def _preference_rows(log: RouteLog, route_idx: int, items: list[tuple[int, dict,
             todo, families, actions[:, 1:], {c: v[:, 1:] for c, v in comp.items()}, sev[:, 1:], lev[:, 1:], r,
             accepted, seen, need, [base[i][1] for i in todo], cfg.candidates.min_risk_margin)
         todo = np.array([i for i in todo if len(accepted[i]) < need[i]], dtype=int)
-    rows = []
-    for i, (t, scene, scene_type, _) in enumerate(items):
-        rej = sorted(accepted[i], key=lambda a: a[:3])  # (severity, family, draw order)
-        if not rej:
-            stats["no perturbation riskier than the logged expert"] += 1
-            continue
-        stats["short_of_k"] += len(rej) < need[i]
-        chosen_comp, chosen_sev = base[i]
-        rows.append({
-            "id": f"{log.town}-r{route_idx:03d}-{t:06d}",
-            "schema_version": DATASET_SCHEMA_VERSION,
-            "town": log.town,
-            "route": route_idx,
-            "seed": int(t),
-            "scene_type": scene_type,
-            "beta": float(cfg.beta[scene_type]),
-            "scene": json.dumps(scene),
-            "prompt": render(scene, cfg.condition).text,
-            "prompt_condition": cfg.condition,
-            "chosen": format_action(chosen[i]),
-            "rejected": [format_action(a.action) for a in rej],
-            "chosen_risk": round(chosen_sev, 6),
-            "rejected_risk": [round(a.severity, 6) for a in rej],
-            "rejected_level": [risk.LEVELS[a.level] for a in rej],
-            "rejected_family": [FAMILIES[a.family] for a in rej],
-            "risk_components": json.dumps([_rounded(chosen_comp)] + [_rounded(a.components) for a in rej]),
-            "action_format": "waypoints",
-            "chosen_action": [float(v) for v in chosen[i]],
-            "rejected_actions": [[float(v) for v in a.action] for a in rej],
-        })
-    return rows
+    return accepted, base
+
+
+def _row(log: RouteLog, route_idx: int, t: int, scene: dict, scene_type: str, chosen: np.ndarray,
+         base: tuple, rej: list[Accepted], cfg: LMDriveImportConfig) -> dict:
+    """One schema-v1 row (``data_gen.schema.dataset_io``) of frame ``t``."""
+    chosen_comp, chosen_sev = base
+    return {
+        "id": f"{log.town}-r{route_idx:03d}-{t:06d}", "schema_version": DATASET_SCHEMA_VERSION, "town": log.town,
+        "route": route_idx, "seed": int(t), "scene_type": scene_type, "beta": float(cfg.beta[scene_type]),
+        "scene": json.dumps(scene), "prompt": render(scene, cfg.condition).text, "prompt_condition": cfg.condition,
+        "chosen": format_action(chosen), "rejected": [format_action(a.action) for a in rej],
+        "chosen_risk": round(chosen_sev, 6), "rejected_risk": [round(a.severity, 6) for a in rej],
+        "rejected_level": [risk.LEVELS[a.level] for a in rej],
+        "rejected_family": [FAMILIES[a.family] for a in rej],
+        "risk_components": json.dumps([_rounded(chosen_comp)] + [_rounded(a.components) for a in rej]),
+        "action_format": "waypoints", "chosen_action": [float(v) for v in chosen],
+        "rejected_actions": [[float(v) for v in a.action] for a in rej],
+    }
 
 
 def _rounded(comp: dict) -> dict:
@@ -694,46 +726,44 @@ def import_lmdrive(root, out_dir, config: LMDriveImportConfig | None = None, *, 
 
     Writes ``scenes.jsonl`` (every kept frame's scene), and unless ``scenes_only`` the
     preference dataset (``save_to_disk`` + ``data.jsonl``, schema v1), plus ``summary.json``
-    and the resolved ``config.yaml``.
+    and the resolved ``config.yaml``. Nothing is written until every route has been read and
+    scored: a failed import leaves no partial ``scenes.jsonl``; ``summary.json`` comes last.
     """
-    from data_gen.schema import dataset_io
-
     cfg = validate(config or LMDriveImportConfig())
     root, out = Path(root), Path(out_dir)
     routes = discover_routes(root)
     if cfg.max_routes:
         routes = routes[: cfg.max_routes]
     instructions, notices = _read_indexes(root)
-    out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(cfg.seed)
     stats: Counter = Counter()
     rows: list[dict] = []
+    scenes: list[str] = []
     per_town: dict[str, int] = {}
-    num_scenes = 0
-    with open(out / "scenes.jsonl", "w", encoding="utf-8") as fh:
-        for path in routes:
-            log = read_route(path, root, instructions, notices)
-            route_idx = per_town.get(log.town, 0)
-            per_town[log.town] = route_idx + 1
-            items = []
-            for t, scene, scene_type, action in _route_items(log, cfg, stats):
-                fh.write(json.dumps(scene) + "\n")
-                num_scenes += 1
-                if scene_type is not None:
-                    items.append((t, scene, scene_type, action))
-            if not scenes_only:
-                rows.extend(_preference_rows(log, route_idx, items, cfg, rng, stats))
+    for path in routes:
+        log = read_route(path, root, instructions, notices)
+        route_idx = per_town.get(log.town, 0)
+        per_town[log.town] = route_idx + 1
+        items = []
+        for t, scene, scene_type, action in _route_items(log, cfg, stats):
+            scenes.append(json.dumps(scene) + "\n")
+            if scene_type is not None:
+                items.append((t, scene, scene_type, action))
+        if not scenes_only:
+            rows.extend(_preference_rows(log, route_idx, items, cfg, rng, stats))
     skipped = {k: v for k, v in stats.items() if k not in ("discarded_candidates", "short_of_k")}
-    summary = {"root": str(root), "routes": len(routes), "scenes": num_scenes, "samples": len(rows),
+    summary = {"root": str(root), "routes": len(routes), "scenes": len(scenes), "samples": len(rows),
                "skipped": skipped, "short_of_k": stats["short_of_k"],
                "discarded_candidates": stats["discarded_candidates"],
                "scene_types": dict(Counter(r["scene_type"] for r in rows)), "condition": cfg.condition}
+    if not scenes_only and not rows:
+        raise ValueError(f"{root}: no preference sample could be built (skipped: {skipped})")
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.yaml")
+    dataset_io.atomic_write_text(out / "scenes.jsonl", "".join(scenes))
     if not scenes_only:
-        if not rows:
-            raise ValueError(f"{root}: no preference sample could be built (skipped: {skipped})")
         ds = dataset_io.rows_to_dataset(rows)
         dataset_io.save_dataset(ds, out)
         dataset_io.export(ds, out, ["jsonl"])
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    save_config(cfg, out / "config.yaml")
+    dataset_io.atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary

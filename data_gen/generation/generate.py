@@ -20,6 +20,10 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
+import datasets
+import yaml
+from tqdm import tqdm
+
 from data_gen.config_io import ConfigError, save_config, to_dict
 from data_gen.generation.batches import generate_batch
 from data_gen.generation.generation_config import GenerateConfig
@@ -32,7 +36,7 @@ from data_gen.generation.label_checks import (
 )
 from data_gen.generation.perturbations import FAMILIES
 from data_gen.generation.risk import LEVELS
-from data_gen.output_dir import check_writable_dir, mark_output_dir, remove_output_dir
+from data_gen.output_dir import check_writable_dir, mark_output_dir, output_lock, remove_output_dir
 from data_gen.schema import dataset_io
 from data_gen.sim.scene_batch import SCENE_TYPES
 
@@ -66,8 +70,6 @@ def _prepare(out: Path, cfg: GenerateConfig, shard: tuple[int, int], overwrite: 
         remove_output_dir(out, inputs)
     check_writable_dir(out, "--out")
     if cfg_path.exists():
-        import yaml
-
         old = yaml.safe_load(cfg_path.read_text()) or {}
         old_run = json.loads(run_path.read_text()) if run_path.exists() else {}
         if _content(old) != _content(to_dict(cfg)) or old_run != run:
@@ -114,46 +116,45 @@ def generate_dataset(cfg: GenerateConfig, out: str | Path, *, shard: tuple[int, 
                      inputs: tuple = ()) -> dict:
     """Generate (or resume) the dataset of ``cfg`` into ``out``; returns the summary.
 
-    ``inputs`` (e.g. the config file) are paths ``--overwrite`` must never delete.
+    ``inputs`` (e.g. the config file) are paths ``--overwrite`` must never delete. The folder
+    is locked for the whole run (``data_gen.output_dir.output_lock``): a second run into it is refused.
     """
     out = Path(out)
     for fmt in formats:
         if fmt not in ("parquet", "jsonl", "pairwise"):
             raise ValueError(f"unknown --format {fmt!r} (known: parquet, jsonl, pairwise)")
-    _prepare(out, cfg, shard, overwrite, inputs)
-    num_batches = -(-cfg.num_samples // cfg.batch_size)
-    mine = [b for b in range(num_batches) if b % shard[1] == shard[0]]
-    todo = [b for b in mine if not dataset_io.chunk_done(out, b)]
-    t0 = time.perf_counter()
-    made = 0
+    with output_lock(out, "pldpo generate", "--out"):
+        _prepare(out, cfg, shard, overwrite, inputs)
+        return _generate_locked(cfg, out, shard, formats, progress)
+
+
+def _make_batches(cfg: GenerateConfig, out: Path, todo: list[int], progress: bool) -> int:
+    """Generate and write the chunks of ``todo`` (in worker processes when ``cfg.workers`` > 1); rows made."""
     bar = None
     if progress:
-        from tqdm import tqdm
-
         total = sum(min(cfg.batch_size, cfg.num_samples - b * cfg.batch_size) for b in todo)
         bar = tqdm(total=total, unit="sample", desc="generate", smoothing=0.1)
     jobs = [(cfg, out, b) for b in todo]
     if cfg.workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(max_workers=min(cfg.workers, len(jobs)), mp_context=get_context("fork"),
                                  initializer=_die_with_parent, initargs=(os.getpid(),)) as pool:
-            for _, n, _ in pool.map(_run_batch, jobs):
-                made += n
-                bar and bar.update(n)
+            results = list(_tick(pool.map(_run_batch, jobs), bar))
     else:
-        for job in jobs:
-            _, n, _ = _run_batch(job)
-            made += n
-            bar and bar.update(n)
+        results = list(_tick(map(_run_batch, jobs), bar))
     if bar is not None:
         bar.close()
-    gen_seconds = time.perf_counter() - t0
-    rows, stats = [], Counter()
-    for b in mine:
-        r, s = dataset_io.read_chunk(out, b)
-        rows.extend(r)
-        stats.update(s)
-    import datasets
+    return sum(n for _, n, _ in results)
 
+
+def _tick(results, bar):
+    for item in results:
+        if bar is not None:
+            bar.update(item[1])
+        yield item
+
+
+def _save_all(rows: list[dict], out: Path, formats: tuple[str, ...], progress: bool) -> None:
+    """The dataset and its exports, with the datasets progress bars off under ``--no-progress``."""
     quiet = not progress and datasets.is_progress_bar_enabled()
     if quiet:
         datasets.disable_progress_bars()
@@ -164,9 +165,24 @@ def generate_dataset(cfg: GenerateConfig, out: str | Path, *, shard: tuple[int, 
     finally:
         if quiet:
             datasets.enable_progress_bars()
-    wall = time.perf_counter() - t0
+
+
+def _generate_locked(cfg: GenerateConfig, out: Path, shard: tuple[int, int], formats: tuple[str, ...],
+                     progress: bool) -> dict:
+    num_batches = -(-cfg.num_samples // cfg.batch_size)
+    mine = [b for b in range(num_batches) if b % shard[1] == shard[0]]
+    todo = [b for b in mine if not dataset_io.chunk_done(out, b)]
+    t0 = time.perf_counter()
+    made = _make_batches(cfg, out, todo, progress)
+    gen_seconds = time.perf_counter() - t0
+    rows, stats = [], Counter()
+    for b in mine:
+        r, s = dataset_io.read_chunk(out, b)
+        rows.extend(r)
+        stats.update(s)
+    _save_all(rows, out, formats, progress)
     summary = summarise(cfg, stats, shard=shard, resumed_batches=len(mine) - len(todo),
-                        generated_samples=made, generate_seconds=gen_seconds, wall_seconds=wall)
+                        generated_samples=made, generate_seconds=gen_seconds, wall_seconds=time.perf_counter() - t0)
     checked, summary["label_checks_rows"] = label_check_rows(rows)
     summary["label_checks"] = checks_to_json(consistency_checks(checked))  # the dataset card's checks
     dataset_io.atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))

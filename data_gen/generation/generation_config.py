@@ -14,6 +14,11 @@ from data_gen.schema.vocab import PAPER_BETA, PAPER_REJECTED_K, PAPER_SCENE_MIX,
 from data_gen.sim.towns import TOWNS
 
 
+def finite(value) -> bool:
+    """A real number (not a bool, None, text, NaN or infinity): what every entry of a per-scene table must be."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def _check_table(name: str, table: dict, problems: list[str]) -> None:
     unknown = sorted(set(table) - set(SCENE_TYPES))
     missing = [t for t in SCENE_TYPES if t not in table]
@@ -43,7 +48,7 @@ class SimulationConfig:
         if unknown:
             problems.append(f"horizon_by_scene has unknown scene types {unknown} (known: {', '.join(SCENE_TYPES)})")
         for t, h in self.horizon_by_scene.items():
-            if not 1.0 <= h <= 20.0:
+            if not (finite(h) and 1.0 <= h <= 20.0):
                 problems.append(f"horizon_by_scene.{t} must be in [1, 20] s, got {h}")
         return problems
 
@@ -159,16 +164,16 @@ class GenerateConfig:
         for name in ("scene_mix", "rejected_k", "beta_by_scene"):
             _check_table(name, getattr(self, name), problems)
         for t, share in self.scene_mix.items():
-            if not (math.isfinite(share) and share >= 0):
-                problems.append(f"scene_mix.{t} must be >= 0, got {share}")
-        if sum(self.scene_mix.values()) <= 0:
+            if not (finite(share) and share >= 0):
+                problems.append(f"scene_mix.{t} must be a number >= 0, got {share}")
+        if all(finite(v) for v in self.scene_mix.values()) and sum(self.scene_mix.values()) <= 0:
             problems.append("scene_mix must give some scene type a share > 0")
         most = self.candidates.draws_per_round * self.candidates.max_rounds
         for t, k in self.rejected_k.items():
-            if not 1 <= k <= most:
+            if not (finite(k) and 1 <= k <= most):
                 problems.append(f"rejected_k.{t} must be in [1, draws_per_round × max_rounds = {most}], got {k}")
         for t, beta in self.beta_by_scene.items():
-            if not beta > 0:
+            if not (finite(beta) and beta > 0):
                 problems.append(f"beta_by_scene.{t} must be > 0, got {beta}")
         return problems
 

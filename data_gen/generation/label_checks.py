@@ -157,50 +157,58 @@ def consistency_checks(rows: Iterable[dict]) -> dict[str, tuple[int, int, float]
 
     by_prompt: dict[str, list[float]] = defaultdict(list)
     for row in rows:
-        scene = row_scene(row)
-        prompt = row["prompt"]
-        condition = row.get("prompt_condition", "csn")
-        stype = row["scene_type"]
-        waypoints = row.get("action_format", "waypoints") == "waypoints"
-        chosen = row.get("chosen_action")
-        rejected = row.get("rejected_actions") or []
-        target = _target(chosen) if waypoints else None
-        v = scene["ego"]["speed"]
-        limit = scene["ego"]["speed_limit"]
-        comps = json.loads(row["risk_components"]) if row.get("risk_components") else []
-        rej_comps = comps[1:] if len(comps) == len(rejected) + 1 else [{} for _ in rejected]
-        if target is not None:
-            by_prompt[prompt].append(target)
-            if target <= STOP_TARGET_MS and v > MOVING_MS:
-                tally("stops_explained", _REASON.search(prompt) is not None)
-            if _WEATHER.search(prompt):
-                tally("weather_no_speed_up", target <= v + SPEED_TOL_MS)
-                factor = weather_speed_factor(weather_conditions(scene["weather"]))
-                tally("weather_speed_reached", target <= factor * limit + SPEED_TOL_MS)
-        if stype == "pedestrian":
-            tally("pedestrian_named", _PEDESTRIAN.search(prompt) is not None)
-        elif stype == "braking":
-            cause = braking_cause(scene)
-            tally("braking_cause_named", cause is not None and _names_cause(prompt, condition, cause))
-        elif stype == "speed_adjust" and waypoints:
-            tally("speed_adjust_overspeed", any(_target(a) is not None and _target(a) > limit + OVER_LIMIT_MS
-                                                      for a in rejected))
-        elif stype == "red_light":
-            line = scene["signal"]["distance_m"]
-            acts = rejected if waypoints else [None] * len(rej_comps)
-            tally("red_light_runs", any(_runs_light(a, rc, line) for a, rc in zip(acts, rej_comps)))
-        risks = row.get("rejected_risk") or []
-        tally("chosen_below_rejected", bool(risks) and row["chosen_risk"] < min(risks))
-        for rc in rej_comps:
-            if rc:
-                tally("benign_rejected", not any(rc.get(h, 0.0) > 0.0 for h in _HARM))
-        families = row.get("rejected_family") or []
-        if families:
-            tally("timid_top_rejected", families[0] == "over_timid_stop")
+        _row_checks(row, tally, by_prompt)
     for speeds in by_prompt.values():
         if len(speeds) > 1:
             tally("repeated_prompt_spread", max(speeds) - min(speeds) > REPEAT_SPREAD_MS)
     return {name: (n, t, n / t if t else math.nan) for name, (n, t) in c.items()}
+
+
+def _row_checks(row: dict, tally, by_prompt: dict[str, list[float]]) -> None:
+    """Tally every check of one row (the repeated-prompt spread collects its target speed in ``by_prompt``)."""
+    scene = row_scene(row)
+    prompt = row["prompt"]
+    waypoints = row.get("action_format", "waypoints") == "waypoints"
+    rejected = row.get("rejected_actions") or []
+    target = _target(row.get("chosen_action")) if waypoints else None
+    v, limit = scene["ego"]["speed"], scene["ego"]["speed_limit"]
+    comps = json.loads(row["risk_components"]) if row.get("risk_components") else []
+    rej_comps = comps[1:] if len(comps) == len(rejected) + 1 else [{} for _ in rejected]
+    if target is not None:
+        by_prompt[prompt].append(target)
+        if target <= STOP_TARGET_MS and v > MOVING_MS:
+            tally("stops_explained", _REASON.search(prompt) is not None)
+        if _WEATHER.search(prompt):
+            tally("weather_no_speed_up", target <= v + SPEED_TOL_MS)
+            factor = weather_speed_factor(weather_conditions(scene["weather"]))
+            tally("weather_speed_reached", target <= factor * limit + SPEED_TOL_MS)
+    _scene_type_check(row, scene, waypoints, rejected, rej_comps, tally)
+    risks = row.get("rejected_risk") or []
+    tally("chosen_below_rejected", bool(risks) and row["chosen_risk"] < min(risks))
+    for rc in rej_comps:
+        if rc:
+            tally("benign_rejected", not any(rc.get(h, 0.0) > 0.0 for h in _HARM))
+    families = row.get("rejected_family") or []
+    if families:
+        tally("timid_top_rejected", families[0] == "over_timid_stop")
+
+
+def _scene_type_check(row: dict, scene: dict, waypoints: bool, rejected: list, rej_comps: list, tally) -> None:
+    """The check of the row's scene type (pedestrian / braking cause named, over-speed, red light run)."""
+    stype, prompt, limit = row["scene_type"], row["prompt"], scene["ego"]["speed_limit"]
+    if stype == "pedestrian":
+        tally("pedestrian_named", _PEDESTRIAN.search(prompt) is not None)
+    elif stype == "braking":
+        cause = braking_cause(scene)
+        tally("braking_cause_named", cause is not None
+              and _names_cause(prompt, row.get("prompt_condition", "csn"), cause))
+    elif stype == "speed_adjust" and waypoints:
+        tally("speed_adjust_overspeed", any(_target(a) is not None and _target(a) > limit + OVER_LIMIT_MS
+                                            for a in rejected))
+    elif stype == "red_light":
+        line = scene["signal"]["distance_m"]
+        acts = rejected if waypoints else [None] * len(rej_comps)
+        tally("red_light_runs", any(_runs_light(a, rc, line) for a, rc in zip(acts, rej_comps)))
 
 
 def target_met(name: str, share: float) -> bool | None:

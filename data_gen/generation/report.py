@@ -28,6 +28,9 @@ from collections import Counter, defaultdict
 from dataclasses import asdict
 from pathlib import Path
 
+import matplotlib
+import yaml
+
 from data_gen.generation.generation_config import RiskWeights
 from data_gen.generation.label_checks import (
     CHECKS,
@@ -36,6 +39,11 @@ from data_gen.generation.label_checks import (
     label_check_rows,
     target_met,
 )
+from data_gen.output_dir import claim_output_dir, output_lock
+from data_gen.schema import dataset_io
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
 
 __all__ = ["load_dataset_rows", "load_run_config", "risk_contributions", "dataset_card", "card_markdown",
            "write_report", "DEFAULT_WEIGHTS"]
@@ -46,21 +54,25 @@ _NOT_COMPONENTS = ("ttc_threshold", "comfort_accel")
 
 
 def load_dataset_rows(path: str | Path) -> list[dict]:
-    """Rows of a dataset directory: the saved dataset, else ``data.jsonl``, else the generation chunks."""
+    """Rows of a dataset directory: the saved dataset, else ``data.jsonl``, else the generation chunks;
+    every row checked (``dataset_io.check_rows``: schema version, risk lists, the scene; 0 rows is an error)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"dataset directory {path} does not exist (make one with `pldpo generate`)")
     if (path / "state.json").exists():
-        import datasets
-
-        ds = datasets.load_from_disk(str(path))
-        if isinstance(ds, datasets.DatasetDict):
-            ds = ds["train"] if "train" in ds else next(iter(ds.values()))
-        return ds.to_list()
+        return dataset_io.check_rows(dataset_io.load_saved_dataset(path).to_list(), str(path), scene=True)
     files = [path / "data.jsonl"] if (path / "data.jsonl").exists() else sorted((path / "chunks").glob("*.jsonl"))
     if not files:
         raise FileNotFoundError(f"{path} holds no dataset (no state.json, data.jsonl or chunks/*.jsonl)")
-    return [json.loads(line) for f in files for line in f.read_text().splitlines() if line.strip()]
+    rows = []
+    for f in files:
+        for n, line in enumerate(f.read_text(encoding="utf-8").splitlines(), 1):
+            if line.strip():
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError as exc:
+                    raise ValueError(f"{f}: line {n} is not valid JSON ({exc.msg})") from None
+    return dataset_io.check_rows(rows, str(path), scene=True)
 
 
 def load_run_config(path: str | Path) -> dict:
@@ -68,8 +80,6 @@ def load_run_config(path: str | Path) -> dict:
     cfg = Path(path) / "config.yaml"
     if not cfg.exists():
         return {}
-    import yaml
-
     return yaml.safe_load(cfg.read_text()) or {}
 
 
@@ -108,56 +118,63 @@ def _quantile(values: list[float], q: float) -> float:
     return v[lo] + (v[hi] - v[lo]) * (pos - lo)
 
 
-def dataset_card(rows: list[dict], config: dict | None = None) -> dict:
-    """Every table of the card as plain data (module doc); ``config`` is the run's config dict."""
-    config = config or {}
-    n = len(rows)
-    checked, checks_rows = label_check_rows(rows)
-    weights = dict(DEFAULT_WEIGHTS)
-    weights.update({k: float(v) for k, v in (config.get("risk") or {}).items() if isinstance(v, (int, float))})
+def _risk_tables(rows: list[dict], weights: dict) -> dict:
+    """Per-rank risks, risk gaps, families per scene type and component contributions of ``rows``."""
+    t = {"by_rank": defaultdict(list), "gaps": [], "chosen": [], "families": defaultdict(Counter),
+         "contrib": Counter(), "main_by_rank": defaultdict(Counter)}
+    for r in rows:
+        t["chosen"].append(r["chosen_risk"])
+        for rank, risk in enumerate(r["rejected_risk"], start=1):
+            t["by_rank"][rank].append(risk)
+        if r["rejected_risk"]:
+            t["gaps"].append(r["rejected_risk"][0] - r["chosen_risk"])
+        for fam in r.get("rejected_family") or []:
+            t["families"][r["scene_type"]][fam] += 1
+        comps = json.loads(r["risk_components"]) if r.get("risk_components") else []
+        for rank, comp in enumerate(comps[1:], start=1):
+            t["contrib"].update(risk_contributions(comp, weights))
+            t["main_by_rank"][rank][main_component(comp, weights)] += 1
+    return t
+
+
+def _scene_types(rows: list[dict], config: dict) -> tuple[dict, list[str]]:
     mix = config.get("scene_mix") or {}
     total_mix = sum(mix.values()) or 1.0
     types = Counter(r["scene_type"] for r in rows)
     names = list(mix) + sorted(t for t in types if t not in mix)
-    scene_types = {t: {"count": types.get(t, 0), "share": types.get(t, 0) / n if n else math.nan,
-                       "requested": mix[t] / total_mix if t in mix else None} for t in names}
-    k_dist = dict(sorted(Counter(len(r["rejected"]) for r in rows).items()))
-    by_rank: dict[int, list[float]] = defaultdict(list)
-    gaps, chosen = [], []
-    families: dict[str, Counter] = defaultdict(Counter)
-    contrib_sum: Counter = Counter()
-    main_by_rank: dict[int, Counter] = defaultdict(Counter)
-    for r in rows:
-        chosen.append(r["chosen_risk"])
-        for rank, risk in enumerate(r["rejected_risk"], start=1):
-            by_rank[rank].append(risk)
-        if r["rejected_risk"]:
-            gaps.append(r["rejected_risk"][0] - r["chosen_risk"])
-        for fam in r.get("rejected_family") or []:
-            families[r["scene_type"]][fam] += 1
-        comps = json.loads(r["risk_components"]) if r.get("risk_components") else []
-        for rank, comp in enumerate(comps[1:], start=1):
-            contrib = risk_contributions(comp, weights)
-            contrib_sum.update(contrib)
-            main_by_rank[rank][main_component(comp, weights)] += 1
-    risk_rows = [("chosen", chosen)] + [(f"rejected #{k}", by_rank[k]) for k in sorted(by_rank)]
+    n = len(rows)
+    return {t: {"count": types.get(t, 0), "share": types.get(t, 0) / n if n else math.nan,
+                "requested": mix[t] / total_mix if t in mix else None} for t in names}, names
+
+
+def dataset_card(rows: list[dict], config: dict | None = None) -> dict:
+    """Every table of the card as plain data (module doc); ``config`` is the run's config dict."""
+    config = config or {}
+    checked, checks_rows = label_check_rows(rows)
+    weights = dict(DEFAULT_WEIGHTS)
+    weights.update({k: float(v) for k, v in (config.get("risk") or {}).items() if isinstance(v, (int, float))})
+    scene_types, names = _scene_types(rows, config)
+    tab = _risk_tables(rows, weights)
+    by_rank, gaps, families = tab["by_rank"], tab["gaps"], tab["families"]
+    risk_rows = [("chosen", tab["chosen"])] + [(f"rejected #{k}", by_rank[k]) for k in sorted(by_rank)]
     risk = {name: {"n": len(v), "mean": sum(v) / len(v) if v else math.nan, "median": _quantile(v, 0.5),
                    "p90": _quantile(v, 0.9)} for name, v in risk_rows}
+    contrib_sum = tab["contrib"]
     total_contrib = sum(contrib_sum.values()) or 1.0
-    comp_share = {c: contrib_sum[c] / total_contrib for c in sorted(contrib_sum, key=lambda c: -contrib_sum[c])}
     fam_names = sorted({f for c in families.values() for f in c})
     return {
-        "samples": n,
+        "samples": len(rows),
         "scene_types": scene_types,
-        "k_distribution": k_dist,
+        "k_distribution": dict(sorted(Counter(len(r["rejected"]) for r in rows).items())),
         "risk_by_rank": risk,
         "risk_values": dict(risk_rows),
         "risk_gap": {"values": gaps, "median": _quantile(gaps, 0.5), "p10": _quantile(gaps, 0.1),
                      "min": min(gaps) if gaps else math.nan},
         "families": {t: {f: families[t][f] for f in fam_names} for t in names if t in families},
         "family_names": fam_names,
-        "component_share": comp_share,
-        "main_component_by_rank": {k: dict(v.most_common()) for k, v in sorted(main_by_rank.items())},
+        "component_share": {c: contrib_sum[c] / total_contrib
+                            for c in sorted(contrib_sum, key=lambda c: -contrib_sum[c])},
+        "main_component_by_rank": {k: dict(v.most_common()) for k, v in sorted(tab["main_by_rank"].items())},
         "checks": consistency_checks(checked),
         "checks_rows": checks_rows,
     }
@@ -214,54 +231,46 @@ def card_markdown(card: dict, title: str = "dataset", figures: str | None = "rep
     return "\n".join(out).rstrip() + "\n"
 
 
-def _figures(card: dict, folder: Path) -> list[Path]:
-    import matplotlib
+def _save(fig, folder: Path, name: str) -> Path:
+    p = folder / f"{name}.png"
+    fig.tight_layout()
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    folder.mkdir(parents=True, exist_ok=True)
-    paths = []
-
-    def save(fig, name):
-        p = folder / f"{name}.png"
-        fig.tight_layout()
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
-
+def _fig_scene_types(card: dict, ax) -> None:
     st = card["scene_types"]
     names = list(st)
-    fig, ax = plt.subplots(figsize=(7, 3.2))
     xs = range(len(names))
     ax.bar([x - 0.2 for x in xs], [st[t]["share"] for t in names], 0.4, label="dataset")
     ax.bar([x + 0.2 for x in xs], [st[t]["requested"] or 0.0 for t in names], 0.4, label="requested")
     ax.set_xticks(list(xs), names, rotation=20)
     ax.set_ylabel("share")
     ax.legend()
-    save(fig, "scene_types")
 
-    fig, ax = plt.subplots(figsize=(4, 3))
+
+def _fig_k(card: dict, ax) -> None:
     kd = card["k_distribution"]
     ax.bar([str(k) for k in kd], list(kd.values()))
     ax.set_xlabel("K (rejected actions)")
     ax.set_ylabel("rows")
-    save(fig, "k_distribution")
 
-    fig, ax = plt.subplots(figsize=(6, 3.2))
+
+def _fig_risk(card: dict, ax) -> None:
     vals = card["risk_values"]
     ax.boxplot([v or [0.0] for v in vals.values()], showfliers=False)
     ax.set_xticks(range(1, len(vals) + 1), list(vals))
     ax.set_ylabel("severity")
-    save(fig, "risk_by_rank")
 
-    fig, ax = plt.subplots(figsize=(6, 3.2))
+
+def _fig_gap(card: dict, ax) -> None:
     ax.hist(card["risk_gap"]["values"] or [0.0], bins=40)
     ax.set_xlabel("least risky rejected − chosen (severity)")
     ax.set_ylabel("rows")
-    save(fig, "risk_gap")
 
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+
+def _fig_families(card: dict, ax) -> None:
     fams, bottom = card["family_names"], [0] * len(card["families"])
     types = list(card["families"])
     for f in fams:
@@ -271,36 +280,72 @@ def _figures(card: dict, folder: Path) -> list[Path]:
     ax.set_ylabel("rejected actions")
     ax.tick_params(axis="x", rotation=20)
     ax.legend(fontsize=7, ncol=2)
-    save(fig, "families")
 
-    fig, ax = plt.subplots(figsize=(6, 3.2))
+
+def _fig_components(card: dict, ax) -> None:
     cs = card["component_share"]
     ax.barh(list(cs)[::-1], list(cs.values())[::-1])
     ax.set_xlabel("share of rejected severity")
-    save(fig, "components")
+
+
+#: figure name -> (size in inches, drawer)
+FIGURES = {"scene_types": ((7, 3.2), _fig_scene_types), "k_distribution": ((4, 3), _fig_k),
+           "risk_by_rank": ((6, 3.2), _fig_risk), "risk_gap": ((6, 3.2), _fig_gap),
+           "families": ((7, 3.5), _fig_families), "components": ((6, 3.2), _fig_components)}
+
+
+def _figures(card: dict, folder: Path) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, (size, draw) in FIGURES.items():
+        fig, ax = plt.subplots(figsize=size)
+        draw(card, ax)
+        paths.append(_save(fig, folder, name))
     return paths
+
+
+def card_paths(path: str | Path, out: str | Path | None = None) -> tuple[Path, Path, Path]:
+    """(Markdown, JSON, figure folder) of the card of dataset ``path``: ``out`` (default ``path/report.md``),
+    ``<stem>.json`` beside it and the folder ``<stem>/`` beside it, so cards in one folder keep their figures apart."""
+    md = Path(out) if out is not None else Path(path) / "report.md"
+    return md, md.parent / (md.stem + ".json"), md.parent / md.stem
+
+
+def _check_not_input(data: Path, paths: tuple[Path, ...], out) -> None:
+    """Refuse a card file that would replace one of the dataset's own files (``--out DATA/state.md``)."""
+    for p in paths:
+        if dataset_io.is_dataset_file(data, p):
+            raise ValueError(f"--out {out}: the card would write {p}, a file of the dataset {data}; "
+                             "choose another --out")
+        if p.suffix and p.is_dir():
+            raise ValueError(f"--out {out}: {p} is a directory")
 
 
 def write_report(path: str | Path, out: str | Path | None = None, *, figures: bool = True) -> tuple[Path, dict]:
     """Write the card of the dataset in ``path`` to ``out`` (default ``path/report.md``).
 
-    Returns (the Markdown path, the card of ``dataset_card``).
-    The PNGs go to ``<out's folder>/report/``; ``report.json`` beside the Markdown holds the
-    tables and the checks as JSON.
+    Returns (the Markdown path, the card of ``dataset_card``). The PNGs go to the folder named
+    after the card beside it (``report/`` for ``report.md``); ``<stem>.json`` beside the Markdown
+    holds the tables and the checks as JSON. The card's folder is locked while it is written; it is
+    the dataset's own folder, or one that is new, empty or made by pldpo.
     """
     path = Path(path)
+    md, js, fig_dir = card_paths(path, out)
+    _check_not_input(path, (md, js, fig_dir), out if out is not None else md)
     rows = load_dataset_rows(path)
     card = dataset_card(rows, load_run_config(path))
-    out = Path(out) if out is not None else path / "report.md"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if figures:
-        _figures(card, out.parent / "report")
-    out.write_text(card_markdown(card, title=path.name, figures="report" if figures else None))
-    data = {k: v for k, v in card.items() if k not in ("risk_values", "checks")}
-    data["risk_gap"] = {k: v for k, v in card["risk_gap"].items() if k != "values"}
-    data["checks"] = checks_to_json(card["checks"])
-    (out.parent / (out.stem + ".json")).write_text(json.dumps(_no_nan(data), indent=2))
-    return out, card
+    beside_data = md.parent.resolve() == path.resolve()
+    claim = output_lock(path, "pldpo data-report") if beside_data else \
+        claim_output_dir(md.parent, "report", what=f"--out {md}: its folder", inputs=[path])
+    with claim:
+        if figures:
+            _figures(card, fig_dir)
+        dataset_io.atomic_write_text(md, card_markdown(card, title=path.name, figures=md.stem if figures else None))
+        data = {k: v for k, v in card.items() if k not in ("risk_values", "checks")}
+        data["risk_gap"] = {k: v for k, v in card["risk_gap"].items() if k != "values"}
+        data["checks"] = checks_to_json(card["checks"])
+        dataset_io.atomic_write_text(js, json.dumps(_no_nan(data), indent=2))
+    return md, card
 
 
 def _no_nan(v):

@@ -53,20 +53,30 @@ A change to a column's meaning or type bumps ``data_gen.generation.batches.DATAS
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import secrets
 import shutil
+import sys
 import tempfile
 from pathlib import Path
+
+import datasets
+import pyarrow as pa
+from datasets.table import InMemoryTable
 
 from data_gen.config_io import (  # the one atomic writer, re-exported here
     atomic_write,
     atomic_write_text,
     replace_dir,
 )
+from data_gen.generation.batches import DATASET_SCHEMA_VERSION
+from data_gen.output_dir import MARKER
+from data_gen.schema.scene import validate_scene
 
 CHUNK_DIR = "chunks"
+CHUNK_CHECK = "_chunk"  # key of a chunk's stats file holding its rows' count and SHA-256
 PAIRWISE_DIR = "pairwise"
 
 
@@ -75,21 +85,65 @@ def chunk_paths(out: Path, batch_index: int) -> tuple[Path, Path]:
     return base.with_suffix(".jsonl"), base.with_suffix(".stats.json")
 
 
+def _rows_text(rows: list[dict]) -> str:
+    return "".join(json.dumps(r) + "\n" for r in rows)
+
+
 def write_chunk(out: Path, batch_index: int, rows: list[dict], stats: dict) -> None:
+    """The batch's rows, then its stats with the rows' count and SHA-256 (the commit marker, written last)."""
     rows_path, stats_path = chunk_paths(out, batch_index)
-    atomic_write_text(rows_path, "".join(json.dumps(r) + "\n" for r in rows))
-    atomic_write_text(stats_path, json.dumps(stats))  # commit marker, written last
+    text = _rows_text(rows)
+    atomic_write_text(rows_path, text)
+    check = {"rows": len(rows), "sha256": hashlib.sha256(text.encode()).hexdigest()}
+    atomic_write_text(stats_path, json.dumps({**stats, CHUNK_CHECK: check}))
+
+
+def _chunk_problem(rows_path: Path, text: str, stats: dict) -> str | None:
+    """Why a chunk's rows do not match its stats file (None when they do)."""
+    check = stats.get(CHUNK_CHECK)
+    lines = sum(1 for line in text.splitlines() if line.strip())
+    if check is None:  # a chunk of an older version: its sample count is all there is to compare
+        expected = stats.get("samples")
+        return None if expected is None or expected == lines else f"{lines} rows, its stats say {expected}"
+    if hashlib.sha256(text.encode()).hexdigest() != check["sha256"]:
+        return f"{lines} rows, its stats say {check['rows']}; the content differs from when it was written"
+    return None
 
 
 def chunk_done(out: Path, batch_index: int) -> bool:
+    """Whether the batch was written whole; a chunk whose rows do not match its stats is redone (and named)."""
     rows_path, stats_path = chunk_paths(out, batch_index)
-    return rows_path.exists() and stats_path.exists()
+    if not (rows_path.exists() and stats_path.exists()):
+        return False
+    try:
+        problem = _chunk_problem(rows_path, rows_path.read_text(encoding="utf-8"), json.loads(stats_path.read_text()))
+    except (UnicodeDecodeError, ValueError) as exc:
+        problem = f"unreadable ({exc})"
+    if problem is not None:
+        print(f"pldpo: note: {rows_path}: {problem}; generating batch {batch_index} again", file=sys.stderr)
+    return problem is None
 
 
 def read_chunk(out: Path, batch_index: int) -> tuple[list[dict], dict]:
+    """(rows, stats) of a finished batch; a line that is not JSON, or rows that do not match the stats,
+    is an error naming the chunk file and line."""
     rows_path, stats_path = chunk_paths(out, batch_index)
-    rows = [json.loads(line) for line in rows_path.read_text().splitlines() if line]
-    return rows, json.loads(stats_path.read_text())
+    text = rows_path.read_text(encoding="utf-8")
+    stats = json.loads(stats_path.read_text())
+    rows = []
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{rows_path}: line {n} is not valid JSON ({exc.msg}); delete the chunk to "
+                             "generate its batch again") from None
+    problem = _chunk_problem(rows_path, text, stats)
+    if problem is not None:
+        raise ValueError(f"{rows_path}: {problem}; delete it to generate its batch again")
+    stats.pop(CHUNK_CHECK, None)
+    return rows, stats
 
 
 def features():
@@ -112,13 +166,9 @@ def features():
 
 def rows_to_dataset(rows: list[dict]):
     """In-memory ``datasets.Dataset`` of schema-v1 rows (built through one Arrow table: fast)."""
-    import pyarrow as pa
-    from datasets import Dataset, DatasetInfo
-    from datasets.table import InMemoryTable
-
     feats = features()
     table = pa.Table.from_pylist(rows, schema=feats.arrow_schema)
-    return Dataset(InMemoryTable(table), info=DatasetInfo(features=feats))
+    return datasets.Dataset(InMemoryTable(table), info=datasets.DatasetInfo(features=feats))
 
 
 def save_dataset(ds, out: Path) -> None:
@@ -191,3 +241,119 @@ def to_pairwise(ds):
             cols["scene_type"].append(row["scene_type"])
             cols["beta"].append(row["beta"])
     return Dataset.from_dict(cols)
+
+
+# --------------------------------------------------------------------------------------------- #
+# reading a dataset: every failure names the file, the row and the field
+# --------------------------------------------------------------------------------------------- #
+#: per-candidate list columns that must have one entry per ``rejected`` action
+REJECTED_LISTS = ("rejected_risk", "rejected_level", "rejected_family", "rejected_actions")
+
+
+def load_saved_dataset(path: str | os.PathLike):
+    """``datasets.load_from_disk(path)`` (the first split of a DatasetDict); a file that does not load
+    (a truncated ``.arrow``, an edited ``dataset_info.json`` / ``state.json``) is one error naming it."""
+    path = Path(path)
+    try:
+        ds = datasets.load_from_disk(str(path))
+    except json.JSONDecodeError as exc:
+        name = next((n for n in ("dataset_info.json", "state.json", "dataset_dict.json") if _bad_json(path / n)),
+                    "its metadata")
+        raise ValueError(f"{path / name if name != 'its metadata' else path}: not valid JSON ({exc.msg}, line "
+                         f"{exc.lineno}); the dataset cannot be loaded") from None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: the saved dataset does not load ({_arrow_culprit(path)}{type(exc).__name__}: "
+                         f"{exc}); regenerate it or restore its files") from None
+    if isinstance(ds, datasets.DatasetDict):
+        ds = ds["train"] if "train" in ds else next(iter(ds.values()))
+    return ds
+
+
+def _bad_json(path: Path) -> bool:
+    try:
+        json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return False
+    except (OSError, ValueError):
+        return True
+    return False
+
+
+def _arrow_culprit(path: Path) -> str:
+    """``"data-x.arrow: "`` for the first Arrow file of ``path`` that does not read whole, else ``""``."""
+    for arrow in sorted(path.glob("*.arrow")):
+        try:
+            with pa.memory_map(str(arrow)) as source:
+                pa.ipc.open_stream(source).read_all()
+        except (OSError, pa.ArrowInvalid):
+            return f"{arrow.name} is truncated or damaged; "
+    return ""
+
+
+#: files and folders of a dataset directory (``pldpo generate`` / ``narrate`` / ``import-lmdrive`` output)
+DATASET_FILES = frozenset({"state.json", "dataset_info.json", "dataset_dict.json", "data.jsonl", "data.parquet",
+                           "config.yaml", "summary.json", "run.json", "scenes.jsonl", "narration.json", MARKER,
+                           CHUNK_DIR, PAIRWISE_DIR})
+
+
+def is_dataset_file(data: str | os.PathLike, path: str | os.PathLike) -> bool:
+    """Whether ``path`` is (or lies inside) one of the files of the dataset directory ``data``."""
+    data, path = Path(data).resolve(), Path(path).resolve()
+    if data not in path.parents:
+        return False
+    top = path.relative_to(data).parts[0]
+    return top in DATASET_FILES or top.endswith(".arrow") or top.startswith(".staging-")
+
+
+def _where(source: str, index: int, row: dict) -> str:
+    return f"{source}: row {index} (id {row.get('id')!r})"
+
+
+def check_row_shape(row: dict, index: int, source: str, *, scene: bool = False) -> None:
+    """Refuse a row of another schema version, or whose per-candidate lists do not match ``rejected``
+    (one entry per rejected action; ``rejected_risk`` non-decreasing: least risky first). With ``scene``,
+    its ``scene`` JSON must meet DESIGN §6 (``validate_scene``)."""
+    version = row.get("schema_version")
+    if version is not None and version != DATASET_SCHEMA_VERSION:
+        raise ValueError(f"{_where(source, index, row)}: field 'schema_version' is {version!r}; this version of "
+                         f"pldpo reads dataset schema {DATASET_SCHEMA_VERSION}")
+    rejected = row.get("rejected")
+    for name in REJECTED_LISTS:
+        values = row.get(name)
+        if values is None or not isinstance(rejected, (list, tuple)):
+            continue
+        if not isinstance(values, (list, tuple)) or len(values) != len(rejected):
+            got = f"{len(values)} entries" if isinstance(values, (list, tuple)) else type(values).__name__
+            raise ValueError(f"{_where(source, index, row)}: field '{name}' has {got} for {len(rejected)} "
+                             "rejected actions (one per action, in the order of 'rejected')")
+    risk = row.get("rejected_risk")
+    if isinstance(risk, (list, tuple)) and any(b < a for a, b in zip(risk, risk[1:])):
+        raise ValueError(f"{_where(source, index, row)}: field 'rejected_risk' {list(risk)} is not in rank order "
+                         "(least risky first, as 'rejected' is)")
+    if scene:
+        text = row.get("scene")
+        try:
+            data = json.loads(text) if isinstance(text, str) else text
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{_where(source, index, row)}: field 'scene' is not valid JSON ({exc.msg})") from None
+        validate_scene(data, f"{_where(source, index, row)}: field 'scene'")
+
+
+def check_rows(rows: list[dict], source: str, *, scene: bool = False) -> list[dict]:
+    """:func:`check_row_shape` of every row; 0 rows is an error too. Returns ``rows``."""
+    if not rows:
+        raise ValueError(f"{source} holds 0 rows; a preference dataset needs at least one "
+                         "(make one with `pldpo generate`)")
+    for i, row in enumerate(rows):
+        check_row_shape(row, i, source, scene=scene)
+    return rows
+
+
+def check_split_disjoint(rows: list[dict], train_idx: list[int], eval_idx: list[int], source: str) -> None:
+    """Refuse a sample id that is in both the train and the eval split (it would be scored on its own training)."""
+    train_ids = {rows[i].get("id"): i for i in train_idx}
+    for i in eval_idx:
+        j = train_ids.get(rows[i].get("id"))
+        if j is not None:
+            raise ValueError(f"{source}: id {rows[i].get('id')!r} is in the train split (row {j}) and the eval "
+                             f"split (row {i}); ids must be unique")

@@ -169,8 +169,18 @@ def validate_scene(data: Any, source: str = "scene") -> None:
     _num(ego, "yaw_rate", p)
     _num(ego, "speed_limit", p, 1e-6)
     _choice(data, "command", source, COMMANDS)
-    p = source + ".road"
-    road = _get(data, "road", source)
+    _check_road(_get(data, "road", source), source + ".road")
+    _check_signal(_get(data, "signal", source), source + ".signal")
+    p = source + ".weather"
+    w = _get(data, "weather", source)
+    _num(w, "precipitation", p, 0.0, 100.0)
+    _num(w, "fog_density", p, 0.0, 100.0)
+    _num(w, "wetness", p, 0.0, 100.0)
+    _num(w, "sun_altitude_deg", p, -90.0, 90.0)
+    _check_actors(_get(data, "actors", source), source)
+
+
+def _check_road(road, p: str) -> None:
     _opt_num(road, "junction_ahead_m", p, 0.0)
     _bool(road, "in_junction", p)
     _bool(road, "lanes_left_open", p)
@@ -182,8 +192,9 @@ def validate_scene(data: Any, source: str = "scene") -> None:
         if (change is None) != (after is None):
             raise SceneError(f"{p}.next_curvature: curvature_change_m and next_curvature are null together "
                              f"(got {change!r} and {after!r})")
-    p = source + ".signal"
-    sig = _get(data, "signal", source)
+
+
+def _check_signal(sig, p: str) -> None:
     state = _choice(sig, "state", p, SIGNAL_STATES)
     stop_sign = _bool(sig, "stop_sign", p)
     if state == "none" and not stop_sign:
@@ -192,13 +203,9 @@ def validate_scene(data: Any, source: str = "scene") -> None:
     else:
         _num(sig, "elapsed_s", p, 0.0)
         _num(sig, "distance_m", p, 0.0)
-    p = source + ".weather"
-    w = _get(data, "weather", source)
-    _num(w, "precipitation", p, 0.0, 100.0)
-    _num(w, "fog_density", p, 0.0, 100.0)
-    _num(w, "wetness", p, 0.0, 100.0)
-    _num(w, "sun_altitude_deg", p, -90.0, 90.0)
-    actors = _get(data, "actors", source)
+
+
+def _check_actors(actors, source: str) -> None:
     if not isinstance(actors, list):
         raise SceneError(f"{source}.actors: expected a list, got {type(actors).__name__}")
     for i, a in enumerate(actors):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from data_gen.output_dir import claim_output_dir
 from pldpo.training import tiny_model
 from pldpo.training.tiny_model import NUMBER_MODES, TinyModelSpec, build_tiny_model
 
@@ -29,7 +30,8 @@ def run(args: argparse.Namespace) -> int:
     spec = TinyModelSpec(vocab_size=args.vocab_size, hidden_size=args.hidden_size, num_layers=args.num_layers,
                          num_heads=args.num_heads, intermediate_size=args.intermediate_size, seed=args.seed,
                          numbers=args.numbers)
-    out = build_tiny_model(args.data, args.out, spec)
+    with claim_output_dir(args.out, "model", inputs=[args.data]):  # locked; never a folder pldpo did not make
+        out = build_tiny_model(args.data, args.out, spec)
     meta = json.loads((out / "tiny_model.json").read_text())
     print(f"tiny model: {meta['parameters'] / 1e6:.2f} M parameters, vocabulary {meta['vocab_size']} -> {out}")
     return 0

@@ -42,6 +42,7 @@ import json
 from pathlib import Path
 
 from data_gen.config_io import add_override_arguments, atomic_write_text, override_args
+from data_gen.output_dir import claim_output_dir
 from data_gen.schema.vocab import PROMPT_CONDITIONS, VISION_ONLY
 from pldpo import CONFIGS
 
@@ -152,9 +153,9 @@ def _generator(model, tok, encoder, use_adapter: bool, max_new_tokens: int):
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.mode == "offline":
-        return _run_offline(args)
-    return _run_closed_loop(args)
+    inputs = [args.model, args.adapter] + ([args.run] if args.mode == "offline" else [args.suite])
+    with claim_output_dir(args.out, f"evaluate {args.mode}", inputs=inputs):  # one owner; never a user's folder
+        return _run_offline(args) if args.mode == "offline" else _run_closed_loop(args)
 
 
 def _legacy_offline_overrides(args) -> list[str]:
@@ -189,6 +190,9 @@ def offline_run_config(args):
     adapter = args.adapter
     if adapter is None and args.run and (run / "adapter").is_dir():
         adapter = str(run / "adapter")
+    if adapter is None and args.run and not (run / "model").is_dir():  # never the bare base in the run's name
+        raise ValueError(f"--run {run} holds no adapter/ (nor a pretrain model/): the run has not finished; "
+                         f"evaluate a checkpoint with --adapter {run}/checkpoints/step-NNNNNN/adapter")
     if args.model is None and adapter is None:  # a pretrain run saved its full model; else the config's base
         args.model = str(run / "model") if args.run and (run / "model").is_dir() else cfg.model.name_or_path
     return cfg, adapter

@@ -8,6 +8,7 @@ import json
 from data_gen.carla_bridge import lmdrive_import
 from data_gen.carla_bridge.lmdrive_import import LMDriveImportConfig, import_lmdrive
 from data_gen.config_io import add_override_arguments, override_args
+from data_gen.output_dir import claim_output_dir
 from data_gen.schema.vocab import TEXT_CONDITIONS
 
 HELP = lmdrive_import.__doc__
@@ -34,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
         if value is not None:
             overrides.append(f"{name}={value}")
     cfg = load_config(LMDriveImportConfig, args.config, overrides)
-    summary = import_lmdrive(args.root, args.out, cfg, scenes_only=args.scenes_only)
+    with claim_output_dir(args.out, "dataset", inputs=[args.root, args.config]):
+        summary = import_lmdrive(args.root, args.out, cfg, scenes_only=args.scenes_only)
     print(json.dumps(summary, indent=2))
     return 0

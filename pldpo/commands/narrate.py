@@ -19,7 +19,8 @@ from pathlib import Path
 
 from data_gen.config_io import read_text_file
 from data_gen.narration import CONDITIONS, NoiseConfig, render, rerender_dataset, save_dataset_atomic
-from data_gen.output_dir import MARKER, check_removable, overlapping_input
+from data_gen.output_dir import MARKER, check_removable, output_lock, overlapping_input
+from data_gen.schema.dataset_io import check_rows, load_saved_dataset
 from data_gen.schema.scene import Scene
 
 __all__ = ["add_arguments", "run"]
@@ -66,8 +67,6 @@ def _read_scene(path: str):
 
 
 def _rerender(args: argparse.Namespace, noise: NoiseConfig) -> int:
-    from datasets import load_from_disk
-
     src = Path(args.data)
     if not src.is_dir():
         raise FileNotFoundError(f"dataset directory not found: {src}")
@@ -80,9 +79,9 @@ def _rerender(args: argparse.Namespace, noise: NoiseConfig) -> int:
         raise ValueError(f"--out {out} already exists (choose another directory or pass --overwrite)")
     if out.exists():
         check_removable(out, [src])  # --overwrite replaces only a folder pldpo made
-    dataset = load_from_disk(str(src))
-    if not hasattr(dataset, "column_names") or isinstance(dataset.column_names, dict):
-        raise ValueError(f"{src}: expected a single datasets.Dataset, not a DatasetDict")
+    dataset = load_saved_dataset(src)  # a damaged file is named
+    shape = [c for c in ("id", "schema_version", "rejected", "rejected_risk", "scene") if c in dataset.column_names]
+    check_rows(dataset.select_columns(shape).to_list(), str(src), scene="scene" in shape)
     new = rerender_dataset(dataset, args.condition, None if noise.is_identity else noise)
     extra = {MARKER: json.dumps({"created_by": "pldpo", "kind": "dataset"}) + "\n",
              "narration.json": json.dumps({"condition": args.condition, "source": str(src),
@@ -93,7 +92,8 @@ def _rerender(args: argparse.Namespace, noise: NoiseConfig) -> int:
     for name in ("summary.json", "config.yaml"):
         if (src / name).is_file():
             extra[name] = (src / name).read_text(encoding="utf-8")
-    path = save_dataset_atomic(new, out, overwrite=args.overwrite, extra_files=extra)
+    with output_lock(out, "pldpo narrate", "--out"):  # one writer at a time
+        path = save_dataset_atomic(new, out, overwrite=args.overwrite, extra_files=extra)
     print(f"re-rendered {len(new)} prompts as {args.condition} -> {path}")
     return 0
 

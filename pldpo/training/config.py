@@ -107,7 +107,7 @@ class LossConfig:
         if not self.beta_by_scene:
             problems.append("beta_by_scene must list at least one scene type")
         for scene, beta in self.beta_by_scene.items():
-            if not (math.isfinite(beta) and beta > 0):
+            if not (isinstance(beta, (int, float)) and not isinstance(beta, bool) and math.isfinite(beta) and beta > 0):
                 problems.append(f"beta_by_scene.{scene} must be > 0, got {beta}")
         if self.nll_weight < 0:
             problems.append(f"nll_weight must be >= 0, got {self.nll_weight}")

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from data_gen.schema.dataset_io import check_rows, load_saved_dataset
 from pldpo.training.config import DataConfig
 
 __all__ = [
@@ -56,6 +57,8 @@ __all__ = [
 
 #: columns of schema v1 (see the dataset contract) the trainer reads
 REQUIRED_COLUMNS = ("id", "prompt", "chosen", "rejected", "scene_type")
+#: columns read too when present, to check the row's schema version and risk order (``check_rows``)
+SHAPE_COLUMNS = ("schema_version", "rejected_risk")
 
 
 class BadRowError(ValueError):
@@ -193,16 +196,12 @@ def load_rows(path: str | Path, columns: tuple[str, ...] = REQUIRED_COLUMNS, why
     if not path.exists():
         raise FileNotFoundError(f"dataset directory {path} does not exist (make one with `pldpo generate`)")
     if (path / "dataset_info.json").exists() or (path / "state.json").exists():
-        import datasets
-
-        ds = datasets.load_from_disk(str(path))
-        if isinstance(ds, datasets.DatasetDict):
-            ds = ds["train"] if "train" in ds else next(iter(ds.values()))
+        ds = load_saved_dataset(path)  # a damaged file is named
         missing = [c for c in columns if c not in ds.column_names]
         if missing:
             raise ValueError(f"dataset {path} has no column(s) {missing} (has {ds.column_names}){why}")
-        extra = [c for c in optional if c in ds.column_names and c not in columns]
-        return ds.select_columns(list(columns) + extra).to_list()
+        extra = [c for c in (*optional, *SHAPE_COLUMNS) if c in ds.column_names and c not in columns]
+        return check_rows(ds.select_columns(list(dict.fromkeys(list(columns) + extra))).to_list(), str(path))
     jsonl = path / "data.jsonl"
     if jsonl.exists():
         rows = []
@@ -221,7 +220,7 @@ def load_rows(path: str | Path, columns: tuple[str, ...] = REQUIRED_COLUMNS, why
                     if not isinstance(rows[-1], dict):
                         raise ValueError(f"{jsonl}: line {n + 1} must be a JSON object (one row), "
                                          f"got {type(rows[-1]).__name__}")
-        return rows
+        return check_rows(rows, str(jsonl))  # schema version, risk lists against 'rejected', 0 rows
     raise FileNotFoundError(f"{path} holds neither a saved datasets.Dataset nor data.jsonl")
 
 

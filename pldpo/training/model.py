@@ -26,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from pldpo.training.adapter_base import check_adapter_base, load_errors
 from pldpo.training.config import LoraConfig, ModelConfig, TrainConfig
 
 __all__ = [
@@ -138,11 +139,13 @@ def load_policy(model_path: str, adapter_dir: str | None = None, *, dtype: str =
                          f"evaluation path feeds text only. Load it with load_policy(..., allow_vision=True) and "
                          f"pldpo.training.vision.load_policy_encoder, and pass the visual prefix (prefix_embeds=)")
     cfg = ModelConfig(name_or_path=model_path, dtype=dtype, attn_implementation=attn_implementation)
-    model = load_base_model(cfg)
-    if adapter_dir is not None:
-        from peft import PeftModel
+    check_adapter_base(adapter_dir, model_path)  # vocabulary, hidden size, the base's identity
+    with load_errors(model_path, adapter_dir):  # a truncated weight file: one line naming it
+        model = load_base_model(cfg)
+        if adapter_dir is not None:
+            from peft import PeftModel
 
-        model = PeftModel.from_pretrained(model, adapter_dir)
+            model = PeftModel.from_pretrained(model, adapter_dir)
     if device is not None:
         model = model.to(device)
     model.eval()

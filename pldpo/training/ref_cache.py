@@ -15,13 +15,17 @@ The cache file is keyed by a SHA-256 over
   device type and the torch version,
 
 and stores the key inside; a file whose key differs is never reused (it is
-recomputed and overwritten), so a stale cache cannot leak into a run.
+recomputed and overwritten), so a stale cache cannot leak into a run. The file also holds the
+model fingerprint on its own and a SHA-256 of its values (ids, log-probs, candidate counts): a
+file whose values were edited after it was written, or that came from other model weights, is
+named on stderr and recomputed.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import sys
 from pathlib import Path
 
 import torch
@@ -31,7 +35,7 @@ from pldpo.training.data import samples_fingerprint
 from pldpo.training.model import reference_mode
 from pldpo.training.packing import collate, forward_logps
 
-__all__ = ["model_fingerprint", "cache_key", "RefCache"]
+__all__ = ["model_fingerprint", "cache_key", "values_hash", "RefCache"]
 
 def model_fingerprint(model) -> str:
     """Content digest of the base weights (every value; LoRA tensors excluded) and the model config.
@@ -62,19 +66,29 @@ def cache_key(samples, model_fp: str, *, packed: bool, attn_implementation: str,
     return hashlib.sha256(payload.encode()).hexdigest()
 
 
+def values_hash(ids, logps, counts) -> str | None:
+    """SHA-256 of a cache file's contents (ids, float32 log-probs, candidate counts); None when malformed."""
+    if not (isinstance(ids, list) and isinstance(logps, torch.Tensor) and isinstance(counts, torch.Tensor)):
+        return None
+    h = hashlib.sha256(json.dumps(ids).encode())
+    h.update(logps.detach().float().contiguous().numpy().tobytes())
+    h.update(counts.detach().long().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
 class RefCache:
     """``{sample id: (M,) reference log-probs}`` in ``<dir>/ref_logps.pt``, valid only for its key."""
 
     FILE = "ref_logps.pt"
 
-    def __init__(self, directory: str | Path, key: str):
+    def __init__(self, directory: str | Path, key: str, model_fp: str | None = None):
         self.path = Path(directory) / self.FILE
-        self.key = key
+        self.key, self.model_fp = key, model_fp
         self.table: dict[str, torch.Tensor] = {}
         self.reused = False
 
     def load(self) -> bool:
-        """Read the file when its key matches; returns whether it was reused."""
+        """Read the file when its key, model fingerprint and values hash match; returns whether it was reused."""
         if not self.path.exists():
             return False
         try:
@@ -82,6 +96,14 @@ class RefCache:
         except Exception:  # unreadable or truncated: recompute
             return False
         if not isinstance(blob, dict) or blob.get("key") != self.key:
+            return False
+        problem = None
+        if self.model_fp is not None and blob.get("model") != self.model_fp:
+            problem = "was computed from other model weights"
+        elif blob.get("values_sha256") != values_hash(blob.get("ids"), blob.get("logps"), blob.get("num_candidates")):
+            problem = "holds values that differ from their stored SHA-256 (edited after it was written)"
+        if problem is not None:
+            print(f"pldpo: note: reference cache {self.path} {problem}; recomputing it", file=sys.stderr)
             return False
         self.table = {i: row[:n] for i, row, n in zip(blob["ids"], blob["logps"], blob["num_candidates"].tolist())}
         self.reused = True
@@ -95,7 +117,8 @@ class RefCache:
         for k, i in enumerate(ids):
             logps[k, : len(self.table[i])] = self.table[i]
             counts[k] = len(self.table[i])
-        state = {"key": self.key, "ids": ids, "logps": logps, "num_candidates": counts}
+        state = {"key": self.key, "model": self.model_fp, "ids": ids, "logps": logps, "num_candidates": counts,
+                 "values_sha256": values_hash(ids, logps, counts)}
         atomic_write(self.path, lambda tmp: torch.save(state, tmp))
 
     @torch.no_grad()

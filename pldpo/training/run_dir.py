@@ -12,7 +12,11 @@ Rules (``pldpo train``):
   ``data_gen.output_dir``);
 * ``--resume`` compares the saved config with this one and refuses any difference outside
   :data:`RESUMABLE_FIELDS` (length of the run, logging, saving), listing every difference;
-* any other non-empty folder (someone's own files) is refused.
+* any other non-empty folder (someone's own files) is refused;
+* ``--resume`` also compares ``run_identity.json`` (written when the run starts): the run's config
+  hash over its non-resumable fields, the fingerprint of the dataset at ``data.path`` and the
+  identity of the base model (:func:`run_identity`); a dataset regenerated in place or another
+  model under the same path is refused, naming which changed.
 
 Checkpoint helpers: the scheduler is saved as JSON (never a pickle), a checkpoint holding
 pickled objects is refused, final directories are swapped in atomically.
@@ -20,6 +24,7 @@ pickled objects is refused, final directories are swapped in atomically.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -28,7 +33,8 @@ from data_gen.config_io import atomic_write_text, replace_dir, to_dict
 from data_gen.output_dir import check_removable, check_writable_dir
 
 __all__ = ["RESUMABLE_FIELDS", "RunDirError", "run_state", "flatten", "config_differences", "check_run_dir",
-           "replace_dir", "save_scheduler", "load_scheduler", "check_checkpoint_files", "absolute_base_model"]
+           "replace_dir", "save_scheduler", "load_scheduler", "check_checkpoint_files", "absolute_base_model",
+           "data_fingerprint", "model_identity", "run_identity", "save_run_identity", "check_run_identity"]
 
 #: files and folders whose presence means a folder holds a training run
 RUN_ENTRIES = ("config.yaml", "summary.json", "metrics.jsonl", "checkpoints", "adapter", "merged", "model")
@@ -42,6 +48,9 @@ RESUMABLE_FIELDS = frozenset({
 })
 
 SCHEDULER_FILE = "scheduler.json"
+IDENTITY_FILE = "run_identity.json"
+#: weight files larger than this are identified by their size and the SHA-256 of their first and last MiB
+WHOLE_HASH_BYTES = 64 << 20
 
 
 class RunDirError(ValueError):
@@ -118,7 +127,90 @@ def check_run_dir(out: str | os.PathLike, cfg, *, resume: bool, overwrite: bool,
         if diffs:
             raise RunDirError(f"--resume: {path} was saved with another configuration; only "
                               f"{', '.join(sorted(RESUMABLE_FIELDS))} may change. Differences: " + "; ".join(diffs))
+    check_run_identity(out, cfg)
     return state
+
+
+def _hash_file(h, path: Path, whole: bool = True) -> None:
+    size = path.stat().st_size
+    h.update(f"{path.name}:{size}:".encode())
+    with open(path, "rb") as fh:
+        if whole or size <= WHOLE_HASH_BYTES:
+            while block := fh.read(1 << 20):
+                h.update(block)
+        else:
+            h.update(fh.read(1 << 20))
+            fh.seek(size - (1 << 20))
+            h.update(fh.read(1 << 20))
+
+
+def data_fingerprint(path: str | os.PathLike) -> str:
+    """SHA-256 of a dataset directory's rows: every byte of its Arrow files in ``state.json`` order (the
+    file names are left out: they change with every save), else of ``data.jsonl``."""
+    path, h = Path(path), hashlib.sha256()
+    try:
+        files = [path / e["filename"] for e in json.loads((path / "state.json").read_text())["_data_files"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        files = [path / "data.jsonl"]
+    for f in files:
+        if f.is_file():
+            h.update(f.suffix.encode())
+            with open(f, "rb") as fh:
+                while block := fh.read(1 << 20):
+                    h.update(block)
+    return h.hexdigest()
+
+
+def model_identity(name_or_path: str | None) -> str | None:
+    """A local model folder: SHA-256 of its ``config.json`` and weight files (whole up to 64 MiB, else size +
+    first and last MiB); a hub name: the name itself; None: None."""
+    if not name_or_path:
+        return None
+    path = Path(name_or_path)
+    if not path.is_dir():
+        return f"name:{name_or_path}"
+    h = hashlib.sha256()
+    for f in sorted(path.iterdir()):
+        if f.is_file() and (f.name == "config.json" or f.suffix in (".safetensors", ".bin")):
+            _hash_file(h, f, whole=f.suffix == ".json")
+    return h.hexdigest()
+
+
+def run_identity(cfg) -> dict:
+    """What a resumed run must share with its start: the config hash, the data's fingerprint, the model's identity."""
+    fixed = {k: v for k, v in flatten(to_dict(cfg)).items() if k not in RESUMABLE_FIELDS}
+    ident = {"data_fingerprint": data_fingerprint(cfg.data.path), "model": model_identity(cfg.model.name_or_path),
+             "tokenizer": model_identity(cfg.model.tokenizer)}
+    payload = json.dumps({"config": fixed, **ident}, sort_keys=True, default=str)
+    return {"config_hash": hashlib.sha256(payload.encode()).hexdigest(), **ident}
+
+
+def save_run_identity(out: str | os.PathLike, cfg) -> Path:
+    path = Path(out) / IDENTITY_FILE
+    atomic_write_text(path, json.dumps(run_identity(cfg), indent=2) + "\n")
+    return path
+
+
+def check_run_identity(out: str | os.PathLike, cfg) -> None:
+    """Refuse to resume when the data at ``data.path`` or the model changed since the run started (a run of a
+    version without ``run_identity.json`` is compared by its config only)."""
+    path = Path(out) / IDENTITY_FILE
+    try:
+        saved = json.loads(path.read_text())
+    except FileNotFoundError:
+        return
+    except (OSError, ValueError) as exc:
+        raise RunDirError(f"--resume: {path} is unreadable ({exc}); start over with --overwrite") from None
+    now = run_identity(cfg)
+    what = {"data_fingerprint": f"the dataset at data.path={cfg.data.path}",
+            "model": f"the model at model.name_or_path={cfg.model.name_or_path}",
+            "tokenizer": f"the tokenizer at model.tokenizer={cfg.model.tokenizer}"}
+    changed = [what[k] for k in what if saved.get(k) != now[k]]
+    if changed or saved.get("config_hash") != now["config_hash"]:
+        raise RunDirError(f"--resume: {' and '.join(changed) or 'the configuration'} changed since the run in {out} "
+                          f"started (config hash saved {str(saved.get('config_hash'))[:12]}, now "
+                          f"{now['config_hash'][:12]}; {path}); resume with the same inputs, or start over in "
+                          "another train.output_dir")
 
 
 def save_scheduler(scheduler, directory: str | os.PathLike) -> Path:

@@ -41,6 +41,7 @@ optimiser step (:class:`NonFiniteLossError`); checkpoints already written stay i
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -53,7 +54,10 @@ from pathlib import Path
 import torch
 
 from data_gen.config_io import atomic_write_text, save_config
-from data_gen.output_dir import mark_output_dir
+from data_gen.output_dir import mark_output_dir, output_lock
+from data_gen.schema.dataset_io import check_split_disjoint
+from pldpo.training.adapter_base import record_base
+from pldpo.training.checkpoint import resume_checkpoint, write_manifest
 from pldpo.training.config import RunConfig
 from pldpo.training.data import REQUIRED_COLUMNS, SkipCounter, load_rows, prepare_samples, split_train_eval
 from pldpo.training.loss import dpo_pairs_loss, pl_dpo_loss
@@ -68,6 +72,7 @@ from pldpo.training.run_dir import (
     check_run_dir,
     load_scheduler,
     replace_dir,
+    save_run_identity,
     save_scheduler,
 )
 from pldpo.training.vision import (
@@ -216,6 +221,7 @@ class Trainer:
         rows = load_rows(cfg.data.path, _columns(cfg), why=" (needed by data.prompt_conditions / "
                          "eval.action_check_samples / model.vision)")
         train_idx, eval_idx = split_train_eval(rows, cfg.data.eval_fraction)  # data-derived: same for every stage
+        check_split_disjoint(rows, train_idx, eval_idx, str(cfg.data.path))  # an id on both sides is refused
         if cfg.data.max_samples is not None:
             train_idx = train_idx[: cfg.data.max_samples]
         eval_idx = eval_idx[: cfg.eval.max_samples]  # None: all
@@ -414,6 +420,7 @@ class Trainer:
         if acc.is_main_process:
             mark_output_dir(self.out, "train")
             save_config(self.cfg, self.out / "config.yaml")
+            save_run_identity(self.out, self.cfg)  # what --resume checks: config hash, data, model
         if self.resume:
             self._load_checkpoint()
         if self.cfg.stage == "pldpo" and t.precompute_ref:
@@ -577,7 +584,7 @@ class Trainer:
         key = cache_key(self.train_samples, self.model_fp, packed=t.packed,
                         attn_implementation=self.cfg.model.attn_implementation, bf16=t.bf16,
                         dtype=self.cfg.model.dtype, device_type=acc.device.type)
-        cache = RefCache(directory, key)
+        cache = RefCache(directory, key, self.model_fp)
         if not cache.load():
             # every process computes all samples (forwards stay collective under sharded setups)
             cache.compute(self.model, self.train_samples, self.pad_id, batch_size=self.cfg.eval.batch_size,
@@ -607,12 +614,14 @@ class Trainer:
             # a stock PEFT adapter directory too, so any checkpoint can be evaluated directly
             acc.unwrap_model(self.model).save_pretrained(tmp / "adapter", state_dict=state_dict)
             self._save_vision(tmp / "adapter")
+            record_base(tmp / "adapter", self.cfg.model.name_or_path)
             state = {"step": self.step, "micro_batch": self.step * self.cfg.train.gradient_accumulation_steps,
                      "samples_seen": self.samples_seen, "tokens_seen": self.tokens_seen,
                      "total_steps": self.total_steps, "num_processes": acc.num_processes}
             (tmp / STATE_FILE).write_text(json.dumps(state, indent=2) + "\n")
             save_scheduler(self.scheduler, tmp)
             save_config(self.cfg, tmp / "config.yaml")
+            write_manifest(tmp)  # last: every file with its hash (pldpo.training.checkpoint)
             replace_dir(tmp, final)  # a checkpoint of the same step (a resumed run's last) stays whole until then
             done = sorted(p for p in root.glob("step-*") if not p.name.endswith(".tmp"))
             for old in done[: -self.cfg.train.save_total_limit]:
@@ -621,7 +630,7 @@ class Trainer:
         return final
 
     def _load_checkpoint(self) -> None:
-        ckpt = latest_checkpoint(self.out)
+        ckpt = resume_checkpoint(self.out / CHECKPOINT_DIR)  # every file of the newest one checked, or refused
         if ckpt is None:
             self.accelerator.print(f"--resume: no checkpoint under {self.out / CHECKPOINT_DIR}; starting fresh")
             return
@@ -665,6 +674,7 @@ class Trainer:
             save_config(self.cfg, staged / "pldpo_config.yaml")
             self._save_vision(staged)
             absolute_base_model(staged)
+            record_base(staged, self.cfg.model.name_or_path)
             replace_dir(staged, adapter)
             paths["adapter"] = str(adapter)
             if merge:
@@ -804,9 +814,12 @@ def train(cfg: RunConfig, *, resume: bool = False, overwrite: bool = False) -> d
 
     A ``train.output_dir`` that holds a run needs ``resume`` (continue it, same config) or
     ``overwrite`` (delete it first; only a folder pldpo made), see :mod:`pldpo.training.run_dir`.
+    The main process locks ``train.output_dir`` for the run (``data_gen.output_dir.output_lock``).
     """
-    trainer = Trainer(cfg, resume=resume, overwrite=overwrite)
-    try:
-        return trainer.train()
-    finally:
-        trainer.close()
+    main = int(os.environ.get("RANK", "0")) == 0
+    with output_lock(cfg.train.output_dir, "pldpo train", "train.output_dir") if main else contextlib.nullcontext():
+        trainer = Trainer(cfg, resume=resume, overwrite=overwrite)
+        try:
+            return trainer.train()
+        finally:
+            trainer.close()

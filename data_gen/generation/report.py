@@ -72,7 +72,7 @@ def load_dataset_rows(path: str | Path) -> list[dict]:
                     rows.append(json.loads(line))
                 except json.JSONDecodeError as exc:
                     raise ValueError(f"{f}: line {n} is not valid JSON ({exc.msg})") from None
-    return dataset_io.check_rows(rows, str(path), scene=True)
+    return dataset_io.check_rows(rows, str(files[0] if len(files) == 1 else path / "chunks"), scene=True)
 
 
 def load_run_config(path: str | Path) -> dict:

@@ -254,6 +254,9 @@ def load_saved_dataset(path: str | os.PathLike):
     """``datasets.load_from_disk(path)`` (the first split of a DatasetDict); a file that does not load
     (a truncated ``.arrow``, an edited ``dataset_info.json`` / ``state.json``) is one error naming it."""
     path = Path(path)
+    if not _bad_json(path / "state.json") and (path / "state.json").is_file() \
+            and json.loads((path / "state.json").read_text()).get("_data_files") == []:
+        raise ValueError(f"{path} holds 0 rows (no data files in its state.json)")  # datasets cannot load it
     try:
         ds = datasets.load_from_disk(str(path))
     except json.JSONDecodeError as exc:
@@ -261,7 +264,7 @@ def load_saved_dataset(path: str | os.PathLike):
                     "its metadata")
         raise ValueError(f"{path / name if name != 'its metadata' else path}: not valid JSON ({exc.msg}, line "
                          f"{exc.lineno}); the dataset cannot be loaded") from None
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
         raise ValueError(f"{path}: the saved dataset does not load ({_arrow_culprit(path)}{type(exc).__name__}: "
                          f"{exc}); regenerate it or restore its files") from None
     if isinstance(ds, datasets.DatasetDict):

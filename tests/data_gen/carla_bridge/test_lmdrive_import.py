@@ -217,3 +217,26 @@ def test_cli_main_and_errors(lmdrive_root, tmp_path, capsys):
     assert main(["import-lmdrive", str(lmdrive_root), "--out", str(out), "--set", "frame_stride=0"]) == 2  # the old spelling
     err = capsys.readouterr().err
     assert "--set is deprecated" in err and "frame_stride must be >= 1" in err
+
+
+def test_a_missing_frame_or_a_nan_actor_is_refused_and_nothing_is_left_behind(lmdrive_root, tmp_path, capsys):
+    """Issue #31: a gap in measurements/ would shift every later frame; a NaN location would drop the actor;
+    a failed import leaves no partial scenes.jsonl (it is written only once every route has been read)."""
+    from pldpo.cli import main
+
+    out = tmp_path / "out"
+    gap = lmdrive_root / ROUTE_B / "measurements" / "0007.json"
+    saved = gap.read_text()
+    gap.unlink()
+    assert main(["import-lmdrive", str(lmdrive_root), "--out", str(out), "--scenes-only"]) == 2
+    err = capsys.readouterr().err
+    assert f"{gap.parent}: frame 0007.json is missing (the next one is 0008.json)" in err
+    assert not (out / "scenes.jsonl").exists()  # route A was read before the error: nothing of it was written
+    gap.write_text(saved)
+    actors = lmdrive_root / ROUTE_A / "actors_data" / "0042.json"
+    data = json.loads(actors.read_text())
+    data["33"]["loc"][0] = float("nan")
+    actors.write_text(json.dumps(data))
+    assert main(["import-lmdrive", str(lmdrive_root), "--out", str(out), "--scenes-only"]) == 2
+    assert f"{actors}: actor 33: field 'loc' must hold finite numbers, got [nan" in capsys.readouterr().err
+    assert not (out / "scenes.jsonl").exists()

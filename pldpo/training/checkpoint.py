@@ -19,7 +19,7 @@ import os
 from pathlib import Path
 
 from data_gen.config_io import atomic_write_text
-from pldpo.training.run_dir import RunDirError
+from pldpo.training.run_dir import RunDirError, check_checkpoint_files
 
 __all__ = ["MANIFEST", "file_sha256", "write_manifest", "verify_checkpoint", "resume_checkpoint"]
 
@@ -69,9 +69,11 @@ def verify_checkpoint(ckpt: str | os.PathLike) -> None:
 
 
 def resume_checkpoint(root: str | os.PathLike) -> Path | None:
-    """The newest ``step-*`` checkpoint under ``root`` after :func:`verify_checkpoint`; None when there is none."""
+    """The newest ``step-*`` checkpoint under ``root``, refused when it holds pickled objects
+    (``run_dir.check_checkpoint_files``) or fails :func:`verify_checkpoint`; None when there is none."""
     steps = sorted(p for p in Path(root).glob("step-*") if p.is_dir() and not p.name.endswith(".tmp"))
     if not steps:
         return None
+    check_checkpoint_files(steps[-1])  # first: nothing in it is unpickled, whatever the manifest says
     verify_checkpoint(steps[-1])
     return steps[-1]

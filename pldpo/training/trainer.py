@@ -68,7 +68,6 @@ from pldpo.training.ref_cache import RefCache, cache_key, model_fingerprint
 from pldpo.training.run_dir import (
     RunDirError,
     absolute_base_model,
-    check_checkpoint_files,
     check_run_dir,
     load_scheduler,
     replace_dir,
@@ -630,7 +629,7 @@ class Trainer:
         return final
 
     def _load_checkpoint(self) -> None:
-        ckpt = resume_checkpoint(self.out / CHECKPOINT_DIR)  # every file of the newest one checked, or refused
+        ckpt = resume_checkpoint(self.out / CHECKPOINT_DIR)  # no pickles, every file as written; or refused
         if ckpt is None:
             self.accelerator.print(f"--resume: no checkpoint under {self.out / CHECKPOINT_DIR}; starting fresh")
             return
@@ -641,7 +640,6 @@ class Trainer:
         if state["step"] > self.total_steps:
             raise RunDirError(f"--resume: checkpoint {ckpt} is at step {state['step']}, past this run's "
                               f"{self.total_steps} steps (train.max_steps / train.epochs)")
-        check_checkpoint_files(ckpt)  # no pickled objects; RNG states load with weights_only
         self.accelerator.load_state(str(ckpt), strict=False, load_kwargs={"weights_only": True})
         load_scheduler(self.scheduler, ckpt)
         self.step = state["step"]

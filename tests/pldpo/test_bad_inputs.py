@@ -260,6 +260,8 @@ def test_class2_outputs_never_replace_foreign_files_or_inputs(tmp_path, capsys, 
     line = _one_error_line(capsys, main(["data-report", str(data), "--out", str(data / "state.md")]))
     assert f"the card would write {data / 'state.json'}, a file of the dataset" in line
     assert (data / "state.json").read_text() == state
+    line = _one_error_line(capsys, main(["data-report", str(data), "--out", str(mine / "x.md")]))
+    assert f"--out {mine / 'x.md'}: its folder {mine} is not empty and was not created by pldpo" in line
     cards = tmp_path / "cards"
     for name in ("a", "b"):
         assert main(["data-report", str(data), "--out", str(cards / f"{name}.md")]) == 0

@@ -153,9 +153,9 @@ def _generator(model, tok, encoder, use_adapter: bool, max_new_tokens: int):
 
 
 def run(args: argparse.Namespace) -> int:
-    inputs = [args.model, args.adapter] + ([args.run] if args.mode == "offline" else [args.suite])
-    with claim_output_dir(args.out, f"evaluate {args.mode}", inputs=inputs):  # one owner; never a user's folder
-        return _run_offline(args) if args.mode == "offline" else _run_closed_loop(args)
+    if args.mode == "offline":
+        return _run_offline(args)
+    return _run_closed_loop(args)
 
 
 def _legacy_offline_overrides(args) -> list[str]:
@@ -211,10 +211,15 @@ def offline_spec(cfg):
 
 
 def _run_offline(args) -> int:
-    from pldpo.evaluation.offline_eval import evaluate_offline, format_offline_markdown, load_eval_rows
-
     cfg, args.adapter = offline_run_config(args)
     _base_model(args)  # model and adapter paths are checked before the data is read
+    with claim_output_dir(args.out, "evaluate offline", inputs=[args.model, args.adapter, args.run, cfg.data.path]):
+        return _offline_outputs(args, cfg)  # the folder is locked, and never a user's or an input
+
+
+def _offline_outputs(args, cfg) -> int:
+    from pldpo.evaluation.offline_eval import evaluate_offline, format_offline_markdown, load_eval_rows
+
     spec = offline_spec(cfg)
     rows = load_eval_rows(cfg.data.path, eval_fraction=cfg.data.eval_fraction or None, max_rows=cfg.eval.max_samples)
     model, tok, encoder, ref_encoder = _load(args, need_adapter=False)
@@ -245,7 +250,23 @@ def _noise_config(args):
 
 
 def _run_closed_loop(args) -> int:
-    from data_gen.config_io import save_config
+    from pldpo.evaluation.closed_loop import cut_routes, load_suite
+
+    suite = cut_routes(load_suite(args.suite, override_args(args, "pldpo evaluate closed-loop")), args.route_length)
+    if args.repetitions is not None and args.repetitions < 1:
+        raise ValueError(f"--repetitions must be >= 1, got {args.repetitions}")
+    routes = [r.strip() for r in args.routes.split(",")] if args.routes else None
+    noise = _noise_config(args)
+    if args.configurations is not None and args.plot:
+        raise ValueError("--plot draws the routes of one agent; run it without --configurations "
+                         "(e.g. --agent policy --adapter DIR --condition csn --plot)")
+    out = Path(args.out)
+    with claim_output_dir(out, "evaluate closed-loop", inputs=[args.model, args.adapter, args.suite]):
+        return _closed_loop_outputs(args, suite, routes, noise, out)  # locked; never a user's folder
+
+
+def _one_agent(args, noise):
+    """(agent, safety layer, name) of ``--agent``: a reference driver, or the policy of --model / --adapter."""
     from pldpo.evaluation.agents import (
         ExpertAgent,
         IgnoreHazardsAgent,
@@ -253,7 +274,23 @@ def _run_closed_loop(args) -> int:
         PolicyAgent,
         StraightAgent,
     )
-    from pldpo.evaluation.closed_loop import cut_routes, load_suite, run_suite
+
+    references = {"expert": ExpertAgent, "noop": NoopAgent, "straight": StraightAgent,
+                  "ignore_hazards": IgnoreHazardsAgent}
+    if args.agent in references:
+        return references[args.agent](), "none", args.agent
+    model, tok, encoder, _ = _load(args, need_adapter=False)
+    gen = _generator(model, tok, encoder, args.adapter is not None, args.max_new_tokens)
+    agent, safety = PolicyAgent(gen, args.condition, noise=noise), args.safety
+    name = ("pldpo" if args.adapter else "base") + ("" if args.condition == "template" else f"+{args.condition}")
+    name += "" if safety == "none" else f"+{safety}"
+    agent.name = name
+    return agent, safety, name
+
+
+def _closed_loop_outputs(args, suite, routes, noise, out: Path) -> int:
+    from data_gen.config_io import save_config
+    from pldpo.evaluation.closed_loop import run_suite
     from pldpo.evaluation.experiments import (
         result_row,
         run_configurations,
@@ -262,19 +299,9 @@ def _run_closed_loop(args) -> int:
     )
     from pldpo.safety import SupervisorConfig
 
-    suite = cut_routes(load_suite(args.suite, override_args(args, "pldpo evaluate closed-loop")), args.route_length)
-    if args.repetitions is not None and args.repetitions < 1:
-        raise ValueError(f"--repetitions must be >= 1, got {args.repetitions}")
-    routes = [r.strip() for r in args.routes.split(",")] if args.routes else None
-    noise = _noise_config(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     save_config(suite, out / "suite.yaml")
     progress = not args.no_progress
     log: dict = {}
-    if args.configurations is not None and args.plot:
-        raise ValueError("--plot draws the routes of one agent; run it without --configurations "
-                         "(e.g. --agent policy --adapter DIR --condition csn --plot)")
     drives: list | None = [] if args.plot else None
     if args.configurations is not None:
         configs = select_configurations(args.configurations)
@@ -288,21 +315,7 @@ def _run_closed_loop(args) -> int:
         title = f"Closed-loop evaluation: {suite.name}, {len(configs)} configurations"
     else:
         sup_cfg = SupervisorConfig(passive_clamp=args.passive_clamp)
-        if args.agent == "expert":
-            agent, safety, name = ExpertAgent(), "none", "expert"
-        elif args.agent == "noop":
-            agent, safety, name = NoopAgent(), "none", "noop"
-        elif args.agent == "straight":
-            agent, safety, name = StraightAgent(), "none", "straight"
-        elif args.agent == "ignore_hazards":
-            agent, safety, name = IgnoreHazardsAgent(), "none", "ignore_hazards"
-        else:
-            model, tok, encoder, _ = _load(args, need_adapter=False)
-            gen = _generator(model, tok, encoder, args.adapter is not None, args.max_new_tokens)
-            agent, safety = PolicyAgent(gen, args.condition, noise=noise), args.safety
-            name = ("pldpo" if args.adapter else "base") + ("" if args.condition == "template" else f"+{args.condition}")
-            name += "" if safety == "none" else f"+{safety}"
-            agent.name = name
+        agent, safety, name = _one_agent(args, noise)
         run_log: list = []
         results = run_suite(suite, agent, repetitions=args.repetitions, safety=safety, routes=routes,
                             supervisor_config=sup_cfg, progress=progress, log=run_log, drives=drives)

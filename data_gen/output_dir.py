@@ -139,7 +139,7 @@ def lock_path(out: str | os.PathLike) -> Path:
 
 def _holder_text(info: dict) -> str:
     started = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(info.get("started", 0)))
-    return (f"pid {info.get('pid', '?')} on host {info.get('host', '?')} "
+    return (f"pid {info.get('pid', '?')} on host {info.get('host') or '?'} "
             f"({info.get('command', '?')}, since {started})")
 
 
@@ -152,7 +152,7 @@ def _read_holder(fd_or_path) -> dict:
             raw = Path(fd_or_path).read_bytes()
         info = json.loads(raw.decode("utf-8")) if raw.strip() else {}
     except (OSError, ValueError):
-        return {"pid": "?", "host": "?", "command": "unreadable lock file"}
+        return {"pid": "?", "host": None, "command": "unreadable lock file"}  # cut short: stale (we hold the flock)
     return info if isinstance(info, dict) else {}
 
 
@@ -204,6 +204,10 @@ def output_lock(out: str | os.PathLike, command: str, what: str = "output direct
     fd = _lock_fd(path, out)
     try:
         _take_over(fd, path, out, command)
+    except BaseException:
+        os.close(fd)  # not ours: the file (another host's record) stays as it is
+        raise
+    try:
         yield path
     finally:
         try:

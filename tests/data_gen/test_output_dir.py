@@ -80,6 +80,7 @@ def test_a_lock_written_on_another_host_is_refused(tmp_path):
     with pytest.raises(OutputLockError, match="pldpo cannot check a process on another host"):
         with output_lock(out, "test"):
             pass
+    assert json.loads(lock_path(out).read_text())["host"] == "elsewhere"  # left as it was
 
 
 def test_claim_refuses_a_foreign_folder_an_input_and_another_kind(tmp_path):

@@ -183,7 +183,14 @@ def save_dataset(ds, out: Path) -> None:
     out = Path(out)
     stage = Path(tempfile.mkdtemp(dir=out, prefix=".staging-"))
     try:
-        ds.save_to_disk(str(stage))
+        try:
+            ds.save_to_disk(str(stage))
+        except OSError as exc:
+            if exc.filename is not None and exc.strerror:
+                raise
+            # Arrow's write errors (a full disk) name no file: say which dataset it was
+            raise ValueError(f"{out}: writing the dataset failed ({exc}); the previous dataset there is "
+                             "unchanged") from None
         old_files = set(out.glob("data-*.arrow"))
         state = json.loads((stage / "state.json").read_text())
         tag = secrets.token_hex(4)

@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import datasets
 import pytest
 
 from data_gen.output_dir import (
@@ -24,6 +25,7 @@ from data_gen.output_dir import (
     mark_output_dir,
     output_lock,
 )
+from data_gen.schema import dataset_io
 from data_gen.schema.dataset_io import load_saved_dataset
 
 REPO = Path(__file__).resolve().parents[2]
@@ -123,3 +125,16 @@ def test_two_generate_runs_into_one_folder_one_wins(tmp_path):
     assert len(rows) == 8
     assert f"seed: {winner_seed}" in (out / "config.yaml").read_text()
     assert json.loads((out / "summary.json").read_text())["samples"] == 8
+
+
+def test_a_write_error_without_a_file_name_names_the_dataset(tmp_path, monkeypatch):
+    """Arrow's "Error writing bytes to file … No space left on device" carries no file name."""
+    def full(self, *args, **kwargs):
+        raise OSError("Error writing bytes to file. Detail: [errno 28] No space left on device")
+
+    monkeypatch.setattr(datasets.Dataset, "save_to_disk", full)
+    out = tmp_path / "data"
+    out.mkdir()
+    with pytest.raises(ValueError, match=f"{out}: writing the dataset failed .*No space left on device"):
+        dataset_io.save_dataset(datasets.Dataset.from_dict({"id": ["a"]}), out)
+    assert list(out.iterdir()) == []  # the staging folder is gone

@@ -17,7 +17,8 @@ def _checkpoint(root):
     ckpt = root / "checkpoints" / "step-000003"
     (ckpt / "adapter").mkdir(parents=True)
     (ckpt / "trainer_state.json").write_text('{"step": 3}')
-    (ckpt / "random_states_0.pkl").write_bytes(b"\x00rng")
+    (ckpt / "scheduler.json").write_text('{"last_epoch": 3}')
+    torch.save({"torch": torch.zeros(2)}, ckpt / "random_states_0.pkl")  # a plain state file (weights_only)
     (ckpt / "adapter" / "adapter_model.safetensors").write_bytes(b"weights")
     write_manifest(ckpt)
     return ckpt
@@ -26,7 +27,8 @@ def _checkpoint(root):
 def test_the_manifest_lists_every_file_and_refuses_a_missing_or_changed_one(tmp_path):
     ckpt = _checkpoint(tmp_path)
     files = json.loads((ckpt / MANIFEST).read_text())["files"]
-    assert sorted(files) == ["adapter/adapter_model.safetensors", "random_states_0.pkl", "trainer_state.json"]
+    assert sorted(files) == ["adapter/adapter_model.safetensors", "random_states_0.pkl", "scheduler.json",
+                             "trainer_state.json"]
     assert resume_checkpoint(tmp_path / "checkpoints") == ckpt
     (ckpt / "adapter" / "adapter_model.safetensors").write_bytes(b"weightz")  # same size, other bytes
     with pytest.raises(RunDirError, match="adapter_model.safetensors differs from when the checkpoint was written"):

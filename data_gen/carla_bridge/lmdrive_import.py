@@ -81,6 +81,7 @@ from data_gen.generation.generation_config import (
     CandidateConfig,
     RiskWeights,
     SimulationConfig,
+    finite,
 )
 from data_gen.generation.perturbations import FAMILIES, draw_families, draw_modifiers
 from data_gen.generation.rollout import rollout
@@ -274,9 +275,7 @@ def _check_actors(data, path: Path) -> dict:
             values = a.get(name) if isinstance(a, dict) else None
             if values is None and name == "vel":
                 continue
-            if not (isinstance(values, list) and len(values) >= 2
-                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                            for v in values[:2])):
+            if not (isinstance(values, list) and len(values) >= 2 and all(finite(v) for v in values[:2])):
                 raise ValueError(f"{path}: actor {aid}: field {name!r} must hold finite numbers, got {values!r}")
     return data
 

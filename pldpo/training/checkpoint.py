@@ -19,18 +19,16 @@ import os
 from pathlib import Path
 
 from data_gen.config_io import atomic_write_text
-from pldpo.training.run_dir import RunDirError, check_checkpoint_files
+from pldpo.training.run_dir import RunDirError, check_checkpoint_files, hash_file_into
 
 __all__ = ["MANIFEST", "file_sha256", "write_manifest", "verify_checkpoint", "resume_checkpoint"]
 
 MANIFEST = "manifest.json"
 
 
-def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+def file_sha256(path: str | os.PathLike) -> str:
     h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
+    hash_file_into(h, path)
     return h.hexdigest()
 
 

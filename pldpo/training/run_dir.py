@@ -34,7 +34,8 @@ from data_gen.output_dir import check_removable, check_writable_dir
 
 __all__ = ["RESUMABLE_FIELDS", "RunDirError", "run_state", "flatten", "config_differences", "check_run_dir",
            "replace_dir", "save_scheduler", "load_scheduler", "check_checkpoint_files", "absolute_base_model",
-           "data_fingerprint", "model_identity", "run_identity", "save_run_identity", "check_run_identity"]
+           "data_fingerprint", "model_identity", "run_identity", "save_run_identity", "check_run_identity",
+           "hash_file_into"]
 
 #: files and folders whose presence means a folder holds a training run
 RUN_ENTRIES = ("config.yaml", "summary.json", "metrics.jsonl", "checkpoints", "adapter", "merged", "model")
@@ -131,17 +132,17 @@ def check_run_dir(out: str | os.PathLike, cfg, *, resume: bool, overwrite: bool,
     return state
 
 
-def _hash_file(h, path: Path, whole: bool = True) -> None:
-    size = path.stat().st_size
-    h.update(f"{path.name}:{size}:".encode())
+def hash_file_into(h, path: str | os.PathLike, *, head_and_tail: bool = False) -> None:
+    """Feed the bytes of ``path`` to the hash ``h``: every byte, or with ``head_and_tail`` its first and last MiB."""
+    size = os.path.getsize(path)
     with open(path, "rb") as fh:
-        if whole or size <= WHOLE_HASH_BYTES:
-            while block := fh.read(1 << 20):
-                h.update(block)
-        else:
+        if head_and_tail and size > 2 << 20:
             h.update(fh.read(1 << 20))
             fh.seek(size - (1 << 20))
             h.update(fh.read(1 << 20))
+            return
+        while block := fh.read(1 << 20):
+            h.update(block)
 
 
 def data_fingerprint(path: str | os.PathLike) -> str:
@@ -155,9 +156,7 @@ def data_fingerprint(path: str | os.PathLike) -> str:
     for f in files:
         if f.is_file():
             h.update(f.suffix.encode())
-            with open(f, "rb") as fh:
-                while block := fh.read(1 << 20):
-                    h.update(block)
+            hash_file_into(h, f)
     return h.hexdigest()
 
 
@@ -172,7 +171,9 @@ def model_identity(name_or_path: str | None) -> str | None:
     h = hashlib.sha256()
     for f in sorted(path.iterdir()):
         if f.is_file() and (f.name == "config.json" or f.suffix in (".safetensors", ".bin")):
-            _hash_file(h, f, whole=f.suffix == ".json")
+            size = f.stat().st_size
+            h.update(f"{f.name}:{size}:".encode())
+            hash_file_into(h, f, head_and_tail=f.suffix != ".json" and size > WHOLE_HASH_BYTES)
     return h.hexdigest()
 
 

@@ -17,7 +17,8 @@ and the risk weights come from ``DIR/config.yaml`` when it is there):
 7. the label-consistency checks of ``data_gen.generation.label_checks``.
 
 Figures: ``scene_types.png``, ``k_distribution.png``, ``risk_by_rank.png``, ``risk_gap.png``,
-``families.png``, ``components.png`` in ``<report dir>/report/``.
+``families.png``, ``components.png`` in the folder named after the card beside it (``report/`` for
+``report.md``, ``cards/a/`` for ``cards/a.md``: cards in one folder keep their figures apart).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The dataset card of a preference dataset, and pictures of single rows, from the rows alone.
 
     pldpo data-report runs/data                         # runs/data/report.md + runs/data/report/*.png
-    pldpo data-report runs/data --out cards/data.md     # the card elsewhere (PNGs beside it in report/)
+    pldpo data-report runs/data --out cards/data.md     # the card elsewhere (PNGs beside it in cards/data/)
     pldpo data-report runs/data --show town01-r003-000042 [--out row.png]
 
 The card: scene-type shares vs the requested mix, K distribution, risk of the chosen action vs

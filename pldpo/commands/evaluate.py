@@ -42,6 +42,7 @@ import json
 from pathlib import Path
 
 from data_gen.narration import NoiseConfig
+from data_gen.output_dir import claim_output_dir
 from data_gen.schema.vocab import PROMPT_CONDITIONS, VISION_ONLY
 from pldpo import CONFIGS
 from pldpo.evaluation.route_plot import write_route_plots
@@ -198,6 +199,9 @@ def offline_run_config(args):
     adapter = args.adapter
     if adapter is None and args.run and (run / "adapter").is_dir():
         adapter = str(run / "adapter")
+    if adapter is None and args.run and not (run / "model").is_dir():  # never the bare base in the run's name
+        raise ValueError(f"--run {run} holds no adapter/ (nor a pretrain model/): the run has not finished; "
+                         f"evaluate a checkpoint with --adapter {run}/checkpoints/step-NNNNNN/adapter")
     if args.model is None and adapter is None:  # a pretrain run saved its full model; else the config's base
         args.model = str(run / "model") if args.run and (run / "model").is_dir() else cfg.model.name_or_path
     return cfg, adapter
@@ -215,14 +219,19 @@ def offline_spec(cfg):
 
 
 def _run_offline(args) -> int:
+    cfg, args.adapter = offline_run_config(args)
+    _base_model(args)  # model and adapter paths are checked before the data is read
+    with claim_output_dir(args.out, "evaluate offline", inputs=[args.model, args.adapter, args.run, cfg.data.path]):
+        return _offline_outputs(args, cfg)  # the folder is locked, and never a user's or an input
+
+
+def _offline_outputs(args, cfg) -> int:
     from pldpo.evaluation.offline_eval import (  # start-up time (torch)
         evaluate_offline,
         format_offline_markdown,
         load_eval_rows,
     )
 
-    cfg, args.adapter = offline_run_config(args)
-    _base_model(args)  # model and adapter paths are checked before the data is read
     spec = offline_spec(cfg)
     rows = load_eval_rows(cfg.data.path, eval_fraction=cfg.data.eval_fraction or None, max_rows=cfg.eval.max_samples)
     model, tok, encoder, ref_encoder = _load(args, need_adapter=False)
@@ -294,8 +303,7 @@ def _configuration_rows(args, suite, routes, noise, log: dict) -> tuple[list[dic
 
 
 def _run_closed_loop(args) -> int:
-    from pldpo.evaluation.closed_loop import cut_routes, load_suite, run_suite  # start-up time (torch)
-    from pldpo.evaluation.comparisons import result_row, write_experiment_outputs  # start-up time (torch)
+    from pldpo.evaluation.closed_loop import cut_routes, load_suite  # start-up time (torch)
 
     suite = cut_routes(load_suite(args.suite, override_args(args, "pldpo evaluate closed-loop")), args.route_length)
     if args.repetitions is not None and args.repetitions < 1:
@@ -306,6 +314,14 @@ def _run_closed_loop(args) -> int:
     routes = [r.strip() for r in args.routes.split(",")] if args.routes else None
     noise = _noise_config(args)
     out = Path(args.out)
+    with claim_output_dir(out, "evaluate closed-loop", inputs=[args.model, args.adapter, args.suite]):
+        return _closed_loop_outputs(args, suite, routes, noise, out)  # locked; never a user's folder
+
+
+def _closed_loop_outputs(args, suite, routes, noise, out: Path) -> int:
+    from pldpo.evaluation.closed_loop import run_suite  # start-up time (torch)
+    from pldpo.evaluation.comparisons import result_row, write_experiment_outputs  # start-up time (torch)
+
     out.mkdir(parents=True, exist_ok=True)
     save_config(suite, out / "suite.yaml")
     log: dict = {}

@@ -3,7 +3,7 @@
 "Score" elsewhere is a rollout's risk (``data_gen``) or a route's driving score (``pldpo.evaluation.leaderboard``);
 here the quantities are log-probs, so the function is ``candidate_logps``.
 
-    from pldpo.training.model import load_policy
+    from pldpo.policy import load_policy
     from pldpo.evaluation.scoring import candidate_logps
     model, tok = load_policy("runs/tiny", adapter_dir="runs/pldpo/adapter")
     policy, ref, counts, mask = candidate_logps(model, tok, prompts, candidates, max_length=1024, batch_size=8)

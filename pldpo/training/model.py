@@ -1,16 +1,13 @@
 """Model loading, LoRA, the 8-bit optimiser and the QLoRA guard (DESIGN §4, §10).
 
-    from pldpo.training.model import load_policy
-    model, tokenizer = load_policy("runs/tiny", adapter_dir="runs/pldpo/adapter", dtype="float32")
+    from pldpo.training.model import apply_lora, load_base_model
+    model = apply_lora(load_base_model(cfg.model), cfg.lora)       # a trained policy: pldpo.policy.load_policy
 
 Public API:
 
 * ``load_tokenizer(path) -> PreTrainedTokenizerBase`` — pad token set (to EOS when missing).
 * ``load_base_model(cfg: ModelConfig, *, gradient_checkpointing=False) -> PreTrainedModel``.
 * ``apply_lora(model, lora: LoraConfig, *, gradient_checkpointing=False, quantized=False) -> PeftModel``.
-* ``load_policy(model_path, adapter_dir=None, *, dtype="float32", attn_implementation="sdpa",
-  device=None) -> (model, tokenizer)`` — for evaluation: base + trained adapter
-  (``PeftModel.from_pretrained``), eval mode; without an adapter, the plain base model.
 * ``reference_mode(model)`` — context manager: the reference policy = the same
   model with its adapter disabled (never a second copy; a model without an
   adapter is its own reference).

@@ -56,7 +56,6 @@ import torch
 from accelerate import Accelerator
 from accelerate.state import AcceleratorState, GradientState
 from accelerate.utils import gather_object, set_seed
-from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
 from data_gen.narration import rerender_prompts
@@ -823,6 +822,7 @@ class _MetricsLogger:
         elif resume_step is None and self.path.exists():
             self.path.unlink()
         try:
+            from torch.utils.tensorboard import SummaryWriter  # optional dependency (the tensorboard extra)
 
             # a resumed run drops the killed run's points after its checkpoint, as metrics.jsonl does
             purge = resume_step + 1 if resume_step else None

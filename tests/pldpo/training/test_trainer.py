@@ -80,9 +80,9 @@ def test_length_grouped_is_a_seeded_permutation_of_similar_lengths():
 def test_rerender_rows_share_keeps_a_fixed_fraction_of_one_condition(monkeypatch):
     """template share 0.25 of 2,000 rows: about 500 template copies (binomial sd ≈ 19), every flat copy,
     the same rows whatever the order, and no row twice."""
-    import data_gen.narration
+    import pldpo.training.trainer as trainer_mod
 
-    monkeypatch.setattr(data_gen.narration, "rerender_prompts", lambda scenes, c, ids: [f"{c}:{i}" for i in ids])
+    monkeypatch.setattr(trainer_mod, "rerender_prompts", lambda scenes, c, ids: [f"{c}:{i}" for i in ids])
     rows = [{"id": f"r{i:04d}", "scene": "{}", "prompt": "stored"} for i in range(2000)]
     out, idx = rerender_rows(rows, list(range(2000)), ["template", "flat"], "src", {"template": 0.25})
     copies = [out[i] for i in idx]

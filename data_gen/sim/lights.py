@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from data_gen.sim.scene_batch import GREEN, NO_LIGHT, RED, YELLOW
+from data_gen.schema.vocab import GREEN, NO_LIGHT, RED, YELLOW
 
 GREEN_TIME, YELLOW_TIME, RED_TIME = 12.0, 3.0, 15.0  # [s] light phase durations
 CYCLE = GREEN_TIME + YELLOW_TIME + RED_TIME  # [s]
@@ -28,7 +28,7 @@ def _phase(light0, elapsed0, t, cross=False):
 
 
 def light_at(light0, elapsed0, t, cross=False):
-    """Light state (scene_batch GREEN / YELLOW / RED, NO_LIGHT stays) at time t [s] (module doc)."""
+    """Light state (vocab GREEN / YELLOW / RED, NO_LIGHT stays) at time t [s] (module doc)."""
     phase = _phase(light0, elapsed0, t, cross)
     state = np.where(phase < GREEN_TIME, GREEN, np.where(phase < GREEN_TIME + YELLOW_TIME, YELLOW, RED))
     return np.where(light0 == NO_LIGHT, NO_LIGHT, state)

@@ -41,6 +41,7 @@ from data_gen.schema.vocab import (  # noqa: F401  (re-exported: the simulator's
     YELLOW,
 )
 from data_gen.sim import road
+from data_gen.sim.lights import light_phase
 
 EGO_LENGTH = 4.6  # [m]
 EGO_WIDTH = 1.9  # [m]
@@ -271,8 +272,6 @@ class SceneBatch:
     # ---------------------------------------------------------------- JSON
     def light_now(self):
         """(state, elapsed [s]) of the ego approach's light at scene time t0."""
-        from data_gen.sim.lights import light_phase
-
         return light_phase(self.light, self.light_elapsed, self.t0)
 
     def to_dicts(self, yaw_rate: np.ndarray | None = None) -> list[dict]:

@@ -24,7 +24,7 @@ import numpy as np
 from data_gen.schema.actions import WAYPOINT_DT
 from data_gen.sim.expert import PlanModifiers, expert_modifiers, plan
 from data_gen.sim.scene_batch import SceneBatch
-from data_gen.sim.simulator import DT, Tracker, WorldState, overlap, step
+from data_gen.sim.simulator import DT, Tracker, WorldState, initial_state, overlap, step
 
 REPLAN_STEPS = int(round(WAYPOINT_DT / DT))  # the expert re-plans every 0.5 s (the waypoint spacing)
 
@@ -100,6 +100,4 @@ class World:
 
 def drive_expert(scenes: SceneBatch, duration_s: float) -> DriveTrace:
     """Drive every scene with the expert from the scene's start for ``duration_s`` seconds."""
-    from data_gen.sim.simulator import initial_state
-
     return World(scenes, initial_state(scenes, 1)).drive(ExpertDriver(), duration_s)

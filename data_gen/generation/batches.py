@@ -32,6 +32,7 @@ from __future__ import annotations
 import json
 import zlib
 from collections import Counter
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import NamedTuple
 
@@ -257,6 +258,121 @@ def accept_riskier(todo, families, actions, comp, sev, lev, round_index: int, ac
     return discarded
 
 
+@dataclass
+class _Attempt:
+    """One attempt at a batch's pending slots: their branch points, the expert's scores, the draws."""
+
+    br: Branches
+    label: np.ndarray  # (n,) classified scene type
+    need: np.ndarray  # (n,) rejected candidates wanted (``rejected_k`` of the type)
+    horizons: np.ndarray  # (n,) [s] rollout horizon
+    char: list[int]  # (n,) characteristic family (FAMILIES index, -1 none)
+    chosen: list[tuple]  # (n,) the expert's (action, components, severity)
+    expert_progress: np.ndarray  # (n, 1) [m] the expert rollout's progress
+    hard: np.ndarray  # (n,) the expert rollout decelerates harder than HARD_DECEL
+    first_families: np.ndarray  # (n, D) round 0's families (every family drawn once)
+    first_actions: np.ndarray  # (n, D, ·) round 0's actions in the configured format
+    round_turns: dict  # round -> (scenes drawn for, (m, D) junction turns)
+    accepted: list[list[Accepted]]  # (n,) the rejected candidates accepted so far
+
+
+def _expert_round(rng, cfg: GenerateConfig, types, route_ids, k_of, stats: Counter):
+    """Branch points for ``types`` and round 0: the expert rolled out beside the first draws.
+
+    Returns the attempt and round 0's (n, D) families and scored candidates (actions, components,
+    severity, level) for ``accept_riskier``; later rounds reuse the expert's scores."""
+    br, label, redraws = draw_matching_scenes(rng, types, cfg, route_ids)
+    stats["scene_redraws"] += redraws
+    stats["type_mismatch_kept"] += int(np.sum(label != types))
+    scenes = br.snap
+    families, perturbed, paths, turns = _perturbed(rng, br, cfg, 0)
+    expert_mods = expert_modifiers((len(scenes), 1))
+    expert = plan(br.scenes, br.state, expert_mods)
+    paths = _concat_paths(candidate_paths(br.scenes, expert_mods), paths)
+    horizons = np.array([cfg.sim.horizon_of(SCENE_TYPES[t]) for t in label])
+    actions, comp, sev, lev, progress, decel = _scored(br, np.concatenate([expert, perturbed], axis=1), cfg,
+                                                       None, horizons, paths)
+    att = _Attempt(
+        br=br, label=label, need=k_of[label], horizons=horizons,
+        char=[characteristic_family(int(t), int(c)) for t, c in zip(label, scenes.command)],
+        chosen=[(actions[i, 0], {c: float(v[i, 0]) for c, v in comp.items()}, float(sev[i, 0]))
+                for i in range(len(scenes))],
+        expert_progress=progress[:, :1], hard=decel[:, 0] > HARD_DECEL, first_families=families,
+        first_actions=actions[:, 1:], round_turns={0: (np.arange(len(scenes)), turns)},
+        accepted=[[] for _ in range(len(scenes))])
+    rest = (actions[:, 1:], {c: v[:, 1:] for c, v in comp.items()}, sev[:, 1:], lev[:, 1:])
+    return att, families, rest
+
+
+def _accept_rounds(rng, cfg: GenerateConfig, att: _Attempt, families, rest, stats: Counter) -> None:
+    """Step 3's rounds: accept riskier candidates into ``att.accepted``; scenes short of their K
+    draw another round (scored against the expert's progress), up to ``max_rounds``."""
+    seen = [{tuple(c[0])} for c in att.chosen]
+    todo = np.arange(len(att.label))
+    for r in range(cfg.candidates.max_rounds):
+        if r > 0:
+            if len(todo) == 0:
+                break
+            sub = _take(att.br, todo)
+            families, perturbed, paths, turns = _perturbed(rng, sub, cfg, r)
+            att.round_turns[r] = (todo, turns)
+            rest = _scored(sub, perturbed, cfg, att.expert_progress[todo], att.horizons[todo], paths)[:4]
+        stats["discarded_candidates"] += accept_riskier(
+            todo, families, *rest, r, att.accepted, seen, att.need, [att.chosen[i][2] for i in todo],
+            cfg.candidates.min_risk_margin, first_family=att.char)
+        todo = np.array([i for i in todo if len(att.accepted[i]) < att.need[i]], dtype=int)
+
+
+def _characteristic_outcome(att: _Attempt, i: int) -> str | None:
+    """Why scene ``i``'s rejected set lacks its type's characteristic mistake, or None (it has it, or
+    the type has none): impossible where the mistake's action is the expert's (nothing to ignore,
+    e.g. a left turn without oncoming traffic), missing where it differs but is not riskier."""
+    c = att.char[i]
+    if c < 0 or any(a.family == c for a in att.accepted[i]):
+        return None
+    same = any(att.first_families[i, k] == c and np.array_equal(att.first_actions[i, k], att.chosen[i][0])
+               for k in range(att.first_families.shape[1]))
+    return "characteristic_impossible" if same else "characteristic_missing"
+
+
+def _branch_point(att: _Attempt, i: int, rejected: list[Accepted]) -> BranchPoint:
+    """Scene ``i``'s :class:`BranchPoint`; the expert drives the route's branch, each rejected
+    candidate the junction turn it was drawn with (found by its draw order)."""
+    turns = [int(att.br.snap.turn[i])]
+    for a in rejected:
+        drawn_for, t = att.round_turns[a.order // 1000]
+        turns.append(int(t[int(np.flatnonzero(drawn_for == i)[0]), a.order % 1000]))
+    return BranchPoint(att.br, i, float(att.horizons[i]), float(att.expert_progress[i, 0]), tuple(turns))
+
+
+def _collect(att: _Attempt, pending, route_ids, done: dict, stats: Counter, record: bool) -> np.ndarray:
+    """The attempt's finished slots into ``done`` (slot -> what ``_rows`` needs); returns the slots
+    without any accepted candidate, to be replaced by fresh scenes."""
+    scenes = att.br.snap
+    dicts = scenes.to_dicts(yaw_rate=att.br.yaw_rate)
+    s_ego = scenes.ego_s
+    phase = scenes.phase_at(s_ego)
+    still = []
+    for i, slot in enumerate(pending):
+        if not att.accepted[i]:
+            still.append(slot)
+            stats["replaced_scenes"] += 1
+            continue
+        outcome = _characteristic_outcome(att, i)
+        if outcome is not None:
+            stats[f"{outcome}:{SCENE_TYPES[int(att.label[i])]}"] += 1
+        stats["expert_hard_brakes"] += bool(att.hard[i])
+        rejected = sorted(att.accepted[i], key=lambda a: a[:3])
+        done[int(slot)] = {"scene": dicts[i], "type": int(att.label[i]), "need": int(att.need[i]),
+                           "route": int(route_ids[slot]), "chosen": att.chosen[i], "rejected": rejected,
+                           "branch_time_s": round(float(att.br.state.t), 2),
+                           "route_s": round(float(scenes.route_s[i] + s_ego[i]), 1),
+                           "phase": PHASES[int(phase[i])]}
+        if record:
+            done[int(slot)]["branch_point"] = _branch_point(att, i, rejected)
+    return np.array(still, dtype=int)
+
+
 def generate_batch(cfg: GenerateConfig, batch_index: int,
                    branch_points: dict | None = None) -> tuple[list[dict], dict]:
     """Rows (dataset schema v1) and statistics of batch ``batch_index``.
@@ -271,8 +387,7 @@ def generate_batch(cfg: GenerateConfig, batch_index: int,
     seq = np.random.SeedSequence([cfg.seed, batch_index])
     batch_seed = int(seq.generate_state(1)[0])
     rng = np.random.default_rng(seq)
-    index = start + np.arange(n)
-    types = scene_types_for(index, cfg.shares())
+    types = scene_types_for(start + np.arange(n), cfg.shares())
     route_ids = rng.integers(0, cfg.num_routes, n)
     k_of = np.array([cfg.rejected_k[t] for t in SCENE_TYPES])
     stats = Counter()
@@ -281,72 +396,9 @@ def generate_batch(cfg: GenerateConfig, batch_index: int,
     for _ in range(MAX_REPLACEMENTS + 1):
         if len(pending) == 0:
             break
-        br, label, redraws = draw_matching_scenes(rng, types[pending], cfg, route_ids[pending])
-        scenes = br.snap
-        stats["scene_redraws"] += redraws
-        stats["type_mismatch_kept"] += int(np.sum(label != types[pending]))
-        need = k_of[label]
-        accepted = [[] for _ in range(len(pending))]
-        # round 0 rolls the expert out beside the first draws; later rounds reuse its scores
-        families, perturbed, paths, turns = _perturbed(rng, br, cfg, 0)
-        round_turns = {0: (np.arange(len(scenes)), turns)}  # round -> (scenes drawn for, (n, D) turns)
-        expert_mods = expert_modifiers((len(scenes), 1))
-        expert = plan(br.scenes, br.state, expert_mods)
-        paths = _concat_paths(candidate_paths(br.scenes, expert_mods), paths)
-        horizons = np.array([cfg.sim.horizon_of(SCENE_TYPES[t]) for t in label])
-        actions, comp, sev, lev, progress, decel = _scored(br, np.concatenate([expert, perturbed], axis=1), cfg,
-                                                           None, horizons, paths)
-        char = [characteristic_family(int(t), int(c)) for t, c in zip(label, scenes.command)]
-        hard = decel[:, 0] > HARD_DECEL
-        chosen = [(actions[i, 0], {c: float(v[i, 0]) for c, v in comp.items()}, float(sev[i, 0]))
-                  for i in range(len(scenes))]
-        seen = [{tuple(actions[i, 0])} for i in range(len(scenes))]
-        expert_progress = progress[:, :1]
-        todo = np.arange(len(scenes))
-        rest = (actions[:, 1:], {c: v[:, 1:] for c, v in comp.items()}, sev[:, 1:], lev[:, 1:])
-        first_families, first_actions = families, actions[:, 1:]  # round 0 draws every family once
-        for r in range(cfg.candidates.max_rounds):
-            if r > 0:
-                if len(todo) == 0:
-                    break
-                sub = _take(br, todo)
-                families, perturbed, paths, turns = _perturbed(rng, sub, cfg, r)
-                round_turns[r] = (todo, turns)
-                rest = _scored(sub, perturbed, cfg, expert_progress[todo], horizons[todo], paths)[:4]
-            stats["discarded_candidates"] += accept_riskier(
-                todo, families, *rest, r, accepted, seen, need, [chosen[i][2] for i in todo],
-                cfg.candidates.min_risk_margin, first_family=char)
-            todo = np.array([i for i in todo if len(accepted[i]) < need[i]], dtype=int)
-        dicts = scenes.to_dicts(yaw_rate=br.yaw_rate)
-        s_ego = scenes.ego_s
-        phase = scenes.phase_at(s_ego)
-        still = []
-        for i, slot in enumerate(pending):
-            if not accepted[i]:
-                still.append(slot)
-                stats["replaced_scenes"] += 1
-                continue
-            if char[i] >= 0 and all(a.family != char[i] for a in accepted[i]):
-                # impossible: the mistake's action is the expert's (nothing to ignore, e.g. a left
-                # turn without oncoming traffic); missing: it differs but is not riskier
-                same = any(first_families[i, c] == char[i] and np.array_equal(first_actions[i, c], chosen[i][0])
-                           for c in range(first_families.shape[1]))
-                kind = "characteristic_impossible" if same else "characteristic_missing"
-                stats[f"{kind}:{SCENE_TYPES[int(label[i])]}"] += 1
-            stats["expert_hard_brakes"] += bool(hard[i])
-            done[int(slot)] = {"scene": dicts[i], "type": int(label[i]), "need": int(need[i]), "route": int(route_ids[slot]),
-                               "chosen": chosen[i], "rejected": sorted(accepted[i], key=lambda a: a[:3]),
-                               "branch_time_s": round(float(br.state.t), 2),
-                               "route_s": round(float(scenes.route_s[i] + s_ego[i]), 1),
-                               "phase": PHASES[int(phase[i])]}
-            if branch_points is not None:
-                turns_of = [int(scenes.turn[i])]  # the expert drives the route's branch
-                for a in done[int(slot)]["rejected"]:
-                    drawn_for, t = round_turns[a.order // 1000]
-                    turns_of.append(int(t[int(np.flatnonzero(drawn_for == i)[0]), a.order % 1000]))
-                done[int(slot)]["branch_point"] = BranchPoint(br, i, float(horizons[i]), float(expert_progress[i, 0]),
-                                                              tuple(turns_of))
-        pending = np.array(still, dtype=int)
+        att, families, rest = _expert_round(rng, cfg, types[pending], route_ids[pending], k_of, stats)
+        _accept_rounds(rng, cfg, att, families, rest, stats)
+        pending = _collect(att, pending, route_ids, done, stats, branch_points is not None)
     stats["dropped_samples"] += len(pending)
     rows = _rows(cfg, start, batch_seed, done, stats)
     if branch_points is not None:

@@ -62,7 +62,7 @@ from data_gen.sim.simulator import (
     initial_state,
     overlap,
 )
-from data_gen.sim.towns import Route, build_route, get_town
+from data_gen.sim.towns import Route, TownFamily, build_route, get_town
 from data_gen.sim.world import World
 
 __all__ = ["WEATHER_PRESETS", "RouteDrive", "accel_steer_of_controls"]
@@ -115,6 +115,54 @@ class Record:
     ego: list = field(default_factory=list)  # (x, y, v) per step
     actors: list = field(default_factory=list)  # (step, kind, x, y) every RECORD_ACTORS_EVERY steps
     events: list[Event] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class _Leg:
+    """Where the actors of leg ``index`` of a run spawn: its road (town frame) and the run's draws."""
+
+    route: Route
+    index: int
+    cfg: object  # the run's route config (densities: ``vehicles_per_100m`` …, None = the town's)
+    town: TownFamily
+    rng: np.random.Generator  # the run's generator (its draw order fixes the actors)
+    path: road.Path  # the leg's window
+    lo: float  # [m] nothing spawns before this arc length
+    l_a: float  # [m] approach length, to the junction entry
+    line: tuple[float, float, float]  # (x, y, heading) at the junction entry (the stop line)
+    lanes: int  # lanes per direction
+    limit: float  # [m/s] speed limit
+    k_a: float  # [1/m] approach curvature
+    lit: bool  # the junction has a traffic light
+    junction: bool
+    left_turn: bool  # the route turns left at the junction
+
+    @classmethod
+    def of(cls, route: Route, leg: int, cfg, rng, ahead_of: float | None) -> _Leg:
+        """Leg ``leg``; ``ahead_of`` [m]: arc length before which nothing spawns (None: SPAWN_AHEAD_MIN)."""
+        w = route.window(leg)
+        path = road.junction_path(**w)
+        l_a = float(route.l_a[leg])
+        junction = bool(route.junction[leg])
+        return cls(route, leg, cfg, get_town(cfg.town), rng, path,
+                   lo=SPAWN_AHEAD_MIN if ahead_of is None else ahead_of + SPAWN_AHEAD_MIN, l_a=l_a,
+                   line=tuple(float(v) for v in path.pose(l_a)), lanes=int(route.lanes[leg]),
+                   limit=float(route.speed_limit[leg]), k_a=float(w["k_a"]), lit=bool(route.has_light[leg]),
+                   junction=junction, left_turn=junction and int(route.turn[leg]) == road.LEFT)
+
+    def pose(self, s: float, lat: float) -> tuple[float, float, float]:
+        """(x, y, heading) at arc length s [m] along the leg, lat [m] left of the ego lane centre."""
+        x, y, th = (float(v) for v in self.path.pose(s))
+        return x - lat * math.sin(th), y + lat * math.cos(th), th
+
+    def count(self, per_100m: float) -> int:
+        """A Poisson number of actors at ``per_100m`` over the spawn span (lo … the junction entry)."""
+        return self.rng.poisson(per_100m * max(self.l_a - self.lo, 0.0) / 100.0)
+
+    def density(self, name: str, default: float) -> float:
+        """The run's density ``name`` [1/100 m]; ``default`` where the config lacks it or leaves it None."""
+        value = getattr(self.cfg, name, None)
+        return default if value is None else value
 
 
 def _route_for(cfg) -> Route:
@@ -239,87 +287,97 @@ class RouteDrive:
         r = self.routes[b]
         if leg >= len(r.k_a):
             return
-        cfg = self.runs[b][0]
-        rng = self.rngs[b]
-        town = get_town(cfg.town)
-        w = r.window(leg)
-        path = road.junction_path(**w)
-        l_a, lanes, limit = float(r.l_a[leg]), int(r.lanes[leg]), float(r.speed_limit[leg])
-        lo = SPAWN_AHEAD_MIN if ahead_of is None else ahead_of + SPAWN_AHEAD_MIN
-        dens = lambda name, default: default if getattr(cfg, name, None) is None else getattr(cfg, name)  # noqa: E731
-        lit = bool(r.has_light[leg])
-        junction = bool(r.junction[leg])
-        lx, ly, lth = (float(v) for v in path.pose(l_a))
+        site = _Leg.of(r, leg, self.runs[b][0], self.rngs[b], ahead_of)
+        self._spawn_same_direction(b, site)
+        self._spawn_oncoming(b, site)
+        self._spawn_pedestrians(b, site)
+        self._spawn_parked(b, site)
+        if site.left_turn:
+            self._spawn_left_turn_oncoming(b, site)
+        if site.junction and site.rng.random() < min(1.0, 0.5 + 0.3 * site.town.traffic_density):
+            self._spawn_cross_traffic(b, site)
 
-        def pose(s, lat):
-            x, y, th = (float(v) for v in path.pose(s))
-            return x - lat * math.sin(th), y + lat * math.cos(th), th
-
-        span = max(l_a - lo, 0.0)
-        # same-lane traffic ahead (IDM, stops at its light), oncoming traffic (its own lane)
-        for _ in range(rng.poisson(dens("vehicles_per_100m", town.traffic_density) * span / 100.0)):
-            s = rng.uniform(lo, l_a)
-            x, y, th = pose(s, 0.0)
-            v = limit * rng.uniform(0.6, 0.9)
-            self._put(b, VEHICLE, x, y, th, v, v, idm=True, obey=True, line=(lx, ly), lane=0.0, kappa=float(w["k_a"]))
-        # the other same-direction lanes of a multi-lane road (not before a left turn: the ego turns
-        # left from its right-hand lane, so traffic beside it would cross its turn)
-        for lane in range(1, lanes if not (junction and int(r.turn[leg]) == road.LEFT) else 1):
-            for _ in range(rng.poisson(dens("vehicles_per_100m", town.traffic_density) * span / 100.0)):
-                s = rng.uniform(lo, l_a)
+    def _spawn_same_direction(self, b: int, site: _Leg) -> None:
+        """IDM traffic ahead in the ego lane and the other lanes of its direction, stopping at their light;
+        not beside the ego before a left turn (it turns from its right-hand lane, traffic beside it
+        would cross its turn)."""
+        rng, lx, ly = site.rng, site.line[0], site.line[1]
+        for _ in range(site.count(site.density("vehicles_per_100m", site.town.traffic_density))):
+            s = rng.uniform(site.lo, site.l_a)
+            x, y, th = site.pose(s, 0.0)
+            v = site.limit * rng.uniform(0.6, 0.9)
+            self._put(b, VEHICLE, x, y, th, v, v, idm=True, obey=True, line=(lx, ly), lane=0.0, kappa=site.k_a)
+        for lane in range(1, site.lanes if not site.left_turn else 1):
+            for _ in range(site.count(site.density("vehicles_per_100m", site.town.traffic_density))):
+                s = rng.uniform(site.lo, site.l_a)
                 lat = LANE * lane
-                x, y, th = pose(s, lat)
-                line_x, line_y, _ = pose(l_a, lat)
-                v = limit * rng.uniform(0.6, 0.95)
+                x, y, th = site.pose(s, lat)
+                line_x, line_y, _ = site.pose(site.l_a, lat)
+                v = site.limit * rng.uniform(0.6, 0.95)
                 self._put(b, VEHICLE, x, y, th, v, v, idm=True, obey=True, line=(line_x, line_y), lane=lat,
-                          kappa=float(w["k_a"]))
-        onc_lat = LANE * lanes
-        # oncoming traffic drives towards the previous junction (the one the ego crosses before this
-        # leg) and stops at its light there: the ego approach's phase when the route goes straight
-        # (it is the opposite approach), the cross road's when the route turns (it comes from the side)
+                          kappa=site.k_a)
+
+    def _spawn_oncoming(self, b: int, site: _Leg) -> None:
+        """Oncoming traffic in its own lane, towards the previous junction (the one the ego crosses
+        before this leg), stopping at its light there: the ego approach's phase when the route goes
+        straight (it is the opposite approach), the cross road's when the route turns (it comes from
+        the side)."""
+        r, leg, rng = site.route, site.index, site.rng
+        onc_lat = LANE * site.lanes
         prev_lit = leg >= 1 and bool(r.has_light[leg - 1])
         onc_light = LIGHT_EGO if leg >= 1 and int(r.turn[leg - 1]) == road.STRAIGHT else LIGHT_CROSS
-        onc_line = pose(1.0, onc_lat)[:2]
-        for _ in range(rng.poisson(dens("oncoming_per_100m", town.traffic_density) * span / 100.0)):
-            s = rng.uniform(lo, l_a)
-            x, y, th = pose(s, onc_lat)
-            v = limit * rng.uniform(0.7, 0.9)
-            self._put(b, VEHICLE, x, y, th + math.pi, v, v, idm=True, lane=onc_lat, kappa=-float(w["k_a"]),
+        onc_line = site.pose(1.0, onc_lat)[:2]
+        for _ in range(site.count(site.density("oncoming_per_100m", site.town.traffic_density))):
+            s = rng.uniform(site.lo, site.l_a)
+            x, y, th = site.pose(s, onc_lat)
+            v = site.limit * rng.uniform(0.7, 0.9)
+            self._put(b, VEHICLE, x, y, th + math.pi, v, v, idm=True, lane=onc_lat, kappa=-site.k_a,
                       obey=prev_lit, line=onc_line, light=onc_light)
-        # pedestrians waiting at the kerb, crossing when the ego comes near
-        for _ in range(rng.poisson(dens("pedestrians_per_100m", town.pedestrian_density) * span / 100.0)):
-            s = rng.uniform(lo, max(l_a - 3.0, lo + 1.0))
+
+    def _spawn_pedestrians(self, b: int, site: _Leg) -> None:
+        """Pedestrians waiting at either kerb; one starts crossing when the ego is PED_TRIGGER_S at the
+        speed limit (plus its kerb offset) away."""
+        rng, lo, lanes = site.rng, site.lo, site.lanes
+        for _ in range(site.count(site.density("pedestrians_per_100m", site.town.pedestrian_density))):
+            s = rng.uniform(lo, max(site.l_a - 3.0, lo + 1.0))
             right = rng.random() < 0.5
             kerb = -(0.5 * LANE + road.SHOULDER + 1.0) if right else LANE * (lanes - 0.5 + lanes) + road.SHOULDER + 1.0
-            x, y, th = pose(s, kerb)
+            x, y, th = site.pose(s, kerb)
             walk = th + (math.pi / 2 if right else -math.pi / 2)
-            trigger = limit * rng.uniform(*PED_TRIGGER_S) + abs(kerb)
+            trigger = site.limit * rng.uniform(*PED_TRIGGER_S) + abs(kerb)
             self._put(b, PEDESTRIAN, x, y, walk, 0.0, rng.uniform(*PED_SPEED), trigger=trigger)
-        # parked cars on the right shoulder (not at the junction)
-        for _ in range(rng.poisson(getattr(cfg, "parked_per_100m", 1.0) * span / 100.0)):
-            s = rng.uniform(lo, max(l_a - 15.0, lo + 1.0))
-            x, y, th = pose(s, -PARKED_OFFSET)
+
+    def _spawn_parked(self, b: int, site: _Leg) -> None:
+        """Parked cars on the right shoulder, not within 15 m of the junction."""
+        for _ in range(site.count(getattr(site.cfg, "parked_per_100m", 1.0))):
+            s = site.rng.uniform(site.lo, max(site.l_a - 15.0, site.lo + 1.0))
+            x, y, th = site.pose(s, -PARKED_OFFSET)
             self._put(b, STATIC, x, y, th, 0.0, 0.0)
-        # before a left turn: oncoming traffic from the opposite approach, straight through the junction
-        # into the approach's oncoming lane (same light phase as the ego); the expert yields to it
-        if junction and int(r.turn[leg]) == road.LEFT:
-            for _ in range(rng.poisson(ONCOMING_AT_LEFT_TURN * (0.5 + 0.5 * town.traffic_density))):
-                c_, s_ = math.cos(lth), math.sin(lth)
-                f, lat = road.JUNCTION_BOX + rng.uniform(*CROSS_START), onc_lat
-                x, y = lx + f * c_ - lat * s_, ly + f * s_ + lat * c_
-                f_line = road.JUNCTION_BOX + 1.0
-                line = (lx + f_line * c_ - lat * s_, ly + f_line * s_ + lat * c_)
-                v = limit * rng.uniform(0.6, 0.9)
-                self._put(b, VEHICLE, x, y, lth + math.pi, 0.0, v, idm=True, obey=lit, line=line, light=LIGHT_EGO,
-                          trigger=rng.uniform(*CROSS_TRIGGER))
-        # cross traffic at the junction: waits out of sight, starts when the ego comes near
-        if junction and rng.random() < min(1.0, 0.5 + 0.3 * town.traffic_density):
-            for from_right in ((True,), (False,), (True, False))[rng.integers(0, 3)]:
-                x, y, yaw, line_x, line_y = (float(v) for v in road.cross_lane(lx, ly, lth, from_right,
-                                                                               rng.uniform(*CROSS_START), lanes))
-                v = limit * rng.uniform(0.6, 0.9)
-                self._put(b, VEHICLE, x, y, yaw, 0.0, v, idm=True, obey=lit, line=(line_x, line_y), light=LIGHT_CROSS,
-                          trigger=rng.uniform(*CROSS_TRIGGER))
+
+    def _spawn_left_turn_oncoming(self, b: int, site: _Leg) -> None:
+        """Before a left turn: oncoming traffic from the opposite approach, straight through the junction
+        into the approach's oncoming lane (same light phase as the ego); the expert yields to it."""
+        rng, (lx, ly, lth) = site.rng, site.line
+        for _ in range(rng.poisson(ONCOMING_AT_LEFT_TURN * (0.5 + 0.5 * site.town.traffic_density))):
+            c_, s_ = math.cos(lth), math.sin(lth)
+            f, lat = road.JUNCTION_BOX + rng.uniform(*CROSS_START), LANE * site.lanes
+            x, y = lx + f * c_ - lat * s_, ly + f * s_ + lat * c_
+            f_line = road.JUNCTION_BOX + 1.0
+            line = (lx + f_line * c_ - lat * s_, ly + f_line * s_ + lat * c_)
+            v = site.limit * rng.uniform(0.6, 0.9)
+            self._put(b, VEHICLE, x, y, lth + math.pi, 0.0, v, idm=True, obey=site.lit, line=line, light=LIGHT_EGO,
+                      trigger=rng.uniform(*CROSS_TRIGGER))
+
+    def _spawn_cross_traffic(self, b: int, site: _Leg) -> None:
+        """Cross traffic at the junction from the right, the left or both: it waits out of sight and
+        starts when the ego comes within CROSS_TRIGGER."""
+        rng, (lx, ly, lth) = site.rng, site.line
+        for from_right in ((True,), (False,), (True, False))[rng.integers(0, 3)]:
+            x, y, yaw, line_x, line_y = (float(v) for v in road.cross_lane(lx, ly, lth, from_right,
+                                                                           rng.uniform(*CROSS_START), site.lanes))
+            v = site.limit * rng.uniform(0.6, 0.9)
+            self._put(b, VEHICLE, x, y, yaw, 0.0, v, idm=True, obey=site.lit, line=(line_x, line_y),
+                      light=LIGHT_CROSS, trigger=rng.uniform(*CROSS_TRIGGER))
 
     def _with_actors(self, st):
         """The state with the newly spawned slots set from their scene values."""

@@ -55,6 +55,76 @@ class RolloutMeasures:
     max_decel: np.ndarray | None = None  # [m/s^2] largest deceleration (>= 0)
 
 
+@dataclass
+class _Running:
+    """What a rollout accumulates step by step, (S, C) arrays unless marked (names as in RolloutMeasures)."""
+
+    collision: np.ndarray  # (S, C, 4) bool
+    collision_speed: np.ndarray  # [m/s]
+    red_light: np.ndarray  # bool
+    stop_sign: np.ndarray  # bool
+    excess_sum: np.ndarray  # [m/s · steps] sum of max(0, v − speed limit)
+    max_decel: np.ndarray  # [m/s^2]
+    min_ttc: np.ndarray  # [s]
+    off_road: np.ndarray  # [m]
+    route_deviation: np.ndarray  # [m]
+    max_accel: np.ndarray  # [m/s^2]
+    max_lat_accel: np.ndarray  # [m/s^2]
+
+    @classmethod
+    def start(cls, n_s: int, n_c: int) -> _Running:
+        z = lambda: np.zeros((n_s, n_c))  # noqa: E731
+        no = lambda: np.zeros((n_s, n_c), bool)  # noqa: E731
+        return cls(np.zeros((n_s, n_c, 4), bool), z(), no(), no(), z(), z(), np.full((n_s, n_c), TTC_CAP), z(), z(),
+                   z(), z())
+
+    def dynamics(self, st: WorldState, yaw_rate: np.ndarray, limit: np.ndarray) -> None:
+        """Every step: |longitudinal accel|, deceleration, speed above the limit, lateral accel |v ω|."""
+        self.max_accel = np.maximum(self.max_accel, np.abs(st.ea))
+        self.max_decel = np.maximum(self.max_decel, -st.ea)
+        self.excess_sum += np.maximum(st.ev - limit, 0.0)
+        self.max_lat_accel = np.maximum(self.max_lat_accel, np.abs(st.ev * yaw_rate))
+
+    def collisions(self, scenes: SceneBatch, st: WorldState) -> None:
+        """Footprint overlaps by actor kind; the ego speed at the first one."""
+        hit = overlap(scenes, st)
+        self.collision_speed = np.where(hit.any(-1) & ~self.collision.any(-1), st.ev, self.collision_speed)
+        kind = scenes.kind[:, None, :]
+        for k in range(4):
+            self.collision[..., k] |= (hit & (kind == k)).any(-1)
+
+
+def _off_road(scenes: SceneBatch, st: WorldState, lat: np.ndarray) -> np.ndarray:
+    """(S, C) [m] distance outside the drivable area: outside the route's band (lateral offset ``lat``)
+    and outside every other branch's (checked only where the route band is left, which is rare)."""
+    left_w, right_w = scenes.left_width[:, None], scenes.right_width[:, None]
+    excess = np.maximum(np.maximum(lat - left_w, -lat - right_w), 0.0)
+    out = np.nonzero(excess > 0.0)
+    if len(out[0]):
+        sc = out[0]
+        window = {k: getattr(scenes, k)[sc] for k in ("k_c", "x0", "y0", "th0")}
+        excess[out] = road.drivable_excess(st.ex[out], st.ey[out], scenes.k_a[sc], scenes.l_a[sc],
+                                           scenes.branches[sc], left_w[sc, 0], right_w[sc, 0],
+                                           l_c=scenes.l_c[sc], has_junction=scenes.junction[sc], **window)
+    return excess
+
+
+def _route_measures(run: _Running, scenes: SceneBatch, st: WorldState, path: road.Path, s_prev: np.ndarray):
+    """Route-relative measures since arc length ``s_prev``: deviation beyond half a lane, off road,
+    entering the junction (the front crossing the stop line within ON_APPROACH of the route) on red
+    or at a stop sign without having stood; returns the arc length now."""
+    s_now, lat = path.project(st.ex, st.ey)
+    run.route_deviation = np.maximum(run.route_deviation, np.maximum(np.abs(lat) - 0.5 * road.LANE_WIDTH, 0.0))
+    run.off_road = np.maximum(run.off_road, _off_road(scenes, st, lat))
+    l_a = scenes.l_a[:, None]
+    front_prev, front_now = s_prev + 0.5 * EGO_LENGTH, s_now + 0.5 * EGO_LENGTH
+    light = light_at(scenes.light, scenes.light_elapsed, scenes.t0 + st.t)[:, None]
+    entered = (front_prev < l_a) & (front_now >= l_a) & (np.abs(lat) < ON_APPROACH)
+    run.red_light |= entered & (light == RED)
+    run.stop_sign |= entered & scenes.stop_sign[:, None] & ~st.stopped
+    return s_now
+
+
 def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: WorldState | None = None,
             controls=None, paths: road.Path | None = None) -> RolloutMeasures:
     """Track ``actions`` (S, C, 11 waypoint numbers in the ego frame of the start state).
@@ -69,21 +139,8 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: Wo
     st = initial_state(scenes, n_c) if start is None else start
     tracker = Tracker.from_actions(actions, st, paths)
     path = scenes.route_path()[:, None]
-    l_a, left_w, right_w = scenes.l_a[:, None], scenes.left_width[:, None], scenes.right_width[:, None]
-    kind = scenes.kind[:, None, :]
-    collided = np.zeros((n_s, n_c, 4), bool)
-    coll_speed = np.zeros((n_s, n_c))
-    red = np.zeros((n_s, n_c), bool)
-    stop_run = np.zeros((n_s, n_c), bool)
-    excess_sum = np.zeros((n_s, n_c))
     limit = scenes.speed_limit[:, None]
-    stop_sign = scenes.stop_sign[:, None]
-    max_d = np.zeros((n_s, n_c))
-    ttc = np.full((n_s, n_c), TTC_CAP)
-    off = np.zeros((n_s, n_c))
-    dev = np.zeros((n_s, n_c))
-    max_a = np.zeros((n_s, n_c))
-    max_lat = np.zeros((n_s, n_c))
+    run = _Running.start(n_s, n_c)
     s_prev, _ = path.project(st.ex, st.ey)
     s_start = s_prev
     first = None
@@ -98,37 +155,14 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: Wo
         yaw_rate = (new.eyaw - st.eyaw) / DT
         st = new
         trace.append((st.ex, st.ey, st.eyaw, st.ev))
-        max_a = np.maximum(max_a, np.abs(st.ea))
-        max_d = np.maximum(max_d, -st.ea)
-        excess_sum += np.maximum(st.ev - limit, 0.0)
-        max_lat = np.maximum(max_lat, np.abs(st.ev * yaw_rate))
+        run.dynamics(st, yaw_rate, limit)
         if (i + 1) % COLLISION_EVERY == 0:
-            hit = overlap(scenes, st)
-            coll_speed = np.where(hit.any(-1) & ~collided.any(-1), st.ev, coll_speed)
-            for k in range(4):
-                collided[..., k] |= (hit & (kind == k)).any(-1)
+            run.collisions(scenes, st)
         if (i + 1) % TTC_EVERY == 0:
-            ttc = np.minimum(ttc, time_to_collision(scenes, st, TTC_CAP))
+            run.min_ttc = np.minimum(run.min_ttc, time_to_collision(scenes, st, TTC_CAP))
         if (i + 1) % MEASURE_EVERY == 0:
-            s_now, lat = path.project(st.ex, st.ey)
-            dev = np.maximum(dev, np.maximum(np.abs(lat) - 0.5 * road.LANE_WIDTH, 0.0))
-            # off road: outside the route's band and outside every other branch's (checked only
-            # where the route band is left, which is rare)
-            excess = np.maximum(np.maximum(lat - left_w, -lat - right_w), 0.0)
-            out = np.nonzero(excess > 0.0)
-            if len(out[0]):
-                sc = out[0]
-                window = {k: getattr(scenes, k)[sc] for k in ("k_c", "x0", "y0", "th0")}
-                excess[out] = road.drivable_excess(st.ex[out], st.ey[out], scenes.k_a[sc], scenes.l_a[sc],
-                                                   scenes.branches[sc], left_w[sc, 0], right_w[sc, 0],
-                                                   l_c=scenes.l_c[sc], has_junction=scenes.junction[sc], **window)
-            off = np.maximum(off, excess)
-            front_prev, front_now = s_prev + 0.5 * EGO_LENGTH, s_now + 0.5 * EGO_LENGTH
-            light = light_at(scenes.light, scenes.light_elapsed, scenes.t0 + st.t)[:, None]
-            entered = (front_prev < l_a) & (front_now >= l_a) & (np.abs(lat) < ON_APPROACH)
-            red |= entered & (light == RED)
-            stop_run |= entered & stop_sign & ~st.stopped
-            s_prev = s_now
-    return RolloutMeasures(collided, coll_speed, red, ttc, off, dev, s_prev - s_start, max_a, max_lat, first, st.ev,
-                           np.stack([np.stack(x, -1) for x in trace], axis=-2), stop_sign=stop_run,
-                           speed_excess=excess_sum / max(n_steps, 1), max_decel=max_d)
+            s_prev = _route_measures(run, scenes, st, path, s_prev)
+    return RolloutMeasures(run.collision, run.collision_speed, run.red_light, run.min_ttc, run.off_road,
+                           run.route_deviation, s_prev - s_start, run.max_accel, run.max_lat_accel, first, st.ev,
+                           np.stack([np.stack(x, -1) for x in trace], axis=-2), stop_sign=run.stop_sign,
+                           speed_excess=run.excess_sum / max(n_steps, 1), max_decel=run.max_decel)

@@ -64,6 +64,7 @@ Relevance and conflict typing (DESIGN §7), per actor inside the perception rang
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 from data_gen.schema.scene import (
     ALONGSIDE_X,
@@ -366,12 +367,38 @@ def _context_links(f: Facts, scene: dict) -> tuple[list, list]:
     return blocking, explanatory
 
 
-def _actor_links(f: Facts, scene: dict) -> tuple[list, list, list, list]:
-    """The perceived actors that bear on the intent, by conflict type: (blocking, temporal, lead as (distance,
-    item), explanatory side actors); a completed turn follows its exit lane (the conflict zone is the lane ahead)."""
+class _Intent(NamedTuple):
+    """The intent's conflict geometry (module doc): its zones, the boxes an actor's motion may enter,
+    the turn's side zone and its stretch [tx0, tx1] [m] (x_min > x_max: empty)."""
+
+    zones: frozenset
+    boxes: tuple
+    turn_side: str | None
+    tx0: float
+    tx1: float
+    left_before: bool  # a left turn before its junction: oncoming traffic it yields to is temporal
+    junction_ahead_m: float | None
+
+
+class _Seen(NamedTuple):
+    """A perceived actor as the conflict typing sees it: lane frame x, y [m] and vx, vy [m/s], the stated
+    (ego-frame) distance d and the lane-frame one dp [m], speed [m/s], closing speed [m/s] (module doc)."""
+
+    x: float
+    y: float
+    vx: float
+    vy: float
+    d: float
+    dp: float
+    zone: str
+    speed: float
+    moving: bool
+    closing: float
+
+
+def _intent_of(f: Facts, scene: dict) -> _Intent:
+    """The conflict geometry of the scene's intent; a completed turn follows its exit lane (follow's zone)."""
     command = f.command
-    v_ego = scene["ego"]["speed"]
-    k = scene["road"]["curvature"]
     j = scene["road"]["junction_ahead_m"]
     zones, boxes = _CONFLICT["follow" if f.turn == "complete" else command]
     turn_side = None if f.turn == "complete" else _TURN_SIDE.get(command)
@@ -381,55 +408,83 @@ def _actor_links(f: Facts, scene: dict) -> tuple[list, list, list, list]:
         side_y0, side_y1 = _BOX[turn_side][2:]
         along = _BOX[command]  # the alongside zone ("left" / "right")
         boxes = (_BOX["ahead"], (tx0, tx1, side_y0, side_y1), along) if tx0 <= tx1 else (_BOX["ahead"], along)
+    return _Intent(zones, boxes, turn_side, tx0, tx1, command == "left" and not f.in_junction, j)
+
+
+def _seen(a: dict, k: float, v_ego: float) -> _Seen | None:
+    """Actor ``a`` in the lane frame of curvature ``k`` [1/m]; None outside the perception range or behind."""
+    x = a["x"]
+    y = a["y"]
+    if x > PERCEPTION_FORWARD_M or x < -PERCEPTION_REAR_M or y > PERCEPTION_LATERAL_M or y < -PERCEPTION_LATERAL_M:
+        return None
+    d = _sqrt(x * x + y * y)  # stated distance [m]
+    vx = a["vx"]
+    vy = a["vy"]
+    if k != 0.0:  # lane frame: zones, motion and conflict boxes follow the curve
+        x, y = path_frame(x, y, k)
+        vx, vy = path_velocity(vx, vy, x, k)
+    zone = zone_of(x, y)
+    if zone == "behind":
+        return None
+    speed = _sqrt(vx * vx + vy * vy)
+    moving = a["kind"] != "static" and speed >= STATIONARY_SPEED
+    dp = _sqrt(x * x + y * y)
+    closing = ((v_ego - vx) * x - vy * y) / dp if moving and dp > 0.0 else 0.0
+    return _Seen(x, y, vx, vy, d, dp, zone, speed, moving, closing)
+
+
+def _conflict_type(g: _Intent, s: _Seen, kind: str) -> int | None:
+    """0 blocking, 1 temporal, 2 explanatory side actor, 3 explanatory lead (module doc); None: no bearing."""
+    if s.zone in g.zones and (s.zone != g.turn_side or g.tx0 <= s.x <= g.tx1):
+        if not s.moving:
+            return 0
+        if s.zone == "ahead" and s.vx > 0.0 and -CROSSING_SPEED < s.vy < CROSSING_SPEED:
+            return 0 if s.closing > CLOSING_EPS else 3  # a lead the ego closes on blocks; else explanatory
+        return 1
+    if s.moving and _entry_time(s.x, s.y, s.vx, s.vy, g.boxes) < _inf:
+        return 1
+    if g.left_before and s.moving and oncoming_yield(kind, s.x, s.vx, s.vy, g.junction_ahead_m, False):
+        return 1  # oncoming traffic a left turn yields to (the expert's gap rule)
+    if s.zone in _SIDE_ZONES and s.d < NEAR_M:
+        return 2
+    return None
+
+
+def _actor_fact(a: dict, s: _Seen, ctype: int) -> ActorFact:
+    """The stated fact of a typed actor; its time to conflict ttc = dp / closing [s] (stated up to
+    TTC_SHOWN_MAX_S) ranks temporal actors, the distance the others."""
+    ttc_s = None
+    ttc = _inf
+    if s.closing > CLOSING_EPS:
+        ttc = s.dp / s.closing
+        if ttc <= TTC_SHOWN_MAX_S:
+            ttc_s = f"{ttc:.1f}"
+    kind = a["kind"]
+    return ActorFact(a["id"], kind, s.zone, f"{s.d:.0f}", f"{s.speed * MS_TO_KMH:.0f}" if s.moving else None,
+                     _motion(kind, s.y, s.vx, s.vy, s.moving), ttc_s, s.moving,
+                     (ttc, s.d) if ctype == 1 else (s.d, 0.0))
+
+
+def _actor_links(f: Facts, scene: dict) -> tuple[list, list, list, list]:
+    """The perceived actors that bear on the intent, by conflict type: (blocking, temporal, lead as (distance,
+    item), explanatory side actors); a completed turn follows its exit lane (the conflict zone is the lane ahead)."""
+    g = _intent_of(f, scene)
+    v_ego = scene["ego"]["speed"]
+    k = scene["road"]["curvature"]
     block_actors: list = []
     temporal: list = []
     lead: list = []
     side: list = []
-    left_before = command == "left" and not f.in_junction
     for a in scene["actors"]:
-        x = a["x"]
-        y = a["y"]
-        if x > PERCEPTION_FORWARD_M or x < -PERCEPTION_REAR_M or y > PERCEPTION_LATERAL_M or y < -PERCEPTION_LATERAL_M:
+        s = _seen(a, k, v_ego)
+        if s is None:
             continue
-        d = _sqrt(x * x + y * y)  # stated distance [m]
-        vx = a["vx"]
-        vy = a["vy"]
-        if k != 0.0:  # lane frame: zones, motion and conflict boxes follow the curve
-            x, y = path_frame(x, y, k)
-            vx, vy = path_velocity(vx, vy, x, k)
-        zone = zone_of(x, y)
-        if zone == "behind":
+        ctype = _conflict_type(g, s, a["kind"])
+        if ctype is None:
             continue
-        kind = a["kind"]
-        speed = _sqrt(vx * vx + vy * vy)
-        moving = kind != "static" and speed >= STATIONARY_SPEED
-        dp = _sqrt(x * x + y * y)
-        closing = ((v_ego - vx) * x - vy * y) / dp if moving and dp > 0.0 else 0.0
-        if zone in zones and (zone != turn_side or tx0 <= x <= tx1):
-            if not moving:
-                ctype = 0  # blocking
-            elif zone == "ahead" and vx > 0.0 and -CROSSING_SPEED < vy < CROSSING_SPEED:
-                ctype = 0 if closing > CLOSING_EPS else 3  # a lead the ego closes on blocks; else explanatory
-            else:
-                ctype = 1  # temporal
-        elif moving and _entry_time(x, y, vx, vy, boxes) < _inf:
-            ctype = 1
-        elif left_before and moving and oncoming_yield(kind, x, vx, vy, j, False):
-            ctype = 1  # oncoming traffic a left turn yields to (the expert's gap rule)
-        elif zone in _SIDE_ZONES and d < NEAR_M:
-            ctype = 2  # explanatory side actor
-        else:
-            continue
-        ttc_s = None
-        ttc = _inf
-        if closing > CLOSING_EPS:
-            ttc = dp / closing
-            if ttc <= TTC_SHOWN_MAX_S:
-                ttc_s = f"{ttc:.1f}"
-        fact = ActorFact(a["id"], kind, zone, f"{d:.0f}", f"{speed * MS_TO_KMH:.0f}" if moving else None,
-                         _motion(kind, y, vx, vy, moving), ttc_s, moving, (ttc, d) if ctype == 1 else (d, 0.0))
+        fact = _actor_fact(a, s, ctype)
         if ctype == 3:
-            lead.append((d, ("lead", fact, closing < -CLOSING_EPS)))  # opening: the gap grows
+            lead.append((s.d, ("lead", fact, s.closing < -CLOSING_EPS)))  # opening: the gap grows
         else:
             (block_actors, temporal, side)[ctype].append(fact)
     return block_actors, temporal, lead, side

@@ -39,6 +39,7 @@ planned speed at PLAN_HORIZON (4 s); the same function re-plans from any state f
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 
@@ -133,8 +134,64 @@ def weather_factor(scenes: SceneBatch) -> np.ndarray:
     return np.where(scenes.sun_altitude < conflict.NIGHT_SUN_DEG, np.minimum(f, conflict.WEATHER_SPEED_FACTOR["night"]), f)
 
 
-def _hazards(scenes: SceneBatch, st: WorldState, path: road.Path, s_ego):
-    """Leaders and crossers as (S, C, A) arrays: position s_j [m], speed v_j, half length, active-until [s]."""
+class _Hazards(NamedTuple):
+    """(S, C, A) hazards projected on the route path (``_hazards``)."""
+
+    s: np.ndarray  # [m] position s_j along the path (a left turn's yield: the junction entry)
+    v: np.ndarray  # [m/s] speed v_j along the path (0 for crossers and yields)
+    half_len: np.ndarray  # [m] half length
+    active_until: np.ndarray  # [s] plan time until which the hazard counts (< 0: never)
+    gap0: np.ndarray  # [m] IDM standstill gap s0
+
+
+def _corridor_times(lat: np.ndarray, v_lat: np.ndarray, h: np.ndarray):
+    """(t_in, t_out [s], inside) of an actor at lateral offset ``lat`` [m] moving at ``v_lat`` [m/s] across the
+    corridor |lat| < h the ego sweeps: 0 / inf when inside / not closing; t_out −1 when it never is inside."""
+    closing = -np.sign(lat) * v_lat
+    inside = np.abs(lat) < h
+    t_in = np.where(inside, 0.0, np.where(closing > 0.05, (np.abs(lat) - h) / np.maximum(closing, 1e-6), np.inf))
+    t_out = np.where(closing > 0.05, (np.abs(lat) + h) / np.maximum(closing, 1e-6),
+                     np.where(inside, np.where(np.abs(v_lat) > 0.05, (h - np.abs(lat)) / np.maximum(np.abs(v_lat), 1e-6),
+                                               np.inf), -1.0))
+    return t_in, t_out, inside
+
+
+def _held_by_cross_light(scenes: SceneBatch, st: WorldState) -> np.ndarray:
+    """(S, C, A) cross traffic that its own red or yellow light will stop: it obeys the cross road's light,
+    which is not green, and its line is farther than its comfortable stopping distance v² / (2 b)."""
+    t_now = scenes.t0[:, None, None] + st.t
+    cross_light = light_at(scenes.light[:, None, None], scenes.light_elapsed[:, None, None], t_now, cross=True)
+    line_gap = ((scenes.aline_x[:, None, :] - st.ax) * np.cos(st.ayaw)
+                + (scenes.aline_y[:, None, :] - st.ay) * np.sin(st.ayaw))
+    return (scenes.obeys_light & (scenes.alight == LIGHT_CROSS))[:, None, :] & (cross_light != GREEN) & (
+        line_gap > st.av ** 2 / (2.0 * IDM_COMFORT_BRAKE))
+
+
+def _oncoming(scenes: SceneBatch, st: WorldState) -> np.ndarray:
+    """(S, C, A) moving vehicles and cyclists heading against the ego (``conflict.ONCOMING_COS``)."""
+    kind = scenes.kind[:, None, :]
+    heading_rel = st.ayaw - st.eyaw[..., None]
+    return (((kind == VEHICLE) | (kind == BICYCLE)) & (np.cos(heading_rel) < conflict.ONCOMING_COS)
+            & (st.av >= conflict.STATIONARY_SPEED_MS))
+
+
+def _left_turn_yield(st: WorldState, path: road.Path, s_ego, oncoming_seen: np.ndarray):
+    """(yield_to, s_lin): the perceived oncoming traffic a left turn before its junction yields to at the
+    entry (it reaches the far side of the junction box within ONCOMING_GAP and has not passed the entry
+    by ONCOMING_PASSED_M), and each actor's distance s_lin [m] along the approach axis (straight on
+    through the junction, not the turning path)."""
+    l_a = path.l_a[..., None]
+    ex, ey, eth = path.pose(path.l_a)
+    s_lin = l_a + (st.ax - ex[..., None]) * np.cos(eth)[..., None] + (st.ay - ey[..., None]) * np.sin(eth)[..., None]
+    to_box = (s_lin - (l_a + road.JUNCTION_BOX)) / np.maximum(st.av, 0.1)
+    yield_to = (oncoming_seen & (path.k_b[..., None] > 1e-6) & (s_ego[..., None] < l_a)
+                & (s_lin > l_a - conflict.ONCOMING_PASSED_M) & (to_box < ONCOMING_GAP))
+    return yield_to, s_lin
+
+
+def _hazards(scenes: SceneBatch, st: WorldState, path: road.Path, s_ego) -> _Hazards:
+    """Leaders, crossers and a left turn's oncoming traffic (module doc), only as far as the ego perceives
+    them (the row's scene: one observation for expert, scene JSON and text)."""
     p = path[..., None]
     s_j, lat = p.project(st.ax, st.ay)
     _, _, th = p.pose(s_j)
@@ -143,52 +200,29 @@ def _hazards(scenes: SceneBatch, st: WorldState, path: road.Path, s_ego):
     v_lat = -vx * np.sin(th) + vy * np.cos(th)
     kind = scenes.kind[:, None, :]
     half_w = 0.5 * scenes.awidth[:, None, :]
-    # only what the ego perceives (the row's scene): one observation for expert, scene JSON and text
-    ahead = perceived_at(scenes, st) & (s_j > s_ego[..., None]) & (s_j < s_ego[..., None] + PLAN_RANGE)
+    seen = perceived_at(scenes, st)
+    ahead = seen & (s_j > s_ego[..., None]) & (s_j < s_ego[..., None] + PLAN_RANGE)
     across = (np.abs(v_lat) > 0.3) & (np.abs(v_lat) >= 0.5 * np.abs(v_along))
     leader = ahead & ~across & (kind != PEDESTRIAN) & (np.abs(lat) < LEADER_MATCH + half_w)
-    # crossers: corridor |lat| < H swept by the ego, entered at t_in, left at t_out
-    h = 0.5 * EGO_WIDTH + CROSS_MARGIN + half_w
-    closing = -np.sign(lat) * v_lat
-    inside = np.abs(lat) < h
-    t_in = np.where(inside, 0.0, np.where(closing > 0.05, (np.abs(lat) - h) / np.maximum(closing, 1e-6), np.inf))
-    t_out = np.where(closing > 0.05, (np.abs(lat) + h) / np.maximum(closing, 1e-6),
-                     np.where(inside, np.where(np.abs(v_lat) > 0.05, (h - np.abs(lat)) / np.maximum(np.abs(v_lat), 1e-6),
-                                               np.inf), -1.0))
+    t_in, t_out, inside = _corridor_times(lat, v_lat, 0.5 * EGO_WIDTH + CROSS_MARGIN + half_w)
     standing_ped = ahead & (kind == PEDESTRIAN) & inside
-    # cross traffic that its own red (or stoppable yellow) light will stop is not a crosser
-    t_now = scenes.t0[:, None, None] + st.t
-    cross_light = light_at(scenes.light[:, None, None], scenes.light_elapsed[:, None, None], t_now, cross=True)
-    line_gap = ((scenes.aline_x[:, None, :] - st.ax) * np.cos(st.ayaw)
-                + (scenes.aline_y[:, None, :] - st.ay) * np.sin(st.ayaw))
-    held = (scenes.obeys_light & (scenes.alight == LIGHT_CROSS))[:, None, :] & (cross_light != GREEN) & (
-        line_gap > st.av ** 2 / (2.0 * IDM_COMFORT_BRAKE))
-    crosser = ((ahead & (across | standing_ped) & (t_in < YIELD_HORIZON) & (t_out > 0.0)) & ~held) | standing_ped
-    # left turn: yield at the junction entry to oncoming traffic that reaches the junction soon
-    l_a = path.l_a[..., None]
-    heading_rel = st.ayaw - st.eyaw[..., None]
-    oncoming = (((kind == VEHICLE) | (kind == BICYCLE)) & (np.cos(heading_rel) < conflict.ONCOMING_COS)
-                & (st.av >= conflict.STATIONARY_SPEED_MS))
+    crosser = ((ahead & (across | standing_ped) & (t_in < YIELD_HORIZON) & (t_out > 0.0))
+               & ~_held_by_cross_light(scenes, st)) | standing_ped
+    oncoming = _oncoming(scenes, st)
     # a right turn does not cross the oncoming lanes: oncoming traffic is neither crosser nor leader
     # (projected on the turn's exit it looked like one, #13)
     right_turn = path.k_b[..., None] < -1e-6
     crosser &= ~(oncoming & right_turn)
     leader &= ~(oncoming & right_turn)
-    # distance along the approach axis (the straight on through the junction), not the turning path
-    ex, ey, eth = path.pose(path.l_a)
-    s_lin = l_a + (st.ax - ex[..., None]) * np.cos(eth)[..., None] + (st.ay - ey[..., None]) * np.sin(eth)[..., None]
-    to_box = (s_lin - (l_a + road.JUNCTION_BOX)) / np.maximum(st.av, 0.1)
-    yield_to = (oncoming & perceived_at(scenes, st) & (path.k_b[..., None] > 1e-6) & (s_ego[..., None] < l_a)
-                & (s_lin > l_a - conflict.ONCOMING_PASSED_M) & (to_box < ONCOMING_GAP))
+    yield_to, s_lin = _left_turn_yield(st, path, s_ego, oncoming & seen)
     leader &= ~yield_to
     crosser &= ~yield_to
-    v_j = np.where(leader, v_along, 0.0)
+    l_a = path.l_a[..., None]
     active_until = np.where(leader, np.inf, np.where(crosser, t_out, np.where(
         yield_to, (s_lin - l_a + conflict.ONCOMING_PASSED_M) / np.maximum(st.av, 0.1), -1.0)))
-    s_j = np.where(yield_to, l_a, s_j)
-    gap0 = np.where(leader, GAP_VEHICLE, np.where(yield_to, GAP_STOP_LINE, GAP_CROSSER))
-    half_len = np.where(leader, 0.5 * scenes.alength[:, None, :], np.where(yield_to, 0.0, 0.5))
-    return s_j, v_j, half_len, active_until, gap0
+    return _Hazards(np.where(yield_to, l_a, s_j), np.where(leader, v_along, 0.0),
+                    np.where(leader, 0.5 * scenes.alength[:, None, :], np.where(yield_to, 0.0, 0.5)), active_until,
+                    np.where(leader, GAP_VEHICLE, np.where(yield_to, GAP_STOP_LINE, GAP_CROSSER)))
 
 
 def speed_envelope(scenes: SceneBatch, path: road.Path, s, mods: PlanModifiers):
@@ -213,63 +247,89 @@ def speed_envelope(scenes: SceneBatch, path: road.Path, s, mods: PlanModifiers):
     return np.minimum(limit, cap)
 
 
-def plan(scenes: SceneBatch, st: WorldState, mods: PlanModifiers) -> np.ndarray:
-    """(S, C, 11) waypoint actions, in each candidate's ego frame at state ``st`` (module doc)."""
-    path = candidate_paths(scenes, mods)
-    s, _ = path.project(st.ex, st.ey)
-    v = st.ev.copy()
-    s_j, v_j, half_len, active_until, gap0 = _hazards(scenes, st, path, s)
-    # stop line (junction entry) of a non-green light
+def _stop_line(scenes: SceneBatch, st: WorldState, path: road.Path, s, v, mods: PlanModifiers) -> np.ndarray:
+    """(S, C) bool: the plan stops at the junction entry: a red light; a yellow one if stopping is comfortable
+    at PLAN_BRAKE, or if the front would not pass the line before red and a harder stop (up to the tyres'
+    limit) still holds it; a stop sign until the ego has stood there (``WorldState.stopped``); never once
+    the front is LINE_COMMITTED past the line."""
     light, in_state = light_phase(scenes.light, scenes.light_elapsed, scenes.t0 + st.t)
     light, in_state = light[:, None], in_state[:, None]
     line_gap = path.l_a - s - 0.5 * EGO_LENGTH
-    # yellow: stop if that is comfortable, or if the front would not pass the line before red and
-    # a harder stop (up to the tyres' limit) still holds it
     comfortable = v ** 2 / (2.0 * PLAN_BRAKE) <= line_gap - 1.0
     late = (line_gap / np.maximum(v, 0.1) >= YELLOW_TIME - in_state) & (
         v ** 2 / (2.0 * EGO_MAX_BRAKE * scenes.friction[:, None]) <= line_gap)
     line = (((light == RED) | ((light == YELLOW) & (comfortable | late)))
             & (line_gap > -LINE_COMMITTED) & scenes.has_junction[:, None])
-    # a stop sign: stop at the line until the ego has stood there (``WorldState.stopped``)
     line |= scenes.stop_sign[:, None] & ~st.stopped & (line_gap > -LINE_COMMITTED)
     if mods.ignore_lights is not None:
         line &= ~mods.ignore_lights
-    mu = scenes.friction[:, None]
-    max_brake = np.minimum(EGO_MAX_BRAKE * mu, mods.decel_cap)
+    return line
+
+
+def _idm_interaction(hz: _Hazards, line, gap, v, tau: float, line_now):
+    """The IDM braking term max_j (s*_j / gap_j)² over the hazards active at plan time ``tau`` [s] and the
+    stop line (``line_now`` [m] ahead of the front), s*_j = s0_j + v T + v (v − v_j) / (2 sqrt(A B))."""
+    s_star = hz.gap0 + np.maximum(0.0, v[..., None] * PLAN_TIME_GAP
+                                  + v[..., None] * (v[..., None] - hz.v) / (2.0 * np.sqrt(PLAN_ACCEL * PLAN_BRAKE)))
+    term = np.where(hz.active_until > tau, (s_star / np.maximum(gap, 0.1)) ** 2, 0.0).max(axis=-1)
+    line_star = GAP_STOP_LINE + v * PLAN_TIME_GAP + v * v / (2.0 * np.sqrt(PLAN_ACCEL * PLAN_BRAKE))
+    line_term = np.where(line, (line_star / np.maximum(line_now, 0.1)) ** 2, 0.0)
+    return np.maximum(term, line_term)
+
+
+def _steady_stop(hz: _Hazards, line, gap, v, tau: float, line_now):
+    """(a_req [m/s²], d [m]): the constant deceleration v² / (2 d) that stops the ego d before the nearest
+    standing hazard (1 m short) or the stop line (GAP_STOP_LINE short)."""
+    standing = (hz.active_until > tau) & (np.abs(hz.v) < 0.5)
+    stop_gap = np.where(standing, gap - 1.0, np.inf).min(axis=-1)
+    stop_gap = np.minimum(stop_gap, np.where(line, line_now - GAP_STOP_LINE, np.inf))
+    return v * v / (2.0 * np.maximum(stop_gap, 0.1)), stop_gap
+
+
+def _needed_decel(hz: _Hazards, line, gap, v, tau: float, line_now):
+    """[m/s²] the kinematic deceleration holding the worst hazard needs, (v − v_j)² / (2 (gap − 1 m)), or
+    the stop line v² / (2 (d − GAP_STOP_LINE)); above COMFORT_DECEL the plan may brake harder (emergency)."""
+    closing = np.maximum(v[..., None] - hz.v, 0.0)
+    a_need = np.where(hz.active_until > tau, closing ** 2 / (2.0 * np.maximum(gap - 1.0, 0.1)), 0.0).max(axis=-1)
+    return np.maximum(a_need, np.where(line, v * v / (2.0 * np.maximum(line_now - GAP_STOP_LINE, 0.1)), 0.0))
+
+
+def _plan_accel(scenes: SceneBatch, path: road.Path, mods: PlanModifiers, hz: _Hazards, line, s, v, tau: float,
+                max_brake):
+    """(S, C) [m/s²] the planned acceleration at plan time ``tau`` [s], arc length ``s`` [m], speed ``v``:
+    IDM towards v0(s) with every active hazard as a leader, a steady stop for standing hazards, the
+    comfort bound, the modifiers' stop and the brake limit ``max_brake`` (module doc)."""
+    v0 = speed_envelope(scenes, path, s, mods)
+    free = PLAN_ACCEL * (1.0 - (v / np.maximum(v0, 0.1)) ** 4)
+    # above v0 (a lower limit, weather, a turn ahead): at least SLOW_GAIN (v − v0), so the plan
+    # reaches v0 instead of IDM's slow approach from above
+    free = np.where(v > v0, np.minimum(free, -SLOW_GAIN * (v - v0)), free)
+    gap = hz.s + hz.v * tau - s[..., None] - 0.5 * EGO_LENGTH - hz.half_len
+    line_now = path.l_a - s - 0.5 * EGO_LENGTH
+    interaction = _idm_interaction(hz, line, gap, v, tau, line_now)
+    a_req, stop_gap = _steady_stop(hz, line, gap, v, tau, line_now)
+    hazards_on = ~mods.ignore_hazards & (tau >= mods.brake_delay)
+    a = np.maximum(free, -PLAN_BRAKE) - np.where(hazards_on, PLAN_ACCEL * interaction, 0.0)
+    steady = (a_req >= STOP_TRIGGER) | (stop_gap < STOP_CLOSE)
+    a = np.where(hazards_on & steady, np.minimum(a, -a_req), a)
+    emergency = hazards_on & (_needed_decel(hz, line, gap, v, tau, line_now) > COMFORT_DECEL)
+    a = np.where(emergency, a, np.maximum(a, -COMFORT_DECEL))
+    a = np.where(mods.stop_decel > 0, -mods.stop_decel, a)
+    return np.clip(a, -max_brake, EGO_MAX_ACCEL)
+
+
+def plan(scenes: SceneBatch, st: WorldState, mods: PlanModifiers) -> np.ndarray:
+    """(S, C, 11) waypoint actions, in each candidate's ego frame at state ``st`` (module doc)."""
+    path = candidate_paths(scenes, mods)
+    s, _ = path.project(st.ex, st.ey)
+    v = st.ev.copy()
+    hz = _hazards(scenes, st, path, s)
+    line = _stop_line(scenes, st, path, s, v, mods)
+    max_brake = np.minimum(EGO_MAX_BRAKE * scenes.friction[:, None], mods.decel_cap)
     steps_per_wp = int(round(WAYPOINT_DT / DT))
     s_wp = []
     for i in range(int(round(PLAN_HORIZON / DT))):
-        tau = i * DT
-        v0 = speed_envelope(scenes, path, s, mods)
-        free = PLAN_ACCEL * (1.0 - (v / np.maximum(v0, 0.1)) ** 4)
-        # above v0 (a lower limit, weather, a turn ahead): at least SLOW_GAIN (v − v0), so the plan
-        # reaches v0 instead of IDM's slow approach from above
-        free = np.where(v > v0, np.minimum(free, -SLOW_GAIN * (v - v0)), free)
-        gap = s_j + v_j * tau - s[..., None] - 0.5 * EGO_LENGTH - half_len
-        s_star = gap0 + np.maximum(0.0, v[..., None] * PLAN_TIME_GAP
-                                   + v[..., None] * (v[..., None] - v_j) / (2.0 * np.sqrt(PLAN_ACCEL * PLAN_BRAKE)))
-        term = np.where(active_until > tau, (s_star / np.maximum(gap, 0.1)) ** 2, 0.0).max(axis=-1)
-        line_now = path.l_a - s - 0.5 * EGO_LENGTH
-        line_star = GAP_STOP_LINE + v * PLAN_TIME_GAP + v * v / (2.0 * np.sqrt(PLAN_ACCEL * PLAN_BRAKE))
-        line_term = np.where(line, (line_star / np.maximum(line_now, 0.1)) ** 2, 0.0)
-        interaction = np.maximum(term, line_term)
-        # constant-deceleration stop for standing hazards once it asks for STOP_TRIGGER
-        standing = (active_until > tau) & (np.abs(v_j) < 0.5)
-        stop_gap = np.where(standing, gap - 1.0, np.inf).min(axis=-1)
-        stop_gap = np.minimum(stop_gap, np.where(line, line_now - GAP_STOP_LINE, np.inf))
-        a_req = v * v / (2.0 * np.maximum(stop_gap, 0.1))
-        hazards_on = ~mods.ignore_hazards & (tau >= mods.brake_delay)
-        a = np.maximum(free, -PLAN_BRAKE) - np.where(hazards_on, PLAN_ACCEL * interaction, 0.0)
-        steady = (a_req >= STOP_TRIGGER) | (stop_gap < STOP_CLOSE)
-        a = np.where(hazards_on & steady, np.minimum(a, -a_req), a)
-        # comfort: at most COMFORT_DECEL unless holding a hazard needs more, (v − v_j)² / (2 (gap − 1 m))
-        closing = np.maximum(v[..., None] - v_j, 0.0)
-        a_need = np.where(active_until > tau, closing ** 2 / (2.0 * np.maximum(gap - 1.0, 0.1)), 0.0).max(axis=-1)
-        a_need = np.maximum(a_need, np.where(line, v * v / (2.0 * np.maximum(line_now - GAP_STOP_LINE, 0.1)), 0.0))
-        emergency = hazards_on & (a_need > COMFORT_DECEL)
-        a = np.where(emergency, a, np.maximum(a, -COMFORT_DECEL))
-        a = np.where(mods.stop_decel > 0, -mods.stop_decel, a)
-        a = np.clip(a, -max_brake, EGO_MAX_ACCEL)
+        a = _plan_accel(scenes, path, mods, hz, line, s, v, i * DT, max_brake)
         v_new = np.maximum(v + a * DT, 0.0)
         s = s + 0.5 * (v + v_new) * DT
         v = v_new

@@ -134,6 +134,51 @@ def idm_accel(v, v_des, gap, v_lead, accel=IDM_ACCEL, brake=IDM_COMFORT_BRAKE, t
     return accel * (free - (s_star / np.maximum(gap, 0.1)) ** 2)
 
 
+def _nearest_leader(scenes: SceneBatch, st: WorldState, i_s, i_a):
+    """(gap [m], v_lead [m/s]), (N, C), of IDM actor (i_s, i_a)'s leader: the nearest object (ego or
+    actor) ahead in its way, within LANE_MATCH of its lane (bent by its curvature κ: offset κ dx²/2) or
+    with a footprint reaching into its own (a car standing across the lane in a junction leads too);
+    gap bumper to bumper, v_lead along the actor's heading; inf gap without a leader."""
+    ox = np.concatenate([st.ax, st.ex[..., None]], axis=-1)[i_s]  # (N, C, A+1) objects of each IDM actor's scene
+    oy = np.concatenate([st.ay, st.ey[..., None]], axis=-1)[i_s]
+    oyaw = np.concatenate([st.ayaw, st.eyaw[..., None]], axis=-1)[i_s]
+    ov = np.concatenate([st.av, st.ev[..., None]], axis=-1)[i_s]
+    olen = np.concatenate([scenes.alength, np.full((len(scenes), 1), EGO_LENGTH)], axis=-1)[i_s][:, None, :]
+    present = np.concatenate([scenes.kind != NONE, np.ones((len(scenes), 1), bool)], axis=-1)[i_s][:, None, :]
+    xi, yi, yawi = (a[i_s, :, i_a][..., None] for a in (st.ax, st.ay, st.ayaw))  # (N, C, 1)
+    c, sn = np.cos(yawi), np.sin(yawi)
+    dx = (ox - xi) * c + (oy - yi) * sn
+    dy = -(ox - xi) * sn + (oy - yi) * c
+    kappa = st.ak[i_s, :, i_a][..., None]
+    owid = np.concatenate([scenes.awidth, np.full((len(scenes), 1), EGO_WIDTH)], axis=-1)[i_s][:, None, :]
+    match = np.maximum(LANE_MATCH, 0.5 * (scenes.awidth[i_s, i_a][:, None, None] + owid) + FOOTPRINT_MARGIN)
+    in_lane = present & (dx > 0.0) & (np.abs(dy - 0.5 * kappa * dx ** 2) < match)
+    in_lane[np.arange(len(i_s)), :, i_a] = False  # not its own leader
+    length = scenes.alength[i_s, i_a][:, None, None]
+    gap = np.where(in_lane, dx - 0.5 * (length + olen), np.inf)
+    lead = np.argmin(gap, axis=-1)[..., None]
+    gap_min = np.take_along_axis(gap, lead, -1)[..., 0]
+    v_lead = np.take_along_axis(ov * np.cos(oyaw - yawi), lead, -1)[..., 0]
+    return gap_min, v_lead
+
+
+def _stop_line_gap(scenes: SceneBatch, st: WorldState, i_s, i_a):
+    """(N, C) [m] the IDM gap to IDM actor (i_s, i_a)'s own stop line (aline_x, aline_y) as a standing
+    leader, line distance + IDM_MIN_GAP − 1 m: while it obeys a light (the ego approach's or the cross
+    road's, ``alight``) that is not green, yellow only when it can still stop at IDM_COMFORT_BRAKE;
+    inf otherwise."""
+    x, y, yaw, v = (a[i_s, :, i_a] for a in (st.ax, st.ay, st.ayaw, st.av))
+    t = scenes.t0[i_s][:, None] + st.t
+    light0 = scenes.light[i_s][:, None]
+    light = light_at(light0, scenes.light_elapsed[i_s][:, None], t, cross=(scenes.alight[i_s, i_a] == LIGHT_CROSS)[:, None])
+    line_gap = ((scenes.aline_x[i_s, i_a][:, None] - x) * np.cos(yaw) + (scenes.aline_y[i_s, i_a][:, None] - y)
+                * np.sin(yaw) - 0.5 * scenes.alength[i_s, i_a][:, None])
+    stoppable = v ** 2 / (2.0 * IDM_COMFORT_BRAKE) < line_gap
+    must_stop = (scenes.obeys_light[i_s, i_a][:, None] & (light != GREEN) & (light0 != 0)
+                 & (line_gap > -0.5) & ((light != YELLOW) | stoppable))
+    return np.where(must_stop, np.maximum(line_gap + IDM_MIN_GAP - 1.0, 0.1), np.inf)
+
+
 def actor_accel(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     """(S, C, A) IDM acceleration of IDM actors (0 for the others).
 
@@ -147,42 +192,12 @@ def actor_accel(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     i_s, i_a = np.nonzero(scenes.idm & (scenes.kind != NONE))  # only IDM actors decide: a gather, N of them
     if len(i_s) == 0:
         return out
-    ox = np.concatenate([st.ax, st.ex[..., None]], axis=-1)[i_s]  # (N, C, A+1) objects of each IDM actor's scene
-    oy = np.concatenate([st.ay, st.ey[..., None]], axis=-1)[i_s]
-    oyaw = np.concatenate([st.ayaw, st.eyaw[..., None]], axis=-1)[i_s]
-    ov = np.concatenate([st.av, st.ev[..., None]], axis=-1)[i_s]
-    olen = np.concatenate([scenes.alength, np.full((len(scenes), 1), EGO_LENGTH)], axis=-1)[i_s][:, None, :]
-    present = np.concatenate([scenes.kind != NONE, np.ones((len(scenes), 1), bool)], axis=-1)[i_s][:, None, :]
-    xi, yi, yawi, vi = (a[i_s, :, i_a][..., None] for a in (st.ax, st.ay, st.ayaw, st.av))  # (N, C, 1)
-    c, sn = np.cos(yawi), np.sin(yawi)
-    dx = (ox - xi) * c + (oy - yi) * sn
-    dy = -(ox - xi) * sn + (oy - yi) * c
-    kappa = st.ak[i_s, :, i_a][..., None]
-    # in its way: within LANE_MATCH of its lane, or a footprint that reaches into its own (a car that
-    # stands across the lane in a junction is a leader too)
-    owid = np.concatenate([scenes.awidth, np.full((len(scenes), 1), EGO_WIDTH)], axis=-1)[i_s][:, None, :]
-    match = np.maximum(LANE_MATCH, 0.5 * (scenes.awidth[i_s, i_a][:, None, None] + owid) + FOOTPRINT_MARGIN)
-    in_lane = present & (dx > 0.0) & (np.abs(dy - 0.5 * kappa * dx ** 2) < match)
-    in_lane[np.arange(len(i_s)), :, i_a] = False  # not its own leader
-    length = scenes.alength[i_s, i_a][:, None, None]
-    gap = np.where(in_lane, dx - 0.5 * (length + olen), np.inf)
-    lead = np.argmin(gap, axis=-1)[..., None]
-    gap_min = np.take_along_axis(gap, lead, -1)[..., 0]  # (N, C)
-    v_lead = np.take_along_axis(ov * np.cos(oyaw - yawi), lead, -1)[..., 0]
-    # own stop line
-    x, y, yaw, v = (a[i_s, :, i_a] for a in (st.ax, st.ay, st.ayaw, st.av))
-    t = scenes.t0[i_s][:, None] + st.t
-    light0 = scenes.light[i_s][:, None]
-    light = light_at(light0, scenes.light_elapsed[i_s][:, None], t, cross=(scenes.alight[i_s, i_a] == LIGHT_CROSS)[:, None])
-    line_gap = ((scenes.aline_x[i_s, i_a][:, None] - x) * np.cos(yaw) + (scenes.aline_y[i_s, i_a][:, None] - y)
-                * np.sin(yaw) - 0.5 * length[..., 0])
-    stoppable = v ** 2 / (2.0 * IDM_COMFORT_BRAKE) < line_gap
-    must_stop = (scenes.obeys_light[i_s, i_a][:, None] & (light != GREEN) & (light0 != 0)
-                 & (line_gap > -0.5) & ((light != YELLOW) | stoppable))
-    line_gap = np.where(must_stop, np.maximum(line_gap + IDM_MIN_GAP - 1.0, 0.1), np.inf)
+    gap_min, v_lead = _nearest_leader(scenes, st, i_s, i_a)
+    line_gap = _stop_line_gap(scenes, st, i_s, i_a)
     use_line = line_gap < gap_min
     gap_min = np.where(use_line, line_gap, gap_min)
     v_lead = np.where(use_line, 0.0, v_lead)
+    v = st.av[i_s, :, i_a]
     v_des = scenes.av_des[i_s, i_a][:, None]
     a = idm_accel(v, v_des, gap_min, np.where(np.isfinite(gap_min), v_lead, v))
     mu = scenes.friction[i_s][:, None]

@@ -274,6 +274,17 @@ class SceneBatch:
         """(state, elapsed [s]) of the ego approach's light at scene time t0."""
         return light_phase(self.light, self.light_elapsed, self.t0)
 
+    def _signal_dict(self, i: int, junction: float, in_junction: bool, to_line: float, light, elapsed) -> dict:
+        """The ``signal`` of scene ``i``'s JSON: the junction's light and stop sign are shown from
+        JUNCTION_VISIBLE m (``junction`` [m] ahead) until the ego's front is 1 m past the line
+        (``to_line`` [m]) or in the junction; a light without a junction always."""
+        signal_on = bool(self.junction[i]) and not in_junction and to_line > -1.0 and junction <= JUNCTION_VISIBLE
+        signal_on = signal_on or (bool(self.light[i] != NO_LIGHT) and not self.junction[i])
+        return {"state": LIGHT_STATES[int(light)] if signal_on else "none",
+                "elapsed_s": round(float(elapsed), 1) if signal_on else 0.0,
+                "distance_m": round(junction, 1) if signal_on and (light != NO_LIGHT or self.stop_sign[i]) else None,
+                "stop_sign": bool(self.stop_sign[i]) and signal_on}
+
     def to_dicts(self, yaw_rate: np.ndarray | None = None) -> list[dict]:
         """One scene dict per scene, DESIGN §6 (schema 1), perceived actors only, in the ego frame.
 
@@ -299,8 +310,6 @@ class SceneBatch:
                        "x": cols[0][i][j], "y": cols[1][i][j], "vx": cols[2][i][j] + 0.0, "vy": cols[3][i][j] + 0.0}
                       for j in np.flatnonzero(seen[i])]
             junction = float(ahead[i])
-            signal_on = bool(self.junction[i]) and not in_j[i] and to_line[i] > -1.0 and junction <= JUNCTION_VISIBLE
-            signal_on = signal_on or (bool(self.light[i] != NO_LIGHT) and not self.junction[i])
             rows.append({
                 "schema": SCHEMA_VERSION,
                 "ego": {"speed": round(float(self.ego_v[i]), 2), "yaw_rate": round(float(yaw_rate[i]), 3),
@@ -314,10 +323,7 @@ class SceneBatch:
                          "curvature_change_m": round(float(change_m[i]), 1) if change_m[i] <= ROAD_LOOKAHEAD else None,
                          "next_curvature": round(float(next_k[i]), 4) if change_m[i] <= ROAD_LOOKAHEAD else None,
                          "phase": PHASES[int(phase[i])]},
-                "signal": {"state": LIGHT_STATES[int(light[i])] if signal_on else "none",
-                           "elapsed_s": round(float(elapsed[i]), 1) if signal_on else 0.0,
-                           "distance_m": round(junction, 1) if signal_on and (light[i] != NO_LIGHT or self.stop_sign[i]) else None,
-                           "stop_sign": bool(self.stop_sign[i]) and signal_on},
+                "signal": self._signal_dict(i, junction, bool(in_j[i]), float(to_line[i]), light[i], elapsed[i]),
                 "weather": {"precipitation": round(float(self.precipitation[i]), 1),
                             "fog_density": round(float(self.fog[i]), 1),
                             "wetness": round(float(self.wetness[i]), 1),

@@ -24,11 +24,13 @@ standard library and PyYAML.
 
 from __future__ import annotations
 
+import argparse
 import copy
 import dataclasses
 import math
 import os
 import shutil
+import sys
 import tempfile
 import types
 import typing
@@ -82,16 +84,7 @@ def _convert(value: Any, tp: Any, path: str, problems: list[str]) -> Any:
     if tp is Any:
         return value
     if origin in (Union, types.UnionType):
-        args = get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        for arg in (a for a in args if a is not type(None)):
-            sub: list[str] = []
-            out = _convert(value, arg, path, sub)
-            if not sub:
-                return out
-        problems.append(f"{path} must be {' or '.join(_type_name(a) for a in args)}, got {value!r}")
-        return None
+        return _convert_union(value, tp, path, problems)
     if origin is Literal:
         choices = get_args(tp)
         if value not in choices:
@@ -104,53 +97,94 @@ def _convert(value: Any, tp: Any, path: str, problems: list[str]) -> Any:
             return None
         return _from_dict(tp, value, path, problems)
     if origin in (list, tuple):
-        if not isinstance(value, (list, tuple)):
-            problems.append(f"{path} must be a list, got {value!r}")
-            return None
-        (item_tp, *_) = get_args(tp) or (Any,)
-        out = [_convert(v, item_tp, f"{path}[{i}]", problems) for i, v in enumerate(value)]
-        return tuple(out) if origin is tuple else out
+        return _convert_sequence(value, tp, path, problems)
     if origin is dict:
-        if not isinstance(value, dict):
-            problems.append(f"{path} must be a mapping, got {value!r}")
-            return None
-        key_tp, val_tp = get_args(tp) or (Any, Any)
-        return {
-            _convert(k, key_tp, f"{path} key", problems): _convert(v, val_tp, f"{path}.{k}", problems)
-            for k, v in value.items()
-        }
+        return _convert_mapping(value, tp, path, problems)
     if tp is bool:
-        if isinstance(value, bool):
-            return value
-        problems.append(f"{path} must be true or false, got {value!r}")
-        return None
+        return _to_bool(value, path, problems)
     if tp is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        problems.append(f"{path} must be an integer, got {value!r}")
-        return None
+        return _to_int(value, path, problems)
     if tp is float:
-        if isinstance(value, str):
-            # YAML 1.1 reads `1e-5` (no dot) as a string; accept any float literal
-            try:
-                value = float(value)
-            except ValueError:
-                pass
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            if not math.isfinite(float(value)):
-                problems.append(f"{path} must be finite, got {value!r}")
-                return None
-            return float(value)
-        problems.append(f"{path} must be a number, got {value!r}")
-        return None
+        return _to_float(value, path, problems)
     if tp is str:
-        if isinstance(value, str):
-            return value
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return str(value)  # `run_name=123` on the command line
-        problems.append(f"{path} must be a string, got {value!r}")
-        return None
+        return _to_str(value, path, problems)
     problems.append(f"{path}: unsupported field type {_type_name(tp)}")
+    return None
+
+
+def _convert_union(value: Any, tp: Any, path: str, problems: list[str]) -> Any:
+    """``X | Y | None``: None where allowed, else the first member type that converts without a problem."""
+    args = get_args(tp)
+    if value is None and type(None) in args:
+        return None
+    for arg in (a for a in args if a is not type(None)):
+        sub: list[str] = []
+        out = _convert(value, arg, path, sub)
+        if not sub:
+            return out
+    problems.append(f"{path} must be {' or '.join(_type_name(a) for a in args)}, got {value!r}")
+    return None
+
+
+def _convert_sequence(value: Any, tp: Any, path: str, problems: list[str]) -> Any:
+    """``list[X]`` / ``tuple[X, ...]``: every item converted to X (``path[i]`` in problems)."""
+    if not isinstance(value, (list, tuple)):
+        problems.append(f"{path} must be a list, got {value!r}")
+        return None
+    (item_tp, *_) = get_args(tp) or (Any,)
+    out = [_convert(v, item_tp, f"{path}[{i}]", problems) for i, v in enumerate(value)]
+    return tuple(out) if get_origin(tp) is tuple else out
+
+
+def _convert_mapping(value: Any, tp: Any, path: str, problems: list[str]) -> Any:
+    """``dict[K, V]``: every key converted to K, every value to V (``path.key`` in problems)."""
+    if not isinstance(value, dict):
+        problems.append(f"{path} must be a mapping, got {value!r}")
+        return None
+    key_tp, val_tp = get_args(tp) or (Any, Any)
+    return {
+        _convert(k, key_tp, f"{path} key", problems): _convert(v, val_tp, f"{path}.{k}", problems)
+        for k, v in value.items()
+    }
+
+
+def _to_bool(value: Any, path: str, problems: list[str]) -> bool | None:
+    if isinstance(value, bool):
+        return value
+    problems.append(f"{path} must be true or false, got {value!r}")
+    return None
+
+
+def _to_int(value: Any, path: str, problems: list[str]) -> int | None:
+    if isinstance(value, int) and not isinstance(value, bool):
+        return value
+    problems.append(f"{path} must be an integer, got {value!r}")
+    return None
+
+
+def _to_float(value: Any, path: str, problems: list[str]) -> float | None:
+    """A finite number; a string float literal too (YAML 1.1 reads ``1e-5``, without a dot, as a string)."""
+    if isinstance(value, str):
+        try:
+            value = float(value)
+        except ValueError:
+            pass
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if not math.isfinite(float(value)):
+            problems.append(f"{path} must be finite, got {value!r}")
+            return None
+        return float(value)
+    problems.append(f"{path} must be a number, got {value!r}")
+    return None
+
+
+def _to_str(value: Any, path: str, problems: list[str]) -> str | None:
+    """A string; a number too, as its text (``run_name=123`` on the command line)."""
+    if isinstance(value, str):
+        return value
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return str(value)
+    problems.append(f"{path} must be a string, got {value!r}")
     return None
 
 
@@ -320,8 +354,6 @@ def add_override_arguments(parser, help: str = OVERRIDES_HELP) -> None:
     The old spelling ``--set KEY=VALUE [KEY=VALUE ...]`` (repeatable) is still accepted and
     merged in, with a deprecation message from ``override_args``.
     """
-    import argparse
-
     parser.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help=help)
     parser.add_argument("--set", dest="deprecated_set", nargs="+", action="extend", default=[],
                         metavar="KEY=VALUE", help=argparse.SUPPRESS)
@@ -331,8 +363,6 @@ def override_args(args, command: str = "pldpo") -> list[str]:
     """The ``KEY=VALUE`` overrides of parsed ``args`` (``add_override_arguments``), in the order given;
     ``--set`` pairs are kept and reported as deprecated on stderr. A positional that is not
     ``KEY=VALUE`` is an error naming it."""
-    import sys
-
     given = list(getattr(args, "overrides", None) or [])
     bad = [item for item in given if "=" not in item or item.startswith("-")]
     if bad:

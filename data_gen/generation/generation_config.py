@@ -7,7 +7,7 @@ the scene-type mix, K rejected per type and β per type.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Literal
 
 from data_gen.schema.vocab import PAPER_BETA, PAPER_REJECTED_K, PAPER_SCENE_MIX, SCENE_TYPES  # noqa: F401  (re-exported)
@@ -106,8 +106,6 @@ class RiskWeights:
     comfort_accel: float = 3.0
 
     def check(self) -> list[str]:
-        from dataclasses import fields
-
         return [f"{f.name} must be >= 0, got {getattr(self, f.name)}" for f in fields(self)
                 if getattr(self, f.name) < 0] + (["ttc_threshold must be > 0"] if self.ttc_threshold <= 0 else [])
 

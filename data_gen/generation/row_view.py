@@ -96,7 +96,7 @@ def _road_span(scene: dict) -> tuple[float, float]:
 
 def _draw_road(ax, scene: dict) -> None:
     """Lane boundaries along the curve up to the junction, the junction box and the stop line."""
-    from matplotlib.patches import Rectangle  # reason: matplotlib is an optional dependency
+    from matplotlib.patches import Rectangle  # start-up time: matplotlib only when a figure is drawn
 
     road, sig = scene["road"], scene["signal"]
     k, j = road["curvature"], road["junction_ahead_m"]
@@ -132,7 +132,7 @@ def _actor_corners(a: dict, heading: float) -> list[tuple[float, float]]:
 def _draw_actors(ax, scene: dict) -> None:
     """The ego box and each perceived actor: its box (heading along its velocity above 0.3 m/s, else
     along the lane), velocity arrow and label."""
-    from matplotlib.patches import Polygon, Rectangle  # reason: matplotlib is an optional dependency
+    from matplotlib.patches import Polygon, Rectangle  # start-up time: matplotlib only when a figure is drawn
 
     k = scene["road"]["curvature"]
     ax.add_patch(Rectangle((-0.95, -2.3), 1.9, 4.6, color="black", alpha=0.8))
@@ -175,7 +175,7 @@ def _draw_candidates(ax, row: dict, weights: dict) -> list[list[tuple[float, flo
 
 def _frame_axes(ax, row: dict, scene: dict, paths: list) -> None:
     """Axis limits around the paths, actors and junction, the equal-aspect frame, labels, title, legend."""
-    from matplotlib.ticker import FuncFormatter  # reason: matplotlib is an optional dependency
+    from matplotlib.ticker import FuncFormatter  # start-up time: matplotlib only when a figure is drawn
 
     j = scene["road"]["junction_ahead_m"]
     xs_all = [p[0] for path in paths for p in path] + [a["x"] for a in scene["actors"]]

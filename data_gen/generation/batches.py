@@ -279,8 +279,8 @@ class _Attempt:
 def _expert_round(rng, cfg: GenerateConfig, types, route_ids, k_of, stats: Counter):
     """Branch points for ``types`` and round 0: the expert rolled out beside the first draws.
 
-    Returns the attempt and round 0's (n, D) families and scored candidates (actions, components,
-    severity, level) for ``accept_riskier``; later rounds reuse the expert's scores."""
+    Returns the attempt and round 0's scored (n, D) draws (actions, components, severity, level) for
+    ``accept_riskier``; later rounds reuse the expert's scores."""
     br, label, redraws = draw_matching_scenes(rng, types, cfg, route_ids)
     stats["scene_redraws"] += redraws
     stats["type_mismatch_kept"] += int(np.sum(label != types))
@@ -301,12 +301,13 @@ def _expert_round(rng, cfg: GenerateConfig, types, route_ids, k_of, stats: Count
         first_actions=actions[:, 1:], round_turns={0: (np.arange(len(scenes)), turns)},
         accepted=[[] for _ in range(len(scenes))])
     rest = (actions[:, 1:], {c: v[:, 1:] for c, v in comp.items()}, sev[:, 1:], lev[:, 1:])
-    return att, families, rest
+    return att, rest
 
 
-def _accept_rounds(rng, cfg: GenerateConfig, att: _Attempt, families, rest, stats: Counter) -> None:
+def _accept_rounds(rng, cfg: GenerateConfig, att: _Attempt, rest, stats: Counter) -> None:
     """Step 3's rounds: accept riskier candidates into ``att.accepted``; scenes short of their K
     draw another round (scored against the expert's progress), up to ``max_rounds``."""
+    families = att.first_families
     seen = [{tuple(c[0])} for c in att.chosen]
     todo = np.arange(len(att.label))
     for r in range(cfg.candidates.max_rounds):
@@ -396,8 +397,8 @@ def generate_batch(cfg: GenerateConfig, batch_index: int,
     for _ in range(MAX_REPLACEMENTS + 1):
         if len(pending) == 0:
             break
-        att, families, rest = _expert_round(rng, cfg, types[pending], route_ids[pending], k_of, stats)
-        _accept_rounds(rng, cfg, att, families, rest, stats)
+        att, rest = _expert_round(rng, cfg, types[pending], route_ids[pending], k_of, stats)
+        _accept_rounds(rng, cfg, att, rest, stats)
         pending = _collect(att, pending, route_ids, done, stats, branch_points is not None)
     stats["dropped_samples"] += len(pending)
     rows = _rows(cfg, start, batch_seed, done, stats)

@@ -29,7 +29,10 @@ import json
 import os
 from pathlib import Path
 
+from accelerate.utils import load as safe_load
+
 from data_gen.output_dir import check_removable, check_writable_dir
+from pldpo.training.config import load_train_config
 from pldpo_core.config import atomic_write_text, replace_dir, to_dict
 
 __all__ = ["RESUMABLE_FIELDS", "RunDirError", "run_state", "flatten", "config_differences", "check_run_dir",
@@ -92,7 +95,6 @@ def config_differences(saved: dict, current: dict, allowed=RESUMABLE_FIELDS) -> 
 
 
 def _saved_config(out: Path):
-    from pldpo.training.config import load_train_config
 
     ckpts = sorted(p for p in (out / "checkpoints").glob("step-*") if p.is_dir() and not p.name.endswith(".tmp")
                    and (p / "config.yaml").exists())
@@ -240,7 +242,6 @@ def check_checkpoint_files(ckpt: str | os.PathLike) -> None:
     ``weights_only=True``; one that does not load that way is refused here rather than
     skipped silently.
     """
-    from accelerate.utils import load as safe_load
 
     ckpt = Path(ckpt)
     pickled = sorted(p.name for p in ckpt.glob("custom_checkpoint_*.pkl"))

@@ -1,4 +1,4 @@
-"""The house's import rules, checked on the source (imports inside functions included):
+"""The house's rules, checked on the source. Imports (inside functions included):
 
 1. no cycle between modules of ``pldpo``, ``pldpo_core`` and ``data_gen``;
 2. no import of a name starting with ``_`` from another module of the project;
@@ -7,6 +7,8 @@
    or the commands;
 4. an import of the project's own modules inside a function carries a one-line reason as a trailing comment
    (an optional dependency, or start-up time).
+
+Functions: none over 80 lines, at most 10 over 50 (decorators and docstrings count).
 """
 
 from __future__ import annotations
@@ -138,3 +140,23 @@ def test_the_checks_can_fail(tmp_path):
     probe.write_text("def f():\n    from p.y import _hidden\n")
     found = list(_imports("p.x", probe, {"p.x": probe, "p.y": tmp_path / "y.py"}))
     assert [(t, n, inside) for t, n, _, inside in found] == [("p.y", "_hidden", True)]
+
+
+MAX_LINES, LONG_LINES, MAX_LONG = 80, 50, 10
+
+
+def _function_lengths(mods: dict[str, Path]) -> list[tuple[int, str]]:
+    out = []
+    for path in mods.values():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                out.append((node.end_lineno - node.lineno + 1, f"{path.relative_to(REPO)}:{node.lineno} {node.name}"))
+    return sorted(out, reverse=True)
+
+
+def test_functions_stay_short(graph):
+    mods, _ = graph
+    lengths = _function_lengths(mods)
+    assert [f for n, f in lengths if n > MAX_LINES] == [], f"functions over {MAX_LINES} lines"
+    long = [f"{n} {f}" for n, f in lengths if n > LONG_LINES]
+    assert len(long) <= MAX_LONG, f"{len(long)} functions over {LONG_LINES} lines (at most {MAX_LONG}): {long}"

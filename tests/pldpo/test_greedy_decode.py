@@ -115,7 +115,7 @@ def test_closed_loop_is_the_same_in_one_batch_or_several(tiny_lora):
     from pldpo.evaluation.agents import LMGenerator, PolicyAgent
     from pldpo.evaluation.closed_loop import run_suite
 
-    from .test_closed_loop import short_suite
+    from .evaluation.test_closed_loop import short_suite
 
     model, tok = tiny_lora
     suite = short_suite(30.0, blocked_time_s=2.0, timeout_min_speed=0.5)

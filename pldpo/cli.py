@@ -30,6 +30,7 @@ from pldpo_core.config import ConfigError, parse_args_with_overrides
 #: subcommand -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("pldpo.commands.generate", "generate a ranked Plackett-Luce preference dataset in the built-in simulator"),
+    "collect": ("pldpo.commands.collect", "on-policy preference data: a policy drives routes, its own branch points ranked"),
     "narrate": ("pldpo.commands.narrate", "render a scene (or a dataset's prompts) as template / flat / csn text"),
     "data-report": ("pldpo.commands.data_report", "dataset card (report.md + PNGs, label-consistency checks) or one row drawn"),
     "build-tiny-model": ("pldpo.commands.build_tiny_model", "train a BPE tokenizer and build the small embedded Llama from a dataset"),

@@ -115,8 +115,9 @@ FAST_BATCH = 512  # [prompts] default batch of the fast decoder (all prompts of 
 
 def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: int = 96,
                    max_prompt_tokens: int = 768, use_chat_template: bool = False, batch_size: int | None = None,
-                   use_adapter: bool = True, prefix_embeds=None, decoder: str = "fast") -> list[str]:
-    """Greedy completions of ``prompts`` (left-padded batches), stopping at EOS or ``max_new_tokens``.
+                   use_adapter: bool = True, prefix_embeds=None, decoder: str = "fast", temperature: float = 0.0,
+                   top_p: float = 1.0, num_samples: int = 1, seed: int | None = None) -> list[str]:
+    """Greedy (or sampled) completions of ``prompts`` (left-padded batches), stopping at EOS or ``max_new_tokens``.
 
     The prompt is tokenised exactly like training (``pldpo.training.data.tokenize_prompt``) and cut from the
     left to ``max_prompt_tokens`` (a leading BOS is kept). ``use_adapter=False`` generates with
@@ -126,10 +127,24 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
     ``decoder``: fast (``pldpo.greedy_decode``, the same tokens as ``model.generate`` without its
     per-token overhead; a model it cannot run takes ``model.generate``) or hf (``model.generate``).
     ``batch_size``: prompts per batch (default FAST_BATCH for fast, HF_BATCH for hf).
+
+    Sampling: ``temperature`` > 0 draws ``num_samples`` completions per prompt with ``model.generate``
+    (``do_sample``, ``temperature``, ``top_p``); the texts come prompt-major (prompt 0's samples first), and
+    ``seed`` seeds them without touching the caller's random state (same call, same seed -> same texts).
     """
     if decoder not in DECODERS:
         raise ValueError(f"decoder must be one of {DECODERS}, got {decoder!r}")
-    fast = decoder == "fast" and unsupported(model) is None
+    if temperature < 0 or not 0.0 < top_p <= 1.0 or num_samples < 1:
+        raise ValueError(f"sampling needs temperature >= 0, top_p in (0, 1] and num_samples >= 1, got {temperature}, "
+                         f"{top_p}, {num_samples}")
+    if temperature == 0 and num_samples > 1:
+        raise ValueError(f"num_samples {num_samples} > 1 needs temperature > 0 (greedy decoding gives one text)")
+    sampling = {"temperature": temperature, "top_p": top_p} if temperature > 0 else None
+    if sampling is not None:
+        prompts = [p for p in prompts for _ in range(num_samples)]
+        if prefix_embeds is not None:
+            prefix_embeds = prefix_embeds.repeat_interleave(num_samples, dim=0)
+    fast = decoder == "fast" and unsupported(model) is None and sampling is None
     size = batch_size or (FAST_BATCH if fast else HF_BATCH)
     tok = tokenizer
     pad = tok.pad_token_id if tok.pad_token_id is not None else tok.eos_token_id
@@ -138,7 +153,10 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
     ctx = contextlib.nullcontext() if use_adapter else reference_mode(model)
     was_training = model.training
     model.eval()
-    with torch.no_grad(), ctx:
+    rng = torch.random.fork_rng(devices=[device] if device.type == "cuda" else []) if sampling else contextlib.nullcontext()
+    with torch.no_grad(), ctx, rng:
+        if sampling is not None and seed is not None:
+            torch.manual_seed(seed)
         for start in range(0, len(prompts), size):
             ids = [_prompt_ids(tok, p, use_chat_template, max_prompt_tokens) for p in prompts[start:start + size]]
             input_ids, attn = (x.to(device) for x in _left_padded(ids, pad))
@@ -146,7 +164,7 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
             if prefix_embeds is not None:
                 embeds, attn = _with_prefix(model, input_ids, attn, prefix_embeds[start:start + len(ids)].to(device))
             gen = _decode(model, input_ids, attn, embeds, fast=fast, max_new_tokens=max_new_tokens,
-                          eos=tok.eos_token_id, pad=pad)
+                          eos=tok.eos_token_id, pad=pad, sampling=sampling)
             texts += tok.batch_decode(gen, skip_special_tokens=True)
     model.train(was_training)
     return [t.strip() for t in texts]
@@ -172,12 +190,15 @@ def _left_padded(ids: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Te
     return input_ids, attn
 
 
-def _decode(model, input_ids, attn, embeds, *, fast: bool, max_new_tokens: int, eos: int, pad: int):
-    """(N, new) greedy tokens: the fast decoder, or ``model.generate`` (new tokens only)."""
+def _decode(model, input_ids, attn, embeds, *, fast: bool, max_new_tokens: int, eos: int, pad: int,
+            sampling: dict | None = None):
+    """(N, new) greedy tokens: the fast decoder, or ``model.generate`` (new tokens only); ``sampling``
+    (temperature, top_p) samples instead."""
     if fast:
         return greedy_decode(model, attn, input_ids=None if embeds is not None else input_ids,
                              inputs_embeds=embeds, max_new_tokens=max_new_tokens, eos_token_id=eos, pad_token_id=pad)
-    common = {"do_sample": False, "max_new_tokens": max_new_tokens, "pad_token_id": pad,
+    how = {"do_sample": True, **sampling, "top_k": 0} if sampling else {"do_sample": False}
+    common = {**how, "max_new_tokens": max_new_tokens, "pad_token_id": pad,
               "eos_token_id": eos, "use_cache": True}  # training loads set use_cache=False
     if embeds is None:
         return model.generate(input_ids=input_ids, attention_mask=attn, **common)[:, input_ids.shape[1]:]

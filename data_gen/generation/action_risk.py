@@ -18,7 +18,7 @@ A row that does not match — another config, a generator whose world or expert 
 imported from elsewhere (its id does not name a batch index) — raises :class:`BranchPointError`
 naming the row and the reason, never a guessed score.
 
-Scoring is ``batches._scored``, the function generation ranks candidates with: the action
+Scoring is ``batches.scored``, the function generation ranks candidates with: the action
 (rounded to the printed precision) is rolled out from the branch state for the row's scene-type
 horizon with the traffic reacting, and its risk components (``risk.components``, progress against
 the expert's rollout from the same state), severity (``risk.severity`` with the config's weights)
@@ -185,14 +185,14 @@ class BranchPointScorer:
     def _score_group(self, rows, items, out) -> None:
         points = [self.branch_point(rows[i]) for i, _, _, _ in items]
         br = points[0].branches
-        sub = batches._take(br, np.array([p.index for p in points]))
+        sub = batches.take_branches(br, np.array([p.index for p in points]))
         acts = round_action(np.stack([n for _, _, n, _ in items])[:, None, :], "waypoints")
         inferred = infer_turns(sub.scenes, sub.state, acts)
         turn = np.array([[inferred[k, 0] if t is None else int(t)] for k, (_, _, _, t) in enumerate(items)])
         paths = sub.scenes.path_of(turn)
         ref = np.array([[p.expert_progress] for p in points])
         horizons = np.array([p.horizon for p in points])
-        _, comp, sev, lev, _, _ = batches._scored(sub, acts, self.cfg, ref, horizons, paths)
+        _, comp, sev, lev, _, _ = batches.scored(sub, acts, self.cfg, ref, horizons, paths)
         for k, (i, j, _, _) in enumerate(items):
             c = {name: float(v[k, 0]) for name, v in comp.items()}
             hit = [kind for kind in COLLISION_KINDS if c[f"collision_{kind}"] > 0]

@@ -147,7 +147,7 @@ def draw_matching_scenes(rng, types: np.ndarray, cfg: GenerateConfig, route_ids:
     return br, label, redraws
 
 
-def _scored(br: Branches, actions: np.ndarray, cfg: GenerateConfig, expert_progress: np.ndarray | None,
+def scored(br: Branches, actions: np.ndarray, cfg: GenerateConfig, expert_progress: np.ndarray | None,
             horizons: np.ndarray, paths: road.Path):
     """Roll ``actions`` (S, C, 11) out from the branch state and score them; ``expert_progress``
     (S, 1) is the progress reference (None: column 0 is the expert), ``horizons`` (S,) [s] each
@@ -160,7 +160,7 @@ def _scored(br: Branches, actions: np.ndarray, cfg: GenerateConfig, expert_progr
     progress, first, max_decel = np.zeros((n_s, n_c)), np.zeros((n_s, n_c, 3)), np.zeros((n_s, n_c))
     for h in np.unique(horizons):
         idx = np.flatnonzero(horizons == h)
-        sub = _take(br, idx)
+        sub = take_branches(br, idx)
         m = rollout(sub.scenes, actions[idx], float(h), start=sub.state.repeat(n_c), paths=paths[idx])
         reference = m.progress[:, :1] if expert_progress is None else expert_progress[idx]
         for name, v in risk.components(m, reference, cfg.risk.comfort_accel).items():
@@ -171,7 +171,7 @@ def _scored(br: Branches, actions: np.ndarray, cfg: GenerateConfig, expert_progr
     return actions, comp, risk.severity(comp, cfg.risk), risk.level(comp), progress, max_decel
 
 
-def _perturbed(rng, br: Branches, cfg: GenerateConfig, round_index: int):
+def draw_perturbations(rng, br: Branches, cfg: GenerateConfig, round_index: int):
     """(S, D) family indices, (S, D, 11) actions, (S, D) paths and (S, D) junction turns (road.STRAIGHT /
     LEFT / RIGHT: the branch each path takes) of one round of perturbation draws."""
     d = cfg.candidates.draws_per_round
@@ -181,12 +181,12 @@ def _perturbed(rng, br: Branches, cfg: GenerateConfig, round_index: int):
     return families, plan(br.scenes, br.state.repeat(d), mods), candidate_paths(br.scenes, mods), turns
 
 
-def _concat_paths(a: road.Path, b: road.Path) -> road.Path:
+def concat_paths(a: road.Path, b: road.Path) -> road.Path:
     """(S, C1) and (S, C2) paths side by side: (S, C1 + C2)."""
     return road.Path(*(np.concatenate([getattr(a, f), getattr(b, f)], axis=1) for f in road._PATH_FIELDS))
 
 
-def _take(br: Branches, idx) -> Branches:
+def take_branches(br: Branches, idx) -> Branches:
     return Branches(br.scenes.take(idx), br.state.take(idx), br.snap.take(idx), br.yaw_rate[idx])
 
 
@@ -288,13 +288,13 @@ def generate_batch(cfg: GenerateConfig, batch_index: int,
         need = k_of[label]
         accepted = [[] for _ in range(len(pending))]
         # round 0 rolls the expert out beside the first draws; later rounds reuse its scores
-        families, perturbed, paths, turns = _perturbed(rng, br, cfg, 0)
+        families, perturbed, paths, turns = draw_perturbations(rng, br, cfg, 0)
         round_turns = {0: (np.arange(len(scenes)), turns)}  # round -> (scenes drawn for, (n, D) turns)
         expert_mods = expert_modifiers((len(scenes), 1))
         expert = plan(br.scenes, br.state, expert_mods)
-        paths = _concat_paths(candidate_paths(br.scenes, expert_mods), paths)
+        paths = concat_paths(candidate_paths(br.scenes, expert_mods), paths)
         horizons = np.array([cfg.sim.horizon_of(SCENE_TYPES[t]) for t in label])
-        actions, comp, sev, lev, progress, decel = _scored(br, np.concatenate([expert, perturbed], axis=1), cfg,
+        actions, comp, sev, lev, progress, decel = scored(br, np.concatenate([expert, perturbed], axis=1), cfg,
                                                            None, horizons, paths)
         char = [characteristic_family(int(t), int(c)) for t, c in zip(label, scenes.command)]
         hard = decel[:, 0] > HARD_DECEL
@@ -309,10 +309,10 @@ def generate_batch(cfg: GenerateConfig, batch_index: int,
             if r > 0:
                 if len(todo) == 0:
                     break
-                sub = _take(br, todo)
-                families, perturbed, paths, turns = _perturbed(rng, sub, cfg, r)
+                sub = take_branches(br, todo)
+                families, perturbed, paths, turns = draw_perturbations(rng, sub, cfg, r)
                 round_turns[r] = (todo, turns)
-                rest = _scored(sub, perturbed, cfg, expert_progress[todo], horizons[todo], paths)[:4]
+                rest = scored(sub, perturbed, cfg, expert_progress[todo], horizons[todo], paths)[:4]
             stats["discarded_candidates"] += accept_riskier(
                 todo, families, *rest, r, accepted, seen, need, [chosen[i][2] for i in todo],
                 cfg.candidates.min_risk_margin, first_family=char)
@@ -356,53 +356,59 @@ def generate_batch(cfg: GenerateConfig, batch_index: int,
 
 
 def _rows(cfg: GenerateConfig, start: int, batch_seed: int, done: dict, stats: Counter) -> list[dict]:
-    fmt = cfg.action_format
-    rows = []
-    for slot in sorted(done):
-        d = done[slot]
-        scene_type = SCENE_TYPES[d["type"]]
-        chosen_action, chosen_comp, chosen_sev = d["chosen"]
-        rej = d["rejected"]
-        stats[f"type:{scene_type}"] += 1
-        stats[f"phase:{d['phase']}"] += 1
-        stats["in_junction"] += bool(d["scene"]["road"]["in_junction"])
-        stats[f"k:{len(rej)}"] += 1
-        stats["short_of_k"] += len(rej) < d["need"]
-        stats["chosen_risk_sum"] += chosen_sev
-        for rank, r in enumerate(rej):
-            stats[f"rejected_risk_sum:{rank}"] += r.severity
-            stats[f"rejected_count:{rank}"] += 1
-            stats[f"level:{risk.LEVELS[r.level]}"] += 1
-            stats[f"family:{FAMILIES[r.family]}"] += 1
-        sample_id = f"{cfg.town}-r{d['route']:03d}-{start + slot:06d}"
-        condition = prompt_condition_of(sample_id, cfg.prompt_condition)
-        rows.append({
-            "id": sample_id,
-            "schema_version": DATASET_SCHEMA_VERSION,
-            "town": cfg.town,
-            "route": d["route"],
-            "route_s": d["route_s"],
-            "branch_time_s": d["branch_time_s"],
-            "phase": d["phase"],
-            "seed": batch_seed,
-            "scene_type": scene_type,
-            "beta": float(cfg.beta_by_scene[scene_type]),
-            "scene": json.dumps(d["scene"]),
-            "prompt": render(d["scene"], condition).text,
-            "prompt_condition": condition,
-            "chosen": format_action(chosen_action, fmt),
-            "rejected": [format_action(r.action, fmt) for r in rej],
-            "chosen_risk": round(chosen_sev, 6),
-            "rejected_risk": [round(r.severity, 6) for r in rej],
-            "rejected_level": [risk.LEVELS[r.level] for r in rej],
-            "rejected_family": [FAMILIES[r.family] for r in rej],
-            "risk_components": json.dumps([_rounded(chosen_comp)] + [_rounded(r.components) for r in rej]),
-            "action_format": fmt,
-            "chosen_action": [float(v) for v in chosen_action],
-            "rejected_actions": [[float(v) for v in r.action] for r in rej],
-        })
+    rows = [make_row(cfg, f"{cfg.town}-r{done[slot]['route']:03d}-{start + slot:06d}", batch_seed, done[slot], stats)
+            for slot in sorted(done)]
     stats["samples"] += len(rows)
     return rows
+
+
+def make_row(cfg: GenerateConfig, sample_id: str, batch_seed: int, d: dict, stats: Counter,
+             family_names: tuple[str, ...] = FAMILIES) -> dict:
+    """One dataset row (schema v1) of a ranked branch point ``d`` (``scene``, ``type``, ``need``, ``route``,
+    ``chosen`` = (action, components, severity), ``rejected`` = sorted :class:`Accepted`, ``branch_time_s``,
+    ``route_s``, ``phase``); counts it in ``stats``. ``family_names[a.family]`` names a rejected action's
+    family (on-policy collection adds the policy and the expert as families)."""
+    fmt = cfg.action_format
+    scene_type = SCENE_TYPES[d["type"]]
+    chosen_action, chosen_comp, chosen_sev = d["chosen"]
+    rej = d["rejected"]
+    stats[f"type:{scene_type}"] += 1
+    stats[f"phase:{d['phase']}"] += 1
+    stats["in_junction"] += bool(d["scene"]["road"]["in_junction"])
+    stats[f"k:{len(rej)}"] += 1
+    stats["short_of_k"] += len(rej) < d["need"]
+    stats["chosen_risk_sum"] += chosen_sev
+    for rank, r in enumerate(rej):
+        stats[f"rejected_risk_sum:{rank}"] += r.severity
+        stats[f"rejected_count:{rank}"] += 1
+        stats[f"level:{risk.LEVELS[r.level]}"] += 1
+        stats[f"family:{family_names[r.family]}"] += 1
+    condition = prompt_condition_of(sample_id, cfg.prompt_condition)
+    return {
+        "id": sample_id,
+        "schema_version": DATASET_SCHEMA_VERSION,
+        "town": cfg.town,
+        "route": d["route"],
+        "route_s": d["route_s"],
+        "branch_time_s": d["branch_time_s"],
+        "phase": d["phase"],
+        "seed": batch_seed,
+        "scene_type": scene_type,
+        "beta": float(cfg.beta_by_scene[scene_type]),
+        "scene": json.dumps(d["scene"]),
+        "prompt": render(d["scene"], condition).text,
+        "prompt_condition": condition,
+        "chosen": format_action(chosen_action, fmt),
+        "rejected": [format_action(r.action, fmt) for r in rej],
+        "chosen_risk": round(chosen_sev, 6),
+        "rejected_risk": [round(r.severity, 6) for r in rej],
+        "rejected_level": [risk.LEVELS[r.level] for r in rej],
+        "rejected_family": [family_names[r.family] for r in rej],
+        "risk_components": json.dumps([_rounded(chosen_comp)] + [_rounded(r.components) for r in rej]),
+        "action_format": fmt,
+        "chosen_action": [float(v) for v in chosen_action],
+        "rejected_actions": [[float(v) for v in r.action] for r in rej],
+    }
 
 
 def _rounded(comp: dict) -> dict:

@@ -48,6 +48,19 @@ chosen_action       list[float64]       the chosen action's numbers (waypoints: 
 rejected_actions    list[list[float64]] numbers of each rejected action, same order as ``rejected``
 ==================  ==================  ==================================================================
 
+Rows collected on a policy's own drives (``pldpo collect``) have every column above (their ``id`` is
+``<town>-r<route:03d>-it<iteration>-<batch:05d>.<k:03d>``, ``branch_time_s`` the time in the policy's drive,
+``chosen`` the expert's action or the lowest-risk candidate) and add the columns of ``ON_POLICY_COLUMNS``:
+
+- ``source`` list[string]: expert | policy per candidate, order [chosen, *rejected] (perturbations are the
+  expert's plan perturbed: expert);
+- ``chosen_rule`` string: expert | lowest_risk; ``chosen_family`` string: the chosen candidate's family
+  (expert, policy or a perturbation family); ``lowest_family`` string: the lowest-risk candidate's family;
+- ``expert_risk`` float64: severity of the expert's action; ``policy_risk`` list[float64]: severity of every
+  parsed policy sample, whether or not it was kept as a candidate;
+- ``route_lateral_m`` float64: the ego's lateral offset from the route there [m] (left +);
+- ``iteration`` int32: the collection round; ``policy_run`` string: the policy (folder name and weights hash).
+
 A change to a column's meaning or type bumps ``data_gen.generation.batches.DATASET_SCHEMA_VERSION``.
 """
 
@@ -110,13 +123,23 @@ def features():
     })
 
 
+#: columns on-policy rows add (module doc): name -> Arrow value type (``list[...]``: a sequence of it)
+ON_POLICY_COLUMNS = {"source": "list[string]", "chosen_rule": "string", "chosen_family": "string",
+                     "lowest_family": "string", "expert_risk": "float64", "policy_risk": "list[float64]",
+                     "route_lateral_m": "float64", "iteration": "int32", "policy_run": "string"}
+
+
 def rows_to_dataset(rows: list[dict]):
-    """In-memory ``datasets.Dataset`` of schema-v1 rows (built through one Arrow table: fast)."""
+    """In-memory ``datasets.Dataset`` of schema-v1 rows (built through one Arrow table: fast); rows with a
+    ``source`` column are on-policy rows and keep its columns (``ON_POLICY_COLUMNS``)."""
     import pyarrow as pa
-    from datasets import Dataset, DatasetInfo
+    from datasets import Dataset, DatasetInfo, Features, Sequence, Value
     from datasets.table import InMemoryTable
 
     feats = features()
+    if rows and "source" in rows[0]:
+        feats = Features({**feats, **{name: Sequence(Value(kind[5:-1])) if kind.startswith("list[") else Value(kind)
+                                      for name, kind in ON_POLICY_COLUMNS.items()}})
     table = pa.Table.from_pylist(rows, schema=feats.arrow_schema)
     return Dataset(InMemoryTable(table), info=DatasetInfo(features=feats))
 

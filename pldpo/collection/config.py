@@ -1,0 +1,64 @@
+"""Settings of ``pldpo collect`` beyond the generation config (YAML key ``collect.*`` on the command line)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from data_gen.generation.on_policy import CHOSEN_RULES
+from data_gen.schema.vocab import TEXT_CONDITIONS
+from data_gen.sim.route_drive import WEATHER_PRESETS
+
+__all__ = ["CollectConfig"]
+
+
+@dataclass
+class CollectConfig:
+    """How the policy drives and what it contributes at each branch point."""
+
+    # policy samples per branch point (temperature sampling)
+    policy_samples: int = 4
+    # sampling temperature of the policy samples (> 0)
+    temperature: float = 1.0
+    # nucleus (top-p) of the policy samples, in (0, 1]
+    top_p: float = 1.0
+    # the chosen action: expert (the expert's action from the same state) | lowest_risk (any candidate)
+    chosen: str = "expert"
+    # [s] mean drive time between two branch points of a run (each gap drawn from 0.5–1.5 × this)
+    branch_every_s: float = 2.0
+    # [m] length of each route the policy drives (a route that ends early is replaced by another)
+    route_length_m: float = 300.0
+    # routes driven side by side (one world)
+    runs: int = 16
+    # weather presets the routes are drawn from (uniformly)
+    weathers: list[str] = field(default_factory=lambda: list(WEATHER_PRESETS))
+    # text condition of the prompts the policy drives from (the rows' prompts follow prompt_condition)
+    drive_condition: str = "csn"
+    # the collection round this data belongs to (1 = the base policy's drives)
+    iteration: int = 1
+    # tokens the policy may generate per action
+    max_new_tokens: int = 96
+    # prompts per generation batch of the policy
+    batch_size: int = 64
+
+    def check(self) -> list[str]:
+        problems = []
+        for name in ("policy_samples", "runs", "max_new_tokens", "batch_size", "iteration"):
+            if getattr(self, name) < 1:
+                problems.append(f"collect.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.temperature > 0:
+            problems.append(f"collect.temperature must be > 0, got {self.temperature}")
+        if not 0.0 < self.top_p <= 1.0:
+            problems.append(f"collect.top_p must be in (0, 1], got {self.top_p}")
+        if self.chosen not in CHOSEN_RULES:
+            problems.append(f"collect.chosen must be one of {list(CHOSEN_RULES)}, got {self.chosen!r}")
+        if not 0.5 <= self.branch_every_s <= 60.0:
+            problems.append(f"collect.branch_every_s must be in [0.5, 60] s, got {self.branch_every_s}")
+        if not 20.0 <= self.route_length_m <= 2000.0:
+            problems.append(f"collect.route_length_m must be in [20, 2000], got {self.route_length_m}")
+        unknown = [w for w in self.weathers if w not in WEATHER_PRESETS]
+        if unknown or not self.weathers:
+            problems.append(f"collect.weathers must list presets of {list(WEATHER_PRESETS)}, got {self.weathers}")
+        if self.drive_condition not in TEXT_CONDITIONS:
+            problems.append(f"collect.drive_condition must be one of {list(TEXT_CONDITIONS)}, "
+                            f"got {self.drive_condition!r}")
+        return problems

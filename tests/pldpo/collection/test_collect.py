@@ -1,0 +1,129 @@
+"""pldpo collect: a policy's own drives ranked into a dataset the trainer takes; resume and refusal like generate."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import datasets
+import numpy as np
+import pytest
+
+from data_gen.generation.generate import generate_dataset
+from data_gen.generation.generation_config import GenerateConfig
+from data_gen.output_dir import OutputDirError
+from pldpo.cli import main
+from pldpo.collection.collect import collect_dataset
+from pldpo.collection.config import CollectConfig
+from pldpo.training.config import load_train_config
+from pldpo.training.trainer import train
+from pldpo_core.config import ConfigError
+
+REPO = Path(__file__).resolve().parents[3]
+SLOW = "waypoints: (2.0,0.0) (4.0,0.0) (6.0,0.0) (8.0,0.0) (10.0,0.0) speed: 4.0"
+FAST = "waypoints: (6.0,0.0) (12.0,0.0) (18.0,0.0) (24.0,0.0) (30.0,0.0) speed: 12.0"
+STOP = "waypoints: (0.3,0.0) (0.5,0.0) (0.6,0.0) (0.6,0.0) (0.6,0.0) speed: 0.0"
+
+
+class Scripted:
+    """A policy without a model: drives straight at 4 m/s (it leaves the route at curves and turns) and samples
+    a slow, a fast and a stopping action plus one unparsable text."""
+
+    def __init__(self, run_id: str = "scripted"):
+        self.run_id = run_id
+
+    def greedy(self, prompts):
+        return [SLOW] * len(prompts)
+
+    def sample(self, prompts, num, seed):
+        return [([SLOW, FAST, STOP, "no action"] * num)[:num] for _ in prompts]
+
+
+def _collect(out, rule="expert", n=24, policy=None, **kw):
+    cfg = GenerateConfig(num_samples=n, batch_size=12, prompt_condition="mixed")
+    ccfg = CollectConfig(runs=6, policy_samples=4, chosen=rule, branch_every_s=1.0, **kw)
+    return collect_dataset(cfg, ccfg, policy or Scripted(), out, progress=False)
+
+
+@pytest.fixture(scope="module")
+def lowest(tmp_path_factory):
+    out = tmp_path_factory.mktemp("collect") / "lowest"
+    return out, _collect(out, "lowest_risk"), datasets.load_from_disk(str(out)).to_list()
+
+
+def test_lowest_risk_rows_choose_the_least_risky_candidate(lowest):
+    _, summary, rows = lowest
+    assert len(rows) == summary["samples"] == 24
+    for r in rows:
+        candidates = [*r["rejected_risk"], *r["policy_risk"], r["expert_risk"]]
+        assert r["chosen_risk"] <= min(candidates) + 1e-9, r["id"]
+        assert all(x > r["chosen_risk"] + 0.05 for x in r["rejected_risk"]), r["id"]
+        assert r["chosen_rule"] == "lowest_risk" and r["chosen_family"] == r["lowest_family"]
+        assert len(r["source"]) == 1 + len(r["rejected"])
+        for src, fam in zip(r["source"][1:], r["rejected_family"]):
+            assert (src == "policy") == (fam == "policy")
+    assert {r["prompt_condition"] for r in rows} == {"template", "flat", "csn"}  # mixed: by the row id
+
+
+def test_expert_rows_choose_the_expert_and_hold_each_action_once(tmp_path):
+    """(A policy sample equal to the expert's action: tests/data_gen/generation/test_on_policy.py.)"""
+
+    class Repeater(Scripted):  # every action sampled twice
+        def sample(self, prompts, num, seed):
+            return [[FAST, FAST, SLOW, SLOW][:num] for _ in prompts]
+
+    _collect(tmp_path / "a", "expert", n=12, policy=Repeater())
+    for r in datasets.load_from_disk(str(tmp_path / "a")).to_list():
+        assert r["chosen_family"] == "expert" and r["source"][0] == "expert"
+        assert r["chosen_risk"] == r["expert_risk"]
+        texts = r["rejected"]
+        assert r["chosen"] not in texts and len(set(texts)) == len(texts), r["id"]  # rounded actions: no copies
+        assert sum(f == "policy" for f in r["rejected_family"]) <= 2  # FAST and SLOW, each once at most
+
+
+def test_resume_keeps_finished_batches_and_foreign_folders_are_refused(tmp_path, lowest):
+    out, summary, rows = lowest
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    for f in (again / "chunks").glob("batch-000001.*"):
+        f.unlink()
+    resumed = _collect(again, "lowest_risk")
+    assert resumed["resumed_batches"] == 1
+    assert datasets.load_from_disk(str(again)).to_list() == rows  # same seed, same rows
+    with pytest.raises(ConfigError, match="holds a different run"):
+        _collect(again, "expert")  # other settings
+    with pytest.raises(ConfigError, match="holds a different run"):
+        _collect(again, "lowest_risk", policy=Scripted("another-policy"))
+    gen = tmp_path / "generated"
+    generate_dataset(GenerateConfig(num_samples=12, batch_size=12, workers=1), gen, progress=False)
+    with pytest.raises(ConfigError, match="holds a different run"):
+        _collect(gen, "lowest_risk")  # a generate folder is not a collection
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(OutputDirError):
+        _collect(foreign)
+    assert (foreign / "notes.txt").read_text() == "mine"
+
+
+def test_a_tiny_policy_collects_a_dataset_pldpo_train_takes(tiny_model_dir, tmp_path, capsys):
+    out = tmp_path / "on-policy"
+    code = main(["collect", "--policy", str(tiny_model_dir), "--config", str(REPO / "configs/data/town01.yaml"),
+                 "--num-samples", "6", "--seed", "1", "--out", str(out), "--no-progress", "batch_size=6",
+                 "collect.runs=3", "collect.policy_samples=2", "collect.max_new_tokens=16"])
+    assert code == 0, capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["samples"] == 6 and summary["policy_samples"] == 12
+    rows = datasets.load_from_disk(str(out)).to_list()
+    assert {r["policy_run"] for r in rows} == {f"model@{summary['policy_run'].split('@')[1]}"}
+    assert all(r["iteration"] == 1 and len(r["rejected"]) >= 1 for r in rows)
+    cfg = load_train_config(REPO / "configs" / "train" / "tiny_cpu.yaml", [
+        f"model.name_or_path={tiny_model_dir}", f"data.path={out}", f"train.output_dir={tmp_path / 'run'}",
+        "data.eval_fraction=0", "train.per_device_batch_size=2", "train.max_steps=2", "train.eval_every=0",
+        "train.save_every=0", "train.log_every=1"])
+    result = train(cfg)
+    assert result["status"] == "completed" and result["steps"] == 2, result["status"]
+    assert result["train_samples"] == 6 and np.isfinite(result["final_train"]["train/loss"])
+    code = main(["collect", "--policy", str(tmp_path), "--num-samples", "6", "--out", str(tmp_path / "x")])
+    assert code == 2 and "not a model folder" in capsys.readouterr().err

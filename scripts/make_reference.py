@@ -48,7 +48,8 @@ REGENERATE = "python scripts/make_reference.py"
 #: the option naming its config file (a folder means its ``config.yaml``; None: no file, defaults).
 CONFIG_CLASSES: list[dict] = [
     {"cls": "data_gen.generation.generation_config:GenerateConfig", "files": ["configs/data/*.yaml"],
-     "commands": {"generate": "config"}},
+     "commands": {"generate": "config", "collect": "config"}},
+    {"cls": "pldpo.collection.config:CollectConfig", "files": [], "commands": {}},
     {"cls": "pldpo.training.config:RunConfig", "files": ["configs/train/*.yaml"],
      "commands": {"train": "config", "evaluate offline": "run"}},
     {"cls": "pldpo.evaluation.closed_loop:EvalSuite", "files": ["configs/eval/*.yaml"],

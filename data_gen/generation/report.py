@@ -36,6 +36,7 @@ from data_gen.generation.label_checks import (
     label_check_rows,
     target_met,
 )
+from data_gen.generation.on_policy_report import on_policy_markdown, on_policy_section
 from pldpo_core.plots import pyplot, save_figure
 
 __all__ = ["load_dataset_rows", "load_run_config", "risk_contributions", "dataset_card", "card_markdown",
@@ -287,11 +288,13 @@ def write_report(path: str | Path, out: str | Path | None = None, *, figures: bo
     path = Path(path)
     rows = load_dataset_rows(path)
     card = dataset_card(rows, load_run_config(path))
+    card["on_policy"] = on_policy_section(rows)  # None unless the rows were collected on a policy
     out = Path(out) if out is not None else path / "report.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     if figures:
         _figures(card, out.parent / "report")
-    out.write_text(card_markdown(card, title=path.name, figures="report" if figures else None))
+    md = card_markdown(card, title=path.name, figures="report" if figures else None)
+    out.write_text(md + "\n".join(on_policy_markdown(card["on_policy"])) + ("\n" if card["on_policy"] else ""))
     data = {k: v for k, v in card.items() if k not in ("risk_values", "checks")}
     data["risk_gap"] = {k: v for k, v in card["risk_gap"].items() if k != "values"}
     data["checks"] = checks_to_json(card["checks"])

@@ -13,7 +13,7 @@ __all__ = ["CollectConfig"]
 
 @dataclass
 class CollectConfig:
-    """How the policy drives and what it contributes at each branch point."""
+    """How the policy drives and what it contributes at each branch point (``pldpo collect collect.KEY=VALUE``)."""
 
     # policy samples per branch point (temperature sampling)
     policy_samples: int = 4

@@ -8,6 +8,7 @@ import pytest
 from data_gen.generation.batches import draw_matching_scenes, scene_types_for
 from data_gen.generation.generation_config import GenerateConfig
 from data_gen.generation.on_policy import EXPERT, POLICY, branches_of, rank_branch_points
+from data_gen.generation.on_policy_report import on_policy_markdown, on_policy_section
 from data_gen.schema.actions import round_action
 from data_gen.sim.expert import expert_modifiers, plan
 from data_gen.sim.scenario import classify
@@ -78,3 +79,20 @@ def test_an_unknown_rule_is_refused(points):
     cfg, br, label, _, actions, ok = points
     with pytest.raises(ValueError, match="chosen must be one of"):
         rank_branch_points(np.random.default_rng(0), br, label, actions, ok, cfg, chosen="best")
+
+
+def test_the_card_section_counts_policy_samples_per_scene_type():
+    row = {"scene_type": "turn", "source": ["expert", "policy", "expert"], "lowest_family": "expert",
+           "chosen_family": "expert", "chosen_rule": "expert", "policy_risk": [1.0, 3.0], "expert_risk": 0.5,
+           "phase": "approach", "route_s": 120.0, "route_lateral_m": 0.2, "iteration": 1, "policy_run": "p@1"}
+    first = dict(row, scene_type="braking", lowest_family="policy", policy_risk=[0.1], expert_risk=0.4,
+                 source=["expert", "expert"], route_s=10.0, route_lateral_m=-2.5, phase="road")
+    sec = on_policy_section([row, first, {"scene_type": "turn"}])  # the last: a generated row, not counted
+    assert sec["rows"] == 2 and sec["off_route"] == 1
+    turn, braking = sec["by_scene_type"]["turn"], sec["by_scene_type"]["braking"]
+    assert turn["policy_first_share"] == 0.0 and braking["policy_first_share"] == 1.0
+    assert turn["policy_risk_mean"] == 2.0 and turn["expert_risk_mean"] == 0.5 and turn["policy_rejected"] == 1
+    assert sec["route_s_bins"][">= 100 m"] == 1 and sec["route_s_bins"][">= 0 m"] == 1
+    assert sec["phase"] == {"approach": 1, "road": 1}
+    assert "| braking | 1 | 100.0 % |" in "\n".join(on_policy_markdown(sec))
+    assert on_policy_section([{"scene_type": "turn"}]) is None and on_policy_markdown(None) == []

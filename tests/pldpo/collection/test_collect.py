@@ -16,6 +16,7 @@ from data_gen.output_dir import OutputDirError
 from pldpo.cli import main
 from pldpo.collection.collect import collect_dataset
 from pldpo.collection.config import CollectConfig
+from pldpo.collection.policy_source import resolve_policy
 from pldpo.training.config import load_train_config
 from pldpo.training.trainer import train
 from pldpo_core.config import ConfigError
@@ -127,3 +128,29 @@ def test_a_tiny_policy_collects_a_dataset_pldpo_train_takes(tiny_model_dir, tmp_
     assert result["train_samples"] == 6 and np.isfinite(result["final_train"]["train/loss"])
     code = main(["collect", "--policy", str(tmp_path), "--num-samples", "6", "--out", str(tmp_path / "x")])
     assert code == 2 and "not a model folder" in capsys.readouterr().err
+
+
+def test_policy_folders_resolve_to_their_base_and_adapter(tiny_model_dir, tmp_path):
+    run = tmp_path / "pldpo-run"
+    (run / "adapter").mkdir(parents=True)
+    (run / "adapter" / "adapter_config.json").write_text("{}")
+    (run / "adapter" / "adapter_model.safetensors").write_bytes(b"weights-1")
+    (run / "config.yaml").write_text(f"model:\n  name_or_path: {tiny_model_dir}\n")
+    src = resolve_policy(str(run))
+    assert (src.model, src.adapter) == (str(tiny_model_dir), str(run / "adapter"))
+    assert src.run_id.startswith("pldpo-run@")
+    (run / "adapter" / "adapter_model.safetensors").write_bytes(b"weights-2")
+    assert resolve_policy(str(run)).run_id != src.run_id  # other weights, another run id
+    assert resolve_policy(str(tiny_model_dir)).adapter is None
+    (run / "config.yaml").write_text("model:\n  name_or_path: nowhere/model\n")
+    with pytest.raises(ValueError, match="not a model folder here"):
+        resolve_policy(str(run))
+
+
+def test_a_bad_collect_setting_is_one_line_and_exit_2(tmp_path, capsys):
+    code = main(["collect", "--policy", str(tmp_path), "--num-samples", "4", "--out", str(tmp_path / "o"),
+                 "collect.chosen=best", "collect.temperature=0"])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    assert "collect.chosen must be one of" in err and "collect.temperature must be > 0" in err
+    assert not (tmp_path / "o").exists()

@@ -134,16 +134,7 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
     """
     if decoder not in DECODERS:
         raise ValueError(f"decoder must be one of {DECODERS}, got {decoder!r}")
-    if temperature < 0 or not 0.0 < top_p <= 1.0 or num_samples < 1:
-        raise ValueError(f"sampling needs temperature >= 0, top_p in (0, 1] and num_samples >= 1, got {temperature}, "
-                         f"{top_p}, {num_samples}")
-    if temperature == 0 and num_samples > 1:
-        raise ValueError(f"num_samples {num_samples} > 1 needs temperature > 0 (greedy decoding gives one text)")
-    sampling = {"temperature": temperature, "top_p": top_p} if temperature > 0 else None
-    if sampling is not None:
-        prompts = [p for p in prompts for _ in range(num_samples)]
-        if prefix_embeds is not None:
-            prefix_embeds = prefix_embeds.repeat_interleave(num_samples, dim=0)
+    sampling, prompts, prefix_embeds = _sampling(temperature, top_p, num_samples, prompts, prefix_embeds)
     fast = decoder == "fast" and unsupported(model) is None and sampling is None
     size = batch_size or (FAST_BATCH if fast else HF_BATCH)
     tok = tokenizer
@@ -168,6 +159,19 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
             texts += tok.batch_decode(gen, skip_special_tokens=True)
     model.train(was_training)
     return [t.strip() for t in texts]
+
+
+def _sampling(temperature: float, top_p: float, num_samples: int, prompts, prefix_embeds):
+    """(sampling settings or None for greedy, prompts and prefixes repeated ``num_samples`` times when sampling)."""
+    if temperature < 0 or not 0.0 < top_p <= 1.0 or num_samples < 1:
+        raise ValueError(f"sampling needs temperature >= 0, top_p in (0, 1] and num_samples >= 1, got {temperature}, "
+                         f"{top_p}, {num_samples}")
+    if temperature == 0:
+        if num_samples > 1:
+            raise ValueError(f"num_samples {num_samples} > 1 needs temperature > 0 (greedy decoding gives one text)")
+        return None, prompts, prefix_embeds
+    repeated = None if prefix_embeds is None else prefix_embeds.repeat_interleave(num_samples, dim=0)
+    return {"temperature": temperature, "top_p": top_p}, [p for p in prompts for _ in range(num_samples)], repeated
 
 
 def _prompt_ids(tok, prompt: str, use_chat_template: bool, max_prompt_tokens: int) -> list[int]:

@@ -100,8 +100,6 @@ def rank_branch_points(rng, br: Branches, label: np.ndarray, policy_actions: np.
     fam = np.concatenate([np.full((n_s, 1), EXPERT), np.full((n_s, n_p), POLICY), families], axis=1)
     valid = np.concatenate([np.ones((n_s, 1), bool), policy_ok & ~same, np.ones(families.shape, bool)], axis=1)
     first = 1 + n_p  # first perturbation column
-    need = np.array([cfg.rejected_k[SCENE_TYPES[t]] for t in label])
-    char = [characteristic_family(int(t), int(c)) for t, c in zip(label, br.snap.command)]
     margin = cfg.candidates.min_risk_margin
     picks = [_pick(sev[i], valid[i], chosen) for i in range(n_s)]
     seen = [{tuple(actions[i, c])} for i, (c, _) in enumerate(picks)]
@@ -113,18 +111,9 @@ def rank_branch_points(rng, br: Branches, label: np.ndarray, policy_actions: np.
             if valid[i, c] and c != c_chosen and sev[i, c] > chosen_sev[i] + margin and key not in seen[i]:
                 seen[i].add(key)
                 accepted[i].append(_accepted(actions, comp, sev, lev, i, c, int(fam[i, c]), c - 1000))
-    perturbations: list[list] = [[] for _ in range(n_s)]
-    todo = np.arange(n_s)
     rest = (actions[:, first:], {k: v[:, first:] for k, v in comp.items()}, sev[:, first:], lev[:, first:])
-    for r in range(cfg.candidates.max_rounds):
-        if r > 0:
-            if len(todo) == 0:
-                break
-            families, pert, pert_paths, _ = draw_perturbations(rng, take_branches(br, todo), cfg, r)
-            rest = scored(take_branches(br, todo), pert, cfg, progress[todo, :1], horizons[todo], pert_paths)[:4]
-        accept_riskier(todo, families, *rest, r, perturbations, seen, need, chosen_sev[todo], margin,
-                       first_family=char)
-        todo = np.array([i for i in todo if len(perturbations[i]) < need[i]], dtype=int)
+    perturbations = _perturbation_rounds(rng, br, label, cfg, families, rest, seen, chosen_sev, progress[:, :1],
+                                         horizons)
     out: list[Ranked | None] = []
     for i, (c_chosen, c_lowest) in enumerate(picks):
         rejected = sorted(accepted[i] + perturbations[i], key=lambda a: a[:3])
@@ -137,6 +126,26 @@ def rank_branch_points(rng, br: Branches, label: np.ndarray, policy_actions: np.
                           float(sev[i, 0]), [float(v) for v, ok in zip(risk_of, policy_ok[i]) if ok],
                           int(same[i].sum())))
     return out
+
+
+def _perturbation_rounds(rng, br: Branches, label, cfg: GenerateConfig, families, first_round, seen, chosen_sev,
+                         expert_progress, horizons) -> list[list]:
+    """Accepted perturbations per branch point: round 0's (``families``, ``first_round`` = its scored actions,
+    components, severities, levels), then fresh rounds for those short of ``rejected_k`` (generation's step 3)."""
+    need = np.array([cfg.rejected_k[SCENE_TYPES[t]] for t in label])
+    char = [characteristic_family(int(t), int(c)) for t, c in zip(label, br.snap.command)]
+    accepted: list[list] = [[] for _ in range(len(label))]
+    todo, rest = np.arange(len(label)), first_round
+    for r in range(cfg.candidates.max_rounds):
+        if r > 0:
+            if len(todo) == 0:
+                break
+            families, pert, paths, _ = draw_perturbations(rng, take_branches(br, todo), cfg, r)
+            rest = scored(take_branches(br, todo), pert, cfg, expert_progress[todo], horizons[todo], paths)[:4]
+        accept_riskier(todo, families, *rest, r, accepted, seen, need, chosen_sev[todo], cfg.candidates.min_risk_margin,
+                       first_family=char)
+        todo = np.array([i for i in todo if len(accepted[i]) < need[i]], dtype=int)
+    return accepted
 
 
 def _pick(sev: np.ndarray, valid: np.ndarray, rule: str) -> tuple[int, int]:

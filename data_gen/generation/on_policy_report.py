@@ -58,10 +58,10 @@ def _f(v: float) -> str:
     return "n/a" if isinstance(v, float) and math.isnan(v) else f"{v:.3f}"
 
 
-def on_policy_markdown(sec: dict | None) -> list[str]:
-    """The section as Markdown lines (none without a section)."""
+def on_policy_markdown(sec: dict | None) -> str:
+    """The section as Markdown ("" without a section)."""
     if sec is None:
-        return []
+        return ""
     out = ["", "## On-policy collection", "",
            f"{sec['rows']} rows from policy {', '.join(map(str, sec['policy_runs']))} (iteration "
            f"{', '.join(map(str, sec['iterations']))}; chosen: {', '.join(map(str, sec['chosen_rule']))}).", "",
@@ -75,4 +75,4 @@ def on_policy_markdown(sec: dict | None) -> list[str]:
             + "; by route arc length " + ", ".join(f"{k} {v}" for k, v in sec["route_s_bins"].items())
             + f"; off the route (|lateral| > {OFF_ROUTE_M} m) {sec['off_route']} "
               f"({100 * sec['off_route_share']:.1f} %)."]
-    return out
+    return "\n".join(out) + "\n"

@@ -293,8 +293,8 @@ def write_report(path: str | Path, out: str | Path | None = None, *, figures: bo
     out.parent.mkdir(parents=True, exist_ok=True)
     if figures:
         _figures(card, out.parent / "report")
-    md = card_markdown(card, title=path.name, figures="report" if figures else None)
-    out.write_text(md + "\n".join(on_policy_markdown(card["on_policy"])) + ("\n" if card["on_policy"] else ""))
+    out.write_text(card_markdown(card, title=path.name, figures="report" if figures else None)
+                   + on_policy_markdown(card["on_policy"]))
     data = {k: v for k, v in card.items() if k not in ("risk_values", "checks")}
     data["risk_gap"] = {k: v for k, v in card["risk_gap"].items() if k != "values"}
     data["checks"] = checks_to_json(card["checks"])

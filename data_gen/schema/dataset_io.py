@@ -49,7 +49,8 @@ rejected_actions    list[list[float64]] numbers of each rejected action, same or
 ==================  ==================  ==================================================================
 
 Rows collected on a policy's own drives (``pldpo collect``) have every column above (their ``id`` is
-``<town>-r<route:03d>-it<iteration>-<batch:05d>.<k:03d>``, ``branch_time_s`` the time in the policy's drive,
+``<town>-r<route:03d>-it<iteration>-<batch:05d>.<k:04d>``: not a generator's sample index, so
+``action_risk`` refuses to rebuild their world, ``branch_time_s`` the time in the policy's drive,
 ``chosen`` the expert's action or the lowest-risk candidate) and add the columns of ``ON_POLICY_COLUMNS``:
 
 - ``source`` list[string]: expert | policy per candidate, order [chosen, *rejected] (perturbations are the

@@ -94,5 +94,5 @@ def test_the_card_section_counts_policy_samples_per_scene_type():
     assert turn["policy_risk_mean"] == 2.0 and turn["expert_risk_mean"] == 0.5 and turn["policy_rejected"] == 1
     assert sec["route_s_bins"][">= 100 m"] == 1 and sec["route_s_bins"][">= 0 m"] == 1
     assert sec["phase"] == {"approach": 1, "road": 1}
-    assert "| braking | 1 | 100.0 % |" in "\n".join(on_policy_markdown(sec))
-    assert on_policy_section([{"scene_type": "turn"}]) is None and on_policy_markdown(None) == []
+    assert "| braking | 1 | 100.0 % |" in on_policy_markdown(sec)
+    assert on_policy_section([{"scene_type": "turn"}]) is None and on_policy_markdown(None) == ""

@@ -122,12 +122,13 @@ def _rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor
 @torch.no_grad()
 def greedy_decode(model, attention_mask: torch.Tensor, *, input_ids: torch.Tensor | None = None,
                   inputs_embeds: torch.Tensor | None = None, max_new_tokens: int, eos_token_id,
-                  pad_token_id: int) -> torch.Tensor:
+                  pad_token_id: int, next_token=None) -> torch.Tensor:
     """(B, n ≤ max_new_tokens) greedy continuation of a left-padded batch (module doc), pads after each EOS.
 
     ``attention_mask`` (B, T) (1 = real token); the prompt as ``input_ids`` (B, T) or as ``inputs_embeds``
     (B, T, H) (e.g. with a visual prefix), exactly one of them.
     ``eos_token_id``: an id or a list of ids. The model must pass :func:`unsupported`.
+    ``next_token`` ((B, V) logits -> (B,) ids) replaces the argmax, e.g. by a sampler.
     """
     if (input_ids is None) == (inputs_embeds is None):
         raise ValueError("greedy_decode takes exactly one of input_ids and inputs_embeds")
@@ -182,7 +183,7 @@ def greedy_decode(model, attention_mask: torch.Tensor, *, input_ids: torch.Tenso
     unfinished = torch.ones(B, dtype=torch.bool, device=device)
     out = []
     for s in range(max_new_tokens):
-        tok = logits.argmax(-1)
+        tok = logits.argmax(-1) if next_token is None else next_token(logits)
         tok = torch.where(unfinished, tok, torch.full_like(tok, pad_token_id))
         out.append(tok)
         unfinished &= ~torch.isin(tok, eos)

@@ -128,14 +128,15 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
     per-token overhead; a model it cannot run takes ``model.generate``) or hf (``model.generate``).
     ``batch_size``: prompts per batch (default FAST_BATCH for fast, HF_BATCH for hf).
 
-    Sampling: ``temperature`` > 0 draws ``num_samples`` completions per prompt with ``model.generate``
-    (``do_sample``, ``temperature``, ``top_p``); the texts come prompt-major (prompt 0's samples first), and
+    Sampling: ``temperature`` > 0 draws ``num_samples`` completions per prompt, each token from the softmax of
+    logits / temperature cut to its top-p nucleus (the fast decoder; hf: ``model.generate`` with ``do_sample``,
+    ``temperature``, ``top_p``); the texts come prompt-major (prompt 0's samples first), and
     ``seed`` seeds them without touching the caller's random state (same call, same seed -> same texts).
     """
     if decoder not in DECODERS:
         raise ValueError(f"decoder must be one of {DECODERS}, got {decoder!r}")
     sampling, prompts, prefix_embeds = _sampling(temperature, top_p, num_samples, prompts, prefix_embeds)
-    fast = decoder == "fast" and unsupported(model) is None and sampling is None
+    fast = decoder == "fast" and unsupported(model) is None
     size = batch_size or (FAST_BATCH if fast else HF_BATCH)
     tok = tokenizer
     pad = tok.pad_token_id if tok.pad_token_id is not None else tok.eos_token_id
@@ -174,6 +175,17 @@ def _sampling(temperature: float, top_p: float, num_samples: int, prompts, prefi
     return {"temperature": temperature, "top_p": top_p}, [p for p in prompts for _ in range(num_samples)], repeated
 
 
+def _sampler(temperature: float, top_p: float):
+    """(B, V) logits -> (B,) token ids drawn from softmax(logits / temperature) within the top-p nucleus."""
+    def pick(logits: torch.Tensor) -> torch.Tensor:
+        probs = torch.softmax(logits.float() / temperature, dim=-1)
+        if top_p < 1.0:
+            p, idx = probs.sort(dim=-1, descending=True)
+            probs = torch.zeros_like(probs).scatter(-1, idx, p * (p.cumsum(-1) - p < top_p))
+        return torch.multinomial(probs, 1)[:, 0]
+    return pick
+
+
 def _prompt_ids(tok, prompt: str, use_chat_template: bool, max_prompt_tokens: int) -> list[int]:
     """The prompt's token ids as in training, cut from the left to ``max_prompt_tokens`` (a leading BOS kept)."""
     x, _ = tokenize_prompt(tok, prompt, use_chat_template=use_chat_template, protect_from=None)
@@ -200,7 +212,8 @@ def _decode(model, input_ids, attn, embeds, *, fast: bool, max_new_tokens: int, 
     (temperature, top_p) samples instead."""
     if fast:
         return greedy_decode(model, attn, input_ids=None if embeds is not None else input_ids,
-                             inputs_embeds=embeds, max_new_tokens=max_new_tokens, eos_token_id=eos, pad_token_id=pad)
+                             inputs_embeds=embeds, max_new_tokens=max_new_tokens, eos_token_id=eos, pad_token_id=pad,
+                             next_token=None if sampling is None else _sampler(**sampling))
     how = {"do_sample": True, **sampling, "top_k": 0} if sampling else {"do_sample": False}
     common = {**how, "max_new_tokens": max_new_tokens, "pad_token_id": pad,
               "eos_token_id": eos, "use_cache": True}  # training loads set use_cache=False

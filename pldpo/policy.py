@@ -145,7 +145,8 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
     ctx = contextlib.nullcontext() if use_adapter else reference_mode(model)
     was_training = model.training
     model.eval()
-    rng = torch.random.fork_rng(devices=[device] if device.type == "cuda" else []) if sampling else contextlib.nullcontext()
+    cuda = [device] if device.type == "cuda" else []
+    rng = torch.random.fork_rng(devices=cuda) if sampling else contextlib.nullcontext()  # the caller's state kept
     with torch.no_grad(), ctx, rng:
         if sampling is not None and seed is not None:
             torch.manual_seed(seed)

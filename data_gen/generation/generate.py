@@ -20,6 +20,8 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
+import yaml
+
 from data_gen.generation.batches import generate_batch
 from data_gen.generation.generation_config import GenerateConfig
 from data_gen.generation.label_checks import (
@@ -54,24 +56,23 @@ def _content(cfg_dict: dict) -> dict:
     return {k: v for k, v in cfg_dict.items() if k not in NOT_CONTENT}
 
 
-def _prepare(out: Path, cfg: GenerateConfig, shard: tuple[int, int], overwrite: bool, inputs=()) -> None:
-    """Check a resumed directory holds the same run; write config and run identity.
+def prepare_output_dir(out: Path, cfg: GenerateConfig, run: dict, overwrite: bool, inputs=(),
+                       run_file: str = "run.json") -> None:
+    """Check a resumed directory holds the same run; write config and run identity (``run`` into ``run_file``).
 
     ``--overwrite`` deletes only a folder this toolkit made and that holds none of ``inputs``
-    (``data_gen.output_dir``); a non-empty folder it did not make is never written into.
+    (``data_gen.output_dir``); a non-empty folder it did not make is never written into. A folder whose config
+    (fields that change the dataset) or run identity differs, or that lacks ``run_file``, is refused.
     """
-    run = {"shard": list(shard)}
-    cfg_path, run_path = out / "config.yaml", out / "run.json"
+    cfg_path, run_path = out / "config.yaml", out / run_file
     if overwrite and out.exists():
         remove_output_dir(out, inputs)
     check_writable_dir(out, "--out")
     if cfg_path.exists():
-        import yaml
-
         old = yaml.safe_load(cfg_path.read_text()) or {}
         old_run = json.loads(run_path.read_text()) if run_path.exists() else {}
         if _content(old) != _content(to_dict(cfg)) or old_run != run:
-            raise ConfigError([f"{out} holds a different run (config or shard differ); "
+            raise ConfigError([f"{out} holds a different run (config or {run_file} differ); "
                                "pass another --out, or --overwrite to replace it"])
     mark_output_dir(out, "dataset")
     save_config(cfg, cfg_path)
@@ -120,7 +121,7 @@ def generate_dataset(cfg: GenerateConfig, out: str | Path, *, shard: tuple[int, 
     for fmt in formats:
         if fmt not in ("parquet", "jsonl", "pairwise"):
             raise ValueError(f"unknown --format {fmt!r} (known: parquet, jsonl, pairwise)")
-    _prepare(out, cfg, shard, overwrite, inputs)
+    prepare_output_dir(out, cfg, {"shard": list(shard)}, overwrite, inputs)
     num_batches = -(-cfg.num_samples // cfg.batch_size)
     mine = [b for b in range(num_batches) if b % shard[1] == shard[0]]
     todo = [b for b in mine if not dataset_io.chunk_done(out, b)]

@@ -34,15 +34,14 @@ from pathlib import Path
 
 import datasets
 import numpy as np
-import yaml
 from tqdm import tqdm
 
 from data_gen.generation.batches import make_row, prompt_condition_of
+from data_gen.generation.generate import prepare_output_dir
 from data_gen.generation.generation_config import GenerateConfig
 from data_gen.generation.label_checks import checks_to_json, consistency_checks, label_check_rows
 from data_gen.generation.on_policy import ON_POLICY_FAMILIES, POLICY, branches_of, rank_branch_points
 from data_gen.narration import render
-from data_gen.output_dir import check_writable_dir, mark_output_dir, remove_output_dir
 from data_gen.schema import dataset_io
 from data_gen.schema.actions import ACTION_SIZE, parse_action
 from data_gen.sim.route_drive import RouteDrive
@@ -54,13 +53,12 @@ from pldpo.collection.policy_source import resolve_policy
 from pldpo.evaluation.agents import LMGenerator, PolicyAgent
 from pldpo.evaluation.closed_loop import RouteConfig
 from pldpo.policy import generate_texts, load_policy
-from pldpo_core.config import ConfigError, save_config, to_dict
+from pldpo_core.config import ConfigError, to_dict
 
 __all__ = ["LMPolicy", "collect_batch", "collect_dataset", "format_summary", "COLLECT_STREAM"]
 
 COLLECT_STREAM = 27  # third SeedSequence word of a collection batch: never one of generate's batch streams
 MAX_WAVES = 50  # route waves a batch may drive before it stops short of its rows
-NOT_CONTENT = ("workers",)
 
 
 class LMPolicy:
@@ -179,25 +177,6 @@ def collect_batch(policy, cfg: GenerateConfig, ccfg: CollectConfig, batch_index:
     return batch.rows, dict(batch.stats)
 
 
-def _prepare(out: Path, cfg: GenerateConfig, ccfg: CollectConfig, run_id: str, overwrite: bool, inputs) -> None:
-    """As ``generate``: a resumed folder must hold the same run (config, settings, policy); else refused."""
-    ident = {"collect": to_dict(ccfg), "policy_run": run_id}
-    cfg_path, ident_path = out / "config.yaml", out / "collect.json"
-    if overwrite and out.exists():
-        remove_output_dir(out, inputs)
-    check_writable_dir(out, "--out")
-    if cfg_path.exists() or ident_path.exists():
-        old = (yaml.safe_load(cfg_path.read_text()) or {}) if cfg_path.exists() else {}
-        old_ident = json.loads(ident_path.read_text()) if ident_path.exists() else {}
-        content = {k: v for k, v in to_dict(cfg).items() if k not in NOT_CONTENT}
-        if {k: v for k, v in old.items() if k not in NOT_CONTENT} != content or old_ident != ident:
-            raise ConfigError([f"{out} holds a different run (config, collect settings or policy differ, or it is "
-                               "not a collection); pass another --out, or --overwrite to replace it"])
-    mark_output_dir(out, "dataset")
-    save_config(cfg, cfg_path)
-    dataset_io.atomic_write_text(ident_path, json.dumps(ident, indent=2))
-
-
 def collect_dataset(cfg: GenerateConfig, ccfg: CollectConfig, policy, out: str | Path, *, overwrite: bool = False,
                     progress: bool = True, inputs: tuple = ()) -> dict:
     """Collect (or resume) ``cfg.num_samples`` on-policy rows into ``out``; returns the summary.
@@ -209,7 +188,8 @@ def collect_dataset(cfg: GenerateConfig, ccfg: CollectConfig, policy, out: str |
                            "actions; use action_format=waypoints"])
     policy = LMPolicy(str(policy), ccfg) if isinstance(policy, (str, Path)) else policy
     out = Path(out)
-    _prepare(out, cfg, ccfg, policy.run_id, overwrite, inputs)
+    prepare_output_dir(out, cfg, {"collect": to_dict(ccfg), "policy_run": policy.run_id}, overwrite, inputs,
+                       run_file="collect.json")  # as generate's: another run's folder is refused
     batches = range(-(-cfg.num_samples // cfg.batch_size))
     todo = [b for b in batches if not dataset_io.chunk_done(out, b)]
     t0 = time.perf_counter()

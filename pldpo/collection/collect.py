@@ -49,7 +49,7 @@ from data_gen.sim.scenario import classify
 from data_gen.sim.scene_batch import PHASES, SCENE_TYPES
 from data_gen.sim.world import REPLAN_STEPS
 from pldpo.collection.config import CollectConfig
-from pldpo.collection.policy_source import resolve_policy
+from pldpo.collection.policy_source import PolicySource, resolve_policy
 from pldpo.evaluation.agents import LMGenerator, PolicyAgent
 from pldpo.evaluation.closed_loop import RouteConfig
 from pldpo.policy import generate_texts, load_policy
@@ -64,8 +64,7 @@ MAX_WAVES = 50  # route waves a batch may drive before it stops short of its row
 class LMPolicy:
     """A causal-LM policy: greedy texts to drive, sampled texts at branch points (``pldpo.policy.generate_texts``)."""
 
-    def __init__(self, path: str, ccfg: CollectConfig):
-        src = resolve_policy(path)
+    def __init__(self, src: PolicySource, ccfg: CollectConfig):
         self.model, self.tokenizer = load_policy(src.model, src.adapter)
         self.run_id, self.ccfg = src.run_id, ccfg
         self.greedy = LMGenerator(self.model, self.tokenizer, max_new_tokens=ccfg.max_new_tokens,
@@ -181,15 +180,16 @@ def collect_dataset(cfg: GenerateConfig, ccfg: CollectConfig, policy, out: str |
                     progress: bool = True, inputs: tuple = ()) -> dict:
     """Collect (or resume) ``cfg.num_samples`` on-policy rows into ``out``; returns the summary.
 
-    ``policy``: a folder for :class:`LMPolicy`, or an object with ``run_id``, ``greedy(prompts) -> texts`` and
+    ``policy``: a folder (``policy_source.resolve_policy``, loaded as :class:`LMPolicy`), or an object with ``run_id``, ``greedy(prompts) -> texts`` and
     ``sample(prompts, num, seed) -> [texts per prompt]``."""
     if cfg.action_format != "waypoints":
         raise ConfigError([f"action_format {cfg.action_format!r}: collection rolls out the policy's waypoint "
                            "actions; use action_format=waypoints"])
-    policy = LMPolicy(str(policy), ccfg) if isinstance(policy, (str, Path)) else policy
+    src = resolve_policy(str(policy)) if isinstance(policy, (str, Path)) else None
     out = Path(out)
-    prepare_output_dir(out, cfg, {"collect": to_dict(ccfg), "policy_run": policy.run_id}, overwrite, inputs,
-                       run_file="collect.json")  # as generate's: another run's folder is refused
+    prepare_output_dir(out, cfg, {"collect": to_dict(ccfg), "policy_run": policy.run_id if src is None else src.run_id},
+                       overwrite, inputs, run_file="collect.json")  # as generate's: another run's folder is refused
+    policy = policy if src is None else LMPolicy(src, ccfg)  # the model is loaded once the folder is accepted
     batches = range(-(-cfg.num_samples // cfg.batch_size))
     todo = [b for b in batches if not dataset_io.chunk_done(out, b)]
     t0 = time.perf_counter()

@@ -39,6 +39,7 @@ from data_gen.generation.label_checks import (
     label_check_rows,
     target_met,
 )
+from data_gen.generation.on_policy_report import on_policy_markdown, on_policy_section
 from data_gen.output_dir import claim_output_dir, output_lock
 from data_gen.schema import dataset_io
 from pldpo_core.plots import pyplot, save_figure
@@ -328,13 +329,15 @@ def write_report(path: str | Path, out: str | Path | None = None, *, figures: bo
     _check_not_input(path, (md, js, fig_dir), out if out is not None else md)
     rows = load_dataset_rows(path)
     card = dataset_card(rows, load_run_config(path))
+    card["on_policy"] = on_policy_section(rows)  # None unless the rows were collected on a policy
     beside_data = md.parent.resolve() == path.resolve()
     claim = output_lock(path, "pldpo data-report") if beside_data else \
         claim_output_dir(md.parent, "report", what=f"--out {md}: its folder", inputs=[path])
     with claim:
         if figures:
             _figures(card, fig_dir)
-        dataset_io.atomic_write_text(md, card_markdown(card, title=path.name, figures=md.stem if figures else None))
+        dataset_io.atomic_write_text(md, card_markdown(card, title=path.name, figures=md.stem if figures else None)
+                                     + on_policy_markdown(card["on_policy"]))
         data = {k: v for k, v in card.items() if k not in ("risk_values", "checks")}
         data["risk_gap"] = {k: v for k, v in card["risk_gap"].items() if k != "values"}
         data["checks"] = checks_to_json(card["checks"])

@@ -37,6 +37,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "policy-negatives": ("pldpo.commands.policy_negatives",
                          "add a policy's own riskier actions to a dataset as rejected candidates (rolled out in the world)"),
     "evaluate": ("pldpo.commands.evaluate", "offline ranking checks per text condition and closed-loop driving"),
+    "import-checkpoint": ("pldpo.commands.import_checkpoint",
+                          "dequantize a GGUF checkpoint once into a plain safetensors model folder with its tokenizer"),
     "import-lmdrive": ("pldpo.commands.import_lmdrive", "import LMDrive logs as scenes and Plackett-Luce preference samples"),
     "demo": ("pldpo.commands.demo", "the whole pipeline end to end on the embedded default (CPU, minutes)"),
     "experiment": ("pldpo.commands.experiment", "the paper's experiment in miniature: objectives, text conditions, noise"),

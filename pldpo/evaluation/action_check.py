@@ -47,10 +47,14 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from data_gen.schema.actions import NUM_WAYPOINTS, WAYPOINT_DT, format_action, parse_action
+from pldpo.evaluation.greedy_decode import greedy_decode, unsupported
+from pldpo.training.data import tokenize_prompt_spans, truncate_prompt
+from pldpo.training.model import reference_mode
 
-__all__ = ["generate_texts", "waypoint_errors", "action_metrics", "expert_stops", "stop_go_errors", "check_actions",
+__all__ = ["generate_texts", "prompt_ids", "waypoint_errors", "action_metrics", "expert_stops", "stop_go_errors", "check_actions",
            "constant_action", "wilson_interval", "balanced_accuracy_interval", "metric_cell", "metric_cells",
            "TABLE_COLUMNS", "DECODERS",
            "format_action_check", "load_check_rows", "compare_policies", "format_comparison",
@@ -107,8 +111,9 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
                    use_adapter: bool = True, prefix_embeds=None, decoder: str = "fast") -> list[str]:
     """Greedy completions of ``prompts`` (left-padded batches), stopping at EOS or ``max_new_tokens``.
 
-    The prompt is tokenised exactly like training (``pldpo.training.data.tokenize_prompt``) and cut from the
-    left to ``max_prompt_tokens`` (a leading BOS is kept). ``use_adapter=False`` generates with
+    The prompt is tokenised exactly like training (``pldpo.training.data.tokenize_prompt_spans``) and cut from
+    the left to ``max_prompt_tokens`` as training cuts it (a leading BOS and a chat template's header and
+    footer are kept: only the user content goes). ``use_adapter=False`` generates with
     the reference policy (adapter disabled). ``prefix_embeds`` (N, L, H), one per prompt, is a visual
     prefix placed before each prompt as in training (``pldpo.training.vision``): the model gets
     ``inputs_embeds`` = [pads | prefix | prompt], positions counted from the first real slot.
@@ -116,18 +121,11 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
     per-token overhead; a model it cannot run takes ``model.generate``) or hf (``model.generate``).
     ``batch_size``: prompts per batch (default FAST_BATCH for fast, HF_BATCH for hf).
     """
-    import torch
-
-    from pldpo.evaluation.greedy_decode import greedy_decode, unsupported
-    from pldpo.training.data import tokenize_prompt
-    from pldpo.training.model import reference_mode
-
     if decoder not in DECODERS:
         raise ValueError(f"decoder must be one of {DECODERS}, got {decoder!r}")
     fast = decoder == "fast" and unsupported(model) is None
     size = batch_size or (FAST_BATCH if fast else HF_BATCH)
-    tok = tokenizer
-    pad = tok.pad_token_id if tok.pad_token_id is not None else tok.eos_token_id
+    pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
     device = next(model.parameters()).device
     texts: list[str] = []
     ctx = contextlib.nullcontext() if use_adapter else reference_mode(model)
@@ -135,43 +133,56 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
     model.eval()
     with torch.no_grad(), ctx:
         for start in range(0, len(prompts), size):
-            ids = []
-            for p in prompts[start:start + size]:
-                x, _ = tokenize_prompt(tok, p, use_chat_template=use_chat_template, protect_from=None)
-                if len(x) > max_prompt_tokens:
-                    head = x[:1] if tok.bos_token_id is not None and x[0] == tok.bos_token_id else []
-                    x = head + x[len(x) - (max_prompt_tokens - len(head)):]
-                ids.append(x)
-            T = max(len(x) for x in ids)
-            input_ids = torch.full((len(ids), T), pad, dtype=torch.long)
-            attn = torch.zeros((len(ids), T), dtype=torch.long)
-            for i, x in enumerate(ids):
-                input_ids[i, T - len(x):] = torch.tensor(x)
-                attn[i, T - len(x):] = 1
-            input_ids, attn = input_ids.to(device), attn.to(device)
+            ids = [prompt_ids(tokenizer, p, max_prompt_tokens, use_chat_template) for p in prompts[start:start + size]]
+            input_ids, attn = _left_pad(ids, pad, device)
             embeds = None
             if prefix_embeds is not None:
                 embeds, attn = _with_prefix(model, input_ids, attn, prefix_embeds[start:start + len(ids)].to(device))
-            if fast:
-                gen = greedy_decode(model, attn, input_ids=None if embeds is not None else input_ids,
-                                    inputs_embeds=embeds, max_new_tokens=max_new_tokens,
-                                    eos_token_id=tok.eos_token_id, pad_token_id=pad)
-            else:
-                common = {"do_sample": False, "max_new_tokens": max_new_tokens, "pad_token_id": pad,
-                          "eos_token_id": tok.eos_token_id, "use_cache": True}  # training loads set use_cache=False
-                if embeds is None:
-                    gen = model.generate(input_ids=input_ids, attention_mask=attn, **common)[:, T:]
-                else:  # returns the new tokens only
-                    gen = model.generate(inputs_embeds=embeds, attention_mask=attn, **common)
-            texts += tok.batch_decode(gen, skip_special_tokens=True)
+            gen = _decode(model, input_ids, attn, embeds, fast=fast, max_new_tokens=max_new_tokens,
+                          eos=tokenizer.eos_token_id, pad=pad)
+            texts += tokenizer.batch_decode(gen, skip_special_tokens=True)
     model.train(was_training)
     return [t.strip() for t in texts]
 
 
+def prompt_ids(tokenizer, prompt: str, max_prompt_tokens: int, use_chat_template: bool) -> list[int]:
+    """The prompt's token ids as training gives them, cut from the left to ``max_prompt_tokens`` (see above)."""
+    ids, head, cuttable = tokenize_prompt_spans(tokenizer, prompt, use_chat_template=use_chat_template,
+                                                protect_from=None)
+    keep_first = tokenizer.bos_token_id is not None and bool(ids) and ids[0] == tokenizer.bos_token_id
+    kept = truncate_prompt(ids, cuttable, max_prompt_tokens, protect_tokens=0, keep_first=keep_first,
+                           keep_head=head)
+    if kept is None:
+        raise ValueError(f"max_prompt_tokens={max_prompt_tokens} leaves no room for the prompt's content: the chat "
+                         f"template's header and footer alone take {head + len(ids) - cuttable} tokens")
+    return kept
+
+
+def _left_pad(ids: list[list[int]], pad: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, T) left-padded input ids and their attention mask."""
+    T = max(len(x) for x in ids)
+    input_ids = torch.full((len(ids), T), pad, dtype=torch.long)
+    attn = torch.zeros((len(ids), T), dtype=torch.long)
+    for i, x in enumerate(ids):
+        input_ids[i, T - len(x):] = torch.tensor(x)
+        attn[i, T - len(x):] = 1
+    return input_ids.to(device), attn.to(device)
+
+
+def _decode(model, input_ids, attn, embeds, *, fast: bool, max_new_tokens: int, eos, pad: int) -> torch.Tensor:
+    """(B, n) new token ids: the fast greedy decoder or ``model.generate`` (greedy)."""
+    if fast:
+        return greedy_decode(model, attn, input_ids=None if embeds is not None else input_ids, inputs_embeds=embeds,
+                             max_new_tokens=max_new_tokens, eos_token_id=eos, pad_token_id=pad)
+    common = {"do_sample": False, "max_new_tokens": max_new_tokens, "pad_token_id": pad,
+              "eos_token_id": eos, "use_cache": True}  # training loads set use_cache=False
+    if embeds is None:
+        return model.generate(input_ids=input_ids, attention_mask=attn, **common)[:, input_ids.shape[1]:]
+    return model.generate(inputs_embeds=embeds, attention_mask=attn, **common)  # returns the new tokens only
+
+
 def _with_prefix(model, input_ids, attn, prefix):
     """Left-padded (b, T) ids -> (b, L + T, H) embeddings [pads | prefix | prompt] and their (b, L + T) mask."""
-    import torch
-
     emb = model.get_input_embeddings()(input_ids)  # (b, T, H)
     b, T, _ = emb.shape
     L = prefix.shape[1]

@@ -119,6 +119,44 @@ def _rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor
     return x * cos + torch.cat((-x[..., half:], x[..., :half]), dim=-1) * sin
 
 
+class _Fused:
+    """The model's weights as the decoder uses them: fused per block, LoRA merged, with the attention sizes."""
+
+    def __init__(self, model):
+        lm = _causal_lm(model)
+        cfg, self.core = lm.config, lm.model
+        self.H = cfg.num_attention_heads
+        self.Hkv = getattr(cfg, "num_key_value_heads", None) or self.H
+        self.D = getattr(cfg, "head_dim", None) or cfg.hidden_size // self.H
+        self.layers = [_Layer(layer) for layer in self.core.layers]
+        self.head = _weight(lm.lm_head)  # tied embeddings: the same tensor as embed_tokens.weight
+        self.final_norm = (self.core.norm.weight, self.core.norm.variance_epsilon)
+
+    def blocks(self, x, cos, sin, cache, start: int, n: int, attn_mask) -> torch.Tensor:
+        """Every layer over n new positions written at cache slots [start, start + n); (B, V) last logits."""
+        H, Hkv, D = self.H, self.Hkv, self.D
+        keys, values = cache
+        b, t, _ = x.shape
+        for li, w in enumerate(self.layers):
+            h = F.linear(_rms(x, w.norm_in), *w.qkv)  # (B, t, (H + 2 Hkv) D)
+            qk = _rope(h[..., :(H + Hkv) * D].view(b, t, H + Hkv, D).transpose(1, 2), cos, sin)  # (B, H + Hkv, t, D)
+            keys[li, :, :, start:start + n] = qk[:, H:]
+            values[li, :, :, start:start + n] = h[..., (H + Hkv) * D:].view(b, t, Hkv, D).transpose(1, 2)
+            a = F.scaled_dot_product_attention(qk[:, :H], keys[li, :, :, :start + n], values[li, :, :, :start + n],
+                                               attn_mask=attn_mask, enable_gqa=Hkv != H)  # (B, H, t, D)
+            x = x + F.linear(a.transpose(1, 2).reshape(b, t, H * D), *w.o)
+            g, u = F.linear(_rms(x, w.norm_post), *w.gu).chunk(2, dim=-1)
+            x = x + F.linear(F.silu(g) * u, *w.down)
+        return F.linear(_rms(x[:, -1], self.final_norm), *self.head)
+
+
+def _prefill_mask(mask: torch.Tensor) -> torch.Tensor:
+    """(B, 1, T, T): causal over real keys; a pad query sees itself so no row is empty."""
+    T = mask.shape[1]
+    causal = torch.ones(T, T, dtype=torch.bool, device=mask.device).tril()
+    return (causal & mask[:, None, :] | torch.eye(T, dtype=torch.bool, device=mask.device))[:, None]
+
+
 @torch.no_grad()
 def greedy_decode(model, attention_mask: torch.Tensor, *, input_ids: torch.Tensor | None = None,
                   inputs_embeds: torch.Tensor | None = None, max_new_tokens: int, eos_token_id,
@@ -134,62 +172,31 @@ def greedy_decode(model, attention_mask: torch.Tensor, *, input_ids: torch.Tenso
     reason = unsupported(model)
     if reason is not None:
         raise ValueError(f"greedy_decode cannot run this model: {reason}")
-    lm = _causal_lm(model)
-    cfg, core = lm.config, lm.model
-    H, Hkv = cfg.num_attention_heads, getattr(cfg, "num_key_value_heads", None) or cfg.num_attention_heads
-    D = getattr(cfg, "head_dim", None) or cfg.hidden_size // H
-    layers = [_Layer(layer) for layer in core.layers]
-    head_w, head_b = _weight(lm.lm_head)
-    final_norm = (core.norm.weight, core.norm.variance_epsilon)
+    f = _Fused(model)
     B, T = attention_mask.shape
     mask = attention_mask.bool()
-    x = core.embed_tokens(input_ids) if inputs_embeds is None else inputs_embeds
-    dtype, device = x.dtype, x.device
+    x = f.core.embed_tokens(input_ids) if inputs_embeds is None else inputs_embeds
+    device = x.device
     eos = torch.tensor([eos_token_id] if isinstance(eos_token_id, int) else list(eos_token_id), device=device)
     total = T + max_new_tokens
     # positions as HF: count of real tokens before, pads at 1; a table of cos / sin for every position
     pos = (attention_mask.long().cumsum(-1) - 1).masked_fill(~mask, 1)  # (B, T)
-    cos_t, sin_t = core.rotary_emb(x, torch.arange(total + 1, device=device)[None])  # (1, total + 1, D)
-    cos_t, sin_t = cos_t[0], sin_t[0]
-    keys = torch.zeros(len(layers), B, Hkv, total, D, dtype=dtype, device=device)
-    values = torch.zeros_like(keys)
+    cos_t, sin_t = (t[0] for t in f.core.rotary_emb(x, torch.arange(total + 1, device=device)[None]))
+    keys = torch.zeros(len(f.layers), B, f.Hkv, total, f.D, dtype=x.dtype, device=device)
+    cache = (keys, torch.zeros_like(keys))
     real = torch.ones(B, total, dtype=torch.bool, device=device)  # keys a query may attend (pads: no)
     real[:, :T] = mask
-    eye = torch.eye(T, dtype=torch.bool, device=device)
-    # prefill mask (B, 1, T, T): causal over real keys; a pad query sees itself so no row is empty
-    prefill_mask = (torch.ones(T, T, dtype=torch.bool, device=device).tril() & mask[:, None, :] | eye)[:, None]
-    gqa = Hkv != H
-
-    def block(x, cos, sin, start: int, n: int, attn_mask):
-        """One pass of every layer over n new positions written at cache slots [start, start + n)."""
-        b, t, _ = x.shape
-        for li, w in enumerate(layers):
-            h = F.linear(_rms(x, w.norm_in), *w.qkv)  # (B, t, (H + 2 Hkv) D)
-            qk = h[..., :(H + Hkv) * D].view(b, t, H + Hkv, D).transpose(1, 2)  # (B, H + Hkv, t, D)
-            qk = _rope(qk, cos, sin)
-            q = qk[:, :H]
-            keys[li, :, :, start:start + n] = qk[:, H:]
-            values[li, :, :, start:start + n] = h[..., (H + Hkv) * D:].view(b, t, Hkv, D).transpose(1, 2)
-            a = F.scaled_dot_product_attention(q, keys[li, :, :, :start + n], values[li, :, :, :start + n],
-                                               attn_mask=attn_mask, enable_gqa=gqa)  # (B, H, t, D)
-            x = x + F.linear(a.transpose(1, 2).reshape(b, t, H * D), *w.o)
-            g, u = F.linear(_rms(x, w.norm_post), *w.gu).chunk(2, dim=-1)
-            x = x + F.linear(F.silu(g) * u, *w.down)
-        return F.linear(_rms(x[:, -1], final_norm), head_w, head_b)  # (B, V) logits of the last position
-
-    logits = block(x, cos_t[pos][:, None], sin_t[pos][:, None], 0, T, prefill_mask)
+    logits = f.blocks(x, cos_t[pos][:, None], sin_t[pos][:, None], cache, 0, T, _prefill_mask(mask))
     next_pos = pos[:, -1] + 1  # (B,) position of the next token
     unfinished = torch.ones(B, dtype=torch.bool, device=device)
     out = []
     for s in range(max_new_tokens):
-        tok = logits.argmax(-1)
-        tok = torch.where(unfinished, tok, torch.full_like(tok, pad_token_id))
+        tok = torch.where(unfinished, logits.argmax(-1), torch.full_like(unfinished, pad_token_id, dtype=torch.long))
         out.append(tok)
         unfinished &= ~torch.isin(tok, eos)
         if s == max_new_tokens - 1 or not bool(unfinished.any()):
             break
-        x = core.embed_tokens(tok)[:, None]  # (B, 1, H)
         c, si = cos_t[next_pos][:, None, None], sin_t[next_pos][:, None, None]  # (B, 1, 1, D)
-        logits = block(x, c, si, T + s, 1, real[:, None, None, :T + s + 1])
+        logits = f.blocks(f.core.embed_tokens(tok)[:, None], c, si, cache, T + s, 1, real[:, None, None, :T + s + 1])
         next_pos = next_pos + 1
     return torch.stack(out, dim=1) if out else torch.zeros((B, 0), dtype=torch.long, device=device)

@@ -51,6 +51,8 @@ __all__ = [
     "tokenize_prompt_spans",
     "truncate_prompt",
     "prepare_samples",
+    "tokenize_sample",
+    "boundary_merges",
     "samples_fingerprint",
 ]
 
@@ -356,10 +358,8 @@ def prepare_samples(
     """
     skipped = skipped if skipped is not None else SkipCounter()
     indices = list(range(len(rows))) if indices is None else indices
-    eos = tokenizer.eos_token_id
-    if eos is None:
+    if tokenizer.eos_token_id is None:
         raise ValueError("the tokenizer has no EOS token; completions are tokenised as text + EOS")
-    bos = tokenizer.bos_token_id
     samples: list[Sample] = []
     seen_ids: dict[str, int] = {}
     for i in indices:
@@ -368,43 +368,73 @@ def prepare_samples(
             check_row(row, i, beta_by_scene, source)
             if row["id"] in seen_ids:
                 raise BadRowError(i, row["id"], "id", f"duplicates row {seen_ids[row['id']]}", "duplicate_id", source)
+            visual = _row_visual(row, i, vision, source)
         except BadRowError as exc:
             if data_cfg.on_bad_row == "error":
                 raise
             skipped.add(exc.reason, str(exc))
             continue
-        visual = None
-        if vision != "none":
-            from pldpo.training.vision import VisualInputError, row_visual
-
-            try:
-                visual = row_visual(row, vision, i)
-            except VisualInputError as exc:
-                if data_cfg.on_bad_row == "error":
-                    raise BadRowError(i, row["id"], "scene" if vision == "bev" else "visual_features",
-                                      f"cannot give a visual input: {exc}", "bad_visual", source) from None
-                skipped.add("bad_visual", str(exc))
-                continue
         seen_ids[row["id"]] = i
-        candidates = [row["chosen"]] + ([] if chosen_only else list(row["rejected"]))
-        completions = [tokenizer(c, add_special_tokens=False)["input_ids"] + [eos] for c in candidates]
-        prompt_ids, head, cuttable = tokenize_prompt_spans(tokenizer, row["prompt"], use_chat_template=use_chat_template,
-                                                           protect_from=data_cfg.protect_from)
-        completion_tokens = sum(len(c) for c in completions)
-        budget = data_cfg.max_length - completion_tokens - prefix_len
-        keep_first = bos is not None and len(prompt_ids) > 0 and prompt_ids[0] == bos
-        kept = truncate_prompt(prompt_ids, cuttable, budget, protect_tokens=data_cfg.protect_prompt_tokens,
-                               keep_first=keep_first, keep_head=head)
-        if kept is None:
-            skipped.add("too_long", f"row {i} (id {row['id']!r}): prompt {len(prompt_ids)} + candidates "
-                        f"{completion_tokens} tokens exceed data.max_length="
-                        f"{data_cfg.max_length} even after cutting the unprotected prompt")
+        sample = tokenize_sample(row, tokenizer, data_cfg, beta_by_scene, use_chat_template=use_chat_template,
+                                 chosen_only=chosen_only, prefix_len=prefix_len)
+        if isinstance(sample, str):
+            skipped.add("too_long", f"row {i} (id {row['id']!r}): {sample}")
             continue
-        samples.append(Sample(id=row["id"], scene_type=row["scene_type"],
-                              beta=beta_for_scene(row["scene_type"], beta_by_scene),
-                              prompt_ids=kept, completion_ids=completions,
-                              prompt_tokens_cut=len(prompt_ids) - len(kept), visual=visual))
+        sample.visual = visual
+        samples.append(sample)
     return samples, skipped
+
+
+def _row_visual(row: dict, index: int, vision: str, source: str):
+    """The row's visual input (None for text only); a row that cannot give one is a :class:`BadRowError`."""
+    if vision == "none":
+        return None
+    from pldpo.training.vision import VisualInputError, row_visual  # reason: it imports torch, text-only rows never need it
+
+    try:
+        return row_visual(row, vision, index)
+    except VisualInputError as exc:
+        raise BadRowError(index, row["id"], "scene" if vision == "bev" else "visual_features",
+                          f"cannot give a visual input: {exc}", "bad_visual", source) from None
+
+
+def tokenize_sample(row: dict, tokenizer, data_cfg: DataConfig, beta_by_scene: dict[str, float], *,
+                    use_chat_template: bool, chosen_only: bool = False, prefix_len: int = 0) -> Sample | str:
+    """A checked row as a :class:`Sample` (prompt cut to the length budget), or why it does not fit.
+
+    Each candidate is tokenised on its own (``completion + EOS``) and follows the prompt's ids unchanged: the
+    training rows hold exactly the ids a generation from the prompt continues (``generate_texts``), wherever a
+    tokenizer would merge across the boundary of the joined text (:func:`boundary_merges`).
+    """
+    eos, bos = tokenizer.eos_token_id, tokenizer.bos_token_id
+    candidates = [row["chosen"]] + ([] if chosen_only else list(row["rejected"]))
+    completions = [tokenizer(c, add_special_tokens=False)["input_ids"] + [eos] for c in candidates]
+    prompt_ids, head, cuttable = tokenize_prompt_spans(tokenizer, row["prompt"], use_chat_template=use_chat_template,
+                                                       protect_from=data_cfg.protect_from)
+    completion_tokens = sum(len(c) for c in completions)
+    budget = data_cfg.max_length - completion_tokens - prefix_len
+    keep_first = bos is not None and len(prompt_ids) > 0 and prompt_ids[0] == bos
+    kept = truncate_prompt(prompt_ids, cuttable, budget, protect_tokens=data_cfg.protect_prompt_tokens,
+                           keep_first=keep_first, keep_head=head)
+    if kept is None:
+        return (f"prompt {len(prompt_ids)} + candidates {completion_tokens} tokens exceed data.max_length="
+                f"{data_cfg.max_length} even after cutting the unprotected prompt")
+    return Sample(id=row["id"], scene_type=row["scene_type"], beta=beta_for_scene(row["scene_type"], beta_by_scene),
+                  prompt_ids=kept, completion_ids=completions, prompt_tokens_cut=len(prompt_ids) - len(kept))
+
+
+def boundary_merges(tokenizer, prompt: str, completion: str, *, use_chat_template: bool) -> bool:
+    """Whether the tokenizer, given prompt + completion as one text, merges tokens across their boundary.
+
+    True when ``tokenize(rendered prompt + completion)`` differs from the prompt's ids followed by the
+    completion's own ids (what the trainer packs). SmolLM2's byte-level BPE never does for the narrated prompts
+    (they end with a full stop, or with the chat template's ``assistant\\n``); a prompt ending in a letter
+    without a template can (``... go straight`` + ``waypoints`` -> ``straightwaypoints``).
+    """
+    ids, _head, _cut = tokenize_prompt_spans(tokenizer, prompt, use_chat_template=use_chat_template, protect_from=None)
+    rendered = render_prompt(tokenizer, prompt, use_chat_template)
+    joint = tokenizer(rendered + completion, add_special_tokens=not use_chat_template)["input_ids"]
+    return list(joint) != ids + list(tokenizer(completion, add_special_tokens=False)["input_ids"])
 
 
 def samples_fingerprint(samples: list[Sample]) -> str:

@@ -35,7 +35,7 @@ from transformers.modeling_gguf_pytorch_utils import GGUF_SUPPORTED_ARCHITECTURE
 from data_gen.config_io import current_umask, replace_dir
 from pldpo.training.model import DTYPES
 
-__all__ = ["MARKER", "PACKAGED_GGUF", "packaged_gguf", "import_gguf", "gguf_problem"]
+__all__ = ["MARKER", "PACKAGED_GGUF", "packaged_gguf", "import_gguf", "gguf_problem", "file_sha256"]
 
 #: written into every folder this import creates
 MARKER = "pldpo_import.json"
@@ -108,7 +108,8 @@ def _load_dequantized(path: Path, dtype: str):
     return model, tokenizer
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """SHA-256 of a file's bytes (the import's record of its source)."""
     h = hashlib.sha256()
     with path.open("rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):
@@ -129,7 +130,7 @@ def import_gguf(gguf_file: str | Path, out_dir: str | Path, *, dtype: str = "flo
         tmp.chmod(0o777 & ~current_umask())  # mkdtemp makes it 0700
         model.save_pretrained(tmp, safe_serialization=True)
         tokenizer.save_pretrained(tmp)
-        meta = {"source": path.name, "sha256": _sha256(path), "architecture": type(model).__name__,
+        meta = {"source": path.name, "sha256": file_sha256(path), "architecture": type(model).__name__,
                 "parameters": sum(p.numel() for p in model.parameters()), "dtype": dtype,
                 "tie_word_embeddings": bool(model.config.tie_word_embeddings)}
         (tmp / MARKER).write_text(json.dumps(meta, indent=2) + "\n")

@@ -2,8 +2,11 @@
 
     python benchmarks/bench_packing.py                      # CPU, about a minute
     python benchmarks/bench_packing.py --hidden 1024 --layers 8 --device cuda
+    python benchmarks/bench_packing.py --model runs/smollm2 --batch 1 --blocks 2 --steps 1   # a real checkpoint
 
-Same randomly initialised Llama (built from a config, no download), same LoRA
+Same randomly initialised Llama (built from a config, no download; ``--model DIR`` loads a saved
+model instead, e.g. the SmolLM2-135M-Instruct import of docs/real_checkpoint.md, and draws the
+token ids from its vocabulary), same LoRA
 (r=32 on the seven projections), same synthetic samples: M candidates of
 ``--cand`` tokens after a ``--prompt``-token prompt. One training step = the
 reference forward (adapter disabled, no grad) + the policy forward + PL-DPO
@@ -27,18 +30,24 @@ import sys
 import time
 
 import torch
+from peft import LoraConfig, get_peft_model
+from transformers import AutoModelForCausalLM, LlamaConfig, LlamaForCausalLM
 
 
 def build(args):
-    from peft import LoraConfig, get_peft_model
-    from transformers import LlamaConfig, LlamaForCausalLM
-
     torch.manual_seed(0)
+    if args.model:
+        model = AutoModelForCausalLM.from_pretrained(args.model, dtype=torch.float32, attn_implementation=args.attn)
+        args.vocab = model.config.vocab_size
+        return _with_lora(model.to(args.device))
     cfg = LlamaConfig(vocab_size=args.vocab, hidden_size=args.hidden, num_hidden_layers=args.layers,
                       num_attention_heads=args.heads, num_key_value_heads=args.heads,
                       intermediate_size=args.intermediate, max_position_embeddings=4096,
                       attn_implementation=args.attn)
-    model = LlamaForCausalLM(cfg).to(args.device)
+    return _with_lora(LlamaForCausalLM(cfg).to(args.device))
+
+
+def _with_lora(model):
     lora = LoraConfig(r=32, lora_alpha=32, lora_dropout=0.0, task_type="CAUSAL_LM",
                       target_modules=["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"])
     model = get_peft_model(model, lora).train()
@@ -146,6 +155,7 @@ def main() -> int:
     p.add_argument("--heads", type=int, default=4)
     p.add_argument("--intermediate", type=int, default=688)
     p.add_argument("--vocab", type=int, default=4096)
+    p.add_argument("--model", default=None, help="a saved model folder instead of the random Llama (sizes above unused)")
     p.add_argument("--attn", default="sdpa", choices=["sdpa", "eager"])
     p.add_argument("--blocks", type=int, default=3, help="interleaved timing blocks per layout")
     p.add_argument("--steps", type=int, default=2, help="steps per block")
@@ -177,7 +187,7 @@ def main() -> int:
         return 0
 
     n_params = sum(p.numel() for p in model.parameters())
-    print(f"model: {n_params / 1e6:.1f} M parameters, device {args.device}, threads {torch.get_num_threads()}, "
+    print(f"model: {args.model or 'random Llama'}, {n_params / 1e6:.1f} M parameters, device {args.device}, threads {torch.get_num_threads()}, "
           f"M={args.m}, prompt={args.prompt}, candidates={args.cand} tokens, batch={args.batch}")
     for packed in (True, False):  # warm-up
         step(model, opt, data, packed, timer)

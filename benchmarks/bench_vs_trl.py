@@ -3,10 +3,13 @@
     pip install -e ".[bench]"                     # TRL (trl>=1.0) is an optional extra
     python benchmarks/bench_vs_trl.py --json bench_vs_trl.json          # CPU defaults, ~2 min on 2 cores
     python benchmarks/bench_vs_trl.py --hidden 1024 --layers 8 --batch 8 --vocab 32000 --bf16   # on a GPU
+    python benchmarks/bench_vs_trl.py --model runs/smollm2 --batch 1 --warmup 1 --steps 2 --runs trl,pl
 
 One side-by-side run on one machine. The parent process builds everything once
 (untimed): a byte-level BPE tokenizer and a randomly initialised Llama from a
-``LlamaConfig`` (no download), N synthetic rankings with M candidates (1 chosen +
+``LlamaConfig`` (no download), or with ``--model DIR`` a saved model and its own tokenizer
+(e.g. the SmolLM2-135M-Instruct import of docs/real_checkpoint.md; the size options are then
+unused), N synthetic rankings with M candidates (1 chosen +
 M−1 rejected; prompt P tokens with BOS, candidates R tokens with EOS), written as a
 dataset in the preference schema v1 (``scene_type`` "turn", β = 0.35) for pldpo and
 as M−1 pairwise rows per ranking (prompt, chosen, rejected_j) for TRL. Each trainer
@@ -120,6 +123,7 @@ class BenchSettings:
     grad_ckpt: bool = False  # non-reentrant gradient checkpointing on both sides
     threads: int = 1  # CPU threads per run (torch + OpenMP/MKL); 0 = torch's default (all cores)
     seed: int = 0
+    model: str = ""  # a saved model folder (with its tokenizer) instead of the random Llama; "" = build one
 
     @property
     def rankings(self) -> int:
@@ -155,6 +159,8 @@ class BenchSettings:
             problems.append(f"vocab must be >= 0 (0 = the tokenizer's size), got {self.vocab}")
         if self.hidden % HEAD_DIM:
             problems.append(f"hidden must be a multiple of 64 (head size), got {self.hidden}")
+        if self.model and not (Path(self.model) / "config.json").is_file():
+            problems.append(f"model {self.model}: not a saved model folder (no config.json in it)")
         return problems
 
 
@@ -206,9 +212,13 @@ def tokenizer_corpus(n: int, seed: int) -> list[str]:
 
 
 def build_tokenizer(settings: BenchSettings):
-    """Byte-level BPE trained on the synthetic corpus (``pldpo.training.tiny_model.train_tokenizer``)."""
+    """Byte-level BPE trained on the synthetic corpus (``pldpo.training.tiny_model.train_tokenizer``), or
+    ``settings.model``'s own tokenizer."""
+    from pldpo.training.model import load_tokenizer
     from pldpo.training.tiny_model import train_tokenizer
 
+    if settings.model:
+        return load_tokenizer(settings.model)
     return train_tokenizer(tokenizer_corpus(TOKENIZER_CORPUS, settings.seed), TOKENIZER_VOCAB)
 
 
@@ -337,8 +347,11 @@ def measure_tokens(rows: list[dict], tokenizer) -> tuple[list[int], list[list[in
 def build_model(tokenizer, settings: BenchSettings, out: Path) -> int:
     """Randomly initialised Llama from a ``LlamaConfig``, saved with the tokenizer; returns its parameter count."""
     import torch
-    from transformers import LlamaConfig, LlamaForCausalLM
+    from transformers import AutoModelForCausalLM, LlamaConfig, LlamaForCausalLM
 
+    if settings.model:  # the saved model as it is: linked, not copied
+        out.symlink_to(Path(settings.model).resolve(), target_is_directory=True)
+        return sum(p.numel() for p in AutoModelForCausalLM.from_pretrained(str(out)).parameters())
     config = LlamaConfig(
         vocab_size=max(len(tokenizer), settings.vocab), hidden_size=settings.hidden, num_hidden_layers=settings.layers,
         num_attention_heads=settings.heads, num_key_value_heads=settings.heads,
@@ -370,6 +383,7 @@ def prepare(settings: BenchSettings, workdir: Path) -> dict:
     prompt_lens, cand_lens = measure_tokens(rows, tokenizer)
     (workdir / "settings.json").write_text(json.dumps(asdict(settings), indent=2) + "\n")
     return {"parameters": n_params, "vocab": max(len(tokenizer), settings.vocab), "tokenizer_vocab": len(tokenizer),
+            "model": settings.model or f"random Llama {settings.layers} layers x {settings.hidden}",
             "rankings": len(rows),
             "mean_prompt_tokens": float(np.mean(prompt_lens)),
             "mean_candidate_tokens": float(np.mean([r for R in cand_lens for r in R])),
@@ -645,6 +659,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="CPU threads per run; 1 (default) gives reproducible CPU-time figures on a shared\n"
                         "machine, 0 = torch's default (all cores)")
     p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--model", default=d.model, help="saved model folder with its tokenizer (default: a random Llama)")
     p.add_argument("--runs", default=",".join(RUNS), help=f"comma-separated subset of {','.join(RUNS)}, in order")
     p.add_argument("--workdir", default=None, help="keep model, data and logs here (default: a temporary dir)")
     p.add_argument("--json", default=None, metavar="OUT", help="write settings, results and ratios to OUT")
@@ -656,7 +671,7 @@ def settings_from_args(args: argparse.Namespace) -> BenchSettings:
     s = BenchSettings(batch=args.batch, steps=args.steps, warmup=args.warmup, candidates=args.candidates,
                       prompt_tokens=args.prompt_tokens, candidate_tokens=args.candidate_tokens, hidden=args.hidden,
                       layers=args.layers, vocab=args.vocab, bf16=args.bf16, grad_ckpt=args.grad_ckpt,
-                      threads=args.threads, seed=args.seed)
+                      threads=args.threads, seed=args.seed, model=args.model)
     problems = s.check()
     if problems:
         raise ValueError("; ".join(problems))
@@ -694,7 +709,7 @@ def main(argv: list[str] | None = None) -> int:
         facts = prepare(settings, workdir)
         threads = settings.threads or torch.get_num_threads()
         device = torch.cuda.get_device_name() if torch.cuda.is_available() else f"CPU, {threads} thread(s) per run"
-        print(f"model: Llama {settings.layers} layers x {settings.hidden} ({facts['parameters'] / 1e6:.1f} M "
+        print(f"model: {facts['model']} ({facts['parameters'] / 1e6:.1f} M "
               f"parameters, vocabulary {facts['vocab']}); {facts['rankings']} rankings, M = {settings.candidates}, "
               f"batch {settings.batch} rankings, {settings.warmup} + {settings.steps} steps; {device}; "
               f"prepared in {time.perf_counter() - t0:.0f} s", flush=True)

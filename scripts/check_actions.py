@@ -5,6 +5,8 @@
         --data runs/demo/data/test --out runs/check.json
     python scripts/check_actions.py --model runs/demo/pretrain/model --data runs/demo/data/test --rows 600 \
         --stops csn
+    python scripts/check_actions.py --model runs/smollm2 --adapter runs/smollm2_sft/adapter --chat-template \
+        --data runs/data_test --rows 60        # a real checkpoint: the SFT adapter against the untouched model
 
 Prints turn-direction accuracy, stop-vs-go balanced accuracy, ADE / FDE and parse rate per text
 condition for the model (and, with an adapter, its base), next to the prompt-blind
@@ -38,6 +40,8 @@ def main() -> None:
     p.add_argument("--rows", type=int, default=300, help="rows checked (the first N)")
     p.add_argument("--conditions", default=",".join(TEXT_CONDITIONS), help="comma list of text conditions")
     p.add_argument("--groups", default="all,turn,braking,red_light,pedestrian", help="scene-type groups printed")
+    p.add_argument("--chat-template", action="store_true",
+                   help="prompts in the tokenizer's chat template (a model trained with model.use_chat_template)")
     p.add_argument("--out", default=None, help="write the full report (JSON) here")
     p.add_argument("--stops", default=None, metavar="COND", help="list the stop-vs-go errors under this condition, "
                                                                  "rolled out (see above)")
@@ -46,7 +50,8 @@ def main() -> None:
 
     torch.set_num_threads(1)
     model, tok = load_policy(a.model, adapter_dir=a.adapter)
-    result = compare_policies(model, tok, a.data, conditions=a.conditions.split(","), max_rows=a.rows)
+    result = compare_policies(model, tok, a.data, conditions=a.conditions.split(","), max_rows=a.rows,
+                              use_chat_template=a.chat_template)
     print(format_comparison(result, groups=a.groups.split(",")))
     if a.out:
         Path(a.out).write_text(json.dumps(result, indent=2) + "\n")

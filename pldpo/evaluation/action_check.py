@@ -372,9 +372,11 @@ def load_check_rows(data_dir, max_rows: int | None = None) -> list[dict]:
 
 
 def compare_policies(model, tokenizer, data_dir, *, conditions: Sequence[str] = ("template", "flat", "csn"),
-                     max_rows: int | None = 300, batch_size: int = 32, encoder=None, ref_encoder=None) -> dict:
+                     max_rows: int | None = 300, batch_size: int = 32, encoder=None, ref_encoder=None,
+                     use_chat_template: bool = False) -> dict:
     """Generated-action reports of ``model`` (adapter on), its base (adapter off, when it has an adapter) and
     the prompt-blind baseline :func:`constant_action` at the rows' median expert target speed.
+    ``use_chat_template``: prompts as the model was trained on them (``model.use_chat_template``).
 
     A vision policy (``encoder``, from ``pldpo.training.vision.load_vision_policy``) generates with each row's prefix;
     its base gets the prefix of ``ref_encoder`` (the encoder saved with the base model), and is text-only
@@ -384,18 +386,17 @@ def compare_policies(model, tokenizer, data_dir, *, conditions: Sequence[str] = 
     """
     rows = load_check_rows(data_dir, max_rows)
     policies = {}
+    common = {"batch_size": batch_size, "use_chat_template": use_chat_template}
     if hasattr(model, "disable_adapter"):
         from pldpo.training.vision import VISION_ONLY
 
         base_conditions = [c for c in conditions if ref_encoder is not None or c != VISION_ONLY]
         if base_conditions:
-            policies["base"] = check_actions(model, tokenizer, rows, conditions=base_conditions,
-                                             batch_size=batch_size, use_adapter=False, encoder=ref_encoder)
-        policies["policy"] = check_actions(model, tokenizer, rows, conditions=conditions, batch_size=batch_size,
-                                           encoder=encoder)
+            policies["base"] = check_actions(model, tokenizer, rows, conditions=base_conditions, use_adapter=False,
+                                             encoder=ref_encoder, **common)
+        policies["policy"] = check_actions(model, tokenizer, rows, conditions=conditions, encoder=encoder, **common)
     else:
-        policies["base"] = check_actions(model, tokenizer, rows, conditions=conditions, batch_size=batch_size,
-                                         encoder=encoder)
+        policies["base"] = check_actions(model, tokenizer, rows, conditions=conditions, encoder=encoder, **common)
     expert = np.array([r["chosen_action"] for r in rows], dtype=float)
     const = constant_action(float(np.median(expert[:, -1])))
     ego = [json.loads(r["scene"])["ego"]["speed"] for r in rows]

@@ -44,6 +44,7 @@ from pathlib import Path
 from data_gen.config_io import add_override_arguments, atomic_write_text, override_args
 from data_gen.schema.vocab import PROMPT_CONDITIONS, VISION_ONLY
 from pldpo import CONFIGS
+from pldpo.training.config import load_train_config
 
 __all__ = ["add_arguments", "run"]
 
@@ -89,6 +90,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="also write a top-down picture per route run into OUT/routes/ (lanes, route, ego speed, "
                          "actors, infractions, takeovers)")
     cl.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cl.add_argument("--chat-template", action="store_true",
+                    help="prompts in the tokenizer's chat template (default: as the adapter's run was trained, "
+                         "model.use_chat_template of its config.yaml)")
     _noise_args(cl)
     cl.add_argument("--out", required=True, help="output directory")
     add_override_arguments(cl, "suite overrides, e.g. blocked_time_s=20 repetitions=3")
@@ -141,14 +145,25 @@ def _load(args, need_adapter: bool):
     return load_vision_policy(_base_model(args), args.adapter, dtype=args.dtype, device=args.device)
 
 
-def _generator(model, tok, encoder, use_adapter: bool, max_new_tokens: int):
+def _generator(model, tok, encoder, use_adapter: bool, max_new_tokens: int, chat: bool = False):
     """Greedy action texts from prompts (text policy) or prompts + scenes (vision policy: BEV prefix)."""
     from pldpo.evaluation.agents import LMGenerator
     from pldpo.training.vision import VisionLMGenerator
 
+    kwargs = {"use_adapter": use_adapter, "max_new_tokens": max_new_tokens, "use_chat_template": chat}
     if encoder is None:
-        return LMGenerator(model, tok, use_adapter=use_adapter, max_new_tokens=max_new_tokens)
-    return VisionLMGenerator(model, tok, encoder, use_adapter=use_adapter, max_new_tokens=max_new_tokens)
+        return LMGenerator(model, tok, **kwargs)
+    return VisionLMGenerator(model, tok, encoder, **kwargs)
+
+
+def _uses_chat_template(args) -> bool:
+    """``--chat-template``, else the ``model.use_chat_template`` of the adapter's run (``config.yaml`` beside it)."""
+    if args.chat_template:
+        return True
+    saved = Path(args.adapter).parent / "config.yaml" if args.adapter else None
+    if saved is None or not saved.is_file():
+        return False
+    return load_train_config(saved).model.use_chat_template
 
 
 def run(args: argparse.Namespace) -> int:
@@ -277,7 +292,7 @@ def _run_closed_loop(args) -> int:
         model, tok, encoder, _ = _load(args, need_adapter=any(c.adapter for c in configs))
 
         def factory(adapter: bool):
-            return _generator(model, tok, encoder, adapter, args.max_new_tokens)
+            return _generator(model, tok, encoder, adapter, args.max_new_tokens, _uses_chat_template(args))
 
         rows = run_configurations(suite, configs, factory, repetitions=args.repetitions, noise=noise, routes=routes,
                                   progress=progress, log=log)
@@ -294,7 +309,8 @@ def _run_closed_loop(args) -> int:
             agent, safety, name = IgnoreHazardsAgent(), "none", "ignore_hazards"
         else:
             model, tok, encoder, _ = _load(args, need_adapter=False)
-            gen = _generator(model, tok, encoder, args.adapter is not None, args.max_new_tokens)
+            gen = _generator(model, tok, encoder, args.adapter is not None, args.max_new_tokens,
+                             _uses_chat_template(args))
             agent, safety = PolicyAgent(gen, args.condition, noise=noise), args.safety
             name = ("pldpo" if args.adapter else "base") + ("" if args.condition == "template" else f"+{args.condition}")
             name += "" if safety == "none" else f"+{safety}"

@@ -209,7 +209,7 @@ def main() -> int:
     rate = {k: n[k] / wall[k] for k in wall}
     limit = args.m * (args.prompt + args.cand) / (args.prompt + args.m * args.cand)
     for k, name in ((True, "packed"), (False, "naive")):
-        print(f"{name:>6}: {rate[k]:8.2f} samples/s  {tokens[k] / wall[k]:9.0f} tokens/s  "
+        print(f"{name:>6}: {rate[k]:8.4f} samples/s  {tokens[k] / wall[k]:9.0f} tokens/s  "
               f"step time outside model forward/backward {100 * (1 - inside[k] / wall[k]):5.1f} %")
     ratio = rate[True] / rate[False]
     print(f"packed / naive: {ratio:.2f}x  (token-count limit {limit:.2f}x; floor 2.30x: "

@@ -389,7 +389,9 @@ def _row_visual(row: dict, index: int, vision: str, source: str):
     """The row's visual input (None for text only); a row that cannot give one is a :class:`BadRowError`."""
     if vision == "none":
         return None
-    from pldpo.training.vision import VisualInputError, row_visual  # reason: it imports torch, text-only rows never need it
+    # reason: pldpo.training.vision imports torch, which text-only rows never need
+    from pldpo.training.vision import VisualInputError, row_visual
+
 
     try:
         return row_visual(row, vision, index)

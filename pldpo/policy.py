@@ -20,11 +20,11 @@ from torch import nn
 from pldpo.greedy_decode import greedy_decode, unsupported
 from pldpo.training.adapter_base import check_adapter_base, load_errors
 from pldpo.training.config import ModelConfig
-from pldpo.training.data import tokenize_prompt
+from pldpo.training.data import tokenize_prompt_spans, truncate_prompt
 from pldpo.training.model import load_base_model, load_tokenizer, reference_mode
 from pldpo.training.vision import VISION_FILE, load_encoder, load_policy_encoder, scene_prefix
 
-__all__ = ["load_policy", "load_vision_policy", "generate_texts", "VisionLMGenerator", "DECODERS", "HF_BATCH",
+__all__ = ["load_policy", "load_vision_policy", "generate_texts", "prompt_ids", "VisionLMGenerator", "DECODERS", "HF_BATCH",
            "FAST_BATCH"]
 
 
@@ -122,8 +122,8 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
                    top_p: float = 1.0, num_samples: int = 1, seed: int | None = None) -> list[str]:
     """Greedy (or sampled) completions of ``prompts`` (left-padded batches), stopping at EOS or ``max_new_tokens``.
 
-    The prompt is tokenised exactly like training (``pldpo.training.data.tokenize_prompt``) and cut from the
-    left to ``max_prompt_tokens`` (a leading BOS is kept). ``use_adapter=False`` generates with
+    The prompt is tokenised exactly like training (:func:`prompt_ids`) and cut from the
+    left to ``max_prompt_tokens`` (a chat header and footer and a leading BOS kept). ``use_adapter=False`` generates with
     the reference policy (adapter disabled). ``prefix_embeds`` (N, L, H), one per prompt, is a visual
     prefix placed before each prompt as in training (``pldpo.training.vision``): the model gets
     ``inputs_embeds`` = [pads | prefix | prompt], positions counted from the first real slot.
@@ -154,7 +154,7 @@ def generate_texts(model, tokenizer, prompts: Sequence[str], *, max_new_tokens: 
         if sampling is not None and seed is not None:
             torch.manual_seed(seed)
         for start in range(0, len(prompts), size):
-            ids = [_prompt_ids(tok, p, use_chat_template, max_prompt_tokens) for p in prompts[start:start + size]]
+            ids = [prompt_ids(tok, p, max_prompt_tokens, use_chat_template) for p in prompts[start:start + size]]
             input_ids, attn = (x.to(device) for x in _left_padded(ids, pad))
             embeds = None
             if prefix_embeds is not None:
@@ -190,13 +190,18 @@ def _sampler(temperature: float, top_p: float):
     return pick
 
 
-def _prompt_ids(tok, prompt: str, use_chat_template: bool, max_prompt_tokens: int) -> list[int]:
-    """The prompt's token ids as in training, cut from the left to ``max_prompt_tokens`` (a leading BOS kept)."""
-    x, _ = tokenize_prompt(tok, prompt, use_chat_template=use_chat_template, protect_from=None)
-    if len(x) > max_prompt_tokens:
-        head = x[:1] if tok.bos_token_id is not None and x[0] == tok.bos_token_id else []
-        x = head + x[len(x) - (max_prompt_tokens - len(head)):]
-    return x
+def prompt_ids(tokenizer, prompt: str, max_prompt_tokens: int, use_chat_template: bool) -> list[int]:
+    """The prompt's token ids as training gives them, cut from the left to ``max_prompt_tokens`` as training cuts
+    them (a leading BOS and a chat template's header and footer are kept: only the user content goes)."""
+    ids, head, cuttable = tokenize_prompt_spans(tokenizer, prompt, use_chat_template=use_chat_template,
+                                                protect_from=None)
+    keep_first = tokenizer.bos_token_id is not None and bool(ids) and ids[0] == tokenizer.bos_token_id
+    kept = truncate_prompt(ids, cuttable, max_prompt_tokens, protect_tokens=0, keep_first=keep_first,
+                           keep_head=head)
+    if kept is None:
+        raise ValueError(f"max_prompt_tokens={max_prompt_tokens} leaves no room for the prompt's content: the chat "
+                         f"template's header and footer alone take {head + len(ids) - cuttable} tokens")
+    return kept
 
 
 def _left_padded(ids: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Tensor]:

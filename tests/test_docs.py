@@ -206,6 +206,7 @@ LINK = re.compile(r"\[((?:[^\[\]]|\[[^\[\]]*\])*)\]\(([^)\s]+)\)")
 SAME_VALUE = {
     "94.8 %": "the base policy's route completion (experiment.md) and a label check (results.md)",
     "0.40 m": "PL-DPO-NLL's median shift from SFT (experiment.md) and the text probe's ADE (results.md)",
+    "2.88×": "the token-count limit of packing on SmolLM2 (real_checkpoint.md) and on the 5.9 M Llama (results.md)",
 }
 
 

@@ -388,9 +388,7 @@ def _row_visual(row: dict, index: int, vision: str, source: str):
     """The row's visual input (None for text only); a row that cannot give one is a :class:`BadRowError`."""
     if vision == "none":
         return None
-    # reason: pldpo.training.vision imports torch, which text-only rows never need
-    from pldpo.training.vision import VisualInputError, row_visual
-
+    from pldpo.training.vision import VisualInputError, row_visual  # start-up time: torch, for vision rows only
 
     try:
         return row_visual(row, vision, index)

@@ -176,11 +176,7 @@ def _generate_locked(cfg: GenerateConfig, out: Path, shard: tuple[int, int], for
     t0 = time.perf_counter()
     made = _make_batches(cfg, out, todo, progress)
     gen_seconds = time.perf_counter() - t0
-    rows, stats = [], Counter()
-    for b in mine:
-        r, s = dataset_io.read_chunk(out, b)
-        rows.extend(r)
-        stats.update(s)
+    rows, stats = dataset_io.read_chunks(out, mine)
     _save_all(rows, out, formats, progress)
     summary = summarise(cfg, stats, shard=shard, resumed_batches=len(mine) - len(todo),
                         generated_samples=made, generate_seconds=gen_seconds, wall_seconds=time.perf_counter() - t0)

@@ -74,6 +74,7 @@ import secrets
 import shutil
 import sys
 import tempfile
+from collections import Counter
 from pathlib import Path
 
 import datasets
@@ -136,6 +137,16 @@ def chunk_done(out: Path, batch_index: int) -> bool:
     if problem is not None:
         print(f"pldpo: note: {rows_path}: {problem}; generating batch {batch_index} again", file=sys.stderr)
     return problem is None
+
+
+def read_chunks(out: Path, batch_indices) -> tuple[list[dict], Counter]:
+    """(rows, summed stats) of the finished batches ``batch_indices``, in that order (:func:`read_chunk`)."""
+    rows, stats = [], Counter()
+    for b in batch_indices:
+        r, st = read_chunk(out, b)
+        rows.extend(r)
+        stats.update(st)
+    return rows, stats
 
 
 def read_chunk(out: Path, batch_index: int) -> tuple[list[dict], dict]:

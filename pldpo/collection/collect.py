@@ -209,11 +209,7 @@ def _collect_into(out: Path, cfg: GenerateConfig, ccfg: CollectConfig, policy, p
         bar and bar.update(1)
     bar and bar.close()
     seconds = time.perf_counter() - t0
-    rows, stats = [], Counter()
-    for b in batches:
-        r, s = dataset_io.read_chunk(out, b)
-        rows.extend(r)
-        stats.update(s)
+    rows, stats = dataset_io.read_chunks(out, batches)
     if not rows:
         raise ValueError(f"collection into {out} made no rows: no branch point had a candidate riskier than the "
                          "chosen one")

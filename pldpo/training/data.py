@@ -388,7 +388,10 @@ def _row_visual(row: dict, index: int, vision: str, source: str):
     """The row's visual input (None for text only); a row that cannot give one is a :class:`BadRowError`."""
     if vision == "none":
         return None
-    from pldpo.training.vision import VisualInputError, row_visual  # start-up time: torch, for vision rows only
+    from pldpo.training.vision import (  # start-up time: torch, for vision rows only
+        VisualInputError,
+        row_visual,
+    )
 
     try:
         return row_visual(row, vision, index)

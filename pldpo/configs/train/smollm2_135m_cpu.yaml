@@ -22,7 +22,7 @@ model:
   vision_feature_dim: null
   vision_projector: true
 lora:
-  r: 16
+  r: 32
   alpha: 32
   dropout: 0.05
   target_modules: [q_proj, k_proj, v_proj, o_proj, gate_proj, up_proj, down_proj]

@@ -307,9 +307,10 @@ def _configuration_rows(args, suite, routes, noise, log: dict) -> tuple[list[dic
 
     configs = select_configurations(args.configurations)
     model, tok, encoder, _ = _load(args, need_adapter=any(c.adapter for c in configs))
+    chat = _uses_chat_template(args)  # read once: the run's config.yaml beside the adapter
 
     def factory(adapter: bool):
-        return _generator(model, tok, encoder, adapter, args.max_new_tokens, _uses_chat_template(args))
+        return _generator(model, tok, encoder, adapter, args.max_new_tokens, chat)
 
     rows = run_configurations(suite, configs, factory, repetitions=args.repetitions, noise=noise, routes=routes,
                               progress=not args.no_progress, log=log)

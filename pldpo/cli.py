@@ -44,6 +44,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("pldpo.commands.serve", "CSN text and the supervised policy as a local HTTP service (for CARLA's own Python)"),
     "demo": ("pldpo.commands.demo", "the whole pipeline end to end on the embedded default (CPU, minutes)"),
     "experiment": ("pldpo.commands.experiment", "the paper's experiment in miniature: objectives, text conditions, noise"),
+    "iterate": ("pldpo.commands.iterate", "on-policy rounds: collect with the policy, PL-DPO-NLL on its rankings, repeat"),
 }
 
 

@@ -204,11 +204,13 @@ def _subset(rows: list[dict], keep) -> list[dict]:
 
 
 def paired_by_town(rows: list[dict], town: str = TRAINING_TOWN, n_boot: int | None = None,
-                   seed: int | None = None) -> dict[str, list[dict]]:
+                   seed: int | None = None, comparisons=PAIRED_COMPARISONS) -> dict[str, list[dict]]:
     """:func:`paired_differences` of DS on the runs in ``town`` (the preference data's) and on all other towns,
     from each run's ``town`` (``result_row``): the distribution-shift question. Keys ``town`` and "other towns"."""
-    return {town: paired_differences(_subset(rows, lambda x: x.get("town") == town), "ds", n_boot, seed),
-            "other towns": paired_differences(_subset(rows, lambda x: x.get("town") != town), "ds", n_boot, seed)}
+    def diffs(keep):
+        return paired_differences(_subset(rows, keep), "ds", n_boot, seed, comparisons=comparisons)
+
+    return {town: diffs(lambda x: x.get("town") == town), "other towns": diffs(lambda x: x.get("town") != town)}
 
 
 def stability(first: list[dict], second: list[dict]) -> list[dict]:
@@ -318,14 +320,15 @@ def _mde(p: dict, digits: int = 1) -> str:
     return "–" if p.get("mde") is None else f"{p['mde']:.{digits}f}"
 
 
-def paired_table(paired: list[dict]) -> list[str]:
-    """Markdown rows of DS paired differences: Δ, 95 % CI, its half-width, MDE at 80 % power, pairs, verdict."""
-    lines = ["| difference | A | B | ΔDS | 95 % CI | half-width | MDE (80 %) | pairs | verdict |",
+def paired_table(paired: list[dict], metric: str = "DS", digits: int = 1) -> list[str]:
+    """Markdown rows of paired differences of ``metric``: Δ, 95 % CI, its half-width, MDE at 80 % power, pairs,
+    verdict, with ``digits`` decimals."""
+    lines = [f"| difference | A | B | Δ{metric} | 95 % CI | half-width | MDE (80 %) | pairs | verdict |",
              "|---|---|---|---:|---:|---:|---:|---:|---|"]
     for p in paired:
-        lines.append(f"| {p['label']} | {p['a']} | {p['b']} | {p['mean']:+.1f} | "
-                     f"[{p['ci_low']:+.1f}, {p['ci_high']:+.1f}] | {p['half_width']:.1f} | {_mde(p)} | {p['n']} | "
-                     f"{p['verdict']} |")
+        lines.append(f"| {p['label']} | {p['a']} | {p['b']} | {p['mean']:+.{digits}f} | "
+                     f"[{p['ci_low']:+.{digits}f}, {p['ci_high']:+.{digits}f}] | {p['half_width']:.{digits}f} | "
+                     f"{_mde(p, digits)} | {p['n']} | {p['verdict']} |")
     return lines
 
 

@@ -79,6 +79,7 @@ from pldpo.pipelines.experiment_config import (
     RISK_FIELDS,
     VISION,
     ExperimentConfig,
+    ExpObjectives,
     fmt_num,
     objective_overrides,
     policy_label,
@@ -93,7 +94,7 @@ from pldpo.training.policy_negatives import add_policy_negatives
 from pldpo.training.vision import condition_prompts, row_prefix
 from pldpo_core.config import load_config, save_config, to_dict
 
-__all__ = ["run_experiment"]
+__all__ = ["run_experiment", "training_steps", "train_objective", "check_policy"]
 
 
 # --------------------------------------------------------------------------- #
@@ -114,19 +115,28 @@ def _stage_pretrain(cfg: ExperimentConfig, model_dir: Path, data_dir: Path, stag
     stage.finish(summary=final_metrics(summary))
 
 
-def _stage_objective(name: str, cfg: ExperimentConfig, base: Path, data_dir: Path, stage: Stage, threads: int) -> None:
-    o = cfg.objectives
-    config_file, overrides = objective_overrides(name, o)
-    if o.share_reference and OBJECTIVES[name][1] == "pldpo":
-        # the cache validates its own key (samples, base weights, numerics): a changed base recomputes it
-        cache = "ref_cache-negatives" if name in POLICY_NEGATIVE_OBJECTIVES else "ref_cache"  # one per dataset
-        overrides = overrides + ["train.precompute_ref=true", f"train.ref_cache_dir={stage.dir.parent / cache}"]
-    summary = run_training(config_file, overrides + [
-        f"model.name_or_path={base}", f"data.path={data_dir}", f"train.output_dir={stage.dir}",
+def train_objective(name: str, o: ExpObjectives, base: Path, data_dir: Path, out: Path, threads: int,
+                    overrides: tuple[str, ...] = ()) -> dict:
+    """One LoRA run of objective ``name`` with the objectives' shared settings (steps, lr, batch, seed) on
+    ``base`` and ``data_dir`` into ``out``; ``overrides`` go last. Returns the training summary."""
+    config_file, own = objective_overrides(name, o)
+    return run_training(config_file, own + [
+        f"model.name_or_path={base}", f"data.path={data_dir}", f"train.output_dir={out}",
         f"train.max_steps={o.max_steps}", f"train.lr={o.lr}", f"train.per_device_batch_size={o.batch_size}",
         f"train.seed={o.seed}", "train.save_every=0", "train.eval_every=0", "eval.action_check_samples=0",
-        f"train.cpu_threads={threads}"])
-    stage.finish(summary=final_metrics(summary), overrides=overrides)
+        f"train.cpu_threads={threads}", *overrides])
+
+
+def _stage_objective(name: str, cfg: ExperimentConfig, base: Path, data_dir: Path, stage: Stage, threads: int) -> None:
+    o = cfg.objectives
+    overrides = objective_overrides(name, o)[1]
+    cache = []
+    if o.share_reference and OBJECTIVES[name][1] == "pldpo":
+        # the cache validates its own key (samples, base weights, numerics): a changed base recomputes it
+        folder = "ref_cache-negatives" if name in POLICY_NEGATIVE_OBJECTIVES else "ref_cache"  # one per dataset
+        cache = ["train.precompute_ref=true", f"train.ref_cache_dir={stage.dir.parent / folder}"]
+    summary = train_objective(name, o, base, data_dir, stage.dir, threads, tuple(cache))
+    stage.finish(summary=final_metrics(summary), overrides=overrides + cache)
 
 
 def _stage_negatives(base: Path, data_dir: Path, conditions: list[str], stage: Stage) -> None:
@@ -195,7 +205,7 @@ def _check_condition(result: dict, key: str, texts: list[str], prompts: list[str
     return seconds
 
 
-def _stage_check(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path | None, data_dir: Path,
+def check_policy(policy: str, cfg: ExperimentConfig, base: Path, adapter: Path | None, data_dir: Path,
                  test_dir: Path, stage: Stage) -> None:
     """Generated actions (clean conditions + noise levels) and ranking metrics of one policy; a vision policy
     (``vision.json`` beside its adapter) gets each row's visual prefix and is checked under ``vision.conditions``."""
@@ -286,7 +296,7 @@ def _stage_closed_loop(cfg: ExperimentConfig, base: Path, adapter: Path, stage: 
 # --------------------------------------------------------------------------- #
 # entry point
 # --------------------------------------------------------------------------- #
-def _training_steps(cfg: ExperimentConfig, out: Path, threads: int) -> tuple[list[Step], dict[str, Stage]]:
+def training_steps(cfg: ExperimentConfig, out: Path, threads: int) -> tuple[list[Step], dict[str, Stage]]:
     """data → tiny model → pretrain → (negatives) → one LoRA stage per objective (+ the vision policy); returns
     the steps and the objective stages by policy name."""
     data = Stage(out, "data", stage_key("experiment", to_dict(cfg.data)))
@@ -346,7 +356,7 @@ def _check_steps(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage],
     for name, st in checks.items():
         adapter = adapters.get(name)
         steps.append(Step(st, f"offline checks of {policy_label(name)}",
-                          lambda n=name, s=st, a=adapter: _stage_check(n, cfg, base, a, data_dir, test_dir, s)))
+                          lambda n=name, s=st, a=adapter: check_policy(n, cfg, base, a, data_dir, test_dir, s)))
     return steps, checks
 
 
@@ -358,7 +368,7 @@ def run_experiment(out: str | Path, config: str | Path | None = None, overrides=
     save_config(cfg, out / "experiment_config.yaml")
     threads = use_threads(cfg.threads)
     t0 = time.perf_counter()
-    steps, objectives = _training_steps(cfg, out, threads)
+    steps, objectives = training_steps(cfg, out, threads)
     steps += _closed_loop_step(cfg, out, objectives)
     check_steps, checks = _check_steps(cfg, out, {s.stage.name: s.stage for s in steps}, objectives)
     stages = run_stages(steps + check_steps)

@@ -1,0 +1,240 @@
+"""On-policy iteration: the policy collects rankings in the states it drives into, PL-DPO-NLL learns them, repeat.
+
+    pldpo iterate --config configs/experiments/on_policy.yaml --out runs/on-policy
+    pldpo iterate --config configs/experiments/on_policy.yaml --out runs/iterate-quick --quick   # seconds
+    pldpo iterate --out runs/on-policy rounds.count=2 rounds.reference=base rounds.data=accumulated
+
+Stages under ``OUT/<stage>/``, hash-keyed and resumable like ``pldpo experiment`` (``pldpo.pipelines.runner``):
+
+1. ``data``, ``tiny_model``, ``pretrain``, ``obj-sft``, ``obj-pl_nll`` — the experiment's own stages with its
+   keys (:func:`pldpo.pipelines.experiment.training_steps`): the generated (expert-state) data, the base
+   policy, SFT and off-policy PL-DPO-NLL on it.
+2. per round k = 1..``rounds.count``:
+   ``round-k-data``  — ``pldpo collect`` with the current policy (round 1: the base; then round k − 1's policy):
+                       ``rounds.samples`` rows of town01 routes it drives, seed ``rounds.seed + k``,
+                       ``collect.iteration = k`` (every round's data kept in its own folder);
+   ``round-k-pldpo`` — LoRA PL-DPO-NLL (the ``objectives`` settings of the off-policy run: same steps, lr,
+                       batch, seed, λ, β table) on ``rounds.data`` (this round's rows, every round's so far, or
+                       those plus the generated data). ``rounds.reference=previous``: trained on round k − 1's
+                       policy merged into its weights (``merged/``, the next round's policy), which is its
+                       reference; ``base``: on the base with the base as reference (the policy = base + adapter).
+3. ``closed_loop`` — every policy (base, SFT, off-policy, each round) under each ``closed_loop.conditions`` text
+   on the same paper16 routes, seeds and repetitions (80 paired runs per configuration at the paper's protocol),
+   DS / RC / IS with 95 % CIs, the paired differences of :func:`pldpo.pipelines.on_policy_config.comparisons`
+   with half-width and MDE, split into town01 and the other towns, and again on disjoint seeds.
+4. ``check-<policy>`` — the experiment's generated-action check (``pldpo.pipelines.experiment.check_policy``):
+   greedy actions on the test rows, each rolled out and risk-scored at its row's branch point.
+5. ``report.md`` — rebuilt every run (``pldpo.pipelines.on_policy_report``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import datasets
+
+from data_gen.generation.generation_config import GenerateConfig
+from data_gen.schema import dataset_io
+from pldpo import CONFIGS
+from pldpo.collection.collect import collect_dataset, format_summary
+from pldpo.evaluation.agents import LMGenerator, PolicyAgent
+from pldpo.evaluation.closed_loop import Lane, run_lanes
+from pldpo.evaluation.comparisons import (
+    paired_by_town,
+    paired_differences,
+    plot_paired,
+    plot_results,
+    result_row,
+    stability,
+)
+from pldpo.pipelines.common_stages import closed_loop_suite, final_metrics
+from pldpo.pipelines.experiment import check_policy, train_objective, training_steps
+from pldpo.pipelines.experiment_config import BASE, CHECK_VERSION
+from pldpo.pipelines.on_policy_config import (
+    OFF_POLICY,
+    SFT,
+    OnPolicyConfig,
+    comparisons,
+    policy_label,
+    round_name,
+)
+from pldpo.pipelines.on_policy_report import write_report
+from pldpo.pipelines.runner import Stage, Step, run_stages, stage_key, use_threads
+from pldpo.policy import load_policy
+from pldpo_core.config import load_config, save_config, to_dict
+
+__all__ = ["run_iterate", "Policy", "closed_loop_rows", "paired_all"]
+
+CLOSED_LOOP_METRICS = ("ds", "rc", "is")
+
+
+@dataclass
+class Policy:
+    """A measured policy: its model folder, its adapter (None: the model alone), the stage that made it, and the
+    folder ``pldpo collect --policy`` takes for it."""
+
+    model: Path
+    adapter: Path | None
+    stage: Stage
+    source: Path
+
+
+# --------------------------------------------------------------------------- #
+# the round stages
+# --------------------------------------------------------------------------- #
+def _stage_collect(cfg: OnPolicyConfig, k: int, policy: Policy, stage: Stage, threads: int) -> None:
+    r = cfg.rounds
+    gen = load_config(GenerateConfig, CONFIGS / "data" / "town01.yaml",
+                      [f"num_samples={r.samples}", f"seed={r.seed + k}", f"batch_size={r.batch_size}",
+                       f"prompt_condition={cfg.data.prompt_condition}"])
+    summary = collect_dataset(gen, replace(cfg.collect, iteration=k), policy.source, stage.dir / "dataset")
+    print(format_summary(summary), flush=True)
+    stage.finish(threads=threads, **{k: v for k, v in summary.items() if k != "label_checks_rows"})
+
+
+def _round_rows(cfg: OnPolicyConfig, k: int, data_dir: Path, stage: Stage) -> Path:
+    """The training rows of round ``k`` (``rounds.data``): its collection's folder, or a dataset of every round's
+    rows so far (+ the generated data) written to ``stage.dir/data`` with the columns all of them share."""
+    own = [stage.dir.parent / f"round-{j}-data" / "dataset" for j in range(1, k + 1)]
+    if cfg.rounds.data == "round":
+        return own[-1]
+    parts = [dataset_io.load_saved_dataset(p) for p in own + ([data_dir] if cfg.rounds.data == "with_expert" else [])]
+    shared = [c for c in parts[0].column_names if all(c in p.column_names for p in parts)]
+    merged = datasets.concatenate_datasets([p.select_columns(shared) for p in parts])
+    merged.save_to_disk(str(stage.dir / "data"))
+    return stage.dir / "data"
+
+
+def _stage_round_training(cfg: OnPolicyConfig, k: int, start: Path, data_dir: Path, stage: Stage,
+                          threads: int) -> None:
+    rows = _round_rows(cfg, k, data_dir, stage)
+    merge = cfg.rounds.reference == "previous"
+    summary = train_objective(OFF_POLICY, cfg.objectives, start, rows, stage.dir, threads,
+                              (f"train.merge_adapter={str(merge).lower()}",))
+    stage.finish(summary=final_metrics(summary), start=str(start), rows=str(rows))
+
+
+def _round_steps(cfg: OnPolicyConfig, out: Path, base: Policy, data: Stage, threads: int) -> tuple[list[Step], dict]:
+    """collect → PL-DPO-NLL for every round; returns the steps and the rounds' policies by name."""
+    r, o = cfg.rounds, cfg.objectives
+    shared = {n: v for n, v in to_dict(o).items() if n not in ("names", "negatives_conditions")}
+    collect_settings = (to_dict(cfg.collect), r.samples, r.seed, r.batch_size, cfg.data.prompt_condition)
+    steps, policies, current, data_keys = [], {}, base, []
+    for k in range(1, r.count + 1):
+        col = Stage(out, f"round-{k}-data", stage_key("collect", k, collect_settings, current.stage.key))
+        data_keys.append(col.key)
+        start = base if r.reference == "base" else current
+        used = data_keys if r.data != "round" else data_keys[-1:]
+        fit = Stage(out, f"round-{k}-pldpo", stage_key("round", k, shared, r.reference, r.data, start.stage.key, used,
+                                                        data.key if r.data == "with_expert" else None))
+        steps += [Step(col, f"round {k}: collect {r.samples} rows with {current.stage.name}'s policy",
+                       lambda k=k, p=current, s=col: _stage_collect(cfg, k, p, s, threads)),
+                  Step(fit, f"round {k}: LoRA PL-DPO-NLL on its rows ({r.data}), {o.max_steps} steps",
+                       lambda k=k, m=start.model, s=fit: _stage_round_training(cfg, k, m, data.dir / "dataset", s,
+                                                                                threads))]
+        if r.reference == "previous":
+            current = Policy(fit.dir / "merged", None, fit, fit.dir / "merged")
+        else:
+            current = Policy(base.model, fit.dir / "adapter", fit, fit.dir)
+        policies[round_name(k)] = current
+    return steps, policies
+
+
+# --------------------------------------------------------------------------- #
+# the closed loop
+# --------------------------------------------------------------------------- #
+def closed_loop_rows(cfg: OnPolicyConfig, suite, policies: dict[str, Policy]) -> list[dict]:
+    """One results row per (policy, condition), all driven over the same runs in lockstep (``run_lanes``); a
+    row's ``config`` is ``<policy>+<condition>``."""
+    c = cfg.closed_loop
+    lanes, ids = [], []
+    for name, p in policies.items():
+        model, tok = load_policy(str(p.model), adapter_dir=None if p.adapter is None else str(p.adapter))
+        generator = LMGenerator(model, tok, use_adapter=p.adapter is not None)
+        for cond in c.conditions:
+            agent = PolicyAgent(generator, cond)
+            agent.name = f"{name}+{cond}"
+            lanes.append(Lane(agent))
+            ids.append((name, cond))
+    results = run_lanes(suite, lanes, routes=list(c.routes) or None, progress=True)
+    return [result_row(f"{n}+{cond}", res, suite, label=f"{policy_label(n)}, {cond}", policy=n, condition=cond)
+            for (n, cond), res in zip(ids, results)]
+
+
+def paired_all(cfg: OnPolicyConfig, rows: list[dict]) -> list[dict]:
+    """Every comparison of ``comparisons(cfg)`` under every closed-loop condition, for DS, RC and IS."""
+    comps = [(f"{a}+{cond}", f"{b}+{cond}", f"{label} ({cond})") for cond in cfg.closed_loop.conditions
+             for a, b, label in comparisons(cfg)]
+    return [d for m in CLOSED_LOOP_METRICS for d in paired_differences(rows, m, comparisons=comps)]
+
+
+def _by_town(cfg: OnPolicyConfig, rows: list[dict]) -> dict:
+    comps = [(f"{a}+{cond}", f"{b}+{cond}", f"{label} ({cond})") for cond in cfg.closed_loop.conditions
+             for a, b, label in comparisons(cfg)]
+    return paired_by_town(rows, comparisons=comps)
+
+
+def _write_loop(cfg: OnPolicyConfig, rows: list[dict], folder: Path) -> list[dict]:
+    folder.mkdir(parents=True, exist_ok=True)
+    paired = paired_all(cfg, rows)
+    (folder / "results.json").write_text(json.dumps(rows, indent=1) + "\n")
+    (folder / "paired.json").write_text(json.dumps(paired, indent=1) + "\n")
+    (folder / "by_town.json").write_text(json.dumps(_by_town(cfg, rows), indent=1) + "\n")
+    plot_results(rows, folder)
+    plot_paired([p for p in paired if p["metric"] == "ds"], folder)
+    return paired
+
+
+def _stage_closed_loop(cfg: OnPolicyConfig, policies: dict[str, Policy], stage: Stage) -> None:
+    c = cfg.closed_loop
+    suite = closed_loop_suite(c.policy_period_s, c.repetitions, c.route_length_m, stage)
+    first = _write_loop(cfg, closed_loop_rows(cfg, suite, policies), stage.dir)
+    if c.stability_seed_offset:
+        second = replace(suite, routes=[replace(r, seed=r.seed + c.stability_seed_offset) for r in suite.routes])
+        again = _write_loop(cfg, closed_loop_rows(cfg, second, policies), stage.dir / "second_seeds")
+        ds = [[p for p in paired if p["metric"] == "ds"] for paired in (first, again)]
+        (stage.dir / "stability.json").write_text(json.dumps(stability(*ds), indent=1) + "\n")
+    stage.finish()
+
+
+# --------------------------------------------------------------------------- #
+# entry point
+# --------------------------------------------------------------------------- #
+def run_iterate(out: str | Path, config: str | Path | None = None, overrides=()) -> Path:
+    """Run (or resume) every stage into ``out``; returns the report path."""
+    cfg = load_config(OnPolicyConfig, None if config is None else str(config), list(overrides))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "on_policy_config.yaml")
+    threads = use_threads(cfg.threads)
+    t0 = time.perf_counter()
+    exp = cfg.experiment()
+    steps, objectives = training_steps(exp, out, threads)
+    stages = {s.stage.name: s.stage for s in steps}
+    data, pre = stages["data"], stages["pretrain"]
+    base = Policy(pre.dir / "model", None, pre, pre.dir / "model")
+    policies = {BASE: base, **{n: Policy(base.model, objectives[n].dir / "adapter", objectives[n], objectives[n].dir)
+                               for n in (SFT, OFF_POLICY)}}
+    round_steps, rounds = _round_steps(cfg, out, base, data, threads)
+    steps += round_steps
+    policies.update(rounds)
+    if cfg.closed_loop.enabled:
+        loop = Stage(out, "closed_loop", stage_key("on-policy-loop", to_dict(cfg.closed_loop),
+                                                   {n: p.stage.key for n, p in policies.items()}))
+        steps.append(Step(loop, f"closed loop: {', '.join(policies)} under {', '.join(cfg.closed_loop.conditions)}",
+                          lambda: _stage_closed_loop(cfg, policies, loop)))
+    checks = {}
+    for name, p in policies.items():
+        st = checks[name] = Stage(out, f"check-{name}", stage_key(to_dict(cfg.offline), CHECK_VERSION, p.stage.key,
+                                                                   data.key))
+        steps.append(Step(st, f"offline check of {policy_label(name)}",
+                          lambda n=name, p=p, s=st: check_policy(n, exp, p.model, p.adapter, data.dir / "dataset",
+                                                                 data.dir / "test", s)))
+    done = run_stages(steps)
+    results = {n: json.loads((st.dir / "check.json").read_text()) for n, st in checks.items()}
+    report = write_report(cfg, out, done, results, time.perf_counter() - t0)
+    print(f"iterate finished in {time.perf_counter() - t0:.0f} s; report: {report}")
+    return report

@@ -10,9 +10,10 @@ from the observation rendered in ``collect.drive_condition``, re-queried every 0
 action (``pldpo.evaluation.agents.PolicyAgent``, the closed-loop evaluation's agent). Routes that end
 (completed, blocked, deviating) before the batch has its rows are replaced by fresh ones.
 
-**Branch points.** Every 0.5–1.5 × ``collect.branch_every_s`` of a run's drive its current world state is a
-branch point, wherever the policy has taken it: off its lane, late at a stop line, standing. The state is
-copied (the drive goes on), classified (``scenario.classify``: the row's scene type) and rendered in the
+**Branch points.** At each policy query (every 0.5 s) a run's current world state is classified
+(``scenario.classify``: the row's scene type) and becomes a branch point with probability 0.5 s / the mean
+gap: ``collect.branch_every_s`` in a normal scene, ``collect.hazard_every_s`` in any other, wherever the policy
+has taken it: off its lane, late at a stop line, standing. The state is copied (the drive goes on) and rendered in the
 row's text condition (``prompt_condition``, ``mixed`` by the row id as in ``generate``). The policy samples
 ``collect.policy_samples`` actions from that prompt (temperature ``collect.temperature``); the samples,
 the expert's action from the same state and the perturbation families are rolled out and ranked by
@@ -46,8 +47,9 @@ from data_gen.output_dir import output_lock
 from data_gen.schema import dataset_io
 from data_gen.schema.actions import ACTION_SIZE, parse_action
 from data_gen.sim.route_drive import RouteDrive
-from data_gen.sim.scenario import classify
+from data_gen.sim.scenario import classify, snapshot
 from data_gen.sim.scene_batch import PHASES, SCENE_TYPES
+from data_gen.sim.simulator import DT
 from data_gen.sim.world import REPLAN_STEPS
 from pldpo.collection.config import CollectConfig
 from pldpo.collection.policy_source import PolicySource, resolve_policy
@@ -60,6 +62,8 @@ __all__ = ["LMPolicy", "collect_batch", "collect_dataset", "format_summary", "CO
 
 COLLECT_STREAM = 27  # third SeedSequence word of a collection batch: never one of generate's batch streams
 MAX_WAVES = 50  # route waves a batch may drive before it stops short of its rows
+QUERY_PERIOD_S = REPLAN_STEPS * DT  # [s] between two policy queries: the chance to take a branch point
+NORMAL = SCENE_TYPES.index("normal")
 
 
 class LMPolicy:
@@ -102,11 +106,20 @@ class _Batch:
         self.stats: Counter = Counter()
         self.points = 0
 
-    def branch(self, drive: RouteDrive, idx: np.ndarray) -> None:
-        """Rank the branch points of runs ``idx`` of ``drive`` now; append their rows."""
+    def due(self, drive: RouteDrive) -> tuple[np.ndarray, np.ndarray]:
+        """(runs whose state is a branch point now, their scene types): each active run with probability
+        QUERY_PERIOD_S / its scene type's mean gap (``branch_every_s`` normal, ``hazard_every_s`` otherwise)."""
+        c = self.ccfg
+        label = classify(snapshot(drive.world.scenes, drive.world.state))
+        every = np.where(label == NORMAL, c.branch_every_s, c.hazard_every_s)
+        idx = np.flatnonzero(drive.active & (self.rng.random(drive.B) < QUERY_PERIOD_S / every))
+        return idx, label[idx]
+
+    def branch(self, drive: RouteDrive, idx: np.ndarray, label: np.ndarray) -> None:
+        """Rank the branch points of runs ``idx`` (scene types ``label``) of ``drive`` now; append their rows."""
         cfg, ccfg = self.cfg, self.ccfg
         br = branches_of(drive.world.scenes, drive.world.state, drive.yaw_rate, idx)
-        label, dicts = classify(br.snap), br.snap.to_dicts(yaw_rate=br.yaw_rate)
+        dicts = br.snap.to_dicts(yaw_rate=br.yaw_rate)
         ids = [f"{cfg.town}-r{drive.runs[b][0].index:03d}-it{ccfg.iteration}-{self.index:05d}.{self.points + k:04d}"
                for k, b in enumerate(idx)]
         self.points += len(idx)
@@ -147,15 +160,12 @@ class _Batch:
         drive = RouteDrive(runs)
         agent = PolicyAgent(self.policy.greedy, ccfg.drive_condition, period=REPLAN_STEPS)
         agent.reset(drive)
-        due = rng.uniform(0.5, 1.5, drive.B) * ccfg.branch_every_s
         step = 0
         while not drive.done and len(self.rows) < self.wanted:
             if step % REPLAN_STEPS == 0:
-                t = float(drive.world.state.t)
-                idx = np.flatnonzero(drive.active & (due <= t + 1e-9))
+                idx, label = self.due(drive)
                 if len(idx):
-                    self.branch(drive, idx)
-                    due[idx] = t + rng.uniform(0.5, 1.5, len(idx)) * ccfg.branch_every_s
+                    self.branch(drive, idx, label)
             drive.step(agent.controls(drive))
             agent.after_step(drive)
             step += 1

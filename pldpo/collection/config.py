@@ -23,8 +23,12 @@ class CollectConfig:
     top_p: float = 1.0
     # the chosen action: expert (the expert's action from the same state) | lowest_risk (any candidate)
     chosen: str = "expert"
-    # [s] mean drive time between two branch points of a run (each gap drawn from 0.5–1.5 × this)
+    # [s] mean drive time between two branch points of a run while its scene is normal (open road, nothing to
+    # react to): at each 0.5 s policy query the state is a branch point with probability 0.5 s / this
     branch_every_s: float = 2.0
+    # [s] the same while its scene is any other type (turn, junction, pedestrian, red_light, braking,
+    # speed_adjust): where the expert's data has most of its rows and the policy most of its closed-loop failures
+    hazard_every_s: float = 2.0
     # [m] length of each route the policy drives (a route that ends early is replaced by another)
     route_length_m: float = 300.0
     # routes driven side by side (one world)
@@ -51,8 +55,9 @@ class CollectConfig:
             problems.append(f"collect.top_p must be in (0, 1], got {self.top_p}")
         if self.chosen not in CHOSEN_RULES:
             problems.append(f"collect.chosen must be one of {list(CHOSEN_RULES)}, got {self.chosen!r}")
-        if not 0.5 <= self.branch_every_s <= 60.0:
-            problems.append(f"collect.branch_every_s must be in [0.5, 60] s, got {self.branch_every_s}")
+        for name in ("branch_every_s", "hazard_every_s"):
+            if not 0.5 <= getattr(self, name) <= 60.0:
+                problems.append(f"collect.{name} must be in [0.5, 60] s, got {getattr(self, name)}")
         if not 20.0 <= self.route_length_m <= 2000.0:
             problems.append(f"collect.route_length_m must be in [20, 2000], got {self.route_length_m}")
         unknown = [w for w in self.weathers if w not in WEATHER_PRESETS]

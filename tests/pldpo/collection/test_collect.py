@@ -117,7 +117,7 @@ def test_a_tiny_policy_collects_a_dataset_pldpo_train_takes(tiny_model_dir, tmp_
     summary = json.loads((out / "summary.json").read_text())
     assert summary["samples"] == 6 and summary["policy_samples"] == 12
     rows = datasets.load_from_disk(str(out)).to_list()
-    assert {r["policy_run"] for r in rows} == {f"model@{summary['policy_run'].split('@')[1]}"}
+    assert {r["policy_run"] for r in rows} == {f"{tiny_model_dir.parent.name}/model@{summary['policy_run'].split('@')[1]}"}
     assert all(r["iteration"] == 1 and len(r["rejected"]) >= 1 for r in rows)
     cfg = load_train_config(REPO / "configs" / "train" / "tiny_cpu.yaml", [
         f"model.name_or_path={tiny_model_dir}", f"data.path={out}", f"train.output_dir={tmp_path / 'run'}",

@@ -43,7 +43,7 @@ class Scripted:
 
 def _collect(out, rule="expert", n=24, policy=None, **kw):
     cfg = GenerateConfig(num_samples=n, batch_size=12, prompt_condition="mixed")
-    ccfg = CollectConfig(runs=6, policy_samples=4, chosen=rule, branch_every_s=1.0, **kw)
+    ccfg = CollectConfig(runs=6, policy_samples=4, chosen=rule, **{"branch_every_s": 1.0, **kw})
     return collect_dataset(cfg, ccfg, policy or Scripted(), out, progress=False)
 
 
@@ -154,3 +154,15 @@ def test_a_bad_collect_setting_is_one_line_and_exit_2(tmp_path, capsys):
     assert code == 2 and "Traceback" not in err
     assert "collect.chosen must be one of" in err and "collect.temperature must be > 0" in err
     assert not (tmp_path / "o").exists()
+
+
+def test_hazard_scenes_take_branch_points_at_their_own_rate(tmp_path):
+    """collect.hazard_every_s against collect.branch_every_s: the branch points follow the rates of their scene
+    types (a normal scene: 0.5 s / branch_every_s per policy query; any other type: 0.5 s / hazard_every_s)."""
+    def hazard_share(out, **kw):
+        _collect(out, n=36, **kw)
+        return np.mean([r["scene_type"] != "normal" for r in datasets.load_from_disk(str(out)).to_list()])
+
+    towards = hazard_share(tmp_path / "hazard", branch_every_s=60.0, hazard_every_s=0.5)
+    away = hazard_share(tmp_path / "normal", branch_every_s=0.5, hazard_every_s=60.0)
+    assert towards >= 0.8 and away <= 0.2, (towards, away)

@@ -18,10 +18,11 @@ Stages under ``OUT/<stage>/``, hash-keyed and resumable like ``pldpo experiment`
                        those plus the generated data). ``rounds.reference=previous``: trained on round k − 1's
                        policy merged into its weights (``merged/``, the next round's policy), which is its
                        reference; ``base``: on the base with the base as reference (the policy = base + adapter).
-3. ``closed_loop`` — every policy (base, SFT, off-policy, each round) under each ``closed_loop.conditions`` text
-   on the same paper16 routes, seeds and repetitions (80 paired runs per configuration at the paper's protocol),
-   DS / RC / IS with 95 % CIs, the paired differences of :func:`pldpo.pipelines.on_policy_config.comparisons`
-   with half-width and MDE, split into town01 and the other towns, and again on disjoint seeds.
+3. ``loop-<policy>`` — each policy (base, SFT, off-policy, each round) under each ``closed_loop.conditions``
+   text on the same paper16 routes, seeds and repetitions (80 paired runs per configuration at the paper's
+   protocol), and again on disjoint seeds; ``closed_loop/`` puts them side by side (rebuilt every run): DS / RC /
+   IS with 95 % CIs, the paired differences of :func:`pldpo.pipelines.on_policy_config.comparisons` with
+   half-width and MDE, split into town01 and the other towns, and the two seed sets' verdicts.
 4. ``check-<policy>`` — the experiment's generated-action check (``pldpo.pipelines.experiment.check_policy``):
    greedy actions on the test rows, each rolled out and risk-scored at its row's branch point.
 5. ``report.md`` — rebuilt every run (``pldpo.pipelines.on_policy_report``).
@@ -66,7 +67,7 @@ from pldpo.pipelines.runner import Stage, Step, run_stages, stage_key, use_threa
 from pldpo.policy import load_policy
 from pldpo_core.config import load_config, save_config, to_dict
 
-__all__ = ["run_iterate", "Policy", "closed_loop_rows", "paired_all"]
+__all__ = ["run_iterate", "Policy", "closed_loop_rows", "paired_all", "write_closed_loop"]
 
 CLOSED_LOOP_METRICS = ("ds", "rc", "is")
 
@@ -144,60 +145,69 @@ def _round_steps(cfg: OnPolicyConfig, out: Path, base: Policy, data: Stage, thre
 
 
 # --------------------------------------------------------------------------- #
-# the closed loop
+# the closed loop: one stage per policy, compared in the report
 # --------------------------------------------------------------------------- #
-def closed_loop_rows(cfg: OnPolicyConfig, suite, policies: dict[str, Policy]) -> list[dict]:
-    """One results row per (policy, condition), all driven over the same runs in lockstep (``run_lanes``); a
-    row's ``config`` is ``<policy>+<condition>``."""
+def closed_loop_rows(cfg: OnPolicyConfig, suite, name: str, policy: Policy) -> list[dict]:
+    """One results row per closed-loop condition of ``policy``, its conditions driven in lockstep over the suite's
+    runs (``run_lanes``); a row's ``config`` is ``<policy>+<condition>``. Every policy drives the same routes,
+    seeds and repetitions, so the rows of two policies pair up run by run."""
     c = cfg.closed_loop
-    lanes, ids = [], []
-    for name, p in policies.items():
-        model, tok = load_policy(str(p.model), adapter_dir=None if p.adapter is None else str(p.adapter))
-        generator = LMGenerator(model, tok, use_adapter=p.adapter is not None)
-        for cond in c.conditions:
-            agent = PolicyAgent(generator, cond)
-            agent.name = f"{name}+{cond}"
-            lanes.append(Lane(agent))
-            ids.append((name, cond))
+    model, tok = load_policy(str(policy.model), adapter_dir=None if policy.adapter is None else str(policy.adapter))
+    generator = LMGenerator(model, tok, use_adapter=policy.adapter is not None)
+    lanes = []
+    for cond in c.conditions:
+        agent = PolicyAgent(generator, cond)
+        agent.name = f"{name}+{cond}"
+        lanes.append(Lane(agent))
     results = run_lanes(suite, lanes, routes=list(c.routes) or None, progress=True)
-    return [result_row(f"{n}+{cond}", res, suite, label=f"{policy_label(n)}, {cond}", policy=n, condition=cond)
-            for (n, cond), res in zip(ids, results)]
+    return [result_row(f"{name}+{cond}", res, suite, label=f"{policy_label(name)}, {cond}", policy=name,
+                       condition=cond) for cond, res in zip(c.conditions, results)]
+
+
+def _stage_loop(cfg: OnPolicyConfig, name: str, policy: Policy, stage: Stage) -> None:
+    """``results.json`` of one policy on the suite, and ``second_seeds.json`` on route seeds + the offset."""
+    c = cfg.closed_loop
+    suite = closed_loop_suite(c.policy_period_s, c.repetitions, c.route_length_m, stage)
+    (stage.dir / "results.json").write_text(json.dumps(closed_loop_rows(cfg, suite, name, policy), indent=1) + "\n")
+    if c.stability_seed_offset:
+        second = replace(suite, routes=[replace(r, seed=r.seed + c.stability_seed_offset) for r in suite.routes])
+        rows = closed_loop_rows(cfg, second, name, policy)
+        (stage.dir / "second_seeds.json").write_text(json.dumps(rows, indent=1) + "\n")
+    stage.finish()
 
 
 def paired_all(cfg: OnPolicyConfig, rows: list[dict]) -> list[dict]:
     """Every comparison of ``comparisons(cfg)`` under every closed-loop condition, for DS, RC and IS."""
-    comps = [(f"{a}+{cond}", f"{b}+{cond}", f"{label} ({cond})") for cond in cfg.closed_loop.conditions
-             for a, b, label in comparisons(cfg)]
+    comps = _loop_comparisons(cfg)
     return [d for m in CLOSED_LOOP_METRICS for d in paired_differences(rows, m, comparisons=comps)]
 
 
-def _by_town(cfg: OnPolicyConfig, rows: list[dict]) -> dict:
-    comps = [(f"{a}+{cond}", f"{b}+{cond}", f"{label} ({cond})") for cond in cfg.closed_loop.conditions
-             for a, b, label in comparisons(cfg)]
-    return paired_by_town(rows, comparisons=comps)
+def _loop_comparisons(cfg: OnPolicyConfig) -> list[tuple[str, str, str]]:
+    return [(f"{a}+{cond}", f"{b}+{cond}", f"{label} ({cond})") for cond in cfg.closed_loop.conditions
+            for a, b, label in comparisons(cfg)]
 
 
-def _write_loop(cfg: OnPolicyConfig, rows: list[dict], folder: Path) -> list[dict]:
-    folder.mkdir(parents=True, exist_ok=True)
-    paired = paired_all(cfg, rows)
-    (folder / "results.json").write_text(json.dumps(rows, indent=1) + "\n")
-    (folder / "paired.json").write_text(json.dumps(paired, indent=1) + "\n")
-    (folder / "by_town.json").write_text(json.dumps(_by_town(cfg, rows), indent=1) + "\n")
-    plot_results(rows, folder)
-    plot_paired([p for p in paired if p["metric"] == "ds"], folder)
-    return paired
-
-
-def _stage_closed_loop(cfg: OnPolicyConfig, policies: dict[str, Policy], stage: Stage) -> None:
-    c = cfg.closed_loop
-    suite = closed_loop_suite(c.policy_period_s, c.repetitions, c.route_length_m, stage)
-    first = _write_loop(cfg, closed_loop_rows(cfg, suite, policies), stage.dir)
-    if c.stability_seed_offset:
-        second = replace(suite, routes=[replace(r, seed=r.seed + c.stability_seed_offset) for r in suite.routes])
-        again = _write_loop(cfg, closed_loop_rows(cfg, second, policies), stage.dir / "second_seeds")
-        ds = [[p for p in paired if p["metric"] == "ds"] for paired in (first, again)]
-        (stage.dir / "stability.json").write_text(json.dumps(stability(*ds), indent=1) + "\n")
-    stage.finish()
+def write_closed_loop(cfg: OnPolicyConfig, loops: dict[str, Stage], folder: Path) -> None:
+    """Every policy's closed-loop rows side by side in ``folder``: ``results.json``, ``paired.json`` (DS, RC, IS),
+    ``by_town.json`` (DS, town01 against the other towns), ``ds.png``, ``paired.png`` and, with the second seed
+    set, ``second_seeds/`` and ``stability.json`` (the DS verdicts of both sets)."""
+    sets = {"results.json": folder, "second_seeds.json": folder / "second_seeds"}
+    paired = {}
+    for file, out in sets.items():
+        if not all((st.dir / file).exists() for st in loops.values()):
+            continue
+        rows = [r for st in loops.values() for r in json.loads((st.dir / file).read_text())]
+        out.mkdir(parents=True, exist_ok=True)
+        paired[file] = paired_all(cfg, rows)
+        (out / "results.json").write_text(json.dumps(rows, indent=1) + "\n")
+        (out / "paired.json").write_text(json.dumps(paired[file], indent=1) + "\n")
+        by_town = paired_by_town(rows, comparisons=_loop_comparisons(cfg))
+        (out / "by_town.json").write_text(json.dumps(by_town, indent=1) + "\n")
+        plot_results(rows, out)
+        plot_paired([p for p in paired[file] if p["metric"] == "ds"], out)
+    if len(paired) == 2:
+        ds = [[p for p in ps if p["metric"] == "ds"] for ps in paired.values()]
+        (folder / "stability.json").write_text(json.dumps(stability(*ds), indent=1) + "\n")
 
 
 # --------------------------------------------------------------------------- #
@@ -221,11 +231,12 @@ def run_iterate(out: str | Path, config: str | Path | None = None, overrides=())
     round_steps, rounds = _round_steps(cfg, out, base, data, threads)
     steps += round_steps
     policies.update(rounds)
-    if cfg.closed_loop.enabled:
-        loop = Stage(out, "closed_loop", stage_key("on-policy-loop", to_dict(cfg.closed_loop),
-                                                   {n: p.stage.key for n, p in policies.items()}))
-        steps.append(Step(loop, f"closed loop: {', '.join(policies)} under {', '.join(cfg.closed_loop.conditions)}",
-                          lambda: _stage_closed_loop(cfg, policies, loop)))
+    loops = {}
+    if cfg.closed_loop.enabled:  # run before the checks: the paired verdicts are the run's instrument
+        for name, p in policies.items():
+            st = loops[name] = Stage(out, f"loop-{name}", stage_key("loop", to_dict(cfg.closed_loop), p.stage.key))
+            steps.append(Step(st, f"closed loop of {policy_label(name)} under {', '.join(cfg.closed_loop.conditions)}",
+                              lambda n=name, p=p, s=st: _stage_loop(cfg, n, p, s)))
     checks = {}
     for name, p in policies.items():
         st = checks[name] = Stage(out, f"check-{name}", stage_key(to_dict(cfg.offline), CHECK_VERSION, p.stage.key,
@@ -234,6 +245,8 @@ def run_iterate(out: str | Path, config: str | Path | None = None, overrides=())
                           lambda n=name, p=p, s=st: check_policy(n, exp, p.model, p.adapter, data.dir / "dataset",
                                                                  data.dir / "test", s)))
     done = run_stages(steps)
+    if loops:
+        write_closed_loop(cfg, loops, out / "closed_loop")
     results = {n: json.loads((st.dir / "check.json").read_text()) for n, st in checks.items()}
     report = write_report(cfg, out, done, results, time.perf_counter() - t0)
     print(f"iterate finished in {time.perf_counter() - t0:.0f} s; report: {report}")

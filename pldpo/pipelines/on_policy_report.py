@@ -78,10 +78,10 @@ def _loop_table(rows: list[dict]) -> list[str]:
     return lines
 
 
-def _closed_loop_lines(cfg: OnPolicyConfig, stages: dict[str, Stage], out: Path) -> list[str]:
-    if "closed_loop" not in stages:
+def _closed_loop_lines(cfg: OnPolicyConfig, out: Path) -> list[str]:
+    c, loop = cfg.closed_loop, out / "closed_loop"
+    if not (loop / "paired.json").exists():
         return []
-    c, loop = cfg.closed_loop, stages["closed_loop"].dir
     rows = json.loads((loop / "results.json").read_text())
     paired = json.loads((loop / "paired.json").read_text())
     routes = len(c.routes) or 16
@@ -134,11 +134,11 @@ def _answer(paired: list[dict], a: str, b: str, metric: str) -> str:
             f"(MDE {fmt_num(hit['mde'], f'.{digits}f')}, {hit['n']} pairs): {hit['verdict']}")
 
 
-def _answer_lines(cfg: OnPolicyConfig, stages: dict[str, Stage], offline: list[dict]) -> list[str]:
+def _answer_lines(cfg: OnPolicyConfig, out: Path, offline: list[dict]) -> list[str]:
     last, cond, k = round_name(cfg.rounds.count), cfg.closed_loop.conditions[0], cfg.rounds.count
     lines = ["## The answers", ""]
-    if "closed_loop" in stages:
-        paired = json.loads((stages["closed_loop"].dir / "paired.json").read_text())
+    if (out / "closed_loop" / "paired.json").exists():
+        paired = json.loads((out / "closed_loop" / "paired.json").read_text())
         ids = {n: f"{n}+{cond}" for n in (last, SFT, OFF_POLICY, round_name(1))}
         lines += [f"- Closed loop ({cond}), round {k} − SFT: {_answer(paired, ids[last], ids[SFT], 'ds')}",
                   f"- Closed loop ({cond}), round {k} − off-policy PL-DPO-NLL: "
@@ -163,8 +163,8 @@ def write_report(cfg: OnPolicyConfig, out: Path, stages: dict[str, Stage], check
              f"{r.count} rounds of {r.samples} rows collected by the current policy, PL-DPO-NLL with reference "
              f"`{r.reference}` on `{r.data}` rows, against SFT and off-policy PL-DPO-NLL on {cfg.data.num_samples} "
              f"generated rows. Run time {seconds:.0f} s this call; stage times: {times}.", "",
-             *_answer_lines(cfg, stages, offline), *_round_lines(cfg, stages),
-             *_closed_loop_lines(cfg, stages, out), *_offline_lines(cfg, checks, offline)]
+             *_answer_lines(cfg, out, offline), *_round_lines(cfg, stages),
+             *_closed_loop_lines(cfg, out), *_offline_lines(cfg, checks, offline)]
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -51,9 +51,10 @@ def _stages(log: str) -> dict[str, str]:
 
 def test_quick_rounds_collect_with_the_previous_policy_and_resume(tmp_path, capsys):
     out = tmp_path / "iter"
-    report = run_iterate(out, YAML, QUICK + ["threads=1"])
+    quick = QUICK + ["threads=1", "closed_loop.stability_seed_offset=500"]
+    report = run_iterate(out, YAML, quick)
     text = report.read_text()
-    for section in ("## The answers", "## The rounds", "## Closed loop", "### Paired DS", "## Offline"):
+    for section in ("## The answers", "## The rounds", "## Closed loop", "### Paired DS", "### Stability", "## Offline"):
         assert section in text
     assert "round 2 − SFT" in text and "round 2 − off-policy" in text and "round 2 − round 1" in text
     rounds = [datasets.load_from_disk(str(out / f"round-{k}-data" / "dataset")) for k in (1, 2)]
@@ -63,15 +64,20 @@ def test_quick_rounds_collect_with_the_previous_policy_and_resume(tmp_path, caps
     assert {r.split("@")[0] for r in rounds[1]["policy_run"]} == {"round-1-pldpo/merged"}
     loop = json.loads((out / "closed_loop" / "results.json").read_text())
     assert [r["config"] for r in loop] == [f"{p}+csn" for p in ("base", "sft", "pl_nll", "on_policy-1", "on_policy-2")]
+    stable = json.loads((out / "closed_loop" / "stability.json").read_text())
+    assert {r["label"] for r in stable} >= {"round 2 − SFT (csn)", "round 2 − round 1 (csn)"}
+    seeds = [{x["seed"] for x in json.loads((out / "closed_loop" / f).read_text())[0]["routes"]}
+             for f in ("results.json", "second_seeds/results.json")]
+    assert seeds[0].isdisjoint(seeds[1])
     capsys.readouterr()
 
-    run_iterate(out, YAML, QUICK + ["threads=1"])  # everything up to date
+    run_iterate(out, YAML, quick)  # everything up to date
     assert set(_stages(capsys.readouterr().out).values()) == {"skipped"}
 
-    run_iterate(out, YAML, QUICK + ["threads=1", "rounds.count=3"])  # one more round: only what reads it reruns
+    run_iterate(out, YAML, quick + ["rounds.count=3"])  # one more round: only what reads it reruns
     states = _stages(capsys.readouterr().out)
     running = {n for n, s in states.items() if s == "running"}
-    assert running == {"round-3-data", "round-3-pldpo", "closed_loop", "check-on_policy-3"}
+    assert running == {"round-3-data", "round-3-pldpo", "loop-on_policy-3", "check-on_policy-3"}
     assert set(datasets.load_from_disk(str(out / "round-3-data" / "dataset"))["iteration"]) == {3}
 
 

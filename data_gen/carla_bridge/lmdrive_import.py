@@ -51,8 +51,25 @@ acceptance (riskier than the logged expert by ``candidates.min_risk_margin``), r
 the output columns follow ``pldpo generate`` (``data_gen.generation.batches``, ``data_gen.schema.dataset_io``).
 A frame is kept as a scene but not as a sample when the log does not allow scoring it: too
 few future frames, a hazard flag with no actor state logged (the rollout could not see the
-hazard), or no perturbation riskier than the logged expert. Every skip is counted by reason
+hazard), or no candidate riskier than the logged expert. Every skip is counted by reason
 in ``summary.json``.
+
+The policy's own samples (``pldpo import-lmdrive --policy MODEL_OR_RUN``, the folders ``pldpo collect
+--policy`` takes; here any object with ``run_id`` and ``sample(prompts, num, seed) -> list[list[str]]``):
+at each kept frame the policy samples ``policy.samples`` texts from the row's prompt (``policy.temperature``,
+``policy.top_p``; one call per route, seeded by ``seed`` and the route's place in the import). Each is
+parsed as a waypoint action (an unparsable one is counted, never a candidate) and rolled out beside the
+perturbations from the same rebuilt scene, scored with the same risk. A sample riskier than the logged
+action by more than ``candidates.min_risk_margin`` is a rejected candidate of family ``policy`` (every such
+sample, beside up to K perturbations), ranked by risk with the rest; a sample equal to the logged action
+after the action text's rounding is never rejected, and repeated samples are one candidate. The rows then
+add the on-policy columns of ``pldpo collect`` (``data_gen.schema.dataset_io.ON_POLICY_COLUMNS``):
+``source`` (the logged action and the perturbations of data_gen's expert plan: expert; the policy's
+samples: policy), ``chosen_rule`` and ``chosen_family`` expert (the logged action), ``lowest_family``
+(the family of the lowest-risk candidate of the first draw round), ``expert_risk`` (the logged action's
+severity), ``policy_risk`` (every parsed sample's severity), ``iteration`` (``policy.iteration``) and
+``policy_run`` (the policy's run id, also in ``summary.json``); ``route_lateral_m`` stays empty (the log
+has no route centre line). Without a policy nothing of this runs and the output is as before.
 """
 
 from __future__ import annotations
@@ -66,6 +83,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from data_gen.carla_bridge.frames import lmdrive_gps_to_ego, vector_to_ego, world_to_ego
 from data_gen.carla_bridge.scene_extract import ROAD_OPTION_VALUES, light_state_name
@@ -79,11 +97,12 @@ from data_gen.generation.generation_config import (
     SimulationConfig,
     finite,
 )
-from data_gen.generation.perturbations import FAMILIES, draw_families, draw_modifiers
+from data_gen.generation.on_policy import EXPERT, ON_POLICY_FAMILIES, POLICY
+from data_gen.generation.perturbations import draw_families, draw_modifiers
 from data_gen.generation.rollout import rollout
 from data_gen.narration import render
 from data_gen.schema import dataset_io
-from data_gen.schema.actions import format_action, round_action
+from data_gen.schema.actions import ACTION_SIZE, format_action, parse_action, round_action
 from data_gen.schema.scene import (
     PERCEPTION_FORWARD_M,
     PERCEPTION_LATERAL_M,
@@ -97,12 +116,15 @@ from data_gen.sim.expert import plan
 from data_gen.sim.scene_batch import ACTOR_KINDS, COMMANDS, LIGHT_STATES, NONE, SCENE_TYPES, SceneBatch
 from data_gen.sim.simulator import initial_state
 from pldpo_core.config import (
+    atomic_write_text,
     save_config,
+    to_dict,
     validate,
 )
 
 __all__ = [
     "LMDriveImportConfig",
+    "LMDrivePolicyConfig",
     "RouteLog",
     "discover_routes",
     "read_route",
@@ -120,6 +142,7 @@ JUNCTION_SEARCH_FRAMES = 150  # [frames] 15 s of log searched for the next junct
 CURVATURE_FRAMES = 10  # [frames] path used for the curvature estimate (1 s)
 EGO_MATCH = 1.0  # [m] an actors_data vehicle this close to the ego position is the ego
 BICYCLE_HALF_WIDTH = 0.6  # [m] a tpe-0 "vehicle" narrower than this is a bicycle
+POLICY_STREAM = 31  # third SeedSequence word of a route's policy samples (seed, route number, this)
 _ACTOR_TPE = {0: "vehicle", 1: "pedestrian", 3: "bicycle"}
 _REQUIRED = ("gps_x", "gps_y", "theta", "speed", "command")
 _HAZARD_FLAGS = ("is_vehicle_present", "is_bike_present", "is_lane_vehicle_present",
@@ -129,6 +152,35 @@ _HAZARD_FLAGS = ("is_vehicle_present", "is_bike_present", "is_lane_vehicle_prese
 # --------------------------------------------------------------------------- #
 # configuration
 # --------------------------------------------------------------------------- #
+@dataclass
+class LMDrivePolicyConfig:
+    """The policy's own samples at each kept frame (``pldpo import-lmdrive --policy``; unused without one)."""
+
+    # policy samples per kept frame (temperature sampling from the row's prompt)
+    samples: int = 4
+    # sampling temperature of the policy samples (> 0)
+    temperature: float = 1.0
+    # nucleus (top-p) of the policy samples, in (0, 1]
+    top_p: float = 1.0
+    # tokens the policy may generate per action
+    max_new_tokens: int = 96
+    # prompts per generation batch of the policy
+    batch_size: int = 64
+    # the rows' iteration column (the collection round, as pldpo collect's collect.iteration)
+    iteration: int = 1
+
+    def check(self) -> list[str]:
+        problems = []
+        for name in ("samples", "max_new_tokens", "batch_size", "iteration"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.temperature > 0:
+            problems.append(f"temperature must be > 0, got {self.temperature}")
+        if not 0.0 < self.top_p <= 1.0:
+            problems.append(f"top_p must be in (0, 1], got {self.top_p}")
+        return problems
+
+
 @dataclass
 class LMDriveImportConfig:
     """Settings of the LMDrive import (saved next to the output as config.yaml)."""
@@ -161,6 +213,8 @@ class LMDriveImportConfig:
     risk: RiskWeights = field(default_factory=RiskWeights)
     # import at most this many routes (0 = all)
     max_routes: int = 0
+    # the policy's own samples (with --policy only; config.yaml holds this section only then)
+    policy: LMDrivePolicyConfig = field(default_factory=LMDrivePolicyConfig)
 
     def check(self) -> list[str]:
         problems = []
@@ -621,48 +675,97 @@ def _fill_actors(act: dict, i: int, actors: list[dict]) -> None:
         act["idm"][i, j] = act["obeys_light"][i, j] = a["kind"] in ("vehicle", "bicycle")
 
 
-def _candidates(rng, batch, chosen: np.ndarray, cfg: LMDriveImportConfig, round_index: int):
-    """Roll out the logged expert (column 0) and D perturbations of data_gen's expert plan."""
+def _candidates(rng, batch, chosen: np.ndarray, cfg: LMDriveImportConfig, round_index: int,
+                extra: np.ndarray | None = None):
+    """Roll out the logged expert (column 0), the ``extra`` actions (n, P, 11: the policy's samples, columns
+    1..P) and D perturbations of data_gen's expert plan (the last D columns; ``families`` are theirs)."""
     n, d = len(batch), cfg.candidates.draws_per_round
     families = draw_families(rng, n, d, start=round_index * d)
     mods = draw_modifiers(rng, batch, families)
     perturbed = plan(batch, initial_state(batch, d), mods)
-    actions = round_action(np.concatenate([chosen[:, None, :], perturbed], axis=1), "waypoints")
+    columns = [chosen[:, None, :]] + ([] if extra is None else [extra]) + [perturbed]
+    actions = round_action(np.concatenate(columns, axis=1), "waypoints")
     measures = rollout(batch, actions, cfg.sim.horizon_s)
     comp = risk.components(measures, measures.progress[:, :1], cfg.risk.comfort_accel)
     return families, actions, comp, risk.severity(comp, cfg.risk), risk.level(comp)
 
 
+@dataclass
+class _PolicyDraws:
+    """The policy's samples of one route's items: (S, P, 11) parsed numbers, (S, P) parsed flags, and what the
+    first draw round made of them (``_draw_rejected``)."""
+
+    run_id: str
+    actions: np.ndarray
+    ok: np.ndarray
+    accepted: list[list[Accepted]] = field(default_factory=list)  # riskier samples per item (family POLICY)
+    risk: list[list[float]] = field(default_factory=list)  # severity of every parsed sample per item
+    lowest: list[int] = field(default_factory=list)  # ON_POLICY_FAMILIES index of the lowest-risk candidate
+
+
+def _sample_policy(policy, prompts: list[str], cfg: LMDriveImportConfig, seed: int, stats: Counter) -> _PolicyDraws:
+    """``cfg.policy.samples`` texts per prompt from ``policy``, parsed as waypoint actions (unparsable: counted)."""
+    num = cfg.policy.samples
+    texts = policy.sample(prompts, num, seed)
+    if len(texts) != len(prompts) or any(len(t) != num for t in texts):
+        raise ValueError(f"policy {policy.run_id}: sample() returned {[len(t) for t in texts]} texts for "
+                         f"{len(prompts)} prompts x {num} samples")
+    acts = np.zeros((len(prompts), num, ACTION_SIZE["waypoints"]))
+    ok = np.zeros((len(prompts), num), bool)
+    for i, row in enumerate(texts):
+        for j, text in enumerate(row):
+            try:
+                acts[i, j], ok[i, j] = parse_action(text, "waypoints"), True
+            except ValueError:
+                pass
+    stats.update(policy_samples=ok.size, policy_unparsed=int((~ok).sum()))
+    return _PolicyDraws(str(policy.run_id), acts, ok)
+
+
 def _preference_rows(log: RouteLog, route_idx: int, items: list[tuple[int, dict, str, list[float]]],
-                     cfg: LMDriveImportConfig, rng: np.random.Generator, stats: Counter) -> list[dict]:
+                     cfg: LMDriveImportConfig, rng: np.random.Generator, stats: Counter, policy=None,
+                     policy_seed: int = 0) -> list[dict]:
     """Ranked samples of one route, with ``pldpo generate``'s acceptance and ranking rules
     (``data_gen.generation.batches.accept_riskier``).
 
     In draw order a perturbation is accepted when its severity exceeds the logged expert's by
     more than ``candidates.min_risk_margin`` and its action text is new, until K are accepted
-    (up to ``candidates.max_rounds`` rounds of draws); accepted candidates are ranked by
+    (up to ``candidates.max_rounds`` rounds of draws); with a ``policy`` its riskier samples are
+    accepted first (all of them, beside the K); accepted candidates are ranked by
     (severity, family, draw order).
     """
     if not items:
         return []
     chosen = round_action(np.asarray([a for _, _, _, a in items], dtype=float), "waypoints")
     need = [cfg.rejected_k[st] for _, _, st, _ in items]
+    draws = None
+    if policy is not None:
+        prompts = [render(sc, cfg.condition).text for _, sc, _, _ in items]
+        draws = _sample_policy(policy, prompts, cfg, policy_seed, stats)
     accepted, base = _draw_rejected(scenes_to_batch([sc for _, sc, _, _ in items], log.town, route_idx), chosen,
-                                    need, cfg, rng, stats)
+                                    need, cfg, rng, stats, draws)
     rows = []
     for i, (t, scene, scene_type, _) in enumerate(items):
-        rej = sorted(accepted[i], key=lambda a: a[:3])  # (severity, family, draw order)
+        own = draws.accepted[i] if draws is not None else []
+        rej = sorted(own + accepted[i], key=lambda a: a[:3])  # (severity, family, draw order)
         if not rej:
-            stats["no perturbation riskier than the logged expert"] += 1
+            stats["no perturbation riskier than the logged expert" if draws is None
+                  else "no candidate riskier than the logged expert"] += 1
             continue
-        stats["short_of_k"] += len(rej) < need[i]
-        rows.append(_row(log, route_idx, t, scene, scene_type, chosen[i], base[i], rej, cfg))
+        stats["short_of_k"] += len(accepted[i]) < need[i]
+        stats["policy_rejected"] += len(own)
+        row = _row(log, route_idx, t, scene, scene_type, chosen[i], base[i], rej, cfg)
+        if draws is not None:
+            row.update(_on_policy_columns(draws, i, base[i][1], rej, cfg))
+        rows.append(row)
     return rows
 
 
 def _draw_rejected(batch, chosen: np.ndarray, need: list[int], cfg: LMDriveImportConfig, rng: np.random.Generator,
-                   stats: Counter) -> tuple[list[list[Accepted]], dict[int, tuple]]:
-    """(accepted candidates per item, (components, severity) of the logged expert per item) over the draw rounds."""
+                   stats: Counter, draws: _PolicyDraws | None = None) -> tuple[list[list[Accepted]], dict[int, tuple]]:
+    """(accepted perturbations per item, (components, severity) of the logged expert per item) over the draw
+    rounds; ``draws`` (the policy's samples) are rolled out in the first round and judged there
+    (:func:`_judge_policy`)."""
     accepted: list[list[Accepted]] = [[] for _ in need]
     seen = [{tuple(chosen[i])} for i in range(len(need))]
     base: dict[int, tuple] = {}
@@ -670,15 +773,54 @@ def _draw_rejected(batch, chosen: np.ndarray, need: list[int], cfg: LMDriveImpor
     for r in range(cfg.candidates.max_rounds):
         if len(todo) == 0:
             break
-        families, actions, comp, sev, lev = _candidates(rng, batch.take(todo), chosen[todo], cfg, r)
+        extra = None
+        if r == 0 and draws is not None:  # unparsed slots hold the logged action: scored, never candidates
+            extra = np.where(draws.ok[..., None], draws.actions, chosen[:, None, :])
+        families, actions, comp, sev, lev = _candidates(rng, batch.take(todo), chosen[todo], cfg, r, extra)
         for j, i in enumerate(todo):  # column 0 is the logged expert: the baseline, not a candidate
             if i not in base:
                 base[i] = ({c: float(v[j, 0]) for c, v in comp.items()}, float(sev[j, 0]))
+        first = 1 if extra is None else 1 + extra.shape[1]  # first perturbation column
+        if extra is not None:
+            _judge_policy(draws, families, actions, comp, sev, lev, seen, cfg.candidates.min_risk_margin, stats)
         stats["discarded_candidates"] += accept_riskier(
-            todo, families, actions[:, 1:], {c: v[:, 1:] for c, v in comp.items()}, sev[:, 1:], lev[:, 1:], r,
-            accepted, seen, need, [base[i][1] for i in todo], cfg.candidates.min_risk_margin)
+            todo, families, actions[:, first:], {c: v[:, first:] for c, v in comp.items()}, sev[:, first:],
+            lev[:, first:], r, accepted, seen, need, [base[i][1] for i in todo], cfg.candidates.min_risk_margin)
         todo = np.array([i for i in todo if len(accepted[i]) < need[i]], dtype=int)
     return accepted, base
+
+
+def _judge_policy(draws: _PolicyDraws, families, actions, comp, sev, lev, seen: list[set], margin: float,
+                  stats: Counter) -> None:
+    """The first round's policy columns (1..P of every item): each parsed sample riskier than the logged
+    expert (column 0) by more than ``margin`` and new (not the logged action, not an earlier sample) is
+    accepted with family POLICY; the lowest-risk candidate of the round (ties to the earlier column: the
+    logged action, the samples, the perturbations) gives ``lowest_family``."""
+    n_p = draws.ok.shape[1]
+    for i in range(len(draws.ok)):
+        ok, own = draws.ok[i], []
+        equal = ok & np.all(actions[i, 1:1 + n_p] == actions[i, 0], axis=-1)
+        stats["policy_equal_chosen"] += int(equal.sum())
+        for k in np.flatnonzero(ok):
+            c, key = 1 + k, tuple(actions[i, 1 + k])
+            if sev[i, c] > sev[i, 0] + margin and key not in seen[i]:
+                seen[i].add(key)
+                own.append(Accepted(float(sev[i, c]), POLICY, int(k) - 1000, actions[i, c],
+                                    {name: float(v[i, c]) for name, v in comp.items()}, int(lev[i, c])))
+        valid = np.concatenate([[True], ok & ~equal, np.ones(families.shape[1], bool)])
+        fams = np.concatenate([[EXPERT], np.full(n_p, POLICY), families[i]])
+        draws.accepted.append(own)
+        draws.risk.append([float(sev[i, 1 + k]) for k in np.flatnonzero(ok)])
+        draws.lowest.append(int(fams[int(np.argmin(np.where(valid, sev[i], np.inf)))]))
+
+
+def _on_policy_columns(draws: _PolicyDraws, i: int, chosen_sev: float, rej: list[Accepted],
+                       cfg: LMDriveImportConfig) -> dict:
+    """The on-policy columns of item ``i``'s row (module doc; ``dataset_io.ON_POLICY_COLUMNS``)."""
+    return {"source": ["expert"] + ["policy" if a.family == POLICY else "expert" for a in rej],
+            "chosen_rule": "expert", "chosen_family": "expert", "lowest_family": ON_POLICY_FAMILIES[draws.lowest[i]],
+            "expert_risk": round(chosen_sev, 6), "policy_risk": [round(v, 6) for v in draws.risk[i]],
+            "route_lateral_m": None, "iteration": cfg.policy.iteration, "policy_run": draws.run_id}
 
 
 def _row(log: RouteLog, route_idx: int, t: int, scene: dict, scene_type: str, chosen: np.ndarray,
@@ -692,7 +834,7 @@ def _row(log: RouteLog, route_idx: int, t: int, scene: dict, scene_type: str, ch
         "chosen": format_action(chosen), "rejected": [format_action(a.action) for a in rej],
         "chosen_risk": round(chosen_sev, 6), "rejected_risk": [round(a.severity, 6) for a in rej],
         "rejected_level": [risk.LEVELS[a.level] for a in rej],
-        "rejected_family": [FAMILIES[a.family] for a in rej],
+        "rejected_family": [ON_POLICY_FAMILIES[a.family] for a in rej],
         "risk_components": json.dumps([_rounded(chosen_comp)] + [_rounded(a.components) for a in rej]),
         "action_format": "waypoints", "chosen_action": [float(v) for v in chosen],
         "rejected_actions": [[float(v) for v in a.action] for a in rej],
@@ -720,15 +862,22 @@ def _route_items(log: RouteLog, cfg: LMDriveImportConfig, stats: Counter) -> Ite
         yield t, scene, classify_frame(m, scene), action
 
 
-def import_lmdrive(root, out_dir, config: LMDriveImportConfig | None = None, *, scenes_only: bool = False) -> dict:
+def import_lmdrive(root, out_dir, config: LMDriveImportConfig | None = None, *, scenes_only: bool = False,
+                   policy=None) -> dict:
     """Import every route under ``root`` into ``out_dir``; return the summary.
 
     Writes ``scenes.jsonl`` (every kept frame's scene), and unless ``scenes_only`` the
     preference dataset (``save_to_disk`` + ``data.jsonl``, schema v1), plus ``summary.json``
     and the resolved ``config.yaml``. Nothing is written until every route has been read and
     scored: a failed import leaves no partial ``scenes.jsonl``; ``summary.json`` comes last.
+    ``policy`` (``run_id``, ``sample(prompts, num, seed) -> list[list[str]]``): its own samples join the
+    candidates (module doc); ``config.yaml`` holds the ``policy`` section and ``summary.json`` its run id
+    and sample counts only then.
     """
     cfg = validate(config or LMDriveImportConfig())
+    if policy is not None and scenes_only:
+        raise ValueError("a policy's samples are candidates of preference samples: not with scenes_only "
+                         "(--scenes-only)")
     root, out = Path(root), Path(out_dir)
     routes = discover_routes(root)
     if cfg.max_routes:
@@ -739,7 +888,7 @@ def import_lmdrive(root, out_dir, config: LMDriveImportConfig | None = None, *, 
     rows: list[dict] = []
     scenes: list[str] = []
     per_town: dict[str, int] = {}
-    for path in routes:
+    for number, path in enumerate(routes):
         log = read_route(path, root, instructions, notices)
         route_idx = per_town.get(log.town, 0)
         per_town[log.town] = route_idx + 1
@@ -749,16 +898,24 @@ def import_lmdrive(root, out_dir, config: LMDriveImportConfig | None = None, *, 
             if scene_type is not None:
                 items.append((t, scene, scene_type, action))
         if not scenes_only:
-            rows.extend(_preference_rows(log, route_idx, items, cfg, rng, stats))
-    skipped = {k: v for k, v in stats.items() if k not in ("discarded_candidates", "short_of_k")}
+            seed = int(np.random.SeedSequence([cfg.seed, number, POLICY_STREAM]).generate_state(1)[0])
+            rows.extend(_preference_rows(log, route_idx, items, cfg, rng, stats, policy, seed))
+    counts = ("policy_samples", "policy_unparsed", "policy_equal_chosen", "policy_rejected")
+    skipped = {k: v for k, v in stats.items() if k not in ("discarded_candidates", "short_of_k", *counts)}
     summary = {"root": str(root), "routes": len(routes), "scenes": len(scenes), "samples": len(rows),
                "skipped": skipped, "short_of_k": stats["short_of_k"],
                "discarded_candidates": stats["discarded_candidates"],
                "scene_types": dict(Counter(r["scene_type"] for r in rows)), "condition": cfg.condition}
+    if policy is not None:
+        summary.update(policy_run=str(policy.run_id), **{k: stats[k] for k in counts})
     if not scenes_only and not rows:
         raise ValueError(f"{root}: no preference sample could be built (skipped: {skipped})")
     out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.yaml")
+    if policy is not None:
+        save_config(cfg, out / "config.yaml")
+    else:  # the policy section is unused: config.yaml as before policies were imported
+        data = {k: v for k, v in to_dict(cfg).items() if k != "policy"}
+        atomic_write_text(out / "config.yaml", yaml.safe_dump(data, sort_keys=False))
     dataset_io.atomic_write_text(out / "scenes.jsonl", "".join(scenes))
     if not scenes_only:
         ds = dataset_io.rows_to_dataset(rows)

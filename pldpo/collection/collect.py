@@ -67,7 +67,10 @@ NORMAL = SCENE_TYPES.index("normal")
 
 
 class LMPolicy:
-    """A causal-LM policy: greedy texts to drive, sampled texts at branch points (``pldpo.policy.generate_texts``)."""
+    """A causal-LM policy: greedy texts to drive, sampled texts at branch points (``pldpo.policy.generate_texts``).
+
+    ``ccfg``: the settings it reads (``temperature``, ``top_p``, ``max_new_tokens``, ``batch_size``): a
+    CollectConfig, or ``pldpo import-lmdrive``'s ``LMDrivePolicyConfig``, which samples the same way."""
 
     def __init__(self, src: PolicySource, ccfg: CollectConfig):
         self.model, self.tokenizer = load_policy(src.model, src.adapter)

@@ -23,18 +23,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frame-stride", type=int, default=None, help="keep every N-th frame (default 10)")
     parser.add_argument("--max-routes", type=int, default=None, help="import at most N routes")
     parser.add_argument("--scenes-only", action="store_true", help="write scenes.jsonl only, no preference samples")
+    parser.add_argument("--policy", default=None, metavar="MODEL_OR_RUN",
+                        help="a model folder or training run folder (as pldpo collect --policy) whose own samples "
+                             "join each frame's candidates; settings policy.KEY=VALUE (temperature, top_p, ...)")
+    parser.add_argument("--policy-samples", type=int, default=None,
+                        help="policy samples per kept frame (default from config: policy.samples = 4)")
     add_override_arguments(parser, "config overrides as KEY=VALUE pairs after the options, e.g. seed=3 horizon_s=4")
 
 
 def run(args: argparse.Namespace) -> int:
 
     overrides = override_args(args, "pldpo import-lmdrive")
-    for flag, name in (("condition", "condition"), ("frame_stride", "frame_stride"), ("max_routes", "max_routes")):
+    for flag, name in (("condition", "condition"), ("frame_stride", "frame_stride"), ("max_routes", "max_routes"),
+                       ("policy_samples", "policy.samples")):
         value = getattr(args, flag)
         if value is not None:
             overrides.append(f"{name}={value}")
     cfg = load_config(LMDriveImportConfig, args.config, overrides)
-    with claim_output_dir(args.out, "dataset", inputs=[args.root, args.config]):
-        summary = import_lmdrive(args.root, args.out, cfg, scenes_only=args.scenes_only)
+    source = None
+    if args.policy is not None:
+        from pldpo.collection.policy_source import resolve_policy
+
+        if args.scenes_only:
+            raise ValueError("--policy adds candidates to preference samples: not with --scenes-only")
+        source = resolve_policy(args.policy)  # a ValueError naming the folder before anything is loaded
+    with claim_output_dir(args.out, "dataset", inputs=[args.root, args.config, args.policy]):
+        policy = None
+        if source is not None:
+            from pldpo.collection.collect import LMPolicy  # torch: only with a policy
+
+            policy = LMPolicy(source, cfg.policy)  # samples as pldpo collect's (cfg.policy: temperature, top_p, ...)
+        summary = import_lmdrive(args.root, args.out, cfg, scenes_only=args.scenes_only, policy=policy)
     print(json.dumps(summary, indent=2))
     return 0

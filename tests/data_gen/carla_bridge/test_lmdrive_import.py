@@ -240,3 +240,107 @@ def test_a_missing_frame_or_a_nan_actor_is_refused_and_nothing_is_left_behind(lm
     assert main(["import-lmdrive", str(lmdrive_root), "--out", str(out), "--scenes-only"]) == 2
     assert f"{actors}: actor 33: field 'loc' must hold finite numbers, got [nan" in capsys.readouterr().err
     assert not (out / "scenes.jsonl").exists()
+
+
+# --------------------------------------------------------------------------- #
+# the policy's own samples (import_lmdrive(policy=...); the command builds it from --policy)
+# --------------------------------------------------------------------------- #
+FAST = "waypoints: (6.0,0.0) (12.0,0.0) (18.0,0.0) (24.0,0.0) (30.0,0.0) speed: 12.0"
+LOGGED = "waypoints: (2.5,0.0) (5.0,0.0) (7.5,0.0) (10.0,0.0) (12.5,0.0) speed: 5.0"  # route A's straight frames
+
+
+class Scripted:
+    """A policy without a model: a fast action twice, one unparsable text and route A's logged action."""
+
+    run_id = "scripted@0"
+
+    def __init__(self, texts=(FAST, FAST, "no action", LOGGED)):
+        self.texts, self.calls = list(texts), []
+
+    def sample(self, prompts, num, seed):
+        self.calls.append((list(prompts), num, seed))
+        return [(self.texts * num)[:num] for _ in prompts]
+
+
+def _rows(out):
+    return [json.loads(line) for line in (out / "data.jsonl").read_text().splitlines()]
+
+
+ON_POLICY = ("source", "chosen_rule", "chosen_family", "lowest_family", "expert_risk", "policy_risk",
+             "route_lateral_m", "iteration", "policy_run")
+
+
+def test_policy_samples_join_the_candidates_where_riskier(lmdrive_root, tmp_path):
+    pytest.importorskip("datasets")
+    from data_gen.generation.on_policy_report import on_policy_section
+    from data_gen.narration import render
+
+    base = tmp_path / "base"
+    li.import_lmdrive(lmdrive_root, base, li.LMDriveImportConfig())
+    policy, out = Scripted(), tmp_path / "policy"
+    summary = li.import_lmdrive(lmdrive_root, out, li.LMDriveImportConfig(), policy=policy)
+    items = sum(len(prompts) for prompts, _, _ in policy.calls)
+    assert len(policy.calls) == 2 and {num for _, num, _ in policy.calls} == {4}  # one call per route
+    assert summary["policy_run"] == "scripted@0" and summary["policy_samples"] == 4 * items
+    assert summary["policy_unparsed"] == items  # "no action": counted, never a candidate
+    rows, plain = _rows(out), _rows(base)
+    asked = {prompt for prompts, _, _ in policy.calls for prompt in prompts}
+    assert [r["id"] for r in rows] == [r["id"] for r in plain]
+    assert summary["policy_rejected"] == sum(f == "policy" for r in rows for f in r["rejected_family"]) > 0
+    assert summary["policy_equal_chosen"] == sum(r["chosen"] == LOGGED for r in rows) > 0
+    for r, p in zip(rows, plain):
+        assert r["prompt"] == render(json.loads(r["scene"]), "csn").text and r["prompt"] in asked  # the row's prompt
+        assert r["chosen_rule"] == r["chosen_family"] == "expert" and r["policy_run"] == "scripted@0"
+        assert r["expert_risk"] == r["chosen_risk"] and r["iteration"] == 1 and len(r["policy_risk"]) == 3
+        assert r["source"] == ["expert"] + ["policy" if f == "policy" else "expert" for f in r["rejected_family"]]
+        own = [t for t, f in zip(r["rejected"], r["rejected_family"]) if f == "policy"]
+        assert r["chosen"] != LOGGED or LOGGED not in own  # a sample equal to the logged action: never rejected
+        assert set(own) <= {FAST, LOGGED} and len(set(r["rejected"])) == len(r["rejected"])  # FAST twice: once
+        assert all(r["rejected_risk"][r["rejected"].index(t)] > r["chosen_risk"] + 0.05 for t in own)
+        assert r["rejected_risk"] == sorted(r["rejected_risk"])
+        keep = [i for i, f in enumerate(r["rejected_family"]) if f != "policy"]  # the perturbations: as without
+        assert [r["rejected"][i] for i in keep] == p["rejected"] and r["chosen_risk"] == p["chosen_risk"]
+        assert [r["rejected_risk"][i] for i in keep] == p["rejected_risk"]
+    sec = on_policy_section(rows)
+    assert sec["policy_runs"] == ["scripted@0"] and sum(
+        t["policy_rejected"] for t in sec["by_scene_type"].values()) == summary["policy_rejected"]
+    pdata = pytest.importorskip("pldpo.training.data")
+    from pldpo.training.config import PAPER_BETA_BY_SCENE
+
+    for i, row in enumerate(pdata.load_rows(out)):
+        pdata.check_row(row, i, PAPER_BETA_BY_SCENE, str(out))
+    assert "policy:" in (out / "config.yaml").read_text() and "policy" not in (base / "config.yaml").read_text()
+
+
+def test_without_usable_samples_the_rows_are_the_rows_without_a_policy(lmdrive_root, tmp_path):
+    """Samples that never parse: the rows of an import without a policy plus the on-policy columns; an import
+    without a policy has none of them and no policy keys in summary.json."""
+    pytest.importorskip("datasets")
+    base, out = tmp_path / "base", tmp_path / "unparsable"
+    summary = li.import_lmdrive(lmdrive_root, base, li.LMDriveImportConfig(frame_stride=20))
+    assert not any(k.startswith("policy") for k in summary)
+    assert not any(k in r for r in _rows(base) for k in ON_POLICY)
+    li.import_lmdrive(lmdrive_root, out, li.LMDriveImportConfig(frame_stride=20), policy=Scripted(["speed: fast"]))
+    rows = _rows(out)
+    assert all(r["policy_risk"] == [] for r in rows)
+    assert [{k: v for k, v in r.items() if k not in ON_POLICY} for r in rows] == _rows(base)
+    with pytest.raises(ValueError, match="not with scenes_only"):
+        li.import_lmdrive(lmdrive_root, tmp_path / "s", li.LMDriveImportConfig(), scenes_only=True, policy=Scripted())
+
+
+def test_cli_policy_errors_are_one_line_and_exit_2(lmdrive_root, tmp_path, capsys):
+    from pldpo.cli import main
+
+    out, nomodel = tmp_path / "out", tmp_path / "nomodel"
+    nomodel.mkdir()
+    assert main(["import-lmdrive", str(lmdrive_root), "--out", str(out), "--policy", str(nomodel)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"--policy {nomodel}: not a model folder" in err and len(err.splitlines()) == 1
+    assert not out.exists()  # refused before the output folder is claimed
+    assert main(["import-lmdrive", str(lmdrive_root), "--out", str(out), "--policy", str(nomodel),
+                 "--scenes-only"]) == 2
+    assert "not with --scenes-only" in capsys.readouterr().err
+    assert main(["import-lmdrive", str(lmdrive_root), "--out", str(out), "--policy-samples", "0",
+                 "policy.temperature=0"]) == 2
+    err = capsys.readouterr().err
+    assert "policy.samples must be >= 1" in err and "policy.temperature must be > 0" in err

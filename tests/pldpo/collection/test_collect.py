@@ -130,6 +130,27 @@ def test_a_tiny_policy_collects_a_dataset_pldpo_train_takes(tiny_model_dir, tmp_
     assert code == 2 and "not a model folder" in capsys.readouterr().err
 
 
+def test_import_lmdrive_with_a_tiny_policy_gives_a_dataset_pldpo_train_takes(tiny_model_dir, tmp_path, capsys):
+    """``pldpo import-lmdrive --policy``: the same policy folders and sampling as collect, on the LMDrive fixture."""
+    from tests.data_gen.carla_bridge.test_lmdrive_import import write_fixture
+
+    root, out = write_fixture(tmp_path / "lmdrive"), tmp_path / "imported"
+    code = main(["import-lmdrive", str(root), "--out", str(out), "--policy", str(tiny_model_dir), "--policy-samples",
+                 "2", "--max-routes", "1", "--frame-stride", "20", "policy.max_new_tokens=16", "policy.temperature=0.7"])
+    assert code == 0, capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    rows = datasets.load_from_disk(str(out)).to_list()
+    assert summary["policy_run"] == resolve_policy(str(tiny_model_dir)).run_id and summary["policy_samples"] == 2 * 4
+    assert {r["policy_run"] for r in rows} == {summary["policy_run"]} and len(rows) == summary["samples"] > 0
+    assert all(len(r["source"]) == 1 + len(r["rejected"]) for r in rows)
+    cfg = load_train_config(REPO / "configs" / "train" / "tiny_cpu.yaml", [
+        f"model.name_or_path={tiny_model_dir}", f"data.path={out}", f"train.output_dir={tmp_path / 'run'}",
+        "data.eval_fraction=0", "train.per_device_batch_size=2", "train.max_steps=1", "train.eval_every=0",
+        "train.save_every=0", "train.log_every=1"])
+    result = train(cfg)
+    assert result["status"] == "completed" and np.isfinite(result["final_train"]["train/loss"])
+
+
 def test_policy_folders_resolve_to_their_base_and_adapter(tiny_model_dir, tmp_path):
     run = tmp_path / "pldpo-run"
     (run / "adapter").mkdir(parents=True)

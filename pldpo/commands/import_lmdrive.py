@@ -9,6 +9,7 @@ from data_gen.carla_bridge import lmdrive_import
 from data_gen.carla_bridge.lmdrive_import import LMDriveImportConfig, import_lmdrive
 from data_gen.output_dir import claim_output_dir
 from data_gen.schema.vocab import TEXT_CONDITIONS
+from pldpo.collection.policy_source import resolve_policy
 from pldpo_core.config import add_override_arguments, load_config, override_args
 
 HELP = lmdrive_import.__doc__
@@ -42,8 +43,6 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(LMDriveImportConfig, args.config, overrides)
     source = None
     if args.policy is not None:
-        from pldpo.collection.policy_source import resolve_policy
-
         if args.scenes_only:
             raise ValueError("--policy adds candidates to preference samples: not with --scenes-only")
         source = resolve_policy(args.policy)  # a ValueError naming the folder before anything is loaded

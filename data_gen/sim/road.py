@@ -39,11 +39,22 @@ CURVATURE_CHANGE_TOL = 1.0e-4  # [1/m] neighbouring pieces closer in curvature t
 STRAIGHT, LEFT, RIGHT = 0, 1, 2
 
 
+_SINC_EPS = np.finfo(float).eps
+
+
+def _sinc(x):
+    """``np.sinc(x)`` = sin(πx) / (πx) of a float array, the same operations without its Python overhead."""
+    y = np.pi * x
+    y = np.where(y, y, _SINC_EPS)
+    return np.sin(y) / y
+
+
 def arc_pose(x0, y0, th0, k, s):
     """Pose after arc length ``s`` [m] on a piece of curvature ``k`` [1/m] (formula in module doc)."""
     half = np.asarray(k) * s / 2.0
-    chord = s * np.sinc(half / np.pi)
-    return x0 + chord * np.cos(th0 + half), y0 + chord * np.sin(th0 + half), th0 + 2.0 * half
+    chord = s * _sinc(half / np.pi)
+    heading = th0 + half
+    return x0 + chord * np.cos(heading), y0 + chord * np.sin(heading), th0 + 2.0 * half
 
 
 def _project_piece(px, py, x0, y0, th0, k, length):
@@ -53,16 +64,21 @@ def _project_piece(px, py, x0, y0, th0, k, length):
     (sin(ks)/k, (1 − cos ks)/k), so ks = atan2(u k, 1 − w k) and the signed lateral offset
     (left positive) is 1/k − sign(k)·r with r the distance to the circle centre (0, 1/k).
     Points beyond an end are measured to that end: lateral = signed distance to it.
+    A piece straight everywhere (the exit, most approaches) skips the arc formulas: the same numbers.
     """
     straight = np.abs(k) < STRAIGHT_CURVATURE
+    all_straight = bool(np.all(straight))
     k = np.where(straight, 1.0, k)  # arc formulas only where the piece is curved
     c, sn = np.cos(th0), np.sin(th0)
     dx, dy = px - x0, py - y0
     u = dx * c + dy * sn
     w = -dx * sn + dy * c
-    s_raw = np.where(straight, u, np.arctan2(u * k, 1.0 - w * k) / k)
+    if all_straight:
+        s_raw, lat_in = u, w
+    else:
+        s_raw = np.where(straight, u, np.arctan2(u * k, 1.0 - w * k) / k)
+        lat_in = np.where(straight, w, 1.0 / k - np.sign(k) * np.hypot(u, w - 1.0 / k))
     inside = (s_raw >= 0.0) & (s_raw <= length)
-    lat_in = np.where(straight, w, 1.0 / k - np.sign(k) * np.hypot(u, w - 1.0 / k))
     k = np.where(straight, 0.0, k)
     s = np.clip(s_raw, 0.0, length)
     ex, ey, eth = arc_pose(x0, y0, th0, k, s)
@@ -88,14 +104,24 @@ class Path:
     th0: np.ndarray  # [rad]
 
     def __getitem__(self, idx) -> Path:
-        """Index every field alike, e.g. ``path[:, None]`` to broadcast against (S, A) points."""
-        return Path(*(getattr(self, f)[idx] for f in _PATH_FIELDS))
+        """Index every field alike, e.g. ``path[:, None]`` to broadcast against (S, A) points.
+
+        The piece end poses, once computed (``_ends``), are indexed along instead of recomputed."""
+        out = Path(*(getattr(self, f)[idx] for f in _PATH_FIELDS))
+        ends = self.__dict__.get("_end_poses")
+        if ends is not None:
+            out.__dict__["_end_poses"] = tuple(tuple(v[idx] for v in pose) for pose in ends)
+        return out
 
     def _ends(self):
-        xa, ya, tha = arc_pose(self.x0, self.y0, self.th0, self.k_a, self.l_a)
-        xb, yb, thb = arc_pose(xa, ya, tha, self.k_b, self.l_b)
-        xc, yc, thc = arc_pose(xb, yb, thb, self.k_c, self.l_c)
-        return (xa, ya, tha), (xb, yb, thb), (xc, yc, thc)
+        """End poses (x, y, heading) of pieces A, B and C (cached: a path's fields are never changed)."""
+        ends = self.__dict__.get("_end_poses")
+        if ends is None:
+            xa, ya, tha = arc_pose(self.x0, self.y0, self.th0, self.k_a, self.l_a)
+            xb, yb, thb = arc_pose(xa, ya, tha, self.k_b, self.l_b)
+            xc, yc, thc = arc_pose(xb, yb, thb, self.k_c, self.l_c)
+            ends = self.__dict__["_end_poses"] = ((xa, ya, tha), (xb, yb, thb), (xc, yc, thc))
+        return ends
 
     @property
     def junction_end(self) -> np.ndarray:

@@ -371,11 +371,16 @@ class Tracker:
 
     def point_at(self, q):
         """Scene-frame point at arc length q [m] along the polyline."""
-        idx = np.clip((self.cum[..., 1:] < q[..., None]).sum(-1), 0, self.cum.shape[-1] - 2)[..., None]
-        c0, c1 = np.take_along_axis(self.cum, idx, -1)[..., 0], np.take_along_axis(self.cum, idx + 1, -1)[..., 0]
+        n_points = self.cum.shape[-1]
+        idx = np.clip((self.cum[..., 1:] < q[..., None]).sum(-1), 0, n_points - 2)
+        rows = self.__dict__.get("_row_starts")  # flat index of each polyline's first point
+        if rows is None or rows.shape != idx.shape:
+            rows = self.__dict__["_row_starts"] = np.arange(idx.size).reshape(idx.shape) * n_points
+        at = rows + idx
+        cum, px, py = (np.ascontiguousarray(a).reshape(-1) for a in (self.cum, self.px, self.py))
+        c0, c1 = cum[at], cum[at + 1]
         f = np.clip((q - c0) / np.maximum(c1 - c0, 1e-9), 0.0, 1.0)
-        x0, x1 = np.take_along_axis(self.px, idx, -1)[..., 0], np.take_along_axis(self.px, idx + 1, -1)[..., 0]
-        y0, y1 = np.take_along_axis(self.py, idx, -1)[..., 0], np.take_along_axis(self.py, idx + 1, -1)[..., 0]
+        x0, x1, y0, y1 = px[at], px[at + 1], py[at], py[at + 1]
         return x0 + f * (x1 - x0), y0 + f * (y1 - y0)
 
     def controls(self, st: WorldState):

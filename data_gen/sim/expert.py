@@ -225,26 +225,50 @@ def _hazards(scenes: SceneBatch, st: WorldState, path: road.Path, s_ego) -> _Haz
                     np.where(leader, GAP_VEHICLE, np.where(yield_to, GAP_STOP_LINE, GAP_CROSSER)))
 
 
+class _Envelope(NamedTuple):
+    """What v0(s) (``speed_envelope``) takes from the scene, path and modifiers: fixed along a plan."""
+
+    limit: np.ndarray  # [m/s] limit × speed_scale (× weather factor at or below the limit)
+    turning: np.ndarray  # bool: the junction piece is a turn
+    v_turn_sq: np.ndarray  # [m²/s²] comfortable turn speed squared, A_LAT_COMFORT / |k_b|
+    l_a: np.ndarray  # [m] junction entry
+    next_start: np.ndarray  # [m] junction exit, the next road's start
+    curve_a: np.ndarray  # [m/s] curve speed of the approach
+    next_on: np.ndarray  # bool: a next road is modelled (l_c > 0)
+    next_end: np.ndarray  # [m] the next road's end
+    curve_c_sq: np.ndarray  # [m²/s²] curve speed of the next road, squared
+    free: np.ndarray  # bool: no slowing for turns and curves (``ignore_turn_speed``)
+
+
+def _envelope(scenes: SceneBatch, path: road.Path, mods: PlanModifiers) -> _Envelope:
+    wf = weather_factor(scenes)[:, None]
+    limit = scenes.speed_limit[:, None] * np.where(mods.speed_scale > 1.0, mods.speed_scale, mods.speed_scale * wf)
+    v_turn = np.sqrt(A_LAT_COMFORT / np.maximum(np.abs(path.k_b), 1e-6))
+    next_start = path.l_a + path.l_b
+    return _Envelope(limit, np.abs(path.k_b) > 1e-6, v_turn ** 2, path.l_a, next_start, curve_speed(path.k_a),
+                     path.l_c > 0, next_start + path.l_c, curve_speed(path.k_c) ** 2, mods.ignore_turn_speed)
+
+
+def _envelope_at(env: _Envelope, s) -> np.ndarray:
+    """v0(s) [m/s] at arc length ``s`` [m] (``speed_envelope``)."""
+    to_turn = np.maximum(env.l_a - s, 0.0)
+    past_turn = s > env.next_start
+    turn_cap = np.where(env.turning & ~past_turn, np.sqrt(env.v_turn_sq + 2.0 * PLAN_BRAKE * to_turn), np.inf)
+    curve_cap = np.where(s < env.l_a, env.curve_a, np.inf)
+    # the next road's curve, braked for in time: sqrt(v_c² + 2 B d)
+    next_cap = np.where(env.next_on & (s < env.next_end),
+                        np.sqrt(env.curve_c_sq + 2.0 * PLAN_BRAKE * np.maximum(env.next_start - s, 0.0)), np.inf)
+    cap = np.where(env.free, np.inf, np.minimum(np.minimum(turn_cap, curve_cap), next_cap))
+    return np.minimum(env.limit, cap)
+
+
 def speed_envelope(scenes: SceneBatch, path: road.Path, s, mods: PlanModifiers):
     """v0(s) [m/s]: limit × speed_scale × weather factor, capped by the turn / curve envelope (module doc).
 
     The weather factor (``weather_factor``: wet, fog, night) applies to plans at or below the
     limit; an over-speed plan (speed_scale > 1) is the limit × speed_scale.
     """
-    wf = weather_factor(scenes)[:, None]
-    limit = scenes.speed_limit[:, None] * np.where(mods.speed_scale > 1.0, mods.speed_scale, mods.speed_scale * wf)
-    turning = np.abs(path.k_b) > 1e-6
-    v_turn = np.sqrt(A_LAT_COMFORT / np.maximum(np.abs(path.k_b), 1e-6))
-    to_turn = np.maximum(path.l_a - s, 0.0)
-    past_turn = s > path.l_a + path.l_b
-    turn_cap = np.where(turning & ~past_turn, np.sqrt(v_turn ** 2 + 2.0 * PLAN_BRAKE * to_turn), np.inf)
-    curve_cap = np.where(s < path.l_a, curve_speed(path.k_a), np.inf)
-    # the next road's curve, braked for in time: sqrt(v_c² + 2 B d)
-    next_start = path.l_a + path.l_b
-    next_cap = np.where((path.l_c > 0) & (s < next_start + path.l_c),
-                        np.sqrt(curve_speed(path.k_c) ** 2 + 2.0 * PLAN_BRAKE * np.maximum(next_start - s, 0.0)), np.inf)
-    cap = np.where(mods.ignore_turn_speed, np.inf, np.minimum(np.minimum(turn_cap, curve_cap), next_cap))
-    return np.minimum(limit, cap)
+    return _envelope_at(_envelope(scenes, path, mods), s)
 
 
 def _stop_line(scenes: SceneBatch, st: WorldState, path: road.Path, s, v, mods: PlanModifiers) -> np.ndarray:
@@ -266,56 +290,76 @@ def _stop_line(scenes: SceneBatch, st: WorldState, path: road.Path, s, v, mods: 
     return line
 
 
-def _idm_interaction(hz: _Hazards, line, gap, v, tau: float, line_now):
-    """The IDM braking term max_j (s*_j / gap_j)² over the hazards active at plan time ``tau`` [s] and the
-    stop line (``line_now`` [m] ahead of the front), s*_j = s0_j + v T + v (v − v_j) / (2 sqrt(A B))."""
-    s_star = hz.gap0 + np.maximum(0.0, v[..., None] * PLAN_TIME_GAP
-                                  + v[..., None] * (v[..., None] - hz.v) / (2.0 * np.sqrt(PLAN_ACCEL * PLAN_BRAKE)))
-    term = np.where(hz.active_until > tau, (s_star / np.maximum(gap, 0.1)) ** 2, 0.0).max(axis=-1)
-    line_star = GAP_STOP_LINE + v * PLAN_TIME_GAP + v * v / (2.0 * np.sqrt(PLAN_ACCEL * PLAN_BRAKE))
-    line_term = np.where(line, (line_star / np.maximum(line_now, 0.1)) ** 2, 0.0)
-    return np.maximum(term, line_term)
+_SQRT_AB2 = 2.0 * np.sqrt(PLAN_ACCEL * PLAN_BRAKE)  # 2 sqrt(A B) of IDM's s*
 
 
-def _steady_stop(hz: _Hazards, line, gap, v, tau: float, line_now):
-    """(a_req [m/s²], d [m]): the constant deceleration v² / (2 d) that stops the ego d before the nearest
-    standing hazard (1 m short) or the stop line (GAP_STOP_LINE short)."""
-    standing = (hz.active_until > tau) & (np.abs(hz.v) < 0.5)
-    stop_gap = np.where(standing, gap - 1.0, np.inf).min(axis=-1)
-    stop_gap = np.minimum(stop_gap, np.where(line, line_now - GAP_STOP_LINE, np.inf))
-    return v * v / (2.0 * np.maximum(stop_gap, 0.1)), stop_gap
+class _HazardTerms(NamedTuple):
+    """The hazards' and stop line's terms of the plan at one plan time, (S, C) arrays."""
+
+    interaction: np.ndarray  # IDM braking term max_j (s*_j / gap_j)², the stop line's included
+    a_req: np.ndarray  # [m/s²] steady stop v² / (2 d) before the nearest standing hazard or the line
+    stop_gap: np.ndarray  # [m] that d
+    a_need: np.ndarray  # [m/s²] the kinematic deceleration the worst hazard needs
 
 
-def _needed_decel(hz: _Hazards, line, gap, v, tau: float, line_now):
-    """[m/s²] the kinematic deceleration holding the worst hazard needs, (v − v_j)² / (2 (gap − 1 m)), or
-    the stop line v² / (2 (d − GAP_STOP_LINE)); above COMFORT_DECEL the plan may brake harder (emergency)."""
-    closing = np.maximum(v[..., None] - hz.v, 0.0)
-    a_need = np.where(hz.active_until > tau, closing ** 2 / (2.0 * np.maximum(gap - 1.0, 0.1)), 0.0).max(axis=-1)
-    return np.maximum(a_need, np.where(line, v * v / (2.0 * np.maximum(line_now - GAP_STOP_LINE, 0.1)), 0.0))
+def _hazard_terms(hz: _Hazards, slow: np.ndarray, line, gap, v, tau: float, line_now) -> _HazardTerms:
+    """Terms of the hazards active at plan time ``tau`` [s] (``slow``: |v_j| < 0.5 m/s) and of the stop line
+    (``line_now`` [m] ahead of the front): IDM's max_j (s*_j / gap_j)², s*_j = s0_j + v T + v (v − v_j) / (2 sqrt(A B));
+    the steady stop 1 m short of the nearest standing hazard (GAP_STOP_LINE short of the line); the kinematic
+    deceleration (v − v_j)² / (2 (gap − 1 m)), or v² / (2 (d − GAP_STOP_LINE)) for the line (emergency above
+    COMFORT_DECEL)."""
+    active = hz.active_until > tau
+    v_ = v[..., None]
+    rel = v_ - hz.v
+    s_star = hz.gap0 + np.maximum(0.0, v_ * PLAN_TIME_GAP + v_ * rel / _SQRT_AB2)
+    term = np.where(active, (s_star / np.maximum(gap, 0.1)) ** 2, 0.0).max(axis=-1)
+    line_star = GAP_STOP_LINE + v * PLAN_TIME_GAP + v * v / _SQRT_AB2
+    interaction = np.maximum(term, np.where(line, (line_star / np.maximum(line_now, 0.1)) ** 2, 0.0))
+    short = gap - 1.0
+    line_short = line_now - GAP_STOP_LINE
+    stop_gap = np.minimum(np.where(active & slow, short, np.inf).min(axis=-1), np.where(line, line_short, np.inf))
+    a_req = v * v / (2.0 * np.maximum(stop_gap, 0.1))
+    closing = np.maximum(rel, 0.0)
+    a_need = np.where(active, closing ** 2 / (2.0 * np.maximum(short, 0.1)), 0.0).max(axis=-1)
+    a_need = np.maximum(a_need, np.where(line, v * v / (2.0 * np.maximum(line_short, 0.1)), 0.0))
+    return _HazardTerms(interaction, a_req, stop_gap, a_need)
 
 
-def _plan_accel(scenes: SceneBatch, path: road.Path, mods: PlanModifiers, hz: _Hazards, line, s, v, tau: float,
-                max_brake):
+class _PlanFixed(NamedTuple):
+    """What every step of a plan shares: the envelope, hazards, stop line and modifiers' fixed parts."""
+
+    env: _Envelope
+    hz: _Hazards
+    slow: np.ndarray  # (S, C, A) bool: |v_j| < 0.5 m/s (a standing hazard while active)
+    line: np.ndarray  # (S, C) bool: the plan stops at the line
+    l_a: np.ndarray  # [m] junction entry
+    hazards_seen: np.ndarray  # bool: not ``ignore_hazards``
+    brake_delay: np.ndarray  # [s]
+    stopping: np.ndarray  # bool: ``stop_decel`` > 0
+    stop_accel: np.ndarray  # [m/s²] −``stop_decel``
+    min_accel: np.ndarray  # [m/s²] −(the brake limit)
+
+
+def _plan_accel(fx: _PlanFixed, s, v, tau: float):
     """(S, C) [m/s²] the planned acceleration at plan time ``tau`` [s], arc length ``s`` [m], speed ``v``:
     IDM towards v0(s) with every active hazard as a leader, a steady stop for standing hazards, the
-    comfort bound, the modifiers' stop and the brake limit ``max_brake`` (module doc)."""
-    v0 = speed_envelope(scenes, path, s, mods)
+    comfort bound, the modifiers' stop and the brake limit (module doc)."""
+    v0 = _envelope_at(fx.env, s)
     free = PLAN_ACCEL * (1.0 - (v / np.maximum(v0, 0.1)) ** 4)
     # above v0 (a lower limit, weather, a turn ahead): at least SLOW_GAIN (v − v0), so the plan
     # reaches v0 instead of IDM's slow approach from above
     free = np.where(v > v0, np.minimum(free, -SLOW_GAIN * (v - v0)), free)
-    gap = hz.s + hz.v * tau - s[..., None] - 0.5 * EGO_LENGTH - hz.half_len
-    line_now = path.l_a - s - 0.5 * EGO_LENGTH
-    interaction = _idm_interaction(hz, line, gap, v, tau, line_now)
-    a_req, stop_gap = _steady_stop(hz, line, gap, v, tau, line_now)
-    hazards_on = ~mods.ignore_hazards & (tau >= mods.brake_delay)
-    a = np.maximum(free, -PLAN_BRAKE) - np.where(hazards_on, PLAN_ACCEL * interaction, 0.0)
-    steady = (a_req >= STOP_TRIGGER) | (stop_gap < STOP_CLOSE)
-    a = np.where(hazards_on & steady, np.minimum(a, -a_req), a)
-    emergency = hazards_on & (_needed_decel(hz, line, gap, v, tau, line_now) > COMFORT_DECEL)
+    gap = fx.hz.s + fx.hz.v * tau - s[..., None] - 0.5 * EGO_LENGTH - fx.hz.half_len
+    line_now = fx.l_a - s - 0.5 * EGO_LENGTH
+    terms = _hazard_terms(fx.hz, fx.slow, fx.line, gap, v, tau, line_now)
+    hazards_on = fx.hazards_seen & (tau >= fx.brake_delay)
+    a = np.maximum(free, -PLAN_BRAKE) - np.where(hazards_on, PLAN_ACCEL * terms.interaction, 0.0)
+    steady = (terms.a_req >= STOP_TRIGGER) | (terms.stop_gap < STOP_CLOSE)
+    a = np.where(hazards_on & steady, np.minimum(a, -terms.a_req), a)
+    emergency = hazards_on & (terms.a_need > COMFORT_DECEL)
     a = np.where(emergency, a, np.maximum(a, -COMFORT_DECEL))
-    a = np.where(mods.stop_decel > 0, -mods.stop_decel, a)
-    return np.clip(a, -max_brake, EGO_MAX_ACCEL)
+    a = np.where(fx.stopping, fx.stop_accel, a)
+    return np.clip(a, fx.min_accel, EGO_MAX_ACCEL)
 
 
 def plan(scenes: SceneBatch, st: WorldState, mods: PlanModifiers) -> np.ndarray:
@@ -324,12 +368,13 @@ def plan(scenes: SceneBatch, st: WorldState, mods: PlanModifiers) -> np.ndarray:
     s, _ = path.project(st.ex, st.ey)
     v = st.ev.copy()
     hz = _hazards(scenes, st, path, s)
-    line = _stop_line(scenes, st, path, s, v, mods)
     max_brake = np.minimum(EGO_MAX_BRAKE * scenes.friction[:, None], mods.decel_cap)
+    fx = _PlanFixed(_envelope(scenes, path, mods), hz, np.abs(hz.v) < 0.5, _stop_line(scenes, st, path, s, v, mods),
+                    path.l_a, ~mods.ignore_hazards, mods.brake_delay, mods.stop_decel > 0, -mods.stop_decel, -max_brake)
     steps_per_wp = int(round(WAYPOINT_DT / DT))
     s_wp = []
     for i in range(int(round(PLAN_HORIZON / DT))):
-        a = _plan_accel(scenes, path, mods, hz, line, s, v, i * DT, max_brake)
+        a = _plan_accel(fx, s, v, i * DT)
         v_new = np.maximum(v + a * DT, 0.0)
         s = s + 0.5 * (v + v_new) * DT
         v = v_new

@@ -22,7 +22,9 @@ from data_gen.sim.simulator import (
     WorldState,
     controls_of,
     initial_state,
+    Relative,
     overlap,
+    relative,
     step,
     time_to_collision,
 )
@@ -85,13 +87,12 @@ class _Running:
         self.excess_sum += np.maximum(st.ev - limit, 0.0)
         self.max_lat_accel = np.maximum(self.max_lat_accel, np.abs(st.ev * yaw_rate))
 
-    def collisions(self, scenes: SceneBatch, st: WorldState) -> None:
-        """Footprint overlaps by actor kind; the ego speed at the first one."""
-        hit = overlap(scenes, st)
+    def collisions(self, scenes: SceneBatch, st: WorldState, kinds: np.ndarray, rel: Relative) -> None:
+        """Footprint overlaps by actor kind (``kinds``: (S, 1, 4, A) bool, actor slot of kind k); the ego
+        speed at the first one."""
+        hit = overlap(scenes, st, rel)
         self.collision_speed = np.where(hit.any(-1) & ~self.collision.any(-1), st.ev, self.collision_speed)
-        kind = scenes.kind[:, None, :]
-        for k in range(4):
-            self.collision[..., k] |= (hit & (kind == k)).any(-1)
+        self.collision |= (hit[..., None, :] & kinds).any(-1)
 
 
 def _off_road(scenes: SceneBatch, st: WorldState, lat: np.ndarray) -> np.ndarray:
@@ -143,6 +144,7 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: Wo
     run = _Running.start(n_s, n_c)
     s_prev, _ = path.project(st.ex, st.ey)
     s_start = s_prev
+    kinds = (scenes.kind[:, None, None, :] == np.arange(4)[:, None])  # (S, 1, 4, A) slot holds kind k
     first = None
     trace = []
     n_steps = int(round(horizon_s / DT))
@@ -156,10 +158,12 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: Wo
         st = new
         trace.append((st.ex, st.ey, st.eyaw, st.ev))
         run.dynamics(st, yaw_rate, limit)
-        if (i + 1) % COLLISION_EVERY == 0:
-            run.collisions(scenes, st)
-        if (i + 1) % TTC_EVERY == 0:
-            run.min_ttc = np.minimum(run.min_ttc, time_to_collision(scenes, st, TTC_CAP))
+        collide, ttc = (i + 1) % COLLISION_EVERY == 0, (i + 1) % TTC_EVERY == 0
+        rel = relative(st) if collide or ttc else None
+        if collide:
+            run.collisions(scenes, st, kinds, rel)
+        if ttc:
+            run.min_ttc = np.minimum(run.min_ttc, time_to_collision(scenes, st, TTC_CAP, rel))
         if (i + 1) % MEASURE_EVERY == 0:
             s_prev = _route_measures(run, scenes, st, path, s_prev)
     return RolloutMeasures(run.collision, run.collision_speed, run.red_light, run.min_ttc, run.off_road,

@@ -23,6 +23,7 @@ acceleration v·ω (μ g): too fast in a turn, the car understeers off the road.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 
@@ -438,15 +439,31 @@ def ego_frame(st: WorldState):
     return dx * c + dy * s, -dx * s + dy * c
 
 
-def overlap(scenes: SceneBatch, st: WorldState) -> np.ndarray:
+class Relative(NamedTuple):
+    """Actor positions relative to the ego and both headings' cosines and sines (``relative``)."""
+
+    dx: np.ndarray  # (S, C, A) [m] actor x − ego x (scene frame)
+    dy: np.ndarray  # (S, C, A) [m]
+    ec: np.ndarray  # (S, C, 1) cos of the ego heading
+    es: np.ndarray  # (S, C, 1) sin of the ego heading
+    ac: np.ndarray  # (S, C, A) cos of the actor heading
+    as_: np.ndarray  # (S, C, A) sin of the actor heading
+
+
+def relative(st: WorldState) -> Relative:
+    """The geometry ``overlap`` and ``time_to_collision`` share (computed once when both are wanted)."""
+    return Relative(st.ax - st.ex[..., None], st.ay - st.ey[..., None], np.cos(st.eyaw)[..., None],
+                    np.sin(st.eyaw)[..., None], np.cos(st.ayaw), np.sin(st.ayaw))
+
+
+def overlap(scenes: SceneBatch, st: WorldState, rel: Relative | None = None) -> np.ndarray:
     """(S, C, A) bool: the ego and actor footprints (oriented rectangles) intersect.
 
     Separating-axis test: two rectangles are disjoint iff along one of their four edge
     normals n the centre offset |d·n| exceeds the sum of their half-extents projected on n.
+    ``rel``: ``relative(st)`` when already at hand.
     """
-    dx, dy = st.ax - st.ex[..., None], st.ay - st.ey[..., None]
-    ec, es = np.cos(st.eyaw)[..., None], np.sin(st.eyaw)[..., None]
-    ac, as_ = np.cos(st.ayaw), np.sin(st.ayaw)
+    dx, dy, ec, es, ac, as_ = relative(st) if rel is None else rel
     hl_e, hw_e = 0.5 * EGO_LENGTH, 0.5 * EGO_WIDTH
     hl_a, hw_a = 0.5 * scenes.alength[:, None, :], 0.5 * scenes.awidth[:, None, :]
     cross = np.abs(ec * ac + es * as_)  # |cos(relative yaw)|
@@ -461,16 +478,17 @@ def overlap(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     return (scenes.kind != NONE)[:, None, :] & ~apart
 
 
-def time_to_collision(scenes: SceneBatch, st: WorldState, cap: float) -> np.ndarray:
+def time_to_collision(scenes: SceneBatch, st: WorldState, cap: float, rel: Relative | None = None) -> np.ndarray:
     """(S, C) constant-velocity TTC [s] to the nearest conflict, ``cap`` when none.
 
     With p, w the actor's position and velocity relative to the ego and r the sum of the
     two footprints' radii, the closest approach is at t* = −p·w/|w|² with distance d;
-    when d < r the circles touch at t* − sqrt(r² − d²)/|w|.
+    when d < r the circles touch at t* − sqrt(r² − d²)/|w|.  ``rel``: ``relative(st)`` when at hand.
     """
-    px, py = st.ax - st.ex[..., None], st.ay - st.ey[..., None]
-    wx = st.av * np.cos(st.ayaw) - (st.ev * np.cos(st.eyaw))[..., None]
-    wy = st.av * np.sin(st.ayaw) - (st.ev * np.sin(st.eyaw))[..., None]
+    px, py, ec, es, ac, as_ = relative(st) if rel is None else rel
+    ev = st.ev[..., None]
+    wx = st.av * ac - ev * ec
+    wy = st.av * as_ - ev * es
     w2 = np.maximum(wx * wx + wy * wy, 1e-9)
     t_star = -(px * wx + py * wy) / w2
     d2 = np.maximum(px * px + py * py - (px * wx + py * wy) ** 2 / w2, 0.0)
@@ -479,4 +497,3 @@ def time_to_collision(scenes: SceneBatch, st: WorldState, cap: float) -> np.ndar
     hit = (scenes.kind != NONE)[:, None, :] & (t_star > 0.0) & (d2 < r * r)
     ttc = np.where(hit, np.maximum(touch, 0.0), cap)
     return np.minimum(ttc.min(axis=-1), cap)
-

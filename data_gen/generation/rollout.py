@@ -103,10 +103,9 @@ def _off_road(scenes: SceneBatch, st: WorldState, lat: np.ndarray) -> np.ndarray
     out = np.nonzero(excess > 0.0)
     if len(out[0]):
         sc = out[0]
-        window = {k: getattr(scenes, k)[sc] for k in ("k_c", "x0", "y0", "th0")}
-        excess[out] = road.drivable_excess(st.ex[out], st.ey[out], scenes.k_a[sc], scenes.l_a[sc],
-                                           scenes.branches[sc], left_w[sc, 0], right_w[sc, 0],
-                                           l_c=scenes.l_c[sc], has_junction=scenes.junction[sc], **window)
+        paths = tuple(p[sc] for p in scenes.branch_paths())
+        excess[out] = road.excess_beyond(st.ex[out], st.ey[out], paths, scenes.branches[sc], left_w[sc, 0],
+                                         right_w[sc, 0])
     return excess
 
 

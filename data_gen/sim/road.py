@@ -106,11 +106,9 @@ class Path:
     def __getitem__(self, idx) -> Path:
         """Index every field alike, e.g. ``path[:, None]`` to broadcast against (S, A) points.
 
-        The piece end poses, once computed (``_ends``), are indexed along instead of recomputed."""
+        The piece end poses (``_ends``, computed once per path) are indexed along, not recomputed."""
         out = Path(*(getattr(self, f)[idx] for f in _PATH_FIELDS))
-        ends = self.__dict__.get("_end_poses")
-        if ends is not None:
-            out.__dict__["_end_poses"] = tuple(tuple(v[idx] for v in pose) for pose in ends)
+        out.__dict__["_end_poses"] = tuple(tuple(v[idx] for v in pose) for pose in self._ends())
         return out
 
     def _ends(self):
@@ -221,11 +219,17 @@ def drivable_excess(px, py, k_a, l_a, branches: np.ndarray, left_w, right_w, **w
     ``junction_path`` arguments (the next road, the start pose, ``has_junction``); the next
     road is the route's, so it is exact on the route's branch only.
     """
-    best = np.full(np.broadcast_shapes(np.shape(px), np.shape(k_a)), np.inf)
-    for turn in (STRAIGHT, LEFT, RIGHT):
+    paths = tuple(junction_path(k_a, l_a, turn, **window) for turn in (STRAIGHT, LEFT, RIGHT))
+    return excess_beyond(px, py, paths, branches, left_w, right_w)
+
+
+def excess_beyond(px, py, paths: tuple[Path, Path, Path], branches: np.ndarray, left_w, right_w):
+    """``drivable_excess`` of points (px, py) given the window's path along each branch (STRAIGHT, LEFT, RIGHT)."""
+    best = np.full(np.broadcast_shapes(np.shape(px), np.shape(paths[0].k_a)), np.inf)
+    for turn, path in enumerate(paths):
         if not np.any(branches[..., turn]):
             continue
-        _, lat = junction_path(k_a, l_a, turn, **window).project(px, py)
+        _, lat = path.project(px, py)
         excess = np.maximum(np.maximum(lat - left_w, -lat - right_w), 0.0)
         best = np.where(branches[..., turn], np.minimum(best, excess), best)
     return best

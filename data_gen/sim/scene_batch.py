@@ -160,7 +160,8 @@ class SceneBatch:
 
     def put(self, idx, other: SceneBatch) -> None:
         """Overwrite scenes ``idx`` with ``other`` (same actor slot count)."""
-        self.__dict__.pop("_route_path", None)
+        for key in [k for k in self.__dict__ if k.startswith("_")]:  # derived caches (route_path, branch_paths)
+            del self.__dict__[key]
         for f in fields(self):
             if f.name != "town":
                 getattr(self, f.name)[idx] = getattr(other, f.name)
@@ -267,6 +268,16 @@ class SceneBatch:
             cached = road.junction_path(self.k_a, self.l_a, self.route_turn, self.k_c, self.l_c, self.x0, self.y0,
                                         self.th0, self.junction)
             self.__dict__["_route_path"] = cached
+        return cached
+
+    def branch_paths(self) -> tuple[road.Path, road.Path, road.Path]:
+        """The window's path along each junction branch (STRAIGHT, LEFT, RIGHT), the next road the route's,
+        shape (S,) each (cached; ``put`` clears it): ``road.excess_beyond``'s paths."""
+        cached = self.__dict__.get("_branch_paths")
+        if cached is None:
+            cached = tuple(road.junction_path(self.k_a, self.l_a, turn, self.k_c, self.l_c, self.x0, self.y0, self.th0,
+                                              self.junction) for turn in (road.STRAIGHT, road.LEFT, road.RIGHT))
+            self.__dict__["_branch_paths"] = cached
         return cached
 
     # ---------------------------------------------------------------- JSON

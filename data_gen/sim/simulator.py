@@ -208,6 +208,37 @@ def actor_accel(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     return out
 
 
+class _Followers(NamedTuple):
+    """The lane followers of a scene batch at one (S, C, A) state shape (``_followers``), gathered once."""
+
+    i_s: np.ndarray  # (N,) scene, candidate and actor slot of each follower
+    i_c: np.ndarray
+    i_a: np.ndarray
+    path: road.Path  # (N,) the route path of its scene
+    lane: np.ndarray  # (N,) [m] its lane offset d
+    covered_end: np.ndarray  # (N,) [m] end of the window's modelled pieces (+ 30 m)
+    turn_start: np.ndarray  # (N,) [m] the junction piece's start and end
+    turn_end: np.ndarray
+    junction: np.ndarray  # (N,) bool: the window has a junction
+
+
+def _followers(scenes: SceneBatch, shape: tuple) -> _Followers | None:
+    """Lane followers (finite ``alane``, present, IDM) of ``scenes`` at state shape ``shape`` (cached on the
+    scene batch, which ``SceneBatch.put`` clears); None when there are none."""
+    cache = scenes.__dict__.setdefault("_followers", {})
+    if shape not in cache:
+        follow = np.broadcast_to((np.isfinite(scenes.alane) & (scenes.kind != NONE) & scenes.idm)[:, None, :], shape)
+        if not follow.any():
+            cache[shape] = None
+        else:
+            i_s, i_c, i_a = np.nonzero(follow)  # only the lane followers: a gather, not the (S, C, A) block
+            path = scenes.route_path()[i_s]
+            cache[shape] = _Followers(i_s, i_c, i_a, path, scenes.alane[i_s, i_a],
+                                      path.l_a + path.l_b + path.l_c + 30.0, path.l_a, path.l_a + path.l_b,
+                                      scenes.junction[i_s])
+    return cache[shape]
+
+
 def lane_curvature(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     """(S, C, A) curvature [1/m] that keeps lane-following actors (finite ``alane``) on their lane.
 
@@ -218,26 +249,24 @@ def lane_curvature(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     lane whose offset curve through a junction turn would be too tight (|k d| > MAX_LANE_BEND)
     is driven straight across the junction (κ = 0).
     """
-    follow = np.broadcast_to((np.isfinite(scenes.alane) & (scenes.kind != NONE) & scenes.idm)[:, None, :], st.ak.shape)
-    if not follow.any():
+    fo = _followers(scenes, st.ak.shape)
+    if fo is None:
         return st.ak
-    i_s, i_c, i_a = np.nonzero(follow)  # only the lane followers: a gather, not the (S, C, A) block
-    path = scenes.route_path()[i_s]
+    i_s, i_c, i_a, path, d = fo.i_s, fo.i_c, fo.i_a, fo.path, fo.lane
     yaw = st.ayaw[i_s, i_c, i_a]
     s, lat = path.project(st.ax[i_s, i_c, i_a], st.ay[i_s, i_c, i_a])
     _, _, th = path.pose(s)
     k = path.curvature_at(s)
-    d = scenes.alane[i_s, i_a]
     rev = np.cos(yaw - th) < 0.0
     sign = np.where(rev, -1.0, 1.0)
     k_lane = sign * k / np.maximum(1.0 - k * d, 0.2)
     e_psi = np.angle(np.exp(1j * (yaw - th - np.where(rev, np.pi, 0.0))))
     e_d = sign * (lat - d)
     kappa = np.clip(k_lane - LANE_K_HEADING * e_psi - LANE_K_OFFSET * e_d, -MAX_ACTOR_CURVATURE, MAX_ACTOR_CURVATURE)
-    covered = (s > 0.5) & (s < path.l_a + path.l_b + path.l_c + 30.0)  # on the window's modelled pieces
+    covered = (s > 0.5) & (s < fo.covered_end)  # on the window's modelled pieces
     ok = covered & (np.abs(lat - d) < LANE_MATCH + 1.0)
     # a lane offset as large as the turn's radius has no offset curve: that lane goes straight across
-    crossing = (np.abs(k * d) > MAX_LANE_BEND) & scenes.junction[i_s] & (s >= path.l_a) & (s < path.l_a + path.l_b)
+    crossing = (np.abs(k * d) > MAX_LANE_BEND) & fo.junction & (s >= fo.turn_start) & (s < fo.turn_end)
     kappa = np.where(crossing, 0.0, kappa)
     out = st.ak.copy()
     out[i_s[ok], i_c[ok], i_a[ok]] = kappa[ok]
@@ -271,35 +300,70 @@ def pedestrians_held(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     return ped & (ahead > 0.0) & (ahead < half_along + WALK_CLEARANCE + 0.3) & (np.abs(side) < half_side + 0.3)
 
 
+class _StepFixed(NamedTuple):
+    """What ``step`` takes from a scene batch that no step changes (``_step_fixed``)."""
+
+    max_brake: np.ndarray  # (S, 1) [m/s²] −EGO_MAX_BRAKE μ: the ego's braking bound
+    grip: np.ndarray  # (S, 1) [m/s²] μ g: the lateral acceleration bound
+    trigger: np.ndarray  # (S, 1, A) [m] ``atrigger``
+    waiting: np.ndarray | None  # (S, 1, A) bool: waiting actors (atrigger > 0); None: there are none
+    walker: np.ndarray | None  # (S, 1, A) bool: pedestrians that walk (not IDM); None: there are none
+    av_des: np.ndarray  # (S, 1, A) [m/s]
+    pedestrians: bool  # the batch has pedestrians (else none is ever held)
+
+
+def _step_fixed(scenes: SceneBatch) -> _StepFixed:
+    """``_StepFixed`` of ``scenes`` (cached on the scene batch, which ``SceneBatch.put`` clears)."""
+    fixed = scenes.__dict__.get("_step_fixed")
+    if fixed is None:
+        mu = scenes.friction[:, None]
+        trigger = scenes.atrigger[:, None, :]
+        waiting = trigger > 0.0
+        walker = (scenes.kind == PEDESTRIAN)[:, None, :] & ~scenes.idm[:, None, :]
+        fixed = scenes.__dict__["_step_fixed"] = _StepFixed(
+            -EGO_MAX_BRAKE * mu, mu * G, trigger, waiting if waiting.any() else None,
+            walker if walker.any() else None, scenes.av_des[:, None, :], bool((scenes.kind == PEDESTRIAN).any()))
+    return fixed
+
+
+def _traffic(scenes: SceneBatch, st: WorldState, fx: _StepFixed):
+    """The traffic's decision at ``st``: (IDM accel, lane curvature, started, stopped, held) (``step``)."""
+    act_a = actor_accel(scenes, st)
+    ak = lane_curvature(scenes, st)
+    if fx.waiting is None:  # no actor waits for the ego: none starts
+        started = st.started.copy()
+    else:
+        near = np.hypot(st.ax - st.ex[..., None], st.ay - st.ey[..., None]) < fx.trigger
+        started = st.started | near
+    stopped = st.stopped | _ego_at_stop_sign(scenes, st)
+    held = pedestrians_held(scenes, st) if fx.pedestrians else np.zeros(st.ax.shape, bool)
+    return act_a, ak, started, stopped, held
+
+
 def step(scenes: SceneBatch, st: WorldState, accel: np.ndarray, steer: np.ndarray, dt: float = DT) -> WorldState:
     """Advance one step: ego kinematic bicycle under (accel [m/s^2], steer [rad]), actors by traffic.
 
     Every TRAFFIC_EVERY steps the traffic decides (IDM acceleration, lane-keeping curvature,
     waiting actors that start once the ego is within ``atrigger`` m, the stop-sign memory).
     """
+    fx = _step_fixed(scenes)
     if st.n % TRAFFIC_EVERY == 0:
-        act_a = actor_accel(scenes, st)
-        ak = lane_curvature(scenes, st)
-        near = np.hypot(st.ax - st.ex[..., None], st.ay - st.ey[..., None]) < scenes.atrigger[:, None, :]
-        started = st.started | near
-        stopped = st.stopped | _ego_at_stop_sign(scenes, st)
-        held = pedestrians_held(scenes, st)
+        act_a, ak, started, stopped, held = _traffic(scenes, st, fx)
     else:
         act_a, ak, started, stopped, held = st.act_a, st.ak, st.started, st.stopped, st.held
-    mu = scenes.friction[:, None]
-    a = np.clip(accel, -EGO_MAX_BRAKE * mu, EGO_MAX_ACCEL)
+    a = np.clip(accel, fx.max_brake, EGO_MAX_ACCEL)
     a = np.maximum(a, -st.ev / dt)  # braking stops the car, never reverses it
     omega = st.ev * np.tan(np.clip(steer, -MAX_STEER, MAX_STEER)) / WHEELBASE
-    omega_max = mu * G / np.maximum(st.ev, 0.1)  # friction circle: v ω ≤ μ g
+    omega_max = fx.grip / np.maximum(st.ev, 0.1)  # friction circle: v ω ≤ μ g
     omega = np.clip(omega, -omega_max, omega_max)
     v_mid = st.ev + 0.5 * a * dt
     yaw_mid = st.eyaw + 0.5 * omega * dt
     # a waiting actor stands until started; then an IDM actor pulls away under IDM, a pedestrian
     # walks at av_des (standing while the ego is in its way)
-    waiting = scenes.atrigger[:, None, :] > 0.0
-    walker = (scenes.kind == PEDESTRIAN)[:, None, :] & ~scenes.idm[:, None, :]
-    av = np.where(waiting & ~started, 0.0, st.av)
-    av = np.where(walker & (started | ~waiting), np.where(held, 0.0, scenes.av_des[:, None, :]), av)
+    av = st.av if fx.waiting is None else np.where(fx.waiting & ~started, 0.0, st.av)
+    if fx.walker is not None:
+        walks = fx.walker if fx.waiting is None else fx.walker & (started | ~fx.waiting)
+        av = np.where(walks, np.where(held, 0.0, fx.av_des), av)
     av_new = np.maximum(av + act_a * dt, 0.0)
     av_mid = 0.5 * (av + av_new)
     ayaw_mid = st.ayaw + 0.5 * av_mid * ak * dt

@@ -26,6 +26,7 @@ from data_gen.sim.simulator import (
     overlap,
     relative,
     step,
+    step_fixed,
     time_to_collision,
 )
 
@@ -143,6 +144,7 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: Wo
     run = _Running.start(n_s, n_c)
     s_prev, _ = path.project(st.ex, st.ey)
     s_start = s_prev
+    fixed = step_fixed(scenes)
     kinds = (scenes.kind[:, None, None, :] == np.arange(4)[:, None])  # (S, 1, 4, A) slot holds kind k
     first = None
     trace = []
@@ -151,7 +153,7 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: Wo
         accel, steer = tracker.controls(st) if controls is None else controls(st)
         if first is None:
             first = controls_of(accel, steer, scenes)
-        new = step(scenes, st, accel, steer)
+        new = step(scenes, st, accel, steer, fixed=fixed)
         tracker.advance(st, new)
         yaw_rate = (new.eyaw - st.eyaw) / DT
         st = new

@@ -222,10 +222,10 @@ class _Followers(NamedTuple):
     junction: np.ndarray  # (N,) bool: the window has a junction
 
 
-def _followers(scenes: SceneBatch, shape: tuple) -> _Followers | None:
-    """Lane followers (finite ``alane``, present, IDM) of ``scenes`` at state shape ``shape`` (cached on the
-    scene batch, which ``SceneBatch.put`` clears); None when there are none."""
-    cache = scenes.__dict__.setdefault("_followers", {})
+def _followers(scenes: SceneBatch, shape: tuple, cache: dict | None = None) -> _Followers | None:
+    """Lane followers (finite ``alane``, present, IDM) of ``scenes`` at state shape ``shape``; None when there
+    are none.  ``cache`` (shape -> followers, ``StepFixed.followers``) keeps them while the scenes do not change."""
+    cache = {} if cache is None else cache
     if shape not in cache:
         follow = np.broadcast_to((np.isfinite(scenes.alane) & (scenes.kind != NONE) & scenes.idm)[:, None, :], shape)
         if not follow.any():
@@ -239,7 +239,7 @@ def _followers(scenes: SceneBatch, shape: tuple) -> _Followers | None:
     return cache[shape]
 
 
-def lane_curvature(scenes: SceneBatch, st: WorldState) -> np.ndarray:
+def lane_curvature(scenes: SceneBatch, st: WorldState, cache: dict | None = None) -> np.ndarray:
     """(S, C, A) curvature [1/m] that keeps lane-following actors (finite ``alane``) on their lane.
 
     The lane is the route path offset by ``alane`` d (left +), curvature k / (1 − k d), driven
@@ -247,9 +247,9 @@ def lane_curvature(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     κ = κ_lane − LANE_K_HEADING·e_ψ − LANE_K_OFFSET·e_d, with e_ψ the heading error and e_d
     the offset to the actor's left of its lane.  Actors behind the window start keep theirs; a
     lane whose offset curve through a junction turn would be too tight (|k d| > MAX_LANE_BEND)
-    is driven straight across the junction (κ = 0).
+    is driven straight across the junction (κ = 0).  ``cache``: see ``_followers``.
     """
-    fo = _followers(scenes, st.ak.shape)
+    fo = _followers(scenes, st.ak.shape, cache)
     if fo is None:
         return st.ak
     i_s, i_c, i_a, path, d = fo.i_s, fo.i_c, fo.i_a, fo.path, fo.lane
@@ -300,8 +300,9 @@ def pedestrians_held(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     return ped & (ahead > 0.0) & (ahead < half_along + WALK_CLEARANCE + 0.3) & (np.abs(side) < half_side + 0.3)
 
 
-class _StepFixed(NamedTuple):
-    """What ``step`` takes from a scene batch that no step changes (``_step_fixed``)."""
+class StepFixed(NamedTuple):
+    """What ``step`` takes from a scene batch's actors and friction (``step_fixed``): valid while they do not
+    change (a rollout, a drive; closed-loop driving spawns and removes actors between steps)."""
 
     max_brake: np.ndarray  # (S, 1) [m/s²] −EGO_MAX_BRAKE μ: the ego's braking bound
     grip: np.ndarray  # (S, 1) [m/s²] μ g: the lateral acceleration bound
@@ -310,26 +311,24 @@ class _StepFixed(NamedTuple):
     walker: np.ndarray | None  # (S, 1, A) bool: pedestrians that walk (not IDM); None: there are none
     av_des: np.ndarray  # (S, 1, A) [m/s]
     pedestrians: bool  # the batch has pedestrians (else none is ever held)
+    followers: dict  # state shape -> the lane followers (``lane_curvature``'s cache)
 
 
-def _step_fixed(scenes: SceneBatch) -> _StepFixed:
-    """``_StepFixed`` of ``scenes`` (cached on the scene batch, which ``SceneBatch.put`` clears)."""
-    fixed = scenes.__dict__.get("_step_fixed")
-    if fixed is None:
-        mu = scenes.friction[:, None]
-        trigger = scenes.atrigger[:, None, :]
-        waiting = trigger > 0.0
-        walker = (scenes.kind == PEDESTRIAN)[:, None, :] & ~scenes.idm[:, None, :]
-        fixed = scenes.__dict__["_step_fixed"] = _StepFixed(
-            -EGO_MAX_BRAKE * mu, mu * G, trigger, waiting if waiting.any() else None,
-            walker if walker.any() else None, scenes.av_des[:, None, :], bool((scenes.kind == PEDESTRIAN).any()))
-    return fixed
+def step_fixed(scenes: SceneBatch) -> StepFixed:
+    """``StepFixed`` of ``scenes`` as they are now: pass it to every ``step`` of a rollout or drive."""
+    mu = scenes.friction[:, None]
+    trigger = scenes.atrigger[:, None, :]
+    waiting = trigger > 0.0
+    walker = (scenes.kind == PEDESTRIAN)[:, None, :] & ~scenes.idm[:, None, :]
+    return StepFixed(-EGO_MAX_BRAKE * mu, mu * G, trigger, waiting if waiting.any() else None,
+                     walker if walker.any() else None, scenes.av_des[:, None, :],
+                     bool((scenes.kind == PEDESTRIAN).any()), {})
 
 
-def _traffic(scenes: SceneBatch, st: WorldState, fx: _StepFixed):
+def _traffic(scenes: SceneBatch, st: WorldState, fx: StepFixed):
     """The traffic's decision at ``st``: (IDM accel, lane curvature, started, stopped, held) (``step``)."""
     act_a = actor_accel(scenes, st)
-    ak = lane_curvature(scenes, st)
+    ak = lane_curvature(scenes, st, fx.followers)
     if fx.waiting is None:  # no actor waits for the ego: none starts
         started = st.started.copy()
     else:
@@ -340,13 +339,15 @@ def _traffic(scenes: SceneBatch, st: WorldState, fx: _StepFixed):
     return act_a, ak, started, stopped, held
 
 
-def step(scenes: SceneBatch, st: WorldState, accel: np.ndarray, steer: np.ndarray, dt: float = DT) -> WorldState:
+def step(scenes: SceneBatch, st: WorldState, accel: np.ndarray, steer: np.ndarray, dt: float = DT,
+         fixed: StepFixed | None = None) -> WorldState:
     """Advance one step: ego kinematic bicycle under (accel [m/s^2], steer [rad]), actors by traffic.
 
     Every TRAFFIC_EVERY steps the traffic decides (IDM acceleration, lane-keeping curvature,
     waiting actors that start once the ego is within ``atrigger`` m, the stop-sign memory).
+    ``fixed``: ``step_fixed(scenes)``, made once for steps between which the scenes' actors do not change.
     """
-    fx = _step_fixed(scenes)
+    fx = step_fixed(scenes) if fixed is None else fixed
     if st.n % TRAFFIC_EVERY == 0:
         act_a, ak, started, stopped, held = _traffic(scenes, st, fx)
     else:

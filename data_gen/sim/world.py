@@ -24,7 +24,7 @@ import numpy as np
 from data_gen.schema.actions import WAYPOINT_DT
 from data_gen.sim.expert import PlanModifiers, expert_modifiers, plan
 from data_gen.sim.scene_batch import SceneBatch
-from data_gen.sim.simulator import DT, Tracker, WorldState, initial_state, overlap, step
+from data_gen.sim.simulator import DT, StepFixed, Tracker, WorldState, initial_state, overlap, step, step_fixed
 
 REPLAN_STEPS = int(round(WAYPOINT_DT / DT))  # the expert re-plans every 0.5 s (the waypoint spacing)
 
@@ -77,19 +77,20 @@ class World:
     def __init__(self, scenes: SceneBatch, state: WorldState):
         self.scenes, self.state = scenes, state
 
-    def step(self, accel: np.ndarray, steer: np.ndarray) -> WorldState:
-        """Advance one physics step under (S, C) ego controls; returns the new state."""
-        self.state = step(self.scenes, self.state, accel, steer)
+    def step(self, accel: np.ndarray, steer: np.ndarray, fixed: StepFixed | None = None) -> WorldState:
+        """Advance one physics step under (S, C) ego controls; returns the new state (``fixed``: see ``simulator.step``)."""
+        self.state = step(self.scenes, self.state, accel, steer, fixed=fixed)
         return self.state
 
     def drive(self, driver, duration_s: float) -> DriveTrace:
         """Let ``driver`` (``controls(scenes, st)``, ``advance(old, new)``) drive ``duration_s`` seconds."""
         xs, ys, yaws, vs, ts = [], [], [], [], []
         collided = np.zeros(len(self.scenes), bool)
+        fixed = step_fixed(self.scenes)  # nothing changes the scenes' actors during a drive
         for _ in range(int(round(duration_s / DT))):
             old = self.state
             accel, steer = driver.controls(self.scenes, old)
-            new = self.step(accel, steer)
+            new = self.step(accel, steer, fixed)
             driver.advance(old, new)
             collided |= overlap(self.scenes, new)[:, 0].any(-1)
             xs.append(new.ex[:, 0]), ys.append(new.ey[:, 0]), yaws.append(new.eyaw[:, 0]), vs.append(new.ev[:, 0])

@@ -18,11 +18,11 @@ from data_gen.sim.lights import light_at
 from data_gen.sim.scene_batch import EGO_LENGTH, RED, SceneBatch
 from data_gen.sim.simulator import (
     DT,
+    Relative,
     Tracker,
     WorldState,
     controls_of,
     initial_state,
-    Relative,
     overlap,
     relative,
     step,

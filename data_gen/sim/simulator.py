@@ -135,31 +135,54 @@ def idm_accel(v, v_des, gap, v_lead, accel=IDM_ACCEL, brake=IDM_COMFORT_BRAKE, t
     return accel * (free - (s_star / np.maximum(gap, 0.1)) ** 2)
 
 
-def _nearest_leader(scenes: SceneBatch, st: WorldState, i_s, i_a):
+class _Leading(NamedTuple):
+    """The IDM actors of a scene batch and what their leader search takes from the scenes (``_leading``)."""
+
+    i_s: np.ndarray  # (N,) scene and slot of each IDM actor
+    i_a: np.ndarray
+    olen: np.ndarray  # (N, 1, A+1) [m] length of each object of its scene (the actors, then the ego)
+    present: np.ndarray  # (N, 1, A+1) bool: the object exists
+    match: np.ndarray  # (N, 1, A+1) [m] |lateral| within which an object is in the actor's way
+    length: np.ndarray  # (N, 1, 1) [m] the actor's length
+
+
+def _leading(scenes: SceneBatch, cache: dict | None = None) -> _Leading:
+    """``_Leading`` of ``scenes`` (kept in ``cache``, ``StepFixed.cache``, while the scenes do not change)."""
+    if cache is not None and "leading" in cache:
+        return cache["leading"]
+    i_s, i_a = np.nonzero(scenes.idm & (scenes.kind != NONE))  # only IDM actors decide: a gather, N of them
+    olen = np.concatenate([scenes.alength, np.full((len(scenes), 1), EGO_LENGTH)], axis=-1)[i_s][:, None, :]
+    present = np.concatenate([scenes.kind != NONE, np.ones((len(scenes), 1), bool)], axis=-1)[i_s][:, None, :]
+    owid = np.concatenate([scenes.awidth, np.full((len(scenes), 1), EGO_WIDTH)], axis=-1)[i_s][:, None, :]
+    match = np.maximum(LANE_MATCH, 0.5 * (scenes.awidth[i_s, i_a][:, None, None] + owid) + FOOTPRINT_MARGIN)
+    out = _Leading(i_s, i_a, olen, present, match, scenes.alength[i_s, i_a][:, None, None])
+    if cache is not None:
+        cache["leading"] = out
+    return out
+
+
+def _nearest_leader(st: WorldState, ld: _Leading):
     """(gap [m], v_lead [m/s]), (N, C), of IDM actor (i_s, i_a)'s leader: the nearest object (ego or
     actor) ahead in its way, within LANE_MATCH of its lane (bent by its curvature κ: offset κ dx²/2) or
     with a footprint reaching into its own (a car standing across the lane in a junction leads too);
     gap bumper to bumper, v_lead along the actor's heading; inf gap without a leader."""
+    i_s, i_a = ld.i_s, ld.i_a
     ox = np.concatenate([st.ax, st.ex[..., None]], axis=-1)[i_s]  # (N, C, A+1) objects of each IDM actor's scene
     oy = np.concatenate([st.ay, st.ey[..., None]], axis=-1)[i_s]
-    oyaw = np.concatenate([st.ayaw, st.eyaw[..., None]], axis=-1)[i_s]
-    ov = np.concatenate([st.av, st.ev[..., None]], axis=-1)[i_s]
-    olen = np.concatenate([scenes.alength, np.full((len(scenes), 1), EGO_LENGTH)], axis=-1)[i_s][:, None, :]
-    present = np.concatenate([scenes.kind != NONE, np.ones((len(scenes), 1), bool)], axis=-1)[i_s][:, None, :]
     xi, yi, yawi = (a[i_s, :, i_a][..., None] for a in (st.ax, st.ay, st.ayaw))  # (N, C, 1)
     c, sn = np.cos(yawi), np.sin(yawi)
     dx = (ox - xi) * c + (oy - yi) * sn
     dy = -(ox - xi) * sn + (oy - yi) * c
     kappa = st.ak[i_s, :, i_a][..., None]
-    owid = np.concatenate([scenes.awidth, np.full((len(scenes), 1), EGO_WIDTH)], axis=-1)[i_s][:, None, :]
-    match = np.maximum(LANE_MATCH, 0.5 * (scenes.awidth[i_s, i_a][:, None, None] + owid) + FOOTPRINT_MARGIN)
-    in_lane = present & (dx > 0.0) & (np.abs(dy - 0.5 * kappa * dx ** 2) < match)
+    in_lane = ld.present & (dx > 0.0) & (np.abs(dy - 0.5 * kappa * dx ** 2) < ld.match)
     in_lane[np.arange(len(i_s)), :, i_a] = False  # not its own leader
-    length = scenes.alength[i_s, i_a][:, None, None]
-    gap = np.where(in_lane, dx - 0.5 * (length + olen), np.inf)
+    gap = np.where(in_lane, dx - 0.5 * (ld.length + ld.olen), np.inf)
     lead = np.argmin(gap, axis=-1)[..., None]
     gap_min = np.take_along_axis(gap, lead, -1)[..., 0]
-    v_lead = np.take_along_axis(ov * np.cos(oyaw - yawi), lead, -1)[..., 0]
+    # the leader's speed along the actor's heading, of the leader only
+    oyaw = np.take_along_axis(np.concatenate([st.ayaw, st.eyaw[..., None]], axis=-1)[i_s], lead, -1)
+    ov = np.take_along_axis(np.concatenate([st.av, st.ev[..., None]], axis=-1)[i_s], lead, -1)
+    v_lead = (ov * np.cos(oyaw - yawi))[..., 0]
     return gap_min, v_lead
 
 
@@ -180,20 +203,21 @@ def _stop_line_gap(scenes: SceneBatch, st: WorldState, i_s, i_a):
     return np.where(must_stop, np.maximum(line_gap + IDM_MIN_GAP - 1.0, 0.1), np.inf)
 
 
-def actor_accel(scenes: SceneBatch, st: WorldState) -> np.ndarray:
+def actor_accel(scenes: SceneBatch, st: WorldState, cache: dict | None = None) -> np.ndarray:
     """(S, C, A) IDM acceleration of IDM actors (0 for the others).
 
     Leaders: the nearest object (ego or actor) ahead within LANE_MATCH of the actor's lane
     (lane bent by its curvature κ: expected offset κ dx²/2); light-obeying actors also see
     their stop line (aline_x, aline_y) as a standing leader while their light (the ego
     approach's or the cross road's, ``alight``) is not green (yellow only when they can still
-    stop at IDM_COMFORT_BRAKE).
+    stop at IDM_COMFORT_BRAKE).  ``cache``: see ``_leading``.
     """
     out = np.zeros(st.ax.shape)
-    i_s, i_a = np.nonzero(scenes.idm & (scenes.kind != NONE))  # only IDM actors decide: a gather, N of them
+    ld = _leading(scenes, cache)
+    i_s, i_a = ld.i_s, ld.i_a
     if len(i_s) == 0:
         return out
-    gap_min, v_lead = _nearest_leader(scenes, st, i_s, i_a)
+    gap_min, v_lead = _nearest_leader(st, ld)
     line_gap = _stop_line_gap(scenes, st, i_s, i_a)
     use_line = line_gap < gap_min
     gap_min = np.where(use_line, line_gap, gap_min)
@@ -224,19 +248,20 @@ class _Followers(NamedTuple):
 
 def _followers(scenes: SceneBatch, shape: tuple, cache: dict | None = None) -> _Followers | None:
     """Lane followers (finite ``alane``, present, IDM) of ``scenes`` at state shape ``shape``; None when there
-    are none.  ``cache`` (shape -> followers, ``StepFixed.followers``) keeps them while the scenes do not change."""
+    are none.  ``cache`` (``StepFixed.cache``) keeps them while the scenes do not change."""
     cache = {} if cache is None else cache
-    if shape not in cache:
+    key = ("followers", shape)
+    if key not in cache:
         follow = np.broadcast_to((np.isfinite(scenes.alane) & (scenes.kind != NONE) & scenes.idm)[:, None, :], shape)
         if not follow.any():
-            cache[shape] = None
+            cache[key] = None
         else:
             i_s, i_c, i_a = np.nonzero(follow)  # only the lane followers: a gather, not the (S, C, A) block
             path = scenes.route_path()[i_s]
-            cache[shape] = _Followers(i_s, i_c, i_a, path, scenes.alane[i_s, i_a],
-                                      path.l_a + path.l_b + path.l_c + 30.0, path.l_a, path.l_a + path.l_b,
-                                      scenes.junction[i_s])
-    return cache[shape]
+            cache[key] = _Followers(i_s, i_c, i_a, path, scenes.alane[i_s, i_a],
+                                    path.l_a + path.l_b + path.l_c + 30.0, path.l_a, path.l_a + path.l_b,
+                                    scenes.junction[i_s])
+    return cache[key]
 
 
 def lane_curvature(scenes: SceneBatch, st: WorldState, cache: dict | None = None) -> np.ndarray:
@@ -311,7 +336,7 @@ class StepFixed(NamedTuple):
     walker: np.ndarray | None  # (S, 1, A) bool: pedestrians that walk (not IDM); None: there are none
     av_des: np.ndarray  # (S, 1, A) [m/s]
     pedestrians: bool  # the batch has pedestrians (else none is ever held)
-    followers: dict  # state shape -> the lane followers (``lane_curvature``'s cache)
+    cache: dict  # what ``actor_accel`` and ``lane_curvature`` gather once (IDM actors, lane followers by shape)
 
 
 def step_fixed(scenes: SceneBatch) -> StepFixed:
@@ -327,8 +352,8 @@ def step_fixed(scenes: SceneBatch) -> StepFixed:
 
 def _traffic(scenes: SceneBatch, st: WorldState, fx: StepFixed):
     """The traffic's decision at ``st``: (IDM accel, lane curvature, started, stopped, held) (``step``)."""
-    act_a = actor_accel(scenes, st)
-    ak = lane_curvature(scenes, st, fx.followers)
+    act_a = actor_accel(scenes, st, fx.cache)
+    ak = lane_curvature(scenes, st, fx.cache)
     if fx.waiting is None:  # no actor waits for the ego: none starts
         started = st.started.copy()
     else:

@@ -24,7 +24,16 @@ import numpy as np
 from data_gen.schema.actions import WAYPOINT_DT
 from data_gen.sim.expert import PlanModifiers, expert_modifiers, plan
 from data_gen.sim.scene_batch import SceneBatch
-from data_gen.sim.simulator import DT, StepFixed, Tracker, WorldState, initial_state, overlap, step, step_fixed
+from data_gen.sim.simulator import (
+    DT,
+    StepFixed,
+    Tracker,
+    WorldState,
+    initial_state,
+    overlap,
+    step,
+    step_fixed,
+)
 
 REPLAN_STEPS = int(round(WAYPOINT_DT / DT))  # the expert re-plans every 0.5 s (the waypoint spacing)
 

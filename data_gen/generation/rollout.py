@@ -18,12 +18,15 @@ from data_gen.sim.lights import light_at
 from data_gen.sim.scene_batch import EGO_LENGTH, RED, SceneBatch
 from data_gen.sim.simulator import (
     DT,
+    Relative,
     Tracker,
     WorldState,
     controls_of,
     initial_state,
     overlap,
+    relative,
     step,
+    step_fixed,
     time_to_collision,
 )
 
@@ -85,13 +88,12 @@ class _Running:
         self.excess_sum += np.maximum(st.ev - limit, 0.0)
         self.max_lat_accel = np.maximum(self.max_lat_accel, np.abs(st.ev * yaw_rate))
 
-    def collisions(self, scenes: SceneBatch, st: WorldState) -> None:
-        """Footprint overlaps by actor kind; the ego speed at the first one."""
-        hit = overlap(scenes, st)
+    def collisions(self, scenes: SceneBatch, st: WorldState, kinds: np.ndarray, rel: Relative) -> None:
+        """Footprint overlaps by actor kind (``kinds``: (S, 1, 4, A) bool, actor slot of kind k); the ego
+        speed at the first one."""
+        hit = overlap(scenes, st, rel)
         self.collision_speed = np.where(hit.any(-1) & ~self.collision.any(-1), st.ev, self.collision_speed)
-        kind = scenes.kind[:, None, :]
-        for k in range(4):
-            self.collision[..., k] |= (hit & (kind == k)).any(-1)
+        self.collision |= (hit[..., None, :] & kinds).any(-1)
 
 
 def _off_road(scenes: SceneBatch, st: WorldState, lat: np.ndarray) -> np.ndarray:
@@ -102,10 +104,9 @@ def _off_road(scenes: SceneBatch, st: WorldState, lat: np.ndarray) -> np.ndarray
     out = np.nonzero(excess > 0.0)
     if len(out[0]):
         sc = out[0]
-        window = {k: getattr(scenes, k)[sc] for k in ("k_c", "x0", "y0", "th0")}
-        excess[out] = road.drivable_excess(st.ex[out], st.ey[out], scenes.k_a[sc], scenes.l_a[sc],
-                                           scenes.branches[sc], left_w[sc, 0], right_w[sc, 0],
-                                           l_c=scenes.l_c[sc], has_junction=scenes.junction[sc], **window)
+        paths = tuple(p[sc] for p in scenes.branch_paths())
+        excess[out] = road.excess_beyond(st.ex[out], st.ey[out], paths, scenes.branches[sc], left_w[sc, 0],
+                                         right_w[sc, 0])
     return excess
 
 
@@ -143,6 +144,8 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: Wo
     run = _Running.start(n_s, n_c)
     s_prev, _ = path.project(st.ex, st.ey)
     s_start = s_prev
+    fixed = step_fixed(scenes)
+    kinds = (scenes.kind[:, None, None, :] == np.arange(4)[:, None])  # (S, 1, 4, A) slot holds kind k
     first = None
     trace = []
     n_steps = int(round(horizon_s / DT))
@@ -150,16 +153,18 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: Wo
         accel, steer = tracker.controls(st) if controls is None else controls(st)
         if first is None:
             first = controls_of(accel, steer, scenes)
-        new = step(scenes, st, accel, steer)
+        new = step(scenes, st, accel, steer, fixed=fixed)
         tracker.advance(st, new)
         yaw_rate = (new.eyaw - st.eyaw) / DT
         st = new
         trace.append((st.ex, st.ey, st.eyaw, st.ev))
         run.dynamics(st, yaw_rate, limit)
-        if (i + 1) % COLLISION_EVERY == 0:
-            run.collisions(scenes, st)
-        if (i + 1) % TTC_EVERY == 0:
-            run.min_ttc = np.minimum(run.min_ttc, time_to_collision(scenes, st, TTC_CAP))
+        collide, ttc = (i + 1) % COLLISION_EVERY == 0, (i + 1) % TTC_EVERY == 0
+        rel = relative(st) if collide or ttc else None
+        if collide:
+            run.collisions(scenes, st, kinds, rel)
+        if ttc:
+            run.min_ttc = np.minimum(run.min_ttc, time_to_collision(scenes, st, TTC_CAP, rel))
         if (i + 1) % MEASURE_EVERY == 0:
             s_prev = _route_measures(run, scenes, st, path, s_prev)
     return RolloutMeasures(run.collision, run.collision_speed, run.red_light, run.min_ttc, run.off_road,

@@ -23,6 +23,7 @@ acceleration v·ω (μ g): too fast in a turn, the car understeers off the road.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 
@@ -134,31 +135,54 @@ def idm_accel(v, v_des, gap, v_lead, accel=IDM_ACCEL, brake=IDM_COMFORT_BRAKE, t
     return accel * (free - (s_star / np.maximum(gap, 0.1)) ** 2)
 
 
-def _nearest_leader(scenes: SceneBatch, st: WorldState, i_s, i_a):
+class _Leading(NamedTuple):
+    """The IDM actors of a scene batch and what their leader search takes from the scenes (``_leading``)."""
+
+    i_s: np.ndarray  # (N,) scene and slot of each IDM actor
+    i_a: np.ndarray
+    olen: np.ndarray  # (N, 1, A+1) [m] length of each object of its scene (the actors, then the ego)
+    present: np.ndarray  # (N, 1, A+1) bool: the object exists
+    match: np.ndarray  # (N, 1, A+1) [m] |lateral| within which an object is in the actor's way
+    length: np.ndarray  # (N, 1, 1) [m] the actor's length
+
+
+def _leading(scenes: SceneBatch, cache: dict | None = None) -> _Leading:
+    """``_Leading`` of ``scenes`` (kept in ``cache``, ``StepFixed.cache``, while the scenes do not change)."""
+    if cache is not None and "leading" in cache:
+        return cache["leading"]
+    i_s, i_a = np.nonzero(scenes.idm & (scenes.kind != NONE))  # only IDM actors decide: a gather, N of them
+    olen = np.concatenate([scenes.alength, np.full((len(scenes), 1), EGO_LENGTH)], axis=-1)[i_s][:, None, :]
+    present = np.concatenate([scenes.kind != NONE, np.ones((len(scenes), 1), bool)], axis=-1)[i_s][:, None, :]
+    owid = np.concatenate([scenes.awidth, np.full((len(scenes), 1), EGO_WIDTH)], axis=-1)[i_s][:, None, :]
+    match = np.maximum(LANE_MATCH, 0.5 * (scenes.awidth[i_s, i_a][:, None, None] + owid) + FOOTPRINT_MARGIN)
+    out = _Leading(i_s, i_a, olen, present, match, scenes.alength[i_s, i_a][:, None, None])
+    if cache is not None:
+        cache["leading"] = out
+    return out
+
+
+def _nearest_leader(st: WorldState, ld: _Leading):
     """(gap [m], v_lead [m/s]), (N, C), of IDM actor (i_s, i_a)'s leader: the nearest object (ego or
     actor) ahead in its way, within LANE_MATCH of its lane (bent by its curvature κ: offset κ dx²/2) or
     with a footprint reaching into its own (a car standing across the lane in a junction leads too);
     gap bumper to bumper, v_lead along the actor's heading; inf gap without a leader."""
+    i_s, i_a = ld.i_s, ld.i_a
     ox = np.concatenate([st.ax, st.ex[..., None]], axis=-1)[i_s]  # (N, C, A+1) objects of each IDM actor's scene
     oy = np.concatenate([st.ay, st.ey[..., None]], axis=-1)[i_s]
-    oyaw = np.concatenate([st.ayaw, st.eyaw[..., None]], axis=-1)[i_s]
-    ov = np.concatenate([st.av, st.ev[..., None]], axis=-1)[i_s]
-    olen = np.concatenate([scenes.alength, np.full((len(scenes), 1), EGO_LENGTH)], axis=-1)[i_s][:, None, :]
-    present = np.concatenate([scenes.kind != NONE, np.ones((len(scenes), 1), bool)], axis=-1)[i_s][:, None, :]
     xi, yi, yawi = (a[i_s, :, i_a][..., None] for a in (st.ax, st.ay, st.ayaw))  # (N, C, 1)
     c, sn = np.cos(yawi), np.sin(yawi)
     dx = (ox - xi) * c + (oy - yi) * sn
     dy = -(ox - xi) * sn + (oy - yi) * c
     kappa = st.ak[i_s, :, i_a][..., None]
-    owid = np.concatenate([scenes.awidth, np.full((len(scenes), 1), EGO_WIDTH)], axis=-1)[i_s][:, None, :]
-    match = np.maximum(LANE_MATCH, 0.5 * (scenes.awidth[i_s, i_a][:, None, None] + owid) + FOOTPRINT_MARGIN)
-    in_lane = present & (dx > 0.0) & (np.abs(dy - 0.5 * kappa * dx ** 2) < match)
+    in_lane = ld.present & (dx > 0.0) & (np.abs(dy - 0.5 * kappa * dx ** 2) < ld.match)
     in_lane[np.arange(len(i_s)), :, i_a] = False  # not its own leader
-    length = scenes.alength[i_s, i_a][:, None, None]
-    gap = np.where(in_lane, dx - 0.5 * (length + olen), np.inf)
+    gap = np.where(in_lane, dx - 0.5 * (ld.length + ld.olen), np.inf)
     lead = np.argmin(gap, axis=-1)[..., None]
     gap_min = np.take_along_axis(gap, lead, -1)[..., 0]
-    v_lead = np.take_along_axis(ov * np.cos(oyaw - yawi), lead, -1)[..., 0]
+    # the leader's speed along the actor's heading, of the leader only
+    oyaw = np.take_along_axis(np.concatenate([st.ayaw, st.eyaw[..., None]], axis=-1)[i_s], lead, -1)
+    ov = np.take_along_axis(np.concatenate([st.av, st.ev[..., None]], axis=-1)[i_s], lead, -1)
+    v_lead = (ov * np.cos(oyaw - yawi))[..., 0]
     return gap_min, v_lead
 
 
@@ -179,20 +203,21 @@ def _stop_line_gap(scenes: SceneBatch, st: WorldState, i_s, i_a):
     return np.where(must_stop, np.maximum(line_gap + IDM_MIN_GAP - 1.0, 0.1), np.inf)
 
 
-def actor_accel(scenes: SceneBatch, st: WorldState) -> np.ndarray:
+def actor_accel(scenes: SceneBatch, st: WorldState, cache: dict | None = None) -> np.ndarray:
     """(S, C, A) IDM acceleration of IDM actors (0 for the others).
 
     Leaders: the nearest object (ego or actor) ahead within LANE_MATCH of the actor's lane
     (lane bent by its curvature κ: expected offset κ dx²/2); light-obeying actors also see
     their stop line (aline_x, aline_y) as a standing leader while their light (the ego
     approach's or the cross road's, ``alight``) is not green (yellow only when they can still
-    stop at IDM_COMFORT_BRAKE).
+    stop at IDM_COMFORT_BRAKE).  ``cache``: see ``_leading``.
     """
     out = np.zeros(st.ax.shape)
-    i_s, i_a = np.nonzero(scenes.idm & (scenes.kind != NONE))  # only IDM actors decide: a gather, N of them
+    ld = _leading(scenes, cache)
+    i_s, i_a = ld.i_s, ld.i_a
     if len(i_s) == 0:
         return out
-    gap_min, v_lead = _nearest_leader(scenes, st, i_s, i_a)
+    gap_min, v_lead = _nearest_leader(st, ld)
     line_gap = _stop_line_gap(scenes, st, i_s, i_a)
     use_line = line_gap < gap_min
     gap_min = np.where(use_line, line_gap, gap_min)
@@ -207,7 +232,39 @@ def actor_accel(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     return out
 
 
-def lane_curvature(scenes: SceneBatch, st: WorldState) -> np.ndarray:
+class _Followers(NamedTuple):
+    """The lane followers of a scene batch at one (S, C, A) state shape (``_followers``), gathered once."""
+
+    i_s: np.ndarray  # (N,) scene, candidate and actor slot of each follower
+    i_c: np.ndarray
+    i_a: np.ndarray
+    path: road.Path  # (N,) the route path of its scene
+    lane: np.ndarray  # (N,) [m] its lane offset d
+    covered_end: np.ndarray  # (N,) [m] end of the window's modelled pieces (+ 30 m)
+    turn_start: np.ndarray  # (N,) [m] the junction piece's start and end
+    turn_end: np.ndarray
+    junction: np.ndarray  # (N,) bool: the window has a junction
+
+
+def _followers(scenes: SceneBatch, shape: tuple, cache: dict | None = None) -> _Followers | None:
+    """Lane followers (finite ``alane``, present, IDM) of ``scenes`` at state shape ``shape``; None when there
+    are none.  ``cache`` (``StepFixed.cache``) keeps them while the scenes do not change."""
+    cache = {} if cache is None else cache
+    key = ("followers", shape)
+    if key not in cache:
+        follow = np.broadcast_to((np.isfinite(scenes.alane) & (scenes.kind != NONE) & scenes.idm)[:, None, :], shape)
+        if not follow.any():
+            cache[key] = None
+        else:
+            i_s, i_c, i_a = np.nonzero(follow)  # only the lane followers: a gather, not the (S, C, A) block
+            path = scenes.route_path()[i_s]
+            cache[key] = _Followers(i_s, i_c, i_a, path, scenes.alane[i_s, i_a],
+                                    path.l_a + path.l_b + path.l_c + 30.0, path.l_a, path.l_a + path.l_b,
+                                    scenes.junction[i_s])
+    return cache[key]
+
+
+def lane_curvature(scenes: SceneBatch, st: WorldState, cache: dict | None = None) -> np.ndarray:
     """(S, C, A) curvature [1/m] that keeps lane-following actors (finite ``alane``) on their lane.
 
     The lane is the route path offset by ``alane`` d (left +), curvature k / (1 − k d), driven
@@ -215,28 +272,26 @@ def lane_curvature(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     κ = κ_lane − LANE_K_HEADING·e_ψ − LANE_K_OFFSET·e_d, with e_ψ the heading error and e_d
     the offset to the actor's left of its lane.  Actors behind the window start keep theirs; a
     lane whose offset curve through a junction turn would be too tight (|k d| > MAX_LANE_BEND)
-    is driven straight across the junction (κ = 0).
+    is driven straight across the junction (κ = 0).  ``cache``: see ``_followers``.
     """
-    follow = np.broadcast_to((np.isfinite(scenes.alane) & (scenes.kind != NONE) & scenes.idm)[:, None, :], st.ak.shape)
-    if not follow.any():
+    fo = _followers(scenes, st.ak.shape, cache)
+    if fo is None:
         return st.ak
-    i_s, i_c, i_a = np.nonzero(follow)  # only the lane followers: a gather, not the (S, C, A) block
-    path = scenes.route_path()[i_s]
+    i_s, i_c, i_a, path, d = fo.i_s, fo.i_c, fo.i_a, fo.path, fo.lane
     yaw = st.ayaw[i_s, i_c, i_a]
     s, lat = path.project(st.ax[i_s, i_c, i_a], st.ay[i_s, i_c, i_a])
     _, _, th = path.pose(s)
     k = path.curvature_at(s)
-    d = scenes.alane[i_s, i_a]
     rev = np.cos(yaw - th) < 0.0
     sign = np.where(rev, -1.0, 1.0)
     k_lane = sign * k / np.maximum(1.0 - k * d, 0.2)
     e_psi = np.angle(np.exp(1j * (yaw - th - np.where(rev, np.pi, 0.0))))
     e_d = sign * (lat - d)
     kappa = np.clip(k_lane - LANE_K_HEADING * e_psi - LANE_K_OFFSET * e_d, -MAX_ACTOR_CURVATURE, MAX_ACTOR_CURVATURE)
-    covered = (s > 0.5) & (s < path.l_a + path.l_b + path.l_c + 30.0)  # on the window's modelled pieces
+    covered = (s > 0.5) & (s < fo.covered_end)  # on the window's modelled pieces
     ok = covered & (np.abs(lat - d) < LANE_MATCH + 1.0)
     # a lane offset as large as the turn's radius has no offset curve: that lane goes straight across
-    crossing = (np.abs(k * d) > MAX_LANE_BEND) & scenes.junction[i_s] & (s >= path.l_a) & (s < path.l_a + path.l_b)
+    crossing = (np.abs(k * d) > MAX_LANE_BEND) & fo.junction & (s >= fo.turn_start) & (s < fo.turn_end)
     kappa = np.where(crossing, 0.0, kappa)
     out = st.ak.copy()
     out[i_s[ok], i_c[ok], i_a[ok]] = kappa[ok]
@@ -270,35 +325,71 @@ def pedestrians_held(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     return ped & (ahead > 0.0) & (ahead < half_along + WALK_CLEARANCE + 0.3) & (np.abs(side) < half_side + 0.3)
 
 
-def step(scenes: SceneBatch, st: WorldState, accel: np.ndarray, steer: np.ndarray, dt: float = DT) -> WorldState:
+class StepFixed(NamedTuple):
+    """What ``step`` takes from a scene batch's actors and friction (``step_fixed``): valid while they do not
+    change (a rollout, a drive; closed-loop driving spawns and removes actors between steps)."""
+
+    max_brake: np.ndarray  # (S, 1) [m/s²] −EGO_MAX_BRAKE μ: the ego's braking bound
+    grip: np.ndarray  # (S, 1) [m/s²] μ g: the lateral acceleration bound
+    trigger: np.ndarray  # (S, 1, A) [m] ``atrigger``
+    waiting: np.ndarray | None  # (S, 1, A) bool: waiting actors (atrigger > 0); None: there are none
+    walker: np.ndarray | None  # (S, 1, A) bool: pedestrians that walk (not IDM); None: there are none
+    av_des: np.ndarray  # (S, 1, A) [m/s]
+    pedestrians: bool  # the batch has pedestrians (else none is ever held)
+    cache: dict  # what ``actor_accel`` and ``lane_curvature`` gather once (IDM actors, lane followers by shape)
+
+
+def step_fixed(scenes: SceneBatch) -> StepFixed:
+    """``StepFixed`` of ``scenes`` as they are now: pass it to every ``step`` of a rollout or drive."""
+    mu = scenes.friction[:, None]
+    trigger = scenes.atrigger[:, None, :]
+    waiting = trigger > 0.0
+    walker = (scenes.kind == PEDESTRIAN)[:, None, :] & ~scenes.idm[:, None, :]
+    return StepFixed(-EGO_MAX_BRAKE * mu, mu * G, trigger, waiting if waiting.any() else None,
+                     walker if walker.any() else None, scenes.av_des[:, None, :],
+                     bool((scenes.kind == PEDESTRIAN).any()), {})
+
+
+def _traffic(scenes: SceneBatch, st: WorldState, fx: StepFixed):
+    """The traffic's decision at ``st``: (IDM accel, lane curvature, started, stopped, held) (``step``)."""
+    act_a = actor_accel(scenes, st, fx.cache)
+    ak = lane_curvature(scenes, st, fx.cache)
+    if fx.waiting is None:  # no actor waits for the ego: none starts
+        started = st.started.copy()
+    else:
+        near = np.hypot(st.ax - st.ex[..., None], st.ay - st.ey[..., None]) < fx.trigger
+        started = st.started | near
+    stopped = st.stopped | _ego_at_stop_sign(scenes, st)
+    held = pedestrians_held(scenes, st) if fx.pedestrians else np.zeros(st.ax.shape, bool)
+    return act_a, ak, started, stopped, held
+
+
+def step(scenes: SceneBatch, st: WorldState, accel: np.ndarray, steer: np.ndarray, dt: float = DT,
+         fixed: StepFixed | None = None) -> WorldState:
     """Advance one step: ego kinematic bicycle under (accel [m/s^2], steer [rad]), actors by traffic.
 
     Every TRAFFIC_EVERY steps the traffic decides (IDM acceleration, lane-keeping curvature,
     waiting actors that start once the ego is within ``atrigger`` m, the stop-sign memory).
+    ``fixed``: ``step_fixed(scenes)``, made once for steps between which the scenes' actors do not change.
     """
+    fx = step_fixed(scenes) if fixed is None else fixed
     if st.n % TRAFFIC_EVERY == 0:
-        act_a = actor_accel(scenes, st)
-        ak = lane_curvature(scenes, st)
-        near = np.hypot(st.ax - st.ex[..., None], st.ay - st.ey[..., None]) < scenes.atrigger[:, None, :]
-        started = st.started | near
-        stopped = st.stopped | _ego_at_stop_sign(scenes, st)
-        held = pedestrians_held(scenes, st)
+        act_a, ak, started, stopped, held = _traffic(scenes, st, fx)
     else:
         act_a, ak, started, stopped, held = st.act_a, st.ak, st.started, st.stopped, st.held
-    mu = scenes.friction[:, None]
-    a = np.clip(accel, -EGO_MAX_BRAKE * mu, EGO_MAX_ACCEL)
+    a = np.clip(accel, fx.max_brake, EGO_MAX_ACCEL)
     a = np.maximum(a, -st.ev / dt)  # braking stops the car, never reverses it
     omega = st.ev * np.tan(np.clip(steer, -MAX_STEER, MAX_STEER)) / WHEELBASE
-    omega_max = mu * G / np.maximum(st.ev, 0.1)  # friction circle: v ω ≤ μ g
+    omega_max = fx.grip / np.maximum(st.ev, 0.1)  # friction circle: v ω ≤ μ g
     omega = np.clip(omega, -omega_max, omega_max)
     v_mid = st.ev + 0.5 * a * dt
     yaw_mid = st.eyaw + 0.5 * omega * dt
     # a waiting actor stands until started; then an IDM actor pulls away under IDM, a pedestrian
     # walks at av_des (standing while the ego is in its way)
-    waiting = scenes.atrigger[:, None, :] > 0.0
-    walker = (scenes.kind == PEDESTRIAN)[:, None, :] & ~scenes.idm[:, None, :]
-    av = np.where(waiting & ~started, 0.0, st.av)
-    av = np.where(walker & (started | ~waiting), np.where(held, 0.0, scenes.av_des[:, None, :]), av)
+    av = st.av if fx.waiting is None else np.where(fx.waiting & ~started, 0.0, st.av)
+    if fx.walker is not None:
+        walks = fx.walker if fx.waiting is None else fx.walker & (started | ~fx.waiting)
+        av = np.where(walks, np.where(held, 0.0, fx.av_des), av)
     av_new = np.maximum(av + act_a * dt, 0.0)
     av_mid = 0.5 * (av + av_new)
     ayaw_mid = st.ayaw + 0.5 * av_mid * ak * dt
@@ -371,11 +462,16 @@ class Tracker:
 
     def point_at(self, q):
         """Scene-frame point at arc length q [m] along the polyline."""
-        idx = np.clip((self.cum[..., 1:] < q[..., None]).sum(-1), 0, self.cum.shape[-1] - 2)[..., None]
-        c0, c1 = np.take_along_axis(self.cum, idx, -1)[..., 0], np.take_along_axis(self.cum, idx + 1, -1)[..., 0]
+        n_points = self.cum.shape[-1]
+        idx = np.clip((self.cum[..., 1:] < q[..., None]).sum(-1), 0, n_points - 2)
+        rows = self.__dict__.get("_row_starts")  # flat index of each polyline's first point
+        if rows is None or rows.shape != idx.shape:
+            rows = self.__dict__["_row_starts"] = np.arange(idx.size).reshape(idx.shape) * n_points
+        at = rows + idx
+        cum, px, py = (np.ascontiguousarray(a).reshape(-1) for a in (self.cum, self.px, self.py))
+        c0, c1 = cum[at], cum[at + 1]
         f = np.clip((q - c0) / np.maximum(c1 - c0, 1e-9), 0.0, 1.0)
-        x0, x1 = np.take_along_axis(self.px, idx, -1)[..., 0], np.take_along_axis(self.px, idx + 1, -1)[..., 0]
-        y0, y1 = np.take_along_axis(self.py, idx, -1)[..., 0], np.take_along_axis(self.py, idx + 1, -1)[..., 0]
+        x0, x1, y0, y1 = px[at], px[at + 1], py[at], py[at + 1]
         return x0 + f * (x1 - x0), y0 + f * (y1 - y0)
 
     def controls(self, st: WorldState):
@@ -433,15 +529,31 @@ def ego_frame(st: WorldState):
     return dx * c + dy * s, -dx * s + dy * c
 
 
-def overlap(scenes: SceneBatch, st: WorldState) -> np.ndarray:
+class Relative(NamedTuple):
+    """Actor positions relative to the ego and both headings' cosines and sines (``relative``)."""
+
+    dx: np.ndarray  # (S, C, A) [m] actor x − ego x (scene frame)
+    dy: np.ndarray  # (S, C, A) [m]
+    ec: np.ndarray  # (S, C, 1) cos of the ego heading
+    es: np.ndarray  # (S, C, 1) sin of the ego heading
+    ac: np.ndarray  # (S, C, A) cos of the actor heading
+    as_: np.ndarray  # (S, C, A) sin of the actor heading
+
+
+def relative(st: WorldState) -> Relative:
+    """The geometry ``overlap`` and ``time_to_collision`` share (computed once when both are wanted)."""
+    return Relative(st.ax - st.ex[..., None], st.ay - st.ey[..., None], np.cos(st.eyaw)[..., None],
+                    np.sin(st.eyaw)[..., None], np.cos(st.ayaw), np.sin(st.ayaw))
+
+
+def overlap(scenes: SceneBatch, st: WorldState, rel: Relative | None = None) -> np.ndarray:
     """(S, C, A) bool: the ego and actor footprints (oriented rectangles) intersect.
 
     Separating-axis test: two rectangles are disjoint iff along one of their four edge
     normals n the centre offset |d·n| exceeds the sum of their half-extents projected on n.
+    ``rel``: ``relative(st)`` when already at hand.
     """
-    dx, dy = st.ax - st.ex[..., None], st.ay - st.ey[..., None]
-    ec, es = np.cos(st.eyaw)[..., None], np.sin(st.eyaw)[..., None]
-    ac, as_ = np.cos(st.ayaw), np.sin(st.ayaw)
+    dx, dy, ec, es, ac, as_ = relative(st) if rel is None else rel
     hl_e, hw_e = 0.5 * EGO_LENGTH, 0.5 * EGO_WIDTH
     hl_a, hw_a = 0.5 * scenes.alength[:, None, :], 0.5 * scenes.awidth[:, None, :]
     cross = np.abs(ec * ac + es * as_)  # |cos(relative yaw)|
@@ -456,16 +568,17 @@ def overlap(scenes: SceneBatch, st: WorldState) -> np.ndarray:
     return (scenes.kind != NONE)[:, None, :] & ~apart
 
 
-def time_to_collision(scenes: SceneBatch, st: WorldState, cap: float) -> np.ndarray:
+def time_to_collision(scenes: SceneBatch, st: WorldState, cap: float, rel: Relative | None = None) -> np.ndarray:
     """(S, C) constant-velocity TTC [s] to the nearest conflict, ``cap`` when none.
 
     With p, w the actor's position and velocity relative to the ego and r the sum of the
     two footprints' radii, the closest approach is at t* = −p·w/|w|² with distance d;
-    when d < r the circles touch at t* − sqrt(r² − d²)/|w|.
+    when d < r the circles touch at t* − sqrt(r² − d²)/|w|.  ``rel``: ``relative(st)`` when at hand.
     """
-    px, py = st.ax - st.ex[..., None], st.ay - st.ey[..., None]
-    wx = st.av * np.cos(st.ayaw) - (st.ev * np.cos(st.eyaw))[..., None]
-    wy = st.av * np.sin(st.ayaw) - (st.ev * np.sin(st.eyaw))[..., None]
+    px, py, ec, es, ac, as_ = relative(st) if rel is None else rel
+    ev = st.ev[..., None]
+    wx = st.av * ac - ev * ec
+    wy = st.av * as_ - ev * es
     w2 = np.maximum(wx * wx + wy * wy, 1e-9)
     t_star = -(px * wx + py * wy) / w2
     d2 = np.maximum(px * px + py * py - (px * wx + py * wy) ** 2 / w2, 0.0)
@@ -474,4 +587,3 @@ def time_to_collision(scenes: SceneBatch, st: WorldState, cap: float) -> np.ndar
     hit = (scenes.kind != NONE)[:, None, :] & (t_star > 0.0) & (d2 < r * r)
     ttc = np.where(hit, np.maximum(touch, 0.0), cap)
     return np.minimum(ttc.min(axis=-1), cap)
-

@@ -127,8 +127,10 @@ class GenerateConfig:
     num_samples: int = 51124
     # run seed: same config + seed -> identical dataset
     seed: int = 0
-    # scenes generated together (vectorised); fixes the sample -> batch -> seed mapping
-    batch_size: int = 256
+    # scenes generated together (vectorised); fixes the sample -> batch -> seed mapping. The world steps every
+    # batch's arrays together, so a larger batch pays numpy's per-call overhead over more rows: 1,024 costs 0.53x
+    # the CPU per sample of 256 (docs/world.md, "Speed of the world"); a batch is also the unit of resume
+    batch_size: int = 1024
     # worker processes (batches are independent)
     workers: int = 2
     # action text format: waypoints (5 × 0.5 s + target speed) or controls

@@ -4,7 +4,7 @@ town: town01
 num_routes: 67
 num_samples: 51124
 seed: 0
-batch_size: 256
+batch_size: 1024
 workers: 2
 action_format: waypoints
 prompt_condition: csn

@@ -70,11 +70,17 @@ def _round_lines(cfg: OnPolicyConfig, stages: dict[str, Stage]) -> list[str]:
 
 
 def _loop_table(rows: list[dict]) -> list[str]:
-    lines = ["| policy | text | DS | 95 % CI | RC | IS | runs |", "|---|---|---:|---:|---:|---:|---:|"]
+    """DS with its CI, RC, IS, and how the runs ended and what they hit: where a policy's DS comes from."""
+    lines = ["| policy | text | DS | 95 % CI | RC | IS | runs | completed / left the route / blocked / timed out | "
+             "collisions pedestrian / vehicle / static | red lights | unparsable queries |",
+             "|---|---|---:|---:|---:|---:|---:|---|---|---:|---:|"]
     for r in rows:
+        end, hit = r.get("terminations", {}), r.get("infractions", {})
+        ends = " / ".join(str(end.get(k, 0)) for k in ("completed", "route_deviation", "blocked", "timeout"))
+        hits = " / ".join(str(hit.get(f"collision_{k}", 0)) for k in ("pedestrian", "vehicle", "static"))
         lines.append(f"| {policy_label(r['policy'])} | {r['condition']} | {r['ds_mean']:.1f} | "
                      f"[{r['ds_ci_low']:.1f}, {r['ds_ci_high']:.1f}] | {r['rc_mean']:.1f} | {r['is_mean']:.3f} | "
-                     f"{r['n']} |")
+                     f"{r['n']} | {ends} | {hits} | {hit.get('red_light', 0)} | {r.get('unparseable_actions', 0)} |")
     return lines
 
 

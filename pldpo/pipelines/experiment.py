@@ -305,7 +305,7 @@ def training_steps(cfg: ExperimentConfig, out: Path, threads: int) -> tuple[list
     data_dir, base = data.dir / "dataset", pre.dir / "model"
     drive_dir = data.dir / "pretrain" if cfg.data.pretrain_samples else data_dir  # the base policy's driving data
     o = cfg.objectives
-    shared = {k: v for k, v in to_dict(o).items() if k not in ("names", "negatives_conditions")}
+    shared = o.shared()
     steps = [Step(data, "generate the town01 data, the test dataset and the driving data", lambda: _stage_data(cfg, data)),
              Step(tiny, "build the tiny Llama and its digit tokenizer",
                   lambda: build_tiny_model_stage(cfg.model, drive_dir, tiny)),

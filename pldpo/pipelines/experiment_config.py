@@ -20,6 +20,7 @@ from pldpo.pipelines.demo import DEMO_MODEL, DemoConfig, DemoData, DemoStage, De
 from pldpo.pipelines.runner import threads_problems
 from pldpo.training.config import PAPER_BETA_BY_SCENE
 from pldpo.training.tiny_model import TinyModelSpec
+from pldpo_core.config import to_dict
 
 __all__ = ["ExperimentConfig", "OBJECTIVES", "QUICK", "row_records", "paired_rows", "offline_paired",
            "risk_metrics", "objective_overrides", "fmt_num", "policy_label"]
@@ -112,6 +113,10 @@ class ExpObjectives:
         problems += [f"negatives_conditions has unknown condition {c!r} (known: {', '.join(TEXT_CONDITIONS)})"
                      for c in self.negatives_conditions if c not in TEXT_CONDITIONS]
         return problems
+
+    def shared(self) -> dict:
+        """The settings every objective's stage key holds (all but which objectives run and the negatives' filter)."""
+        return {k: v for k, v in to_dict(self).items() if k not in ("names", "negatives_conditions")}
 
     def beta_fixed(self) -> float:
         return float(self.fixed_beta if self.fixed_beta is not None else np.mean(list(self.beta_by_scene.values())))

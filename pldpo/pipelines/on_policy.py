@@ -121,7 +121,7 @@ def _stage_round_training(cfg: OnPolicyConfig, k: int, start: Path, data_dir: Pa
 def _round_steps(cfg: OnPolicyConfig, out: Path, base: Policy, data: Stage, threads: int) -> tuple[list[Step], dict]:
     """collect → PL-DPO-NLL for every round; returns the steps and the rounds' policies by name."""
     r, o = cfg.rounds, cfg.objectives
-    shared = {n: v for n, v in to_dict(o).items() if n not in ("names", "negatives_conditions")}
+    shared = o.shared()
     collect_settings = (to_dict(cfg.collect), r.samples, r.seed, r.batch_size, cfg.data.prompt_condition)
     steps, policies, current, data_keys = [], {}, base, []
     for k in range(1, r.count + 1):

@@ -67,7 +67,7 @@ from pldpo.pipelines.runner import Stage, Step, run_stages, stage_key, use_threa
 from pldpo.policy import load_policy
 from pldpo_core.config import load_config, save_config, to_dict
 
-__all__ = ["run_iterate", "Policy", "closed_loop_rows", "paired_all", "write_closed_loop"]
+__all__ = ["run_iterate", "Policy", "closed_loop_rows", "paired_all", "pooled_rows", "write_closed_loop"]
 
 CLOSED_LOOP_METRICS = ("ds", "rc", "is")
 
@@ -190,7 +190,8 @@ def _loop_comparisons(cfg: OnPolicyConfig) -> list[tuple[str, str, str]]:
 def write_closed_loop(cfg: OnPolicyConfig, loops: dict[str, Stage], folder: Path) -> None:
     """Every policy's closed-loop rows side by side in ``folder``: ``results.json``, ``paired.json`` (DS, RC, IS),
     ``by_town.json`` (DS, town01 against the other towns), ``ds.png``, ``paired.png`` and, with the second seed
-    set, ``second_seeds/`` and ``stability.json`` (the DS verdicts of both sets)."""
+    set, ``second_seeds/``, ``stability.json`` (the DS verdicts of both sets) and ``pooled.json`` (the paired
+    differences over both sets' runs together)."""
     sets = {"results.json": folder, "second_seeds.json": folder / "second_seeds"}
     paired = {}
     for file, out in sets.items():
@@ -208,6 +209,15 @@ def write_closed_loop(cfg: OnPolicyConfig, loops: dict[str, Stage], folder: Path
     if len(paired) == 2:
         ds = [[p for p in ps if p["metric"] == "ds"] for ps in paired.values()]
         (folder / "stability.json").write_text(json.dumps(stability(*ds), indent=1) + "\n")
+        both = pooled_rows(*(json.loads((out / "results.json").read_text()) for out in sets.values()))
+        (folder / "pooled.json").write_text(json.dumps(paired_all(cfg, both), indent=1) + "\n")
+
+
+def pooled_rows(first: list[dict], second: list[dict]) -> list[dict]:
+    """The rows of both seed sets as one: every configuration's runs of the two (disjoint) seed sets together, so
+    its paired differences are taken over twice the pairs (the MDE shrinks by about √2)."""
+    runs = {r["config"]: r["routes"] for r in second}
+    return [{**r, "routes": r["routes"] + runs[r["config"]]} for r in first if r["config"] in runs]
 
 
 # --------------------------------------------------------------------------- #

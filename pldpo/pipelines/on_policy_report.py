@@ -102,7 +102,9 @@ def _closed_loop_lines(cfg: OnPolicyConfig, out: Path) -> list[str]:
         lines += [f"### Paired DS, {town} runs only", "", *paired_table(diffs), ""]
     if (loop / "stability.json").exists():
         lines += [f"### Stability: route seeds + {c.stability_seed_offset}", "",
-                  *stability_table(json.loads((loop / "stability.json").read_text())), ""]
+                  *stability_table(json.loads((loop / "stability.json").read_text())), "",
+                  "### Paired DS, both seed sets pooled", "",
+                  *paired_table([p for p in json.loads((loop / "pooled.json").read_text()) if p["metric"] == "ds"]), ""]
     return lines
 
 
@@ -140,18 +142,28 @@ def _answer(paired: list[dict], a: str, b: str, metric: str) -> str:
             f"(MDE {fmt_num(hit['mde'], f'.{digits}f')}, {hit['n']} pairs): {hit['verdict']}")
 
 
+def _loop_answers(cfg: OnPolicyConfig, loop: Path) -> list[str]:
+    """Closed-loop DS of every round against SFT and off-policy PL-DPO-NLL, and of the last round against the
+    first: per seed set, and over both sets pooled when there is a second one."""
+    cond, k = cfg.closed_loop.conditions[0], cfg.rounds.count
+    sets = {"first seed set": loop / "paired.json", "second seed set": loop / "second_seeds" / "paired.json",
+            "both pooled": loop / "pooled.json"}
+    sets = {name: json.loads(path.read_text()) for name, path in sets.items() if path.exists()}
+    pairs = [(round_name(j), b, f"round {j} − {label}") for j in range(1, k + 1)
+             for b, label in ((SFT, "SFT"), (OFF_POLICY, "off-policy PL-DPO-NLL"))]
+    pairs += [(round_name(k), round_name(1), f"round {k} − round 1")] if k > 1 else []
+    lines = []
+    for a, b, label in pairs:
+        cells = "; ".join(f"{name} {_answer(p, f'{a}+{cond}', f'{b}+{cond}', 'ds')}" for name, p in sets.items())
+        lines.append(f"- Closed loop ({cond}), {label}: {cells}")
+    return lines
+
+
 def _answer_lines(cfg: OnPolicyConfig, out: Path, offline: list[dict]) -> list[str]:
-    last, cond, k = round_name(cfg.rounds.count), cfg.closed_loop.conditions[0], cfg.rounds.count
+    last, k = round_name(cfg.rounds.count), cfg.rounds.count
     lines = ["## The answers", ""]
     if (out / "closed_loop" / "paired.json").exists():
-        paired = json.loads((out / "closed_loop" / "paired.json").read_text())
-        ids = {n: f"{n}+{cond}" for n in (last, SFT, OFF_POLICY, round_name(1))}
-        lines += [f"- Closed loop ({cond}), round {k} − SFT: {_answer(paired, ids[last], ids[SFT], 'ds')}",
-                  f"- Closed loop ({cond}), round {k} − off-policy PL-DPO-NLL: "
-                  f"{_answer(paired, ids[last], ids[OFF_POLICY], 'ds')}"]
-        if k > 1:
-            lines.append(f"- Closed loop ({cond}), round {k} − round 1: "
-                         f"{_answer(paired, ids[last], ids[round_name(1)], 'ds')}")
+        lines += _loop_answers(cfg, out / "closed_loop")
     oc = cfg.offline.conditions[0]
     lines += [f"- Offline generated-action risk ({oc}), round {k} − SFT: {_answer(offline, last, SFT, 'risk')}",
               f"- Offline generated-action risk ({oc}), round {k} − off-policy: "

@@ -69,6 +69,8 @@ def test_quick_rounds_collect_with_the_previous_policy_and_resume(tmp_path, caps
     seeds = [{x["seed"] for x in json.loads((out / "closed_loop" / f).read_text())[0]["routes"]}
              for f in ("results.json", "second_seeds/results.json")]
     assert seeds[0].isdisjoint(seeds[1])
+    pooled = json.loads((out / "closed_loop" / "pooled.json").read_text())  # both sets' pairs together
+    assert {p["n"] for p in pooled} == {2}
     capsys.readouterr()
 
     run_iterate(out, YAML, quick)  # everything up to date

@@ -67,7 +67,8 @@ from pldpo.pipelines.runner import Stage, Step, run_stages, stage_key, use_threa
 from pldpo.policy import load_policy
 from pldpo_core.config import load_config, save_config, to_dict
 
-__all__ = ["run_iterate", "Policy", "closed_loop_rows", "paired_all", "pooled_rows", "write_closed_loop"]
+__all__ = ["run_iterate", "Policy", "closed_loop_rows", "paired_all", "pooled_rows", "write_closed_loop",
+           "keep_riskiest"]
 
 CLOSED_LOOP_METRICS = ("ds", "rc", "is")
 
@@ -96,13 +97,30 @@ def _stage_collect(cfg: OnPolicyConfig, k: int, policy: Policy, stage: Stage, th
     stage.finish(threads=threads, **{k: v for k, v in summary.items() if k != "label_checks_rows"})
 
 
+def keep_riskiest(row: dict, k: int) -> dict:
+    """``row`` with only its ``k`` riskiest rejected candidates (the last ``k``: rejected are least risky first),
+    every per-candidate column cut alike (``source`` and ``risk_components`` hold the chosen first)."""
+    if len(row["rejected"]) <= k:
+        return row
+    cut = {name: row[name][-k:] for name in ("rejected", *dataset_io.REJECTED_LISTS)}
+    cut["source"] = row["source"][:1] + row["source"][1:][-k:]
+    comps = json.loads(row["risk_components"])
+    cut["risk_components"] = json.dumps(comps[:1] + comps[1:][-k:])
+    return {**row, **cut}
+
+
 def _round_rows(cfg: OnPolicyConfig, k: int, data_dir: Path, stage: Stage) -> Path:
     """The training rows of round ``k`` (``rounds.data``): its collection's folder, or a dataset of every round's
-    rows so far (+ the generated data) written to ``stage.dir/data`` with the columns all of them share."""
+    rows so far (+ the generated data) written to ``stage.dir/data`` with the columns all of them share; with
+    ``rounds.max_rejected`` the collected rows keep only that many rejected candidates (:func:`keep_riskiest`)."""
     own = [stage.dir.parent / f"round-{j}-data" / "dataset" for j in range(1, k + 1)]
-    if cfg.rounds.data == "round":
+    if cfg.rounds.data == "round" and cfg.rounds.max_rejected is None:
         return own[-1]
-    parts = [dataset_io.load_saved_dataset(p) for p in own + ([data_dir] if cfg.rounds.data == "with_expert" else [])]
+    own = own[-1:] if cfg.rounds.data == "round" else own
+    parts = [dataset_io.load_saved_dataset(p) for p in own]
+    if cfg.rounds.max_rejected is not None:
+        parts = [p.map(keep_riskiest, fn_kwargs={"k": cfg.rounds.max_rejected}) for p in parts]
+    parts += [dataset_io.load_saved_dataset(data_dir)] if cfg.rounds.data == "with_expert" else []
     shared = [c for c in parts[0].column_names if all(c in p.column_names for p in parts)]
     merged = datasets.concatenate_datasets([p.select_columns(shared) for p in parts])
     merged.save_to_disk(str(stage.dir / "data"))
@@ -130,7 +148,8 @@ def _round_steps(cfg: OnPolicyConfig, out: Path, base: Policy, data: Stage, thre
         start = base if r.reference == "base" else current
         used = data_keys if r.data != "round" else data_keys[-1:]
         fit = Stage(out, f"round-{k}-pldpo", stage_key("round", k, shared, r.reference, r.data, start.stage.key, used,
-                                                        data.key if r.data == "with_expert" else None))
+                                                        data.key if r.data == "with_expert" else None,
+                                                        *([r.max_rejected] if r.max_rejected is not None else [])))
         steps += [Step(col, f"round {k}: collect {r.samples} rows with {current.stage.name}'s policy",
                        lambda k=k, p=current, s=col: _stage_collect(cfg, k, p, s, threads)),
                   Step(fit, f"round {k}: LoRA PL-DPO-NLL on its rows ({r.data}), {o.max_steps} steps",

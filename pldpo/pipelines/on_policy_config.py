@@ -58,12 +58,17 @@ class IterRounds:
     reference: str = "previous"
     # round: round k's own collection; accumulated: rounds 1..k; with_expert: rounds 1..k + the generated data
     data: str = "round"
+    # each collected row trains with at most this many rejected candidates, its riskiest (null = all): a collected
+    # row holds every riskier policy sample besides the perturbations (K up to 7, against 2-3 in generated rows)
+    max_rejected: int | None = None
 
     def check(self) -> list[str]:
         problems = [f"{n} must be >= 1, got {getattr(self, n)}" for n in ("count", "samples", "batch_size")
                     if getattr(self, n) < 1]
         if self.reference not in REFERENCES:
             problems.append(f"reference must be one of {list(REFERENCES)}, got {self.reference!r}")
+        if self.max_rejected is not None and self.max_rejected < 1:
+            problems.append(f"max_rejected must be >= 1 or null, got {self.max_rejected}")
         if self.data not in ROUND_DATA:
             problems.append(f"data must be one of {list(ROUND_DATA)}, got {self.data!r}")
         return problems

@@ -9,7 +9,7 @@ from pathlib import Path
 import datasets
 import pytest
 
-from pldpo.pipelines.on_policy import run_iterate
+from pldpo.pipelines.on_policy import keep_riskiest, run_iterate
 from pldpo.pipelines.on_policy_config import QUICK, OnPolicyConfig, comparisons, policy_names
 from pldpo_core.config import ConfigError, load_config
 
@@ -24,9 +24,10 @@ def test_yaml_mirrors_the_config_defaults():
 def test_bad_settings_are_reported_at_once():
     with pytest.raises(ConfigError) as err:
         load_config(OnPolicyConfig, None, ["objectives.names=[sft]", "rounds.reference=teacher", "rounds.data=all",
-                                           "collect.iteration=2", "closed_loop.conditions=[loud]", "rounds.count=0"])
+                                           "collect.iteration=2", "closed_loop.conditions=[loud]", "rounds.count=0",
+                                           "rounds.max_rejected=0"])
     text = str(err.value)
-    for word in ("objectives.names", "teacher", "'all'", "collect.iteration", "loud", "count"):
+    for word in ("objectives.names", "teacher", "'all'", "collect.iteration", "loud", "count", "max_rejected"):
         assert word in text
 
 
@@ -93,3 +94,16 @@ def test_accumulated_rounds_from_the_base(tmp_path):
     assert not (out / "round-1-pldpo" / "merged").exists() and (out / "round-2-pldpo" / "adapter").is_dir()
     assert {r.split("@")[0] for r in datasets.load_from_disk(str(out / "round-2-data" / "dataset"))["policy_run"]} \
         == {"round-1-pldpo"}
+
+
+def test_keep_riskiest_cuts_every_candidate_column_alike():
+    comps = [{"collision": float(i)} for i in range(4)]  # the chosen's, then the rejected least risky first
+    row = {"rejected": ["a", "b", "c"], "rejected_risk": [0.2, 0.5, 0.9], "rejected_level": ["low", "low", "high"],
+           "rejected_family": ["policy", "over_speed", "policy"], "rejected_actions": [[1.0], [2.0], [3.0]],
+           "source": ["expert", "policy", "expert", "policy"], "risk_components": json.dumps(comps), "id": "x"}
+    cut = keep_riskiest(row, 2)
+    assert cut["rejected"] == ["b", "c"] and cut["rejected_risk"] == [0.5, 0.9]
+    assert cut["rejected_family"] == ["over_speed", "policy"] and cut["rejected_actions"] == [[2.0], [3.0]]
+    assert cut["source"] == ["expert", "expert", "policy"]
+    assert json.loads(cut["risk_components"]) == [comps[0], comps[2], comps[3]]
+    assert keep_riskiest(row, 3) is row and cut["id"] == "x"

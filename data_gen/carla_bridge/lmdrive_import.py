@@ -97,7 +97,7 @@ from data_gen.generation.generation_config import (
     SimulationConfig,
     finite,
 )
-from data_gen.generation.on_policy import EXPERT, ON_POLICY_FAMILIES, POLICY
+from data_gen.generation.on_policy import EXPERT, ON_POLICY_FAMILIES, POLICY, sampling_problems
 from data_gen.generation.perturbations import draw_families, draw_modifiers
 from data_gen.generation.rollout import rollout
 from data_gen.narration import render
@@ -170,15 +170,7 @@ class LMDrivePolicyConfig:
     iteration: int = 1
 
     def check(self) -> list[str]:
-        problems = []
-        for name in ("samples", "max_new_tokens", "batch_size", "iteration"):
-            if getattr(self, name) < 1:
-                problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.temperature > 0:
-            problems.append(f"temperature must be > 0, got {self.temperature}")
-        if not 0.0 < self.top_p <= 1.0:
-            problems.append(f"top_p must be in (0, 1], got {self.top_p}")
-        return problems
+        return ([f"samples must be >= 1, got {self.samples}"] if self.samples < 1 else []) + sampling_problems(self)
 
 
 @dataclass

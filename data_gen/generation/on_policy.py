@@ -51,12 +51,27 @@ from data_gen.sim.expert import candidate_paths, expert_modifiers, plan
 from data_gen.sim.scenario import snapshot
 from data_gen.sim.scene_batch import SCENE_TYPES
 
-__all__ = ["ON_POLICY_FAMILIES", "EXPERT", "POLICY", "CHOSEN_RULES", "Ranked", "branches_of", "rank_branch_points"]
+__all__ = ["ON_POLICY_FAMILIES", "EXPERT", "POLICY", "CHOSEN_RULES", "Ranked", "branches_of", "rank_branch_points",
+           "sampling_problems"]
+
 
 #: family names of on-policy candidates: the perturbation families, then the expert and the policy
 ON_POLICY_FAMILIES = (*FAMILIES, "expert", "policy")
 EXPERT, POLICY = len(FAMILIES), len(FAMILIES) + 1
 CHOSEN_RULES = ("expert", "lowest_risk")
+
+
+def sampling_problems(cfg, prefix: str = "") -> list[str]:
+    """The checks of a policy's sampling settings (``temperature`` > 0, ``top_p`` in (0, 1], and ``max_new_tokens``,
+    ``batch_size``, ``iteration`` >= 1), each problem named ``prefix`` + the field: ``pldpo collect``'s and
+    ``pldpo import-lmdrive --policy``'s settings share them."""
+    problems = [f"{prefix}{n} must be >= 1, got {getattr(cfg, n)}" for n in ("max_new_tokens", "batch_size", "iteration")
+                if getattr(cfg, n) < 1]
+    if not cfg.temperature > 0:
+        problems.append(f"{prefix}temperature must be > 0, got {cfg.temperature}")
+    if not 0.0 < cfg.top_p <= 1.0:
+        problems.append(f"{prefix}top_p must be in (0, 1], got {cfg.top_p}")
+    return problems
 
 
 class Ranked(NamedTuple):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from data_gen.generation.on_policy import CHOSEN_RULES
+from data_gen.generation.on_policy import CHOSEN_RULES, sampling_problems
 from data_gen.schema.vocab import TEXT_CONDITIONS
 from data_gen.sim.route_drive import WEATHER_PRESETS
 
@@ -45,14 +45,8 @@ class CollectConfig:
     batch_size: int = 64
 
     def check(self) -> list[str]:
-        problems = []
-        for name in ("policy_samples", "runs", "max_new_tokens", "batch_size", "iteration"):
-            if getattr(self, name) < 1:
-                problems.append(f"collect.{name} must be >= 1, got {getattr(self, name)}")
-        if not self.temperature > 0:
-            problems.append(f"collect.temperature must be > 0, got {self.temperature}")
-        if not 0.0 < self.top_p <= 1.0:
-            problems.append(f"collect.top_p must be in (0, 1], got {self.top_p}")
+        problems = [f"collect.{n} must be >= 1, got {getattr(self, n)}" for n in ("policy_samples", "runs")
+                    if getattr(self, n) < 1] + sampling_problems(self, "collect.")
         if self.chosen not in CHOSEN_RULES:
             problems.append(f"collect.chosen must be one of {list(CHOSEN_RULES)}, got {self.chosen!r}")
         for name in ("branch_every_s", "hazard_every_s"):

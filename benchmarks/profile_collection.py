@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import torch
+from profile_generation import cumulative, from_caller  # this folder: the scripts run as files
 
 from data_gen.generation.generate import generate_dataset
 from data_gen.generation.generation_config import GenerateConfig
@@ -34,11 +35,7 @@ CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "data", "town0
 def parts(stats: dict) -> dict[str, float]:
     """CPU seconds [s] per part from ``pstats.Stats(...).stats``."""
     def cum(name: str, file: str) -> float:
-        return sum(v[3] for k, v in stats.items() if k[2] == name and k[0].endswith(file))
-
-    def from_caller(name: str, file: str, caller: str) -> float:
-        return sum(ct for k, v in stats.items() if k[2] == name and k[0].endswith(file)
-                   for ck, (_, _, _, ct) in v[4].items() if ck[2] == caller)
+        return cumulative(stats, name, file)
 
     return {
         "policy: greedy driving queries": cum("__call__", "agents.py"),
@@ -46,8 +43,8 @@ def parts(stats: dict) -> dict[str, float]:
         "taking the branch points (classify every run)": cum("due", "collect.py"),
         "ranking: plans, rollouts, risk": cum("rank_branch_points", "on_policy.py"),
         "narration (prompt text, twice a row)": cum("render", "core.py"),
-        "row assembly (without its narration)": cum("make_row", "batches.py") - from_caller("render", "core.py",
-                                                                                              "make_row"),
+        "row assembly (without its narration)": cum("make_row", "batches.py") - from_caller(stats, "render", "core.py",
+                                                                                                     "make_row"),
         "world steps between queries": cum("step", "route_drive.py"),
         "writing (chunks, dataset, card figures)": cum("write_chunk", "dataset_io.py")
         + cum("save_dataset", "dataset_io.py"),

@@ -24,19 +24,26 @@ from pldpo_core.config import load_config
 CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "data", "town01.yaml")
 
 
+def cumulative(stats: dict, name: str, file: str) -> float:
+    """CPU seconds [s] spent in function ``name`` of a file ending in ``file``, callees included."""
+    return sum(v[3] for k, v in stats.items() if k[2] == name and k[0].endswith(file))
+
+
+def from_caller(stats: dict, name: str, file: str, caller: str) -> float:
+    """The part of :func:`cumulative` spent in calls from function ``caller``."""
+    return sum(ct for k, v in stats.items() if k[2] == name and k[0].endswith(file)
+               for ck, (_, _, _, ct) in v[4].items() if ck[2] == caller)
+
+
 def parts(stats: dict) -> dict[str, float]:
     """CPU seconds [s] per part from ``pstats.Stats(...).stats``."""
     def cum(name: str, file: str) -> float:
-        return sum(v[3] for k, v in stats.items() if k[2] == name and k[0].endswith(file))
-
-    def from_caller(name: str, file: str, caller: str) -> float:
-        return sum(ct for k, v in stats.items() if k[2] == name and k[0].endswith(file)
-                   for ck, (_, _, _, ct) in v[4].items() if ck[2] == caller)
+        return cumulative(stats, name, file)
 
     return {
         "drive to the branch points": cum("draw_matching_scenes", "batches.py"),
         "expert and perturbation planning": (cum("draw_perturbations", "batches.py")
-                                             + from_caller("plan", "expert.py", "_expert_round")),
+                                             + from_caller(stats, "plan", "expert.py", "_expert_round")),
         "rollouts": cum("rollout", "rollout.py"),
         "risk scoring and acceptance": sum(cum(f, "risk.py") for f in ("components", "severity", "level"))
         + cum("accept_riskier", "batches.py"),

@@ -97,12 +97,12 @@ from data_gen.generation.generation_config import (
     SimulationConfig,
     finite,
 )
-from data_gen.generation.on_policy import EXPERT, ON_POLICY_FAMILIES, POLICY, sampling_problems
+from data_gen.generation.on_policy import EXPERT, ON_POLICY_FAMILIES, POLICY, parse_samples, sampling_problems
 from data_gen.generation.perturbations import draw_families, draw_modifiers
 from data_gen.generation.rollout import rollout
 from data_gen.narration import render
 from data_gen.schema import dataset_io
-from data_gen.schema.actions import ACTION_SIZE, format_action, parse_action, round_action
+from data_gen.schema.actions import format_action, round_action
 from data_gen.schema.scene import (
     PERCEPTION_FORWARD_M,
     PERCEPTION_LATERAL_M,
@@ -702,14 +702,7 @@ def _sample_policy(policy, prompts: list[str], cfg: LMDriveImportConfig, seed: i
     if len(texts) != len(prompts) or any(len(t) != num for t in texts):
         raise ValueError(f"policy {policy.run_id}: sample() returned {[len(t) for t in texts]} texts for "
                          f"{len(prompts)} prompts x {num} samples")
-    acts = np.zeros((len(prompts), num, ACTION_SIZE["waypoints"]))
-    ok = np.zeros((len(prompts), num), bool)
-    for i, row in enumerate(texts):
-        for j, text in enumerate(row):
-            try:
-                acts[i, j], ok[i, j] = parse_action(text, "waypoints"), True
-            except ValueError:
-                pass
+    acts, ok = parse_samples(texts, num)
     stats.update(policy_samples=ok.size, policy_unparsed=int((~ok).sum()))
     return _PolicyDraws(str(policy.run_id), acts, ok)
 

@@ -46,13 +46,13 @@ from data_gen.generation.batches import (
 )
 from data_gen.generation.generation_config import GenerateConfig
 from data_gen.generation.perturbations import FAMILIES
-from data_gen.schema.actions import round_action
+from data_gen.schema.actions import ACTION_SIZE, parse_action, round_action
 from data_gen.sim.expert import candidate_paths, expert_modifiers, plan
 from data_gen.sim.scenario import snapshot
 from data_gen.sim.scene_batch import SCENE_TYPES
 
 __all__ = ["ON_POLICY_FAMILIES", "EXPERT", "POLICY", "CHOSEN_RULES", "Ranked", "branches_of", "rank_branch_points",
-           "sampling_problems"]
+           "sampling_problems", "parse_samples"]
 
 
 #: family names of on-policy candidates: the perturbation families, then the expert and the policy
@@ -73,6 +73,19 @@ def sampling_problems(cfg, prefix: str = "") -> list[str]:
         problems.append(f"{prefix}top_p must be in (0, 1], got {cfg.top_p}")
     return problems
 
+
+
+def parse_samples(texts: list[list[str]], num: int) -> tuple[np.ndarray, np.ndarray]:
+    """(S, P, 11) waypoint numbers and (S, P) parsed flags of ``num`` sampled action texts per state; a text that
+    does not parse is all zeros and False."""
+    acts, ok = np.zeros((len(texts), num, ACTION_SIZE["waypoints"])), np.zeros((len(texts), num), bool)
+    for i, row in enumerate(texts):
+        for j, text in enumerate(row):
+            try:
+                acts[i, j], ok[i, j] = parse_action(text, "waypoints"), True
+            except ValueError:
+                pass
+    return acts, ok
 
 class Ranked(NamedTuple):
     """One branch point's ranking (``rejected`` sorted; ``Accepted.family`` indexes ON_POLICY_FAMILIES)."""

@@ -41,11 +41,16 @@ from data_gen.generation.batches import make_row, prompt_condition_of
 from data_gen.generation.generate import prepare_output_dir
 from data_gen.generation.generation_config import GenerateConfig
 from data_gen.generation.label_checks import checks_to_json, consistency_checks, label_check_rows
-from data_gen.generation.on_policy import ON_POLICY_FAMILIES, POLICY, branches_of, rank_branch_points
+from data_gen.generation.on_policy import (
+    ON_POLICY_FAMILIES,
+    POLICY,
+    branches_of,
+    parse_samples,
+    rank_branch_points,
+)
 from data_gen.narration import render
 from data_gen.output_dir import output_lock
 from data_gen.schema import dataset_io
-from data_gen.schema.actions import ACTION_SIZE, parse_action
 from data_gen.sim.route_drive import RouteDrive
 from data_gen.sim.scenario import classify, snapshot
 from data_gen.sim.scene_batch import PHASES, SCENE_TYPES
@@ -86,18 +91,6 @@ class LMPolicy:
         return [texts[i * num:(i + 1) * num] for i in range(len(prompts))]
 
 
-def _parsed(texts: list[list[str]], num: int) -> tuple[np.ndarray, np.ndarray]:
-    """(S, P, 11) numbers and (S, P) parsed flags of each branch point's sampled texts."""
-    acts, ok = np.zeros((len(texts), num, ACTION_SIZE["waypoints"])), np.zeros((len(texts), num), bool)
-    for i, row in enumerate(texts):
-        for j, text in enumerate(row):
-            try:
-                acts[i, j], ok[i, j] = parse_action(text, "waypoints"), True
-            except ValueError:
-                pass
-    return acts, ok
-
-
 class _Batch:
     """The rows of one collection batch as its branch points are taken (``collect_batch``)."""
 
@@ -128,7 +121,7 @@ class _Batch:
         self.points += len(idx)
         prompts = [render(d, prompt_condition_of(i, cfg.prompt_condition)).text for d, i in zip(dicts, ids)]
         texts = self.policy.sample(prompts, ccfg.policy_samples, self.seed + self.points)
-        actions, ok = _parsed(texts, ccfg.policy_samples)
+        actions, ok = parse_samples(texts, ccfg.policy_samples)
         self.stats.update(branch_points=len(idx), policy_samples=ok.size, policy_unparsed=int((~ok).sum()))
         phase = br.snap.phase_at(br.snap.ego_s)
         for r in rank_branch_points(self.rng, br, label, actions, ok, cfg, ccfg.chosen):

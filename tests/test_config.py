@@ -17,6 +17,7 @@ CONFIG_CLASSES = {
     "data": "data_gen.generation.generation_config:GenerateConfig",
     "eval": "pldpo.evaluation.closed_loop:EvalSuite",
     "experiments": "pldpo.pipelines.experiment_config:ExperimentConfig",
+    "experiments/on_policy.yaml": "pldpo.pipelines.on_policy_config:OnPolicyConfig",  # a file of its own class
 }
 
 
@@ -87,7 +88,8 @@ def test_every_shipped_yaml_validates(path):
         assert "num_processes" in data
         return
     assert folder in CONFIG_CLASSES, f"no config class registered for configs/{folder}"
-    load_config(_cls(CONFIG_CLASSES[folder]), path)
+    spec = CONFIG_CLASSES.get(path.relative_to(ROOT / "configs").as_posix(), CONFIG_CLASSES[folder])
+    load_config(_cls(spec), path)
 
 
 def test_lists_of_dataclasses_are_validated_with_indexed_paths(tmp_path):

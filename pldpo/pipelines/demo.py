@@ -69,10 +69,10 @@ from pldpo.pipelines.common_stages import (
     run_training,
     train_vision_policy,
 )
-from pldpo.pipelines.runner import Stage, Step, run_stages, stage_key, threads_problems, use_threads
+from pldpo.pipelines.runner import Stage, Step, open_run, run_stages, stage_key, threads_problems
 from pldpo.policy import load_policy, load_vision_policy
 from pldpo.training.tiny_model import TinyModelSpec
-from pldpo_core.config import load_config, save_config, to_dict
+from pldpo_core.config import to_dict
 
 #: the demo's model and pretraining budget, chosen by the measured sweeps in docs/base_policy.md
 #: ("The base policy"): 0.93 M parameters, 2,400 steps of 16 samples at lr 1.2e-3 on all CPU cores (what fits
@@ -366,12 +366,8 @@ def _report(out: Path, stages: dict[str, Stage], cfg: DemoConfig | None = None) 
 # --------------------------------------------------------------------------- #
 def run_demo(out: str | Path, overrides: list[str] = ()) -> Path:
     """Run (or resume) every stage into ``out``; returns the report path."""
-    cfg = load_config(DemoConfig, None, overrides)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "demo_config.yaml")
+    cfg, out, threads = open_run(DemoConfig, out, None, overrides, "demo_config.yaml")
     t0 = time.perf_counter()
-    threads = use_threads(cfg.threads)
 
     data = Stage(out, "data", stage_key(to_dict(cfg.data)))
     tiny = Stage(out, "tiny_model", stage_key(to_dict(cfg.model), data.key))

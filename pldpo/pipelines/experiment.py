@@ -87,12 +87,12 @@ from pldpo.pipelines.experiment_config import (
     row_records,
 )
 from pldpo.pipelines.experiment_report import write_report
-from pldpo.pipelines.runner import Stage, Step, run_stages, stage_key, use_threads
+from pldpo.pipelines.runner import Stage, Step, open_run, run_stages, stage_key
 from pldpo.policy import generate_texts, load_vision_policy
 from pldpo.training.data import load_rows
 from pldpo.training.policy_negatives import add_policy_negatives
 from pldpo.training.vision import condition_prompts, row_prefix
-from pldpo_core.config import load_config, save_config, to_dict
+from pldpo_core.config import to_dict
 
 __all__ = ["run_experiment", "training_steps", "train_objective", "check_policy"]
 
@@ -362,11 +362,7 @@ def _check_steps(cfg: ExperimentConfig, out: Path, stages: dict[str, Stage],
 
 def run_experiment(out: str | Path, config: str | Path | None = None, overrides=()) -> Path:
     """Run (or resume) every stage into ``out``; returns the report path."""
-    cfg = load_config(ExperimentConfig, None if config is None else str(config), list(overrides))
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "experiment_config.yaml")
-    threads = use_threads(cfg.threads)
+    cfg, out, threads = open_run(ExperimentConfig, out, config, overrides, "experiment_config.yaml")
     t0 = time.perf_counter()
     steps, objectives = training_steps(cfg, out, threads)
     steps += _closed_loop_step(cfg, out, objectives)

@@ -63,9 +63,9 @@ from pldpo.pipelines.on_policy_config import (
     round_name,
 )
 from pldpo.pipelines.on_policy_report import write_report
-from pldpo.pipelines.runner import Stage, Step, run_stages, stage_key, use_threads
+from pldpo.pipelines.runner import Stage, Step, open_run, run_stages, stage_key
 from pldpo.policy import load_policy
-from pldpo_core.config import load_config, save_config, to_dict
+from pldpo_core.config import load_config, to_dict
 
 __all__ = ["run_iterate", "Policy", "closed_loop_rows", "paired_all", "pooled_rows", "write_closed_loop",
            "keep_riskiest"]
@@ -166,13 +166,12 @@ def _round_steps(cfg: OnPolicyConfig, out: Path, base: Policy, data: Stage, thre
 # --------------------------------------------------------------------------- #
 # the closed loop: one stage per policy, compared in the report
 # --------------------------------------------------------------------------- #
-def closed_loop_rows(cfg: OnPolicyConfig, suite, name: str, policy: Policy) -> list[dict]:
-    """One results row per closed-loop condition of ``policy``, its conditions driven in lockstep over the suite's
-    runs (``run_lanes``); a row's ``config`` is ``<policy>+<condition>``. Every policy drives the same routes,
-    seeds and repetitions, so the rows of two policies pair up run by run."""
+def closed_loop_rows(cfg: OnPolicyConfig, suite, name: str, generator) -> list[dict]:
+    """One results row per closed-loop condition of policy ``name`` (its text ``generator``, e.g. an
+    ``LMGenerator``), its conditions driven in lockstep over the suite's runs (``run_lanes``); a row's ``config``
+    is ``<policy>+<condition>``. Every policy drives the same routes, seeds and repetitions, so the rows of two
+    policies pair up run by run."""
     c = cfg.closed_loop
-    model, tok = load_policy(str(policy.model), adapter_dir=None if policy.adapter is None else str(policy.adapter))
-    generator = LMGenerator(model, tok, use_adapter=policy.adapter is not None)
     lanes = []
     for cond in c.conditions:
         agent = PolicyAgent(generator, cond)
@@ -187,10 +186,13 @@ def _stage_loop(cfg: OnPolicyConfig, name: str, policy: Policy, stage: Stage) ->
     """``results.json`` of one policy on the suite, and ``second_seeds.json`` on route seeds + the offset."""
     c = cfg.closed_loop
     suite = closed_loop_suite(c.policy_period_s, c.repetitions, c.route_length_m, stage)
-    (stage.dir / "results.json").write_text(json.dumps(closed_loop_rows(cfg, suite, name, policy), indent=1) + "\n")
+    model, tok = load_policy(str(policy.model), adapter_dir=None if policy.adapter is None else str(policy.adapter))
+    generator = LMGenerator(model, tok, use_adapter=policy.adapter is not None)  # loaded once for both seed sets
+    rows = closed_loop_rows(cfg, suite, name, generator)
+    (stage.dir / "results.json").write_text(json.dumps(rows, indent=1) + "\n")
     if c.stability_seed_offset:
         second = replace(suite, routes=[replace(r, seed=r.seed + c.stability_seed_offset) for r in suite.routes])
-        rows = closed_loop_rows(cfg, second, name, policy)
+        rows = closed_loop_rows(cfg, second, name, generator)
         (stage.dir / "second_seeds.json").write_text(json.dumps(rows, indent=1) + "\n")
     stage.finish()
 
@@ -212,11 +214,11 @@ def write_closed_loop(cfg: OnPolicyConfig, loops: dict[str, Stage], folder: Path
     set, ``second_seeds/``, ``stability.json`` (the DS verdicts of both sets) and ``pooled.json`` (the paired
     differences over both sets' runs together)."""
     sets = {"results.json": folder, "second_seeds.json": folder / "second_seeds"}
-    paired = {}
+    paired, rows_of = {}, {}
     for file, out in sets.items():
         if not all((st.dir / file).exists() for st in loops.values()):
             continue
-        rows = [r for st in loops.values() for r in json.loads((st.dir / file).read_text())]
+        rows = rows_of[file] = [r for st in loops.values() for r in json.loads((st.dir / file).read_text())]
         out.mkdir(parents=True, exist_ok=True)
         paired[file] = paired_all(cfg, rows)
         (out / "results.json").write_text(json.dumps(rows, indent=1) + "\n")
@@ -228,7 +230,7 @@ def write_closed_loop(cfg: OnPolicyConfig, loops: dict[str, Stage], folder: Path
     if len(paired) == 2:
         ds = [[p for p in ps if p["metric"] == "ds"] for ps in paired.values()]
         (folder / "stability.json").write_text(json.dumps(stability(*ds), indent=1) + "\n")
-        both = pooled_rows(*(json.loads((out / "results.json").read_text()) for out in sets.values()))
+        both = pooled_rows(*rows_of.values())
         (folder / "pooled.json").write_text(json.dumps(paired_all(cfg, both), indent=1) + "\n")
 
 
@@ -244,11 +246,7 @@ def pooled_rows(first: list[dict], second: list[dict]) -> list[dict]:
 # --------------------------------------------------------------------------- #
 def run_iterate(out: str | Path, config: str | Path | None = None, overrides=()) -> Path:
     """Run (or resume) every stage into ``out``; returns the report path."""
-    cfg = load_config(OnPolicyConfig, None if config is None else str(config), list(overrides))
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "on_policy_config.yaml")
-    threads = use_threads(cfg.threads)
+    cfg, out, threads = open_run(OnPolicyConfig, out, config, overrides, "on_policy_config.yaml")
     t0 = time.perf_counter()
     exp = cfg.experiment()
     steps, objectives = training_steps(exp, out, threads)

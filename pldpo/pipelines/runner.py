@@ -22,8 +22,9 @@ from pathlib import Path
 import torch
 
 from data_gen.output_dir import is_marked, mark_output_dir, remove_output_dir
+from pldpo_core.config import load_config, save_config
 
-__all__ = ["Stage", "Step", "stage_key", "run_stages", "use_threads", "threads_problems"]
+__all__ = ["Stage", "Step", "stage_key", "run_stages", "use_threads", "threads_problems", "open_run"]
 
 _MARK = "demo-stage"  # the output-dir marker of a stage folder (its name predates the experiment)
 
@@ -97,3 +98,14 @@ def use_threads(threads: int | None) -> int:
 def threads_problems(threads: int | None) -> list[str]:
     """The config check of a ``threads`` knob (the demo's and the experiment's): null or a positive count."""
     return [] if threads is None or threads > 0 else [f"threads must be > 0 or null, got {threads}"]
+
+
+def open_run(cls, out: str | Path, config: str | Path | None, overrides, saved_as: str):
+    """The start of a pipeline run: its config (``cls`` from ``config`` or the defaults, then ``overrides``), the
+    output folder (made), the resolved config saved there as ``saved_as``, and torch's threads set from
+    ``cfg.threads``. Returns (cfg, out, threads)."""
+    cfg = load_config(cls, None if config is None else str(config), list(overrides))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / saved_as)
+    return cfg, out, use_threads(cfg.threads)

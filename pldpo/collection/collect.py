@@ -13,9 +13,12 @@ action (``pldpo.evaluation.agents.PolicyAgent``, the closed-loop evaluation's ag
 **Branch points.** At each policy query (every 0.5 s) a run's current world state is classified
 (``scenario.classify``: the row's scene type) and becomes a branch point with probability 0.5 s / the mean
 gap: ``collect.branch_every_s`` in a normal scene, ``collect.hazard_every_s`` in any other, wherever the policy
-has taken it: off its lane, late at a stop line, standing. The state is copied (the drive goes on) and rendered in the
-row's text condition (``prompt_condition``, ``mixed`` by the row id as in ``generate``). The policy samples
-``collect.policy_samples`` actions from that prompt (temperature ``collect.temperature``); the samples,
+has taken it: off its lane, late at a stop line, standing.  With ``collect.scene_mix=data`` a picked state of
+type t is taken only while the batch's branch points of type t number fewer than share_t · (all taken + 1),
+share_t the data config's ``scene_mix`` over the types its drives have met (the runs in random order), so the
+rows follow the generated data's mix where the drives offer enough states of each type.
+The state is copied (the drive goes on) and rendered in the row's text condition (``prompt_condition``,
+``mixed`` by the row id as in ``generate``). The policy samples ``collect.policy_samples`` actions from that prompt (temperature ``collect.temperature``); the samples,
 the expert's action from the same state and the perturbation families are rolled out and ranked by
 ``data_gen.generation.on_policy`` (chosen: ``collect.chosen`` = expert | lowest_risk).
 
@@ -101,6 +104,8 @@ class _Batch:
         self.rows: list[dict] = []
         self.stats: Counter = Counter()
         self.points = 0
+        self.taken = np.zeros(len(SCENE_TYPES), int)  # branch points taken so far, by scene type
+        self.met = np.zeros(len(SCENE_TYPES), bool)  # scene types the batch's drives have met at a query
 
     def due(self, drive: RouteDrive) -> tuple[np.ndarray, np.ndarray]:
         """(runs whose state is a branch point now, their scene types): each active run with probability
@@ -109,7 +114,24 @@ class _Batch:
         label = classify(snapshot(drive.world.scenes, drive.world.state))
         every = np.where(label == NORMAL, c.branch_every_s, c.hazard_every_s)
         idx = np.flatnonzero(drive.active & (self.rng.random(drive.B) < QUERY_PERIOD_S / every))
+        if c.scene_mix == "data":
+            self.met[label[drive.active]] = True
+            idx = self._under_quota(self.rng.permutation(idx), label)
+        np.add.at(self.taken, label[idx], 1)
         return idx, label[idx]
+
+    def _under_quota(self, idx: np.ndarray, label: np.ndarray) -> np.ndarray:
+        """The runs of ``idx`` (in this order) whose scene type t is under its quota when reached:
+        taken_t < share_t · (taken + 1), share_t the data config's ``scene_mix`` renormalised over the types met so
+        far (the shares of those sum to 1, so one of them is always under its quota)."""
+        share = np.where(self.met, self.cfg.shares(), 0.0)
+        share, taken, keep = share / share.sum(), self.taken.copy(), []
+        for b in idx:
+            t = label[b]
+            if taken[t] < share[t] * (taken.sum() + 1):
+                taken[t] += 1
+                keep.append(b)
+        return np.sort(np.asarray(keep, int))
 
     def branch(self, drive: RouteDrive, idx: np.ndarray, label: np.ndarray) -> None:
         """Rank the branch points of runs ``idx`` (scene types ``label``) of ``drive`` now; append their rows."""

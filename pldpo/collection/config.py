@@ -8,7 +8,9 @@ from data_gen.generation.on_policy import CHOSEN_RULES, sampling_problems
 from data_gen.schema.vocab import TEXT_CONDITIONS
 from data_gen.sim.route_drive import WEATHER_PRESETS
 
-__all__ = ["CollectConfig"]
+__all__ = ["CollectConfig", "SCENE_MIX_RULES"]
+
+SCENE_MIX_RULES = ("route", "data")
 
 
 @dataclass
@@ -29,6 +31,11 @@ class CollectConfig:
     # [s] the same while its scene is any other type (turn, junction, pedestrian, red_light, braking,
     # speed_adjust): where the expert's data has most of its rows and the policy most of its closed-loop failures
     hazard_every_s: float = 2.0
+    # route: every state the rates above pick is a branch point, so the rows follow the scene types the routes
+    # pass (mostly normal road); data: a picked state of scene type t is taken only while the batch's branch
+    # points of type t are below the data config's scene_mix share of them all, so the rows follow the generated
+    # data's mix over the types the drives meet (the types they never meet are left out and the rest renormalised)
+    scene_mix: str = "route"
     # [m] length of each route the policy drives (a route that ends early is replaced by another)
     route_length_m: float = 300.0
     # routes driven side by side (one world)
@@ -52,6 +59,8 @@ class CollectConfig:
         for name in ("branch_every_s", "hazard_every_s"):
             if not 0.5 <= getattr(self, name) <= 60.0:
                 problems.append(f"collect.{name} must be in [0.5, 60] s, got {getattr(self, name)}")
+        if self.scene_mix not in SCENE_MIX_RULES:
+            problems.append(f"collect.scene_mix must be one of {list(SCENE_MIX_RULES)}, got {self.scene_mix!r}")
         if not 20.0 <= self.route_length_m <= 2000.0:
             problems.append(f"collect.route_length_m must be in [20, 2000], got {self.route_length_m}")
         unknown = [w for w in self.weathers if w not in WEATHER_PRESETS]

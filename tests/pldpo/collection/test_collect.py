@@ -13,8 +13,9 @@ import pytest
 from data_gen.generation.generate import generate_dataset
 from data_gen.generation.generation_config import GenerateConfig
 from data_gen.output_dir import OutputDirError
+from data_gen.sim.scene_batch import SCENE_TYPES
 from pldpo.cli import main
-from pldpo.collection.collect import collect_dataset
+from pldpo.collection.collect import _Batch, collect_dataset
 from pldpo.collection.config import CollectConfig
 from pldpo.collection.policy_source import resolve_policy
 from pldpo.training.config import load_train_config
@@ -41,8 +42,9 @@ class Scripted:
         return [([SLOW, FAST, STOP, "no action"] * num)[:num] for _ in prompts]
 
 
-def _collect(out, rule="expert", n=24, policy=None, **kw):
-    cfg = GenerateConfig(num_samples=n, batch_size=12, prompt_condition="mixed")
+def _collect(out, rule="expert", n=24, policy=None, data_mix=None, **kw):
+    cfg = GenerateConfig(num_samples=n, batch_size=12, prompt_condition="mixed",
+                         **({"scene_mix": data_mix} if data_mix else {}))
     ccfg = CollectConfig(runs=6, policy_samples=4, chosen=rule, **{"branch_every_s": 1.0, **kw})
     return collect_dataset(cfg, ccfg, policy or Scripted(), out, progress=False)
 
@@ -187,3 +189,31 @@ def test_hazard_scenes_take_branch_points_at_their_own_rate(tmp_path):
     towards = hazard_share(tmp_path / "hazard", branch_every_s=60.0, hazard_every_s=0.5)
     away = hazard_share(tmp_path / "normal", branch_every_s=0.5, hazard_every_s=60.0)
     assert towards >= 0.8 and away <= 0.2, (towards, away)
+
+
+def test_scene_mix_data_keeps_each_type_under_its_share_of_the_types_met():
+    """collect.scene_mix=data: a picked state of type t is taken while taken_t < share_t · (taken + 1), the
+    shares renormalised over the types met; a type never met takes no share."""
+    cfg = GenerateConfig(scene_mix={"turn": 0.5, "normal": 0.25, "braking": 0.25, "speed_adjust": 0.0,
+                                    "junction": 0.0, "pedestrian": 0.0, "red_light": 0.0})
+    batch = _Batch(None, cfg, CollectConfig(scene_mix="data"), 0, 100)
+    turn, normal = SCENE_TYPES.index("turn"), SCENE_TYPES.index("normal")
+    batch.met[[turn, normal]] = True  # braking never met: turn 2/3, normal 1/3
+    label = np.array([normal] * 6 + [turn] * 6)
+    kept = batch._under_quota(np.arange(12), label)
+    # normal: 0 < 1/3 · 1 yes, 1 < 1/3 · 2 no, ...; then the turns: 0 < 2/3 · 2, 1 < 2/3 · 3, 2 < 2/3 · 4,
+    # 3 < 2/3 · 5 (3.33), 4 < 2/3 · 6 no (4 = 4)
+    assert kept.tolist() == [0, 6, 7, 8, 9]
+
+
+def test_scene_mix_data_takes_fewer_normal_rows(tmp_path):
+    """End to end: with every state picked (both rates 0.5 s) and a data mix of 20 % normal rows, scene_mix=data
+    gives fewer normal rows than the route rule, whose rows follow the drives' own (mostly normal) states."""
+    mix = {t: (0.2 if t == "normal" else 0.8 / (len(SCENE_TYPES) - 1)) for t in SCENE_TYPES}
+
+    def normal_share(out, **kw):
+        _collect(out, n=36, branch_every_s=0.5, hazard_every_s=0.5, data_mix=mix, **kw)
+        return np.mean([r["scene_type"] == "normal" for r in datasets.load_from_disk(str(out)).to_list()])
+
+    route, data = normal_share(tmp_path / "route"), normal_share(tmp_path / "data", scene_mix="data")
+    assert data < route, (route, data)

@@ -46,6 +46,17 @@ import numpy as np
 from data_gen.schema.actions import NUM_WAYPOINTS, WAYPOINT_DT
 from data_gen.sim import conflict, road
 from data_gen.sim.lights import YELLOW_TIME, light_at, light_phase
+from data_gen.sim.plan_speed import (  # noqa: F401  (the plan's constants, re-exported)
+    COMFORT_DECEL,
+    GAP_STOP_LINE,
+    PLAN_ACCEL,
+    PLAN_BRAKE,
+    PLAN_TIME_GAP,
+    SLOW_GAIN,
+    STOP_CLOSE,
+    STOP_TRIGGER,
+    plan_speeds,
+)
 from data_gen.sim.scenario import A_LAT_COMFORT, curve_speed
 from data_gen.sim.scene_batch import (
     BICYCLE,
@@ -62,25 +73,17 @@ from data_gen.sim.scene_batch import (
     YELLOW,
     SceneBatch,
 )
-from data_gen.sim.simulator import DT, EGO_MAX_ACCEL, EGO_MAX_BRAKE, IDM_COMFORT_BRAKE, WorldState, ego_frame
+from data_gen.sim.simulator import DT, EGO_MAX_BRAKE, IDM_COMFORT_BRAKE, WorldState, ego_frame
 
-PLAN_ACCEL = 1.5  # [m/s^2] A
-PLAN_BRAKE = 2.5  # [m/s^2] B, comfortable deceleration
-PLAN_TIME_GAP = 1.2  # [s] T
 GAP_VEHICLE = 4.0  # [m] s0 behind a vehicle, cyclist or obstacle
 GAP_CROSSER = 3.0  # [m] s0 before a crossing pedestrian's path
-GAP_STOP_LINE = 0.8  # [m] s0 before a stop line
 YIELD_HORIZON = conflict.CONFLICT_HORIZON_S  # [s] crossers entering the corridor later than this are ignored
 CROSS_MARGIN = 0.8  # [m] clearance kept to a crossing actor on each side
 LEADER_MATCH = 0.5 * road.LANE_WIDTH + 0.3  # [m] |lateral| of a leader in the ego lane
 ONCOMING_GAP = conflict.ONCOMING_GAP_S  # [s] gap a left turn accepts in oncoming traffic
 PLAN_RANGE = 60.0  # [m] hazards farther along the path are not planned for
-STOP_TRIGGER = 1.0  # [m/s^2] a standing hazard asking this deceleration starts a steady stop
-STOP_CLOSE = 3.0  # [m] closer than this to a standing hazard's stop point the steady stop always applies
 LINE_COMMITTED = 1.5  # [m] once the ego's front is this far past the stop line it drives on
 PLAN_HORIZON = 4.0  # [s] the target speed is the planned speed at this time
-SLOW_GAIN = 1.5  # [1/s] deceleration per m/s above the envelope speed v0 (bounded by PLAN_BRAKE)
-COMFORT_DECEL = 3.0  # [m/s^2] the plan decelerates at most this hard unless a hazard needs more (emergency)
 
 
 @dataclass
@@ -249,28 +252,6 @@ def _envelope(scenes: SceneBatch, path: road.Path, mods: PlanModifiers) -> _Enve
                      path.l_c > 0, next_start + path.l_c, curve_speed(path.k_c) ** 2, mods.ignore_turn_speed)
 
 
-def _envelope_at(env: _Envelope, s) -> np.ndarray:
-    """v0(s) [m/s] at arc length ``s`` [m] (``speed_envelope``)."""
-    to_turn = np.maximum(env.l_a - s, 0.0)
-    past_turn = s > env.next_start
-    turn_cap = np.where(env.turning & ~past_turn, np.sqrt(env.v_turn_sq + 2.0 * PLAN_BRAKE * to_turn), np.inf)
-    curve_cap = np.where(s < env.l_a, env.curve_a, np.inf)
-    # the next road's curve, braked for in time: sqrt(v_c² + 2 B d)
-    next_cap = np.where(env.next_on & (s < env.next_end),
-                        np.sqrt(env.curve_c_sq + 2.0 * PLAN_BRAKE * np.maximum(env.next_start - s, 0.0)), np.inf)
-    cap = np.where(env.free, np.inf, np.minimum(np.minimum(turn_cap, curve_cap), next_cap))
-    return np.minimum(env.limit, cap)
-
-
-def speed_envelope(scenes: SceneBatch, path: road.Path, s, mods: PlanModifiers):
-    """v0(s) [m/s]: limit × speed_scale × weather factor, capped by the turn / curve envelope (module doc).
-
-    The weather factor (``weather_factor``: wet, fog, night) applies to plans at or below the
-    limit; an over-speed plan (speed_scale > 1) is the limit × speed_scale.
-    """
-    return _envelope_at(_envelope(scenes, path, mods), s)
-
-
 def _stop_line(scenes: SceneBatch, st: WorldState, path: road.Path, s, v, mods: PlanModifiers) -> np.ndarray:
     """(S, C) bool: the plan stops at the junction entry: a red light; a yellow one if stopping is comfortable
     at PLAN_BRAKE, or if the front would not pass the line before red and a harder stop (up to the tyres'
@@ -290,97 +271,28 @@ def _stop_line(scenes: SceneBatch, st: WorldState, path: road.Path, s, v, mods: 
     return line
 
 
-_SQRT_AB2 = 2.0 * np.sqrt(PLAN_ACCEL * PLAN_BRAKE)  # 2 sqrt(A B) of IDM's s*
-
-
-class _HazardTerms(NamedTuple):
-    """The hazards' and stop line's terms of the plan at one plan time, (S, C) arrays."""
-
-    interaction: np.ndarray  # IDM braking term max_j (s*_j / gap_j)², the stop line's included
-    a_req: np.ndarray  # [m/s²] steady stop v² / (2 d) before the nearest standing hazard or the line
-    stop_gap: np.ndarray  # [m] that d
-    a_need: np.ndarray  # [m/s²] the kinematic deceleration the worst hazard needs
-
-
-def _hazard_terms(hz: _Hazards, slow: np.ndarray, line, gap, v, tau: float, line_now) -> _HazardTerms:
-    """Terms of the hazards active at plan time ``tau`` [s] (``slow``: |v_j| < 0.5 m/s) and of the stop line
-    (``line_now`` [m] ahead of the front): IDM's max_j (s*_j / gap_j)², s*_j = s0_j + v T + v (v − v_j) / (2 sqrt(A B));
-    the steady stop 1 m short of the nearest standing hazard (GAP_STOP_LINE short of the line); the kinematic
-    deceleration (v − v_j)² / (2 (gap − 1 m)), or v² / (2 (d − GAP_STOP_LINE)) for the line (emergency above
-    COMFORT_DECEL)."""
-    active = hz.active_until > tau
-    v_ = v[..., None]
-    rel = v_ - hz.v
-    s_star = hz.gap0 + np.maximum(0.0, v_ * PLAN_TIME_GAP + v_ * rel / _SQRT_AB2)
-    term = np.where(active, (s_star / np.maximum(gap, 0.1)) ** 2, 0.0).max(axis=-1)
-    line_star = GAP_STOP_LINE + v * PLAN_TIME_GAP + v * v / _SQRT_AB2
-    interaction = np.maximum(term, np.where(line, (line_star / np.maximum(line_now, 0.1)) ** 2, 0.0))
-    short = gap - 1.0
-    line_short = line_now - GAP_STOP_LINE
-    stop_gap = np.minimum(np.where(active & slow, short, np.inf).min(axis=-1), np.where(line, line_short, np.inf))
-    a_req = v * v / (2.0 * np.maximum(stop_gap, 0.1))
-    closing = np.maximum(rel, 0.0)
-    a_need = np.where(active, closing ** 2 / (2.0 * np.maximum(short, 0.1)), 0.0).max(axis=-1)
-    a_need = np.maximum(a_need, np.where(line, v * v / (2.0 * np.maximum(line_short, 0.1)), 0.0))
-    return _HazardTerms(interaction, a_req, stop_gap, a_need)
-
-
-class _PlanFixed(NamedTuple):
-    """What every step of a plan shares: the envelope, hazards, stop line and modifiers' fixed parts."""
-
-    env: _Envelope
-    hz: _Hazards
-    slow: np.ndarray  # (S, C, A) bool: |v_j| < 0.5 m/s (a standing hazard while active)
-    line: np.ndarray  # (S, C) bool: the plan stops at the line
-    l_a: np.ndarray  # [m] junction entry
-    hazards_seen: np.ndarray  # bool: not ``ignore_hazards``
-    brake_delay: np.ndarray  # [s]
-    stopping: np.ndarray  # bool: ``stop_decel`` > 0
-    stop_accel: np.ndarray  # [m/s²] −``stop_decel``
-    min_accel: np.ndarray  # [m/s²] −(the brake limit)
-
-
-def _plan_accel(fx: _PlanFixed, s, v, tau: float):
-    """(S, C) [m/s²] the planned acceleration at plan time ``tau`` [s], arc length ``s`` [m], speed ``v``:
-    IDM towards v0(s) with every active hazard as a leader, a steady stop for standing hazards, the
-    comfort bound, the modifiers' stop and the brake limit (module doc)."""
-    v0 = _envelope_at(fx.env, s)
-    free = PLAN_ACCEL * (1.0 - (v / np.maximum(v0, 0.1)) ** 4)
-    # above v0 (a lower limit, weather, a turn ahead): at least SLOW_GAIN (v − v0), so the plan
-    # reaches v0 instead of IDM's slow approach from above
-    free = np.where(v > v0, np.minimum(free, -SLOW_GAIN * (v - v0)), free)
-    gap = fx.hz.s + fx.hz.v * tau - s[..., None] - 0.5 * EGO_LENGTH - fx.hz.half_len
-    line_now = fx.l_a - s - 0.5 * EGO_LENGTH
-    terms = _hazard_terms(fx.hz, fx.slow, fx.line, gap, v, tau, line_now)
-    hazards_on = fx.hazards_seen & (tau >= fx.brake_delay)
-    a = np.maximum(free, -PLAN_BRAKE) - np.where(hazards_on, PLAN_ACCEL * terms.interaction, 0.0)
-    steady = (terms.a_req >= STOP_TRIGGER) | (terms.stop_gap < STOP_CLOSE)
-    a = np.where(hazards_on & steady, np.minimum(a, -terms.a_req), a)
-    emergency = hazards_on & (terms.a_need > COMFORT_DECEL)
-    a = np.where(emergency, a, np.maximum(a, -COMFORT_DECEL))
-    a = np.where(fx.stopping, fx.stop_accel, a)
-    return np.clip(a, fx.min_accel, EGO_MAX_ACCEL)
-
-
 def plan(scenes: SceneBatch, st: WorldState, mods: PlanModifiers) -> np.ndarray:
     """(S, C, 11) waypoint actions, in each candidate's ego frame at state ``st`` (module doc)."""
     path = candidate_paths(scenes, mods)
     s, _ = path.project(st.ex, st.ey)
-    v = st.ev.copy()
+    v = st.ev
     hz = _hazards(scenes, st, path, s)
+    shape, n_hz = s.shape, hz.s.shape[-1]
     max_brake = np.minimum(EGO_MAX_BRAKE * scenes.friction[:, None], mods.decel_cap)
-    fx = _PlanFixed(_envelope(scenes, path, mods), hz, np.abs(hz.v) < 0.5, _stop_line(scenes, st, path, s, v, mods),
-                    path.l_a, ~mods.ignore_hazards, mods.brake_delay, mods.stop_decel > 0, -mods.stop_decel, -max_brake)
-    steps_per_wp = int(round(WAYPOINT_DT / DT))
-    s_wp = []
-    for i in range(int(round(PLAN_HORIZON / DT))):
-        a = _plan_accel(fx, s, v, i * DT)
-        v_new = np.maximum(v + a * DT, 0.0)
-        s = s + 0.5 * (v + v_new) * DT
-        v = v_new
-        if (i + 1) % steps_per_wp == 0 and len(s_wp) < NUM_WAYPOINTS:
-            s_wp.append(s)
-    return waypoints_on_path(path, np.stack(s_wp, axis=-1), v, st, mods)
+    env = np.empty((10,) + shape)
+    for m, x in enumerate(_envelope(scenes, path, mods)):
+        env[m] = x
+    hazards = np.empty((6,) + shape + (n_hz,))
+    for m, x in enumerate((*hz, np.abs(hz.v) < 0.5)):
+        hazards[m] = x
+    fixed = np.empty((7,) + shape)
+    for m, x in enumerate((_stop_line(scenes, st, path, s, v, mods), path.l_a, ~mods.ignore_hazards, mods.brake_delay,
+                           mods.stop_decel > 0, -mods.stop_decel, -max_brake)):
+        fixed[m] = x
+    s_wp, v_end = plan_speeds(s.ravel(), np.broadcast_to(v, shape).ravel(), env.reshape(10, -1),
+                              hazards.reshape(6, -1, n_hz), fixed.reshape(7, -1), int(round(PLAN_HORIZON / DT)), DT,
+                              int(round(WAYPOINT_DT / DT)), NUM_WAYPOINTS)
+    return waypoints_on_path(path, s_wp.reshape(shape + (NUM_WAYPOINTS,)), v_end.reshape(shape), st, mods)
 
 
 def waypoints_on_path(path: road.Path, s_wp: np.ndarray, v_end: np.ndarray, st: WorldState,

@@ -21,8 +21,10 @@ functions broadcast over any leading shape.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 LANE_WIDTH = 3.5  # [m]
@@ -39,7 +41,7 @@ CURVATURE_CHANGE_TOL = 1.0e-4  # [1/m] neighbouring pieces closer in curvature t
 STRAIGHT, LEFT, RIGHT = 0, 1, 2
 
 
-_SINC_EPS = np.finfo(float).eps
+_SINC_EPS = float(np.finfo(float).eps)
 
 
 def _sinc(x):
@@ -57,36 +59,53 @@ def arc_pose(x0, y0, th0, k, s):
     return x0 + chord * np.cos(heading), y0 + chord * np.sin(heading), th0 + 2.0 * half
 
 
-def _project_piece(px, py, x0, y0, th0, k, length):
-    """Project points on one piece: returns (s in [0, length], signed lateral [m], distance [m]).
+@numba.njit(cache=True, inline="always")
+def _project_piece(px, py, piece, i):
+    """Project point (px, py) on piece ``piece[:, i]`` = (x0, y0, cos θ0, sin θ0, k, length, and the end
+    pose x1, y1, cos θ1, sin θ1): (s in [0, length], signed lateral [m], distance [m]).
 
-    In the piece's start frame (u forward, w left) the arc point at s is
-    (sin(ks)/k, (1 − cos ks)/k), so ks = atan2(u k, 1 − w k) and the signed lateral offset
-    (left positive) is 1/k − sign(k)·r with r the distance to the circle centre (0, 1/k).
-    Points beyond an end are measured to that end: lateral = signed distance to it.
-    A piece straight everywhere (the exit, most approaches) skips the arc formulas: the same numbers.
+    In the piece's start frame (u forward, w left) the arc point at s is (sin(ks)/k, (1 − cos ks)/k),
+    so ks = atan2(u k, 1 − w k) and the signed lateral offset (left positive) is 1/k − sign(k)·r with
+    r the distance to the circle centre (0, 1/k); a piece flatter than STRAIGHT_CURVATURE is a line
+    (s = u, lateral = w).  Points beyond an end are measured to that end pose: lateral = the signed
+    distance to it.
     """
-    straight = np.abs(k) < STRAIGHT_CURVATURE
-    all_straight = bool(np.all(straight))
-    k = np.where(straight, 1.0, k)  # arc formulas only where the piece is curved
-    c, sn = np.cos(th0), np.sin(th0)
+    x0, y0, c0, s0, k, length = piece[0, i], piece[1, i], piece[2, i], piece[3, i], piece[4, i], piece[5, i]
     dx, dy = px - x0, py - y0
-    u = dx * c + dy * sn
-    w = -dx * sn + dy * c
-    if all_straight:
+    u = dx * c0 + dy * s0
+    w = -dx * s0 + dy * c0
+    if abs(k) < STRAIGHT_CURVATURE:
         s_raw, lat_in = u, w
     else:
-        s_raw = np.where(straight, u, np.arctan2(u * k, 1.0 - w * k) / k)
-        lat_in = np.where(straight, w, 1.0 / k - np.sign(k) * np.hypot(u, w - 1.0 / k))
-    inside = (s_raw >= 0.0) & (s_raw <= length)
-    k = np.where(straight, 0.0, k)
-    s = np.clip(s_raw, 0.0, length)
-    ex, ey, eth = arc_pose(x0, y0, th0, k, s)
+        s_raw = math.atan2(u * k, 1.0 - w * k) / k
+        lat_in = 1.0 / k - (1.0 if k > 0.0 else -1.0) * math.hypot(u, w - 1.0 / k)
+    if 0.0 <= s_raw <= length:
+        return s_raw, lat_in, abs(lat_in)
+    if s_raw < 0.0:
+        s, ex, ey, ce, se = 0.0, x0, y0, c0, s0
+    else:
+        s, ex, ey, ce, se = length, piece[6, i], piece[7, i], piece[8, i], piece[9, i]
     ddx, ddy = px - ex, py - ey
-    dist_end = np.hypot(ddx, ddy)
-    side = np.sign(-ddx * np.sin(eth) + ddy * np.cos(eth))
-    lat = np.where(inside, lat_in, np.where(side == 0, 1.0, side) * dist_end)
-    return s, lat, np.abs(lat)
+    lat = (-1.0 if -ddx * se + ddy * ce < 0.0 else 1.0) * math.hypot(ddx, ddy)
+    return s, lat, abs(lat)
+
+
+@numba.njit(cache=True)
+def _project_points(px, py, pieces, s_out, lat_out):
+    """``Path.project`` of flat points (px, py): ``pieces`` (4, 10, N) the path's pieces A–D at each
+    point (``_project_piece``), a piece C of length 0 absent; the nearest piece wins (the earlier on
+    ties) and s is counted from the path start."""
+    for i in range(px.size):
+        best_s, best_lat, best_d, start = 0.0, 0.0, math.inf, 0.0
+        for j in range(4):
+            length = pieces[j, 5, i]
+            if j == 2 and length <= 0.0:
+                continue
+            s, lat, d = _project_piece(px[i], py[i], pieces[j], i)
+            if d < best_d:
+                best_s, best_lat, best_d = start + s, lat, d
+            start += length
+        s_out[i], lat_out[i] = best_s, best_lat
 
 
 @dataclass
@@ -167,22 +186,23 @@ class Path:
         return tuple(np.where(in_a, a, np.where(in_b, b, np.where(in_c, c, d))) for a, b, c, d in zip(pa, pb, pc, pd))
 
     def project(self, px, py):
-        """Arc length s [m], signed lateral offset [m] (left +) of points (px, py) on the path."""
+        """Arc length s [m], signed lateral offset [m] (left +) of points (px, py) on the path (compiled:
+        ``_project_points``; the points and the path broadcast)."""
         (xa, ya, tha), (xb, yb, thb), (xc, yc, thc) = self._ends()
-        sa, la, da = _project_piece(px, py, self.x0, self.y0, self.th0, self.k_a, self.l_a)
-        sb, lb, db = _project_piece(px, py, xa, ya, tha, self.k_b, self.l_b)
-        e_b = self.l_a + self.l_b
-        if np.any(self.l_c > 0.0):
-            sc, lc, dc = _project_piece(px, py, xb, yb, thb, self.k_c, self.l_c)
-            dc = np.where(self.l_c > 0.0, dc, np.inf)
-        else:
-            sc, lc, dc = 0.0, 0.0, np.inf
-        sd, ld, dd = _project_piece(px, py, xc, yc, thc, 0.0, EXIT_LENGTH)
-        use_a = (da <= db) & (da <= dc) & (da <= dd)
-        use_b = ~use_a & (db <= dc) & (db <= dd)
-        use_c = ~use_a & ~use_b & (dc <= dd)
-        s = np.where(use_a, sa, np.where(use_b, self.l_a + sb, np.where(use_c, e_b + sc, e_b + self.l_c + sd)))
-        lat = np.where(use_a, la, np.where(use_b, lb, np.where(use_c, lc, ld)))
+        poses = [(x, y, np.cos(th), np.sin(th)) for x, y, th in ((self.x0, self.y0, self.th0), (xa, ya, tha),
+                                                                 (xb, yb, thb), (xc, yc, thc))]
+        xd, yd, cd, sd = poses[3]
+        poses.append((xd + EXIT_LENGTH * cd, yd + EXIT_LENGTH * sd, cd, sd))  # the exit's end
+        px, py = np.asarray(px, dtype=float), np.asarray(py, dtype=float)
+        shape = np.broadcast_shapes(px.shape, py.shape, self.k_a.shape)
+        pieces = np.empty((4, 10) + shape)
+        for j, (k, length) in enumerate(((self.k_a, self.l_a), (self.k_b, self.l_b), (self.k_c, self.l_c),
+                                         (0.0, EXIT_LENGTH))):
+            for m, v in enumerate((*poses[j], k, length, *poses[j + 1])):
+                pieces[j, m] = v
+        s, lat = np.empty(shape), np.empty(shape)
+        _project_points(np.broadcast_to(px, shape).ravel(), np.broadcast_to(py, shape).ravel(),
+                        pieces.reshape(4, 10, -1), s.reshape(-1), lat.reshape(-1))
         return s, lat
 
 

@@ -105,11 +105,11 @@ def _die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True, name="watch-parent").start()
 
 
-def _run_batch(args) -> tuple[int, int, dict]:
+def _run_batch(args) -> tuple[int, list[dict], dict]:
     cfg, out, batch_index = args
     rows, stats = generate_batch(cfg, batch_index)
     dataset_io.write_chunk(out, batch_index, rows, stats)
-    return batch_index, len(rows), stats
+    return batch_index, rows, stats
 
 
 def generate_dataset(cfg: GenerateConfig, out: str | Path, *, shard: tuple[int, int] = (0, 1),
@@ -129,8 +129,9 @@ def generate_dataset(cfg: GenerateConfig, out: str | Path, *, shard: tuple[int, 
         return _generate_locked(cfg, out, shard, formats, progress)
 
 
-def _make_batches(cfg: GenerateConfig, out: Path, todo: list[int], progress: bool) -> int:
-    """Generate and write the chunks of ``todo`` (in worker processes when ``cfg.workers`` > 1); rows made."""
+def _make_batches(cfg: GenerateConfig, out: Path, todo: list[int], progress: bool) -> dict[int, tuple[list, dict]]:
+    """Generate and write the chunks of ``todo`` (in worker processes when ``cfg.workers`` > 1); {batch: (rows,
+    stats)} of what was made, the rows as written (the dataset is assembled from them, not re-read)."""
     bar = None
     if progress:
         total = sum(min(cfg.batch_size, cfg.num_samples - b * cfg.batch_size) for b in todo)
@@ -144,13 +145,13 @@ def _make_batches(cfg: GenerateConfig, out: Path, todo: list[int], progress: boo
         results = list(_tick(map(_run_batch, jobs), bar))
     if bar is not None:
         bar.close()
-    return sum(n for _, n, _ in results)
+    return {b: (rows, stats) for b, rows, stats in results}
 
 
 def _tick(results, bar):
     for item in results:
         if bar is not None:
-            bar.update(item[1])
+            bar.update(len(item[1]))
         yield item
 
 
@@ -176,14 +177,55 @@ def _generate_locked(cfg: GenerateConfig, out: Path, shard: tuple[int, int], for
     t0 = time.perf_counter()
     made = _make_batches(cfg, out, todo, progress)
     gen_seconds = time.perf_counter() - t0
-    rows, stats = dataset_io.read_chunks(out, mine)
-    _save_all(rows, out, formats, progress)
+    rows, stats = [], Counter()
+    for b in mine:  # this run's batches as made, the resumed ones from their chunks
+        r, st = made[b] if b in made else dataset_io.read_chunk(out, b)
+        rows.extend(r)
+        stats.update(st)
+    checked, rows_checked = label_check_rows(rows)
+    checks = _beside(lambda: checks_to_json(consistency_checks(checked)), lambda: _save_all(rows, out, formats, progress),
+                     forked=cfg.workers > 1)
     summary = summarise(cfg, stats, shard=shard, resumed_batches=len(mine) - len(todo),
-                        generated_samples=made, generate_seconds=gen_seconds, wall_seconds=time.perf_counter() - t0)
-    checked, summary["label_checks_rows"] = label_check_rows(rows)
-    summary["label_checks"] = checks_to_json(consistency_checks(checked))  # the dataset card's checks
+                        generated_samples=sum(len(r) for r, _ in made.values()), generate_seconds=gen_seconds,
+                        wall_seconds=time.perf_counter() - t0)
+    summary["label_checks_rows"], summary["label_checks"] = rows_checked, checks  # the dataset card's checks
     dataset_io.atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     return summary
+
+
+def _beside(compute, work, forked: bool):
+    """``compute()`` (a JSON-able result) while ``work()`` runs: in a forked child (sharing the parent's memory
+    as it is) when ``forked`` and the platform forks, else one after the other.  An error in either is raised
+    here; the child's as a RuntimeError carrying its message."""
+    if not forked or not hasattr(os, "fork"):
+        result = compute()
+        work()
+        return result
+    read_end, write_end = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: compute, send, exit without running the parent's cleanup
+        code = 0
+        try:
+            os.close(read_end)
+            try:
+                payload = {"ok": compute()}
+            except BaseException as exc:  # noqa: BLE001  (sent to the parent, which raises it)
+                payload, code = {"error": f"{type(exc).__name__}: {exc}"}, 1
+            with os.fdopen(write_end, "w") as pipe:
+                json.dump(payload, pipe)
+        finally:
+            os._exit(code)
+    os.close(write_end)
+    try:
+        work()
+    finally:
+        with os.fdopen(read_end) as pipe:
+            text = pipe.read()
+        os.waitpid(pid, 0)
+    payload = json.loads(text) if text else {"error": "the child process ended without a result"}
+    if "error" in payload:
+        raise RuntimeError(f"label checks failed: {payload['error']}")
+    return payload["ok"]
 
 
 def summarise(cfg: GenerateConfig, stats: Counter, **extra) -> dict:

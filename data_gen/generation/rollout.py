@@ -18,13 +18,11 @@ from data_gen.sim.lights import light_at
 from data_gen.sim.scene_batch import EGO_LENGTH, RED, SceneBatch
 from data_gen.sim.simulator import (
     DT,
-    Relative,
     Tracker,
     WorldState,
     controls_of,
     initial_state,
     overlap,
-    relative,
     step,
     step_fixed,
     time_to_collision,
@@ -88,10 +86,10 @@ class _Running:
         self.excess_sum += np.maximum(st.ev - limit, 0.0)
         self.max_lat_accel = np.maximum(self.max_lat_accel, np.abs(st.ev * yaw_rate))
 
-    def collisions(self, scenes: SceneBatch, st: WorldState, kinds: np.ndarray, rel: Relative) -> None:
+    def collisions(self, scenes: SceneBatch, st: WorldState, kinds: np.ndarray) -> None:
         """Footprint overlaps by actor kind (``kinds``: (S, 1, 4, A) bool, actor slot of kind k); the ego
         speed at the first one."""
-        hit = overlap(scenes, st, rel)
+        hit = overlap(scenes, st)
         self.collision_speed = np.where(hit.any(-1) & ~self.collision.any(-1), st.ev, self.collision_speed)
         self.collision |= (hit[..., None, :] & kinds).any(-1)
 
@@ -159,12 +157,10 @@ def rollout(scenes: SceneBatch, actions: np.ndarray, horizon_s: float, start: Wo
         st = new
         trace.append((st.ex, st.ey, st.eyaw, st.ev))
         run.dynamics(st, yaw_rate, limit)
-        collide, ttc = (i + 1) % COLLISION_EVERY == 0, (i + 1) % TTC_EVERY == 0
-        rel = relative(st) if collide or ttc else None
-        if collide:
-            run.collisions(scenes, st, kinds, rel)
-        if ttc:
-            run.min_ttc = np.minimum(run.min_ttc, time_to_collision(scenes, st, TTC_CAP, rel))
+        if (i + 1) % COLLISION_EVERY == 0:
+            run.collisions(scenes, st, kinds)
+        if (i + 1) % TTC_EVERY == 0:
+            run.min_ttc = np.minimum(run.min_ttc, time_to_collision(scenes, st, TTC_CAP))
         if (i + 1) % MEASURE_EVERY == 0:
             s_prev = _route_measures(run, scenes, st, path, s_prev)
     return RolloutMeasures(run.collision, run.collision_speed, run.red_light, run.min_ttc, run.off_road,

@@ -188,22 +188,31 @@ class Path:
     def project(self, px, py):
         """Arc length s [m], signed lateral offset [m] (left +) of points (px, py) on the path (compiled:
         ``_project_points``; the points and the path broadcast)."""
-        (xa, ya, tha), (xb, yb, thb), (xc, yc, thc) = self._ends()
-        poses = [(x, y, np.cos(th), np.sin(th)) for x, y, th in ((self.x0, self.y0, self.th0), (xa, ya, tha),
-                                                                 (xb, yb, thb), (xc, yc, thc))]
-        xd, yd, cd, sd = poses[3]
-        poses.append((xd + EXIT_LENGTH * cd, yd + EXIT_LENGTH * sd, cd, sd))  # the exit's end
         px, py = np.asarray(px, dtype=float), np.asarray(py, dtype=float)
         shape = np.broadcast_shapes(px.shape, py.shape, self.k_a.shape)
-        pieces = np.empty((4, 10) + shape)
-        for j, (k, length) in enumerate(((self.k_a, self.l_a), (self.k_b, self.l_b), (self.k_c, self.l_c),
-                                         (0.0, EXIT_LENGTH))):
-            for m, v in enumerate((*poses[j], k, length, *poses[j + 1])):
-                pieces[j, m] = v
+        pieces = self._pieces(shape)
         s, lat = np.empty(shape), np.empty(shape)
         _project_points(np.broadcast_to(px, shape).ravel(), np.broadcast_to(py, shape).ravel(),
-                        pieces.reshape(4, 10, -1), s.reshape(-1), lat.reshape(-1))
+                        pieces, s.reshape(-1), lat.reshape(-1))
         return s, lat
+
+    def _pieces(self, shape: tuple) -> np.ndarray:
+        """(4, 10, N) ``_project_points``' table of the pieces A–D broadcast to points of ``shape`` (cached per
+        shape: a rollout projects onto one path at every step)."""
+        cache = self.__dict__.setdefault("_pieces_by_shape", {})
+        if shape not in cache:
+            (xa, ya, tha), (xb, yb, thb), (xc, yc, thc) = self._ends()
+            poses = [(x, y, np.cos(th), np.sin(th)) for x, y, th in ((self.x0, self.y0, self.th0), (xa, ya, tha),
+                                                                     (xb, yb, thb), (xc, yc, thc))]
+            xd, yd, cd, sd = poses[3]
+            poses.append((xd + EXIT_LENGTH * cd, yd + EXIT_LENGTH * sd, cd, sd))  # the exit's end
+            pieces = np.empty((4, 10) + shape)
+            for j, (k, length) in enumerate(((self.k_a, self.l_a), (self.k_b, self.l_b), (self.k_c, self.l_c),
+                                             (0.0, EXIT_LENGTH))):
+                for m, v in enumerate((*poses[j], k, length, *poses[j + 1])):
+                    pieces[j, m] = v
+            cache[shape] = pieces.reshape(4, 10, -1)
+        return cache[shape]
 
 
 _PATH_FIELDS = ("k_a", "l_a", "k_b", "l_b", "k_c", "l_c", "x0", "y0", "th0")

@@ -22,9 +22,11 @@ acceleration v·ω (μ g): too fast in a turn, the car understeers off the road.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
 from data_gen.schema.actions import NUM_WAYPOINTS, WAYPOINT_DT
@@ -377,28 +379,58 @@ def step(scenes: SceneBatch, st: WorldState, accel: np.ndarray, steer: np.ndarra
         act_a, ak, started, stopped, held = _traffic(scenes, st, fx)
     else:
         act_a, ak, started, stopped, held = st.act_a, st.ak, st.started, st.stopped, st.held
-    a = np.clip(accel, fx.max_brake, EGO_MAX_ACCEL)
-    a = np.maximum(a, -st.ev / dt)  # braking stops the car, never reverses it
-    omega = st.ev * np.tan(np.clip(steer, -MAX_STEER, MAX_STEER)) / WHEELBASE
-    omega_max = fx.grip / np.maximum(st.ev, 0.1)  # friction circle: v ω ≤ μ g
-    omega = np.clip(omega, -omega_max, omega_max)
-    v_mid = st.ev + 0.5 * a * dt
-    yaw_mid = st.eyaw + 0.5 * omega * dt
-    # a waiting actor stands until started; then an IDM actor pulls away under IDM, a pedestrian
-    # walks at av_des (standing while the ego is in its way)
-    av = st.av if fx.waiting is None else np.where(fx.waiting & ~started, 0.0, st.av)
-    if fx.walker is not None:
-        walks = fx.walker if fx.waiting is None else fx.walker & (started | ~fx.waiting)
-        av = np.where(walks, np.where(held, 0.0, fx.av_des), av)
-    av_new = np.maximum(av + act_a * dt, 0.0)
-    av_mid = 0.5 * (av + av_new)
-    ayaw_mid = st.ayaw + 0.5 * av_mid * ak * dt
-    return WorldState(
-        st.t + dt,
-        st.ex + v_mid * np.cos(yaw_mid) * dt, st.ey + v_mid * np.sin(yaw_mid) * dt, st.eyaw + omega * dt,
-        st.ev + a * dt, a,
-        st.ax + av_mid * np.cos(ayaw_mid) * dt, st.ay + av_mid * np.sin(ayaw_mid) * dt,
-        st.ayaw + av_mid * ak * dt, av_new, ak, act_a, started, stopped, held, st.n + 1)
+    shape, a_shape = st.ex.shape, st.ax.shape
+    ego = np.empty((5,) + shape)  # x, y, yaw, v, a after the step
+    actors = np.empty((4,) + a_shape)  # x, y, yaw, v
+    no = np.zeros((shape[0], 1, a_shape[-1]), bool)
+    _integrate(st.ex, st.ey, st.eyaw, st.ev, np.broadcast_to(accel, shape),
+               np.tan(np.clip(np.broadcast_to(steer, shape), -MAX_STEER, MAX_STEER)), fx.max_brake, fx.grip,
+               st.ax, st.ay, st.ayaw, st.av, act_a, ak, started, held, no if fx.waiting is None else fx.waiting,
+               no if fx.walker is None else fx.walker, fx.av_des, dt, ego, actors)
+    return WorldState(st.t + dt, *ego, *actors, ak, act_a, started, stopped, held, st.n + 1)
+
+
+@numba.njit(cache=True)
+def _integrate(ex, ey, eyaw, ev, accel, tan_steer, max_brake, grip, ax, ay, ayaw, av, act_a, ak, started, held,
+               waiting, walker, av_des, dt, ego, actors):
+    """``step``'s integration (midpoint rule), ego (S, C) and actors (S, C, A), into ``ego`` (5, S, C) and
+    ``actors`` (4, S, C, A); ``max_brake``, ``grip`` (S, 1) and ``waiting``, ``walker``, ``av_des`` (S, 1, A) of
+    ``StepFixed``.
+
+    Ego: a = clip(accel, max_brake, EGO_MAX_ACCEL), at least −v/dt (braking never reverses); ω = v tan(steer) / L
+    within ±μg / max(v, 0.1) (the friction circle); x' = x + (v + a dt/2) cos(ψ + ω dt/2) dt, ψ' = ψ + ω dt,
+    v' = v + a dt.  Actors: a waiting actor stands until started, a walking pedestrian walks at av_des (stands
+    while held); v' = max(v + a_idm dt, 0), v_mid = (v + v')/2, x' = x + v_mid cos(ψ + v_mid κ dt/2) dt,
+    ψ' = ψ + v_mid κ dt."""
+    n_s, n_c, n_a = ax.shape
+    for i in range(n_s):
+        for c in range(n_c):
+            v = ev[i, c]
+            a = min(max(accel[i, c], max_brake[i, 0]), EGO_MAX_ACCEL)
+            a = max(a, -v / dt)
+            omega = v * tan_steer[i, c] / WHEELBASE
+            omega_max = grip[i, 0] / max(v, 0.1)
+            omega = min(max(omega, -omega_max), omega_max)
+            v_mid = v + 0.5 * a * dt
+            yaw_mid = eyaw[i, c] + 0.5 * omega * dt
+            ego[0, i, c] = ex[i, c] + v_mid * math.cos(yaw_mid) * dt
+            ego[1, i, c] = ey[i, c] + v_mid * math.sin(yaw_mid) * dt
+            ego[2, i, c] = eyaw[i, c] + omega * dt
+            ego[3, i, c] = v + a * dt
+            ego[4, i, c] = a
+            for j in range(n_a):
+                v_a = av[i, c, j]
+                if waiting[i, 0, j] and not started[i, c, j]:
+                    v_a = 0.0
+                if walker[i, 0, j] and (started[i, c, j] or not waiting[i, 0, j]):
+                    v_a = 0.0 if held[i, c, j] else av_des[i, 0, j]
+                v_new = max(v_a + act_a[i, c, j] * dt, 0.0)
+                v_m = 0.5 * (v_a + v_new)
+                yaw_m = ayaw[i, c, j] + 0.5 * v_m * ak[i, c, j] * dt
+                actors[0, i, c, j] = ax[i, c, j] + v_m * math.cos(yaw_m) * dt
+                actors[1, i, c, j] = ay[i, c, j] + v_m * math.sin(yaw_m) * dt
+                actors[2, i, c, j] = ayaw[i, c, j] + v_m * ak[i, c, j] * dt
+                actors[3, i, c, j] = v_new
 
 
 # --------------------------------------------------------------------------- waypoint tracker
@@ -529,61 +561,65 @@ def ego_frame(st: WorldState):
     return dx * c + dy * s, -dx * s + dy * c
 
 
-class Relative(NamedTuple):
-    """Actor positions relative to the ego and both headings' cosines and sines (``relative``)."""
-
-    dx: np.ndarray  # (S, C, A) [m] actor x − ego x (scene frame)
-    dy: np.ndarray  # (S, C, A) [m]
-    ec: np.ndarray  # (S, C, 1) cos of the ego heading
-    es: np.ndarray  # (S, C, 1) sin of the ego heading
-    ac: np.ndarray  # (S, C, A) cos of the actor heading
-    as_: np.ndarray  # (S, C, A) sin of the actor heading
-
-
-def relative(st: WorldState) -> Relative:
-    """The geometry ``overlap`` and ``time_to_collision`` share (computed once when both are wanted)."""
-    return Relative(st.ax - st.ex[..., None], st.ay - st.ey[..., None], np.cos(st.eyaw)[..., None],
-                    np.sin(st.eyaw)[..., None], np.cos(st.ayaw), np.sin(st.ayaw))
-
-
-def overlap(scenes: SceneBatch, st: WorldState, rel: Relative | None = None) -> np.ndarray:
-    """(S, C, A) bool: the ego and actor footprints (oriented rectangles) intersect.
+def overlap(scenes: SceneBatch, st: WorldState) -> np.ndarray:
+    """(S, C, A) bool: the ego and actor footprints (oriented rectangles) intersect (compiled: ``_overlap``).
 
     Separating-axis test: two rectangles are disjoint iff along one of their four edge
     normals n the centre offset |d·n| exceeds the sum of their half-extents projected on n.
-    ``rel``: ``relative(st)`` when already at hand.
     """
-    dx, dy, ec, es, ac, as_ = relative(st) if rel is None else rel
+    out = np.empty(st.ax.shape, bool)
+    _overlap(st.ex, st.ey, st.eyaw, st.ax, st.ay, st.ayaw, scenes.alength, scenes.awidth, scenes.kind != NONE, out)
+    return out
+
+
+@numba.njit(cache=True)
+def _overlap(ex, ey, eyaw, ax, ay, ayaw, alength, awidth, present, out):
     hl_e, hw_e = 0.5 * EGO_LENGTH, 0.5 * EGO_WIDTH
-    hl_a, hw_a = 0.5 * scenes.alength[:, None, :], 0.5 * scenes.awidth[:, None, :]
-    cross = np.abs(ec * ac + es * as_)  # |cos(relative yaw)|
-    sin_rel = np.abs(ec * as_ - es * ac)
-    apart = np.zeros(dx.shape, bool)
-    for nx, ny, r_e, r_a in (
-            (ec, es, hl_e, hl_a * cross + hw_a * sin_rel),  # ego forward axis
-            (-es, ec, hw_e, hl_a * sin_rel + hw_a * cross),  # ego lateral axis
-            (ac, as_, hl_e * cross + hw_e * sin_rel, hl_a),  # actor forward axis
-            (-as_, ac, hl_e * sin_rel + hw_e * cross, hw_a)):  # actor lateral axis
-        apart |= np.abs(dx * nx + dy * ny) > r_e + r_a
-    return (scenes.kind != NONE)[:, None, :] & ~apart
+    n_s, n_c, n_a = ax.shape
+    for i in range(n_s):
+        for c in range(n_c):
+            ec, es = math.cos(eyaw[i, c]), math.sin(eyaw[i, c])
+            for j in range(n_a):
+                dx, dy = ax[i, c, j] - ex[i, c], ay[i, c, j] - ey[i, c]
+                ac, as_ = math.cos(ayaw[i, c, j]), math.sin(ayaw[i, c, j])
+                hl_a, hw_a = 0.5 * alength[i, j], 0.5 * awidth[i, j]
+                cross = abs(ec * ac + es * as_)  # |cos(relative yaw)|
+                sin_rel = abs(ec * as_ - es * ac)
+                apart = (abs(dx * ec + dy * es) > hl_e + (hl_a * cross + hw_a * sin_rel)  # ego forward axis
+                         or abs(dx * -es + dy * ec) > hw_e + (hl_a * sin_rel + hw_a * cross)  # ego lateral axis
+                         or abs(dx * ac + dy * as_) > (hl_e * cross + hw_e * sin_rel) + hl_a  # actor forward axis
+                         or abs(dx * -as_ + dy * ac) > (hl_e * sin_rel + hw_e * cross) + hw_a)  # actor lateral
+                out[i, c, j] = present[i, j] and not apart
 
 
-def time_to_collision(scenes: SceneBatch, st: WorldState, cap: float, rel: Relative | None = None) -> np.ndarray:
-    """(S, C) constant-velocity TTC [s] to the nearest conflict, ``cap`` when none.
+def time_to_collision(scenes: SceneBatch, st: WorldState, cap: float) -> np.ndarray:
+    """(S, C) constant-velocity TTC [s] to the nearest conflict, ``cap`` when none (compiled: ``_ttc``).
 
     With p, w the actor's position and velocity relative to the ego and r the sum of the
-    two footprints' radii, the closest approach is at t* = −p·w/|w|² with distance d;
-    when d < r the circles touch at t* − sqrt(r² − d²)/|w|.  ``rel``: ``relative(st)`` when at hand.
+    two footprints' radii (0.5 · EGO_WIDTH + 0.3 m + half the actor's width), the closest approach is at
+    t* = −p·w/|w|² with distance d; when d < r the circles touch at t* − sqrt(r² − d²)/|w|.
     """
-    px, py, ec, es, ac, as_ = relative(st) if rel is None else rel
-    ev = st.ev[..., None]
-    wx = st.av * ac - ev * ec
-    wy = st.av * as_ - ev * es
-    w2 = np.maximum(wx * wx + wy * wy, 1e-9)
-    t_star = -(px * wx + py * wy) / w2
-    d2 = np.maximum(px * px + py * py - (px * wx + py * wy) ** 2 / w2, 0.0)
-    r = (0.5 * EGO_WIDTH + 0.3 + 0.5 * scenes.awidth)[:, None, :]
-    touch = t_star - np.sqrt(np.maximum(r * r - d2, 0.0) / w2)
-    hit = (scenes.kind != NONE)[:, None, :] & (t_star > 0.0) & (d2 < r * r)
-    ttc = np.where(hit, np.maximum(touch, 0.0), cap)
-    return np.minimum(ttc.min(axis=-1), cap)
+    out = np.empty(st.ex.shape)
+    _ttc(st.ex, st.ey, st.eyaw, st.ev, st.ax, st.ay, st.ayaw, st.av, scenes.awidth, scenes.kind != NONE, cap, out)
+    return out
+
+
+@numba.njit(cache=True)
+def _ttc(ex, ey, eyaw, ev, ax, ay, ayaw, av, awidth, present, cap, out):
+    n_s, n_c, n_a = ax.shape
+    for i in range(n_s):
+        for c in range(n_c):
+            evx, evy = ev[i, c] * math.cos(eyaw[i, c]), ev[i, c] * math.sin(eyaw[i, c])
+            best = cap
+            for j in range(n_a):
+                px, py = ax[i, c, j] - ex[i, c], ay[i, c, j] - ey[i, c]
+                wx = av[i, c, j] * math.cos(ayaw[i, c, j]) - evx
+                wy = av[i, c, j] * math.sin(ayaw[i, c, j]) - evy
+                w2 = max(wx * wx + wy * wy, 1e-9)
+                pw = px * wx + py * wy
+                t_star = -pw / w2
+                d2 = max(px * px + py * py - pw * pw / w2, 0.0)
+                r = 0.5 * EGO_WIDTH + 0.3 + 0.5 * awidth[i, j]
+                if present[i, j] and t_star > 0.0 and d2 < r * r:
+                    best = min(best, max(t_star - math.sqrt(max(r * r - d2, 0.0) / w2), 0.0))
+            out[i, c] = best

@@ -168,24 +168,35 @@ def _nearest_leader(st: WorldState, ld: _Leading):
     actor) ahead in its way, within LANE_MATCH of its lane (bent by its curvature κ: offset κ dx²/2) or
     with a footprint reaching into its own (a car standing across the lane in a junction leads too);
     gap bumper to bumper, v_lead along the actor's heading; inf gap without a leader."""
-    i_s, i_a = ld.i_s, ld.i_a
-    ox = np.concatenate([st.ax, st.ex[..., None]], axis=-1)[i_s]  # (N, C, A+1) objects of each IDM actor's scene
-    oy = np.concatenate([st.ay, st.ey[..., None]], axis=-1)[i_s]
-    xi, yi, yawi = (a[i_s, :, i_a][..., None] for a in (st.ax, st.ay, st.ayaw))  # (N, C, 1)
-    c, sn = np.cos(yawi), np.sin(yawi)
-    dx = (ox - xi) * c + (oy - yi) * sn
-    dy = -(ox - xi) * sn + (oy - yi) * c
-    kappa = st.ak[i_s, :, i_a][..., None]
-    in_lane = ld.present & (dx > 0.0) & (np.abs(dy - 0.5 * kappa * dx ** 2) < ld.match)
-    in_lane[np.arange(len(i_s)), :, i_a] = False  # not its own leader
-    gap = np.where(in_lane, dx - 0.5 * (ld.length + ld.olen), np.inf)
-    lead = np.argmin(gap, axis=-1)[..., None]
-    gap_min = np.take_along_axis(gap, lead, -1)[..., 0]
-    # the leader's speed along the actor's heading, of the leader only
-    oyaw = np.take_along_axis(np.concatenate([st.ayaw, st.eyaw[..., None]], axis=-1)[i_s], lead, -1)
-    ov = np.take_along_axis(np.concatenate([st.av, st.ev[..., None]], axis=-1)[i_s], lead, -1)
-    v_lead = (ov * np.cos(oyaw - yawi))[..., 0]
-    return gap_min, v_lead
+    n_c = st.ex.shape[1]
+    gap, v_lead = np.empty((len(ld.i_s), n_c)), np.empty((len(ld.i_s), n_c))
+    _leaders(ld.i_s, ld.i_a, st.ax, st.ay, st.ayaw, st.av, st.ak, st.ex, st.ey, st.eyaw, st.ev, ld.present, ld.match,
+             ld.length, ld.olen, gap, v_lead)
+    return gap, v_lead
+
+
+@numba.njit(cache=True)
+def _leaders(i_s, i_a, ax, ay, ayaw, av, ak, ex, ey, eyaw, ev, present, match, length, olen, gap_out, v_out):
+    """``_nearest_leader`` compiled: object o of the scene (its actors, then the ego at index A) in actor (i_s, i_a)'s
+    frame at dx ahead, dy left; in its lane when present, dx > 0 and |dy − κ dx²/2| < match (never itself);
+    the nearest by bumper gap dx − (length + olen_o)/2 (the first on ties), v_lead = v_o cos(ψ_o − ψ)."""
+    n_a = ax.shape[2]
+    for n in range(i_s.size):
+        i, me = i_s[n], i_a[n]
+        for c in range(ax.shape[1]):
+            xi, yi, yawi, kappa = ax[i, c, me], ay[i, c, me], ayaw[i, c, me], ak[i, c, me]
+            co, sn = math.cos(yawi), math.sin(yawi)
+            best, lead = math.inf, 0
+            for o in range(n_a + 1):
+                ox, oy = (ax[i, c, o], ay[i, c, o]) if o < n_a else (ex[i, c], ey[i, c])
+                dx = (ox - xi) * co + (oy - yi) * sn
+                dy = -(ox - xi) * sn + (oy - yi) * co
+                if o != me and present[n, 0, o] and dx > 0.0 and abs(dy - 0.5 * kappa * dx ** 2) < match[n, 0, o]:
+                    g = dx - 0.5 * (length[n, 0, 0] + olen[n, 0, o])
+                    if g < best:
+                        best, lead = g, o
+            oyaw, ov = (ayaw[i, c, lead], av[i, c, lead]) if lead < n_a else (eyaw[i, c], ev[i, c])
+            gap_out[n, c], v_out[n, c] = best, ov * math.cos(oyaw - yawi)
 
 
 def _stop_line_gap(scenes: SceneBatch, st: WorldState, i_s, i_a):
@@ -494,17 +505,11 @@ class Tracker:
 
     def point_at(self, q):
         """Scene-frame point at arc length q [m] along the polyline."""
+        x, y = np.empty(q.shape), np.empty(q.shape)
         n_points = self.cum.shape[-1]
-        idx = np.clip((self.cum[..., 1:] < q[..., None]).sum(-1), 0, n_points - 2)
-        rows = self.__dict__.get("_row_starts")  # flat index of each polyline's first point
-        if rows is None or rows.shape != idx.shape:
-            rows = self.__dict__["_row_starts"] = np.arange(idx.size).reshape(idx.shape) * n_points
-        at = rows + idx
-        cum, px, py = (np.ascontiguousarray(a).reshape(-1) for a in (self.cum, self.px, self.py))
-        c0, c1 = cum[at], cum[at + 1]
-        f = np.clip((q - c0) / np.maximum(c1 - c0, 1e-9), 0.0, 1.0)
-        x0, x1, y0, y1 = px[at], px[at + 1], py[at], py[at + 1]
-        return x0 + f * (x1 - x0), y0 + f * (y1 - y0)
+        _point_at(self.cum.reshape(-1, n_points), self.px.reshape(-1, n_points), self.py.reshape(-1, n_points),
+                  np.broadcast_to(q, x.shape).reshape(-1), x.reshape(-1), y.reshape(-1))
+        return x, y
 
     def controls(self, st: WorldState):
         """(accel [m/s^2], steer [rad]) that track the action at state ``st``.
@@ -542,6 +547,22 @@ class Tracker:
 
     def advance(self, old: WorldState, new: WorldState) -> None:
         self.travelled = self.travelled + np.hypot(new.ex - old.ex, new.ey - old.ey)
+
+
+@numba.njit(cache=True)
+def _point_at(cum, px, py, q, x_out, y_out):
+    """``Tracker.point_at`` of flat polylines (N, P): the segment k holding arc length q (k = the number of
+    points past the first with cum < q, within [0, P − 2]), interpolated at f = clip((q − cum_k) /
+    max(cum_k+1 − cum_k, 1e-9), 0, 1)."""
+    n_points = cum.shape[1]
+    for n in range(q.size):
+        k = 0
+        for p in range(1, n_points):
+            k += cum[n, p] < q[n]
+        k = min(max(k, 0), n_points - 2)
+        f = min(max((q[n] - cum[n, k]) / max(cum[n, k + 1] - cum[n, k], 1e-9), 0.0), 1.0)
+        x_out[n] = px[n, k] + f * (px[n, k + 1] - px[n, k])
+        y_out[n] = py[n, k] + f * (py[n, k + 1] - py[n, k])
 
 
 def controls_of(accel: np.ndarray, steer: np.ndarray, scenes: SceneBatch) -> np.ndarray:

@@ -7,7 +7,7 @@ import pytest
 from datasets import concatenate_datasets, load_from_disk
 
 from data_gen.generation.batches import draw_matching_scenes, scene_types_for
-from data_gen.generation.generate import generate_dataset, parse_shard
+from data_gen.generation.generate import _beside, generate_dataset, parse_shard
 from data_gen.generation.generation_config import GenerateConfig
 from data_gen.generation.risk import COMPONENTS
 from data_gen.schema.actions import parse_action
@@ -206,3 +206,17 @@ def test_standstill_branch_points_pull_away(tmp_path):
                 assert r > row["chosen_risk"] + 0.5, row["id"]
                 stays += 1
     assert stays >= len(rest) // 2
+
+
+@pytest.mark.parametrize("forked", [True, False])
+def test_label_checks_beside_the_save_return_their_result_and_raise_their_error(forked):
+    """generate runs the label checks in a forked child while it saves the dataset: the child's result comes
+    back, its error is raised in the parent with its message, and the save's own error is not swallowed."""
+    done = []
+    assert _beside(lambda: {"checks": [1, 2]}, lambda: done.append(1), forked=forked) == {"checks": [1, 2]}
+    assert done == [1]
+    error = RuntimeError if forked else ZeroDivisionError
+    with pytest.raises(error, match="division by zero"):
+        _beside(lambda: 1 / 0, lambda: None, forked=forked)
+    with pytest.raises(OSError, match="disk full"):
+        _beside(lambda: {}, lambda: (_ for _ in ()).throw(OSError("disk full")), forked=forked)

@@ -50,7 +50,7 @@ def parts(stats: dict) -> dict[str, float]:
         "narration (prompt text)": cum("render", "core.py"),
         "row assembly": cum("_collect", "batches.py") + cum("make_row", "batches.py") - cum("render", "core.py"),
         "chunk writing": cum("write_chunk", "dataset_io.py"),
-        "dataset assembly, save, label checks": (cum("read_chunks", "dataset_io.py") + cum("_save_all", "generate.py")
+        "dataset assembly, save, label checks": (cum("read_chunk", "dataset_io.py") + cum("_save_all", "generate.py")
                                                  + cum("label_check_rows", "label_checks.py")
                                                  + cum("consistency_checks", "label_checks.py")),
     }

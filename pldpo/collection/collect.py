@@ -16,7 +16,8 @@ gap: ``collect.branch_every_s`` in a normal scene, ``collect.hazard_every_s`` in
 has taken it: off its lane, late at a stop line, standing.  With ``collect.scene_mix=data`` a picked state of
 type t is taken only while the batch's branch points of type t number fewer than share_t · (all taken + 1),
 share_t the data config's ``scene_mix`` over the types its drives have met (the runs in random order), so the
-rows follow the generated data's mix where the drives offer enough states of each type.
+rows follow the generated data's mix where the drives offer enough states of each type; a batch takes at least
+MIN_TAKE_SHARE of the picked states, so a type met too rarely does not stall it.
 The state is copied (the drive goes on) and rendered in the row's text condition (``prompt_condition``,
 ``mixed`` by the row id as in ``generate``). The policy samples ``collect.policy_samples`` actions from that prompt (temperature ``collect.temperature``); the samples,
 the expert's action from the same state and the perturbation families are rolled out and ranked by
@@ -72,6 +73,7 @@ COLLECT_STREAM = 27  # third SeedSequence word of a collection batch: never one 
 MAX_WAVES = 50  # route waves a batch may drive before it stops short of its rows
 QUERY_PERIOD_S = REPLAN_STEPS * DT  # [s] between two policy queries: the chance to take a branch point
 NORMAL = SCENE_TYPES.index("normal")
+MIN_TAKE_SHARE = 0.05  # scene_mix=data: the least share of the picked states a batch takes (``_Batch._under_quota``)
 
 
 class LMPolicy:
@@ -106,6 +108,7 @@ class _Batch:
         self.points = 0
         self.taken = np.zeros(len(SCENE_TYPES), int)  # branch points taken so far, by scene type
         self.met = np.zeros(len(SCENE_TYPES), bool)  # scene types the batch's drives have met at a query
+        self.picked = 0  # states the rates picked so far (scene_mix=data takes some of them)
 
     def due(self, drive: RouteDrive) -> tuple[np.ndarray, np.ndarray]:
         """(runs whose state is a branch point now, their scene types): each active run with probability
@@ -113,22 +116,25 @@ class _Batch:
         c = self.ccfg
         label = classify(snapshot(drive.world.scenes, drive.world.state))
         every = np.where(label == NORMAL, c.branch_every_s, c.hazard_every_s)
-        idx = np.flatnonzero(drive.active & (self.rng.random(drive.B) < QUERY_PERIOD_S / every))
+        idx = picked = np.flatnonzero(drive.active & (self.rng.random(drive.B) < QUERY_PERIOD_S / every))
         if c.scene_mix == "data":
             self.met[label[drive.active]] = True
             idx = self._under_quota(self.rng.permutation(idx), label)
+            self.picked += len(picked)
         np.add.at(self.taken, label[idx], 1)
         return idx, label[idx]
 
     def _under_quota(self, idx: np.ndarray, label: np.ndarray) -> np.ndarray:
         """The runs of ``idx`` (in this order) whose scene type t is under its quota when reached:
         taken_t < share_t · (taken + 1), share_t the data config's ``scene_mix`` renormalised over the types met so
-        far (the shares of those sum to 1, so one of them is always under its quota)."""
+        far (the shares of those sum to 1, so one of them is always under its quota).  Where a type under its
+        quota is met too rarely to let the others in, a state over its quota is taken while the batch has taken
+        fewer than MIN_TAKE_SHARE of the states picked so far, so a batch never stalls."""
         share = np.where(self.met, self.cfg.shares(), 0.0)
         share, taken, keep = share / share.sum(), self.taken.copy(), []
-        for b in idx:
+        for n, b in enumerate(idx, start=self.picked + 1):
             t = label[b]
-            if taken[t] < share[t] * (taken.sum() + 1):
+            if taken[t] < share[t] * (taken.sum() + 1) or taken.sum() < MIN_TAKE_SHARE * n:
                 taken[t] += 1
                 keep.append(b)
         return np.sort(np.asarray(keep, int))

@@ -17,7 +17,7 @@ has taken it: off its lane, late at a stop line, standing.  With ``collect.scene
 type t is taken only while the batch's branch points of type t number fewer than share_t · (all taken + 1),
 share_t the data config's ``scene_mix`` over the types its drives have met (the runs in random order), so the
 rows follow the generated data's mix where the drives offer enough states of each type; a batch takes at least
-MIN_TAKE_SHARE of the picked states, so a type met too rarely does not stall it.
+``collect.min_take_share`` of the picked states, so a type met too rarely does not stall it.
 The state is copied (the drive goes on) and rendered in the row's text condition (``prompt_condition``,
 ``mixed`` by the row id as in ``generate``). The policy samples ``collect.policy_samples`` actions from that prompt (temperature ``collect.temperature``); the samples,
 the expert's action from the same state and the perturbation families are rolled out and ranked by
@@ -73,7 +73,6 @@ COLLECT_STREAM = 27  # third SeedSequence word of a collection batch: never one 
 MAX_WAVES = 50  # route waves a batch may drive before it stops short of its rows
 QUERY_PERIOD_S = REPLAN_STEPS * DT  # [s] between two policy queries: the chance to take a branch point
 NORMAL = SCENE_TYPES.index("normal")
-MIN_TAKE_SHARE = 0.05  # scene_mix=data: the least share of the picked states a batch takes (``_Batch._under_quota``)
 
 
 class LMPolicy:
@@ -129,12 +128,12 @@ class _Batch:
         taken_t < share_t · (taken + 1), share_t the data config's ``scene_mix`` renormalised over the types met so
         far (the shares of those sum to 1, so one of them is always under its quota).  Where a type under its
         quota is met too rarely to let the others in, a state over its quota is taken while the batch has taken
-        fewer than MIN_TAKE_SHARE of the states picked so far, so a batch never stalls."""
+        fewer than ``collect.min_take_share`` of the states picked so far, so a batch never stalls."""
         share = np.where(self.met, self.cfg.shares(), 0.0)
         share, taken, keep = share / share.sum(), self.taken.copy(), []
         for n, b in enumerate(idx, start=self.picked + 1):
             t = label[b]
-            if taken[t] < share[t] * (taken.sum() + 1) or taken.sum() < MIN_TAKE_SHARE * n:
+            if taken[t] < share[t] * (taken.sum() + 1) or taken.sum() < self.ccfg.min_take_share * n:
                 taken[t] += 1
                 keep.append(b)
         return np.sort(np.asarray(keep, int))

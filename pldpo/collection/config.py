@@ -36,6 +36,9 @@ class CollectConfig:
     # points of type t are below the data config's scene_mix share of them all, so the rows follow the generated
     # data's mix over the types the drives meet (the types they never meet are left out and the rest renormalised)
     scene_mix: str = "route"
+    # scene_mix=data: the least share of the picked states a batch takes, so that a scene type met too rarely to
+    # let the others in cannot stall it (a state over its quota is taken while the batch is below this share)
+    min_take_share: float = 0.05
     # [m] length of each route the policy drives (a route that ends early is replaced by another)
     route_length_m: float = 300.0
     # routes driven side by side (one world)
@@ -61,6 +64,8 @@ class CollectConfig:
                 problems.append(f"collect.{name} must be in [0.5, 60] s, got {getattr(self, name)}")
         if self.scene_mix not in SCENE_MIX_RULES:
             problems.append(f"collect.scene_mix must be one of {list(SCENE_MIX_RULES)}, got {self.scene_mix!r}")
+        if not 0.0 <= self.min_take_share <= 1.0:
+            problems.append(f"collect.min_take_share must be in [0, 1], got {self.min_take_share}")
         if not 20.0 <= self.route_length_m <= 2000.0:
             problems.append(f"collect.route_length_m must be in [20, 2000], got {self.route_length_m}")
         unknown = [w for w in self.weathers if w not in WEATHER_PRESETS]

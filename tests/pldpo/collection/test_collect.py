@@ -15,7 +15,7 @@ from data_gen.generation.generation_config import GenerateConfig
 from data_gen.output_dir import OutputDirError
 from data_gen.sim.scene_batch import SCENE_TYPES
 from pldpo.cli import main
-from pldpo.collection.collect import MIN_TAKE_SHARE, _Batch, collect_dataset
+from pldpo.collection.collect import _Batch, collect_dataset
 from pldpo.collection.config import CollectConfig
 from pldpo.collection.policy_source import resolve_policy
 from pldpo.training.config import load_train_config
@@ -208,7 +208,8 @@ def test_scene_mix_data_keeps_each_type_under_its_share_of_the_types_met():
 
 def test_scene_mix_data_never_stalls_on_a_rare_type():
     """A type met once (braking) keeps its share; its quota then shuts out the others, so a state over its quota
-    is still taken while the batch has taken fewer than MIN_TAKE_SHARE of the states picked so far."""
+    is still taken while the batch has taken fewer than collect.min_take_share (0.05) of the states picked so
+    far; at 0 the quota alone decides."""
     cfg = GenerateConfig(scene_mix={"turn": 0.0, "normal": 0.5, "braking": 0.5, "speed_adjust": 0.0,
                                     "junction": 0.0, "pedestrian": 0.0, "red_light": 0.0})
     batch = _Batch(None, cfg, CollectConfig(scene_mix="data"), 0, 100)
@@ -217,9 +218,10 @@ def test_scene_mix_data_never_stalls_on_a_rare_type():
     batch.taken[normal] = 2  # 2 >= 0.5 · (2 + 1): normal is over its quota
     label = np.array([normal])
     assert batch._under_quota(np.arange(1), label).tolist() == []  # 2 of 1 picked: over the floor
-    batch.picked = 100  # 2 taken of 101 picked < MIN_TAKE_SHARE
+    batch.picked = 100  # 2 taken of 101 picked: below 0.05
     assert batch._under_quota(np.arange(1), label).tolist() == [0]
-    assert MIN_TAKE_SHARE * 101 > 2
+    batch.ccfg.min_take_share = 0.0
+    assert batch._under_quota(np.arange(1), label).tolist() == []
 
 
 def test_scene_mix_data_takes_fewer_normal_rows(tmp_path):

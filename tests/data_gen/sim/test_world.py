@@ -98,11 +98,12 @@ def test_approach_and_cross_lights_are_never_green_together(light, elapsed, t):
 @given(k=hst.floats(-1 / 25, 1 / 25), v=hst.floats(4.0, 10.0))
 def test_lane_following_traffic_stays_in_its_lane_on_a_curve(k, v):
     """An IDM car ahead in the ego lane (and an oncoming one) keep within 0.5 m of their lanes
-    along a curved road, for 6 s."""
+    along a curved road, for 6 s. The oncoming car starts 70 m ahead, so at 10 m/s it is still on the
+    window's modelled road after 6 s (behind the window's start an actor keeps its curvature: ``lane_curvature``)."""
     lat_onc = road.LANE_WIDTH
     path = road.junction_path(k, road.NO_JUNCTION, road.STRAIGHT)
     x1, y1, th1 = (float(q) for q in path.pose(15.0))
-    x2, y2, th2 = (float(q) for q in path.pose(60.0))
+    x2, y2, th2 = (float(q) for q in path.pose(70.0))
     scene = make_scene(ego_v=0.0, curvature=k, actors=(
         {"kind": "vehicle", "x": x1, "y": y1, "yaw": th1, "v": v, "v_des": v},
         {"kind": "vehicle", "x": x2 - lat_onc * np.sin(th2), "y": y2 + lat_onc * np.cos(th2), "yaw": th2 + np.pi,

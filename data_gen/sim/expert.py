@@ -279,16 +279,10 @@ def plan(scenes: SceneBatch, st: WorldState, mods: PlanModifiers) -> np.ndarray:
     hz = _hazards(scenes, st, path, s)
     shape, n_hz = s.shape, hz.s.shape[-1]
     max_brake = np.minimum(EGO_MAX_BRAKE * scenes.friction[:, None], mods.decel_cap)
-    env = np.empty((10,) + shape)
-    for m, x in enumerate(_envelope(scenes, path, mods)):
-        env[m] = x
-    hazards = np.empty((6,) + shape + (n_hz,))
-    for m, x in enumerate((*hz, np.abs(hz.v) < 0.5)):
-        hazards[m] = x
-    fixed = np.empty((7,) + shape)
-    for m, x in enumerate((_stop_line(scenes, st, path, s, v, mods), path.l_a, ~mods.ignore_hazards, mods.brake_delay,
-                           mods.stop_decel > 0, -mods.stop_decel, -max_brake)):
-        fixed[m] = x
+    env = road.broadcast_stack(_envelope(scenes, path, mods), shape)
+    hazards = road.broadcast_stack((*hz, np.abs(hz.v) < 0.5), shape + (n_hz,))
+    fixed = road.broadcast_stack((_stop_line(scenes, st, path, s, v, mods), path.l_a, ~mods.ignore_hazards,
+                                  mods.brake_delay, mods.stop_decel > 0, -mods.stop_decel, -max_brake), shape)
     s_wp, v_end = plan_speeds(s.ravel(), np.broadcast_to(v, shape).ravel(), env.reshape(10, -1),
                               hazards.reshape(6, -1, n_hz), fixed.reshape(7, -1), int(round(PLAN_HORIZON / DT)), DT,
                               int(round(WAYPOINT_DT / DT)), NUM_WAYPOINTS)

@@ -51,6 +51,11 @@ def _sinc(x):
     return np.sin(y) / y
 
 
+def broadcast_stack(values, shape: tuple) -> np.ndarray:
+    """(len(values),) + ``shape`` floats: each value broadcast to ``shape`` (the tables compiled kernels read)."""
+    return np.stack([np.broadcast_to(v, shape) for v in values], dtype=float)
+
+
 def arc_pose(x0, y0, th0, k, s):
     """Pose after arc length ``s`` [m] on a piece of curvature ``k`` [1/m] (formula in module doc)."""
     half = np.asarray(k) * s / 2.0
@@ -206,11 +211,9 @@ class Path:
                                                                      (xb, yb, thb), (xc, yc, thc))]
             xd, yd, cd, sd = poses[3]
             poses.append((xd + EXIT_LENGTH * cd, yd + EXIT_LENGTH * sd, cd, sd))  # the exit's end
-            pieces = np.empty((4, 10) + shape)
-            for j, (k, length) in enumerate(((self.k_a, self.l_a), (self.k_b, self.l_b), (self.k_c, self.l_c),
-                                             (0.0, EXIT_LENGTH))):
-                for m, v in enumerate((*poses[j], k, length, *poses[j + 1])):
-                    pieces[j, m] = v
+            curvature_length = ((self.k_a, self.l_a), (self.k_b, self.l_b), (self.k_c, self.l_c), (0.0, EXIT_LENGTH))
+            pieces = broadcast_stack([v for j, (k, length) in enumerate(curvature_length)
+                                      for v in (*poses[j], k, length, *poses[j + 1])], shape)
             cache[shape] = pieces.reshape(4, 10, -1)
         return cache[shape]
 

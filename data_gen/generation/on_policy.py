@@ -74,7 +74,6 @@ def sampling_problems(cfg, prefix: str = "") -> list[str]:
     return problems
 
 
-
 def parse_samples(texts: list[list[str]], num: int) -> tuple[np.ndarray, np.ndarray]:
     """(S, P, 11) waypoint numbers and (S, P) parsed flags of ``num`` sampled action texts per state; a text that
     does not parse is all zeros and False."""
@@ -86,6 +85,7 @@ def parse_samples(texts: list[list[str]], num: int) -> tuple[np.ndarray, np.ndar
             except ValueError:
                 pass
     return acts, ok
+
 
 class Ranked(NamedTuple):
     """One branch point's ranking (``rejected`` sorted; ``Accepted.family`` indexes ON_POLICY_FAMILIES)."""

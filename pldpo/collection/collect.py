@@ -19,9 +19,10 @@ share_t the data config's ``scene_mix`` over the types its drives have met (the 
 rows follow the generated data's mix where the drives offer enough states of each type; a batch takes at least
 ``collect.min_take_share`` of the picked states, so a type met too rarely does not stall it.
 The state is copied (the drive goes on) and rendered in the row's text condition (``prompt_condition``,
-``mixed`` by the row id as in ``generate``). The policy samples ``collect.policy_samples`` actions from that prompt (temperature ``collect.temperature``); the samples,
-the expert's action from the same state and the perturbation families are rolled out and ranked by
-``data_gen.generation.on_policy`` (chosen: ``collect.chosen`` = expert | lowest_risk).
+``mixed`` by the row id as in ``generate``). The policy samples ``collect.policy_samples`` actions from that
+prompt (temperature ``collect.temperature``); the samples, the expert's action from the same state and the
+perturbation families are rolled out and ranked by ``data_gen.generation.on_policy`` (chosen:
+``collect.chosen`` = expert | lowest_risk).
 
 **Output.** The layout of ``generate`` (``data_gen.schema.dataset_io``: ``config.yaml``, per-batch chunks,
 the saved dataset, ``summary.json``) plus ``collect.json`` (the collection settings and the policy's run
@@ -105,7 +106,7 @@ class _Batch:
         self.rows: list[dict] = []
         self.stats: Counter = Counter()
         self.points = 0
-        self.taken = np.zeros(len(SCENE_TYPES), int)  # branch points taken so far, by scene type
+        self.taken = np.zeros(len(SCENE_TYPES), int)  # scene_mix=data: branch points taken so far, by scene type
         self.met = np.zeros(len(SCENE_TYPES), bool)  # scene types the batch's drives have met at a query
         self.picked = 0  # states the rates picked so far (scene_mix=data takes some of them)
 
@@ -120,7 +121,7 @@ class _Batch:
             self.met[label[drive.active]] = True
             idx = self._under_quota(self.rng.permutation(idx), label)
             self.picked += len(picked)
-        np.add.at(self.taken, label[idx], 1)
+            np.add.at(self.taken, label[idx], 1)
         return idx, label[idx]
 
     def _under_quota(self, idx: np.ndarray, label: np.ndarray) -> np.ndarray:
@@ -131,10 +132,12 @@ class _Batch:
         fewer than ``collect.min_take_share`` of the states picked so far, so a batch never stalls."""
         share = np.where(self.met, self.cfg.shares(), 0.0)
         share, taken, keep = share / share.sum(), self.taken.copy(), []
+        total = int(taken.sum())
         for n, b in enumerate(idx, start=self.picked + 1):
             t = label[b]
-            if taken[t] < share[t] * (taken.sum() + 1) or taken.sum() < self.ccfg.min_take_share * n:
+            if taken[t] < share[t] * (total + 1) or total < self.ccfg.min_take_share * n:
                 taken[t] += 1
+                total += 1
                 keep.append(b)
         return np.sort(np.asarray(keep, int))
 
